@@ -1,0 +1,203 @@
+//! The policy and value networks of the authors' published TD3fD code (SPEC §4).
+//!
+//! Every network has its own depth encoder (Stable-Baselines3's TD3 default, no sharing):
+//!
+//! ```text
+//! depth u8 1×80×100 ─/255─ conv 8@8×8 s4 ─ReLU─ conv 8@4×4 s2 ─ReLU─ conv 16@3×3 s1 ─ReLU─ FC 16 ─ReLU─┐
+//! state 6 ──────────────────────────────────────────────────────────────────────────────────────────┤ concat (22)
+//! actor:  features ─ FC 64 ─ReLU─ FC 64 ─ReLU─ FC 3 ─ tanh                → action in [-1, 1]^3
+//! critic: features ⊕ action ─ FC 64 ─ReLU─ FC 64 ─ReLU─ FC 1             → Q(s, a)
+//! ```
+//!
+//! Parameter names are stable: they are the safetensors names actors receive and checkpoints
+//! hold, and they match a PyTorch module with the same attribute names
+//! (`encoder.conv1.weight`, …, `mlp.fc1.weight`, `mlp.fc2.weight`, `mlp.head.weight`), under the
+//! prefix the network was built at (`actor`, `critic1`, `critic2`, `actor_target`, …).
+
+use sim::{ACTION_DIM, DEPTH_HEIGHT, DEPTH_WIDTH, STATE_DIM};
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+/// Width of the depth features after the CNN's fully connected layer.
+pub const DEPTH_FEATURES: usize = 16;
+/// Hidden layer widths of the actor and critic MLPs.
+pub const HIDDEN: [usize; 2] = [64, 64];
+
+/// Spatial size after the three convolutions: (80, 100) → (19, 24) → (8, 11) → (6, 9).
+const fn conv_out(size: usize) -> usize {
+    let after1 = (size - 8) / 4 + 1;
+    let after2 = (after1 - 4) / 2 + 1;
+    after2 - 3 + 1
+}
+const CONV_FLAT: usize = 16 * conv_out(DEPTH_HEIGHT) * conv_out(DEPTH_WIDTH);
+
+/// The depth CNN plus state concatenation: (depth, state) → features of width
+/// `DEPTH_FEATURES + STATE_DIM`.
+#[derive(Debug)]
+pub struct DepthEncoder {
+    conv1: nn::Conv2D,
+    conv2: nn::Conv2D,
+    conv3: nn::Conv2D,
+    fc: nn::Linear,
+}
+
+impl DepthEncoder {
+    /// Width of the features this encoder produces.
+    pub const OUT: usize = DEPTH_FEATURES + STATE_DIM;
+
+    /// Builds the encoder's parameters under `p` (`p / "conv1"`, …, `p / "fc"`).
+    pub fn new(p: &nn::Path<'_>) -> Self {
+        let conv = |name: &str, c_in, c_out, k, stride| {
+            nn::conv2d(p / name, c_in, c_out, k, nn::ConvConfig { stride, ..Default::default() })
+        };
+        DepthEncoder {
+            conv1: conv("conv1", 1, 8, 8, 4),
+            conv2: conv("conv2", 8, 8, 4, 2),
+            conv3: conv("conv3", 8, 16, 3, 1),
+            fc: nn::linear(p / "fc", CONV_FLAT as i64, DEPTH_FEATURES as i64, Default::default()),
+        }
+    }
+
+    /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1]; `state`: `[B, STATE_DIM]` float.
+    pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
+        let x = if depth.kind() == Kind::Uint8 { depth.to_kind(Kind::Float) / 255.0 } else { depth.shallow_clone() };
+        let x = x.apply(&self.conv1).relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
+        let x = x.flatten(1, -1).apply(&self.fc).relu();
+        Tensor::cat(&[x, state.shallow_clone()], 1)
+    }
+}
+
+/// Two hidden ReLU layers and a linear head.
+#[derive(Debug)]
+struct Mlp {
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    head: nn::Linear,
+}
+
+impl Mlp {
+    fn new(p: &nn::Path<'_>, inputs: usize, outputs: usize) -> Self {
+        Mlp {
+            fc1: nn::linear(p / "fc1", inputs as i64, HIDDEN[0] as i64, Default::default()),
+            fc2: nn::linear(p / "fc2", HIDDEN[0] as i64, HIDDEN[1] as i64, Default::default()),
+            head: nn::linear(p / "head", HIDDEN[1] as i64, outputs as i64, Default::default()),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.apply(&self.fc1).relu().apply(&self.fc2).relu().apply(&self.head)
+    }
+}
+
+/// The deterministic policy π(s) → a ∈ [-1, 1]^3.
+#[derive(Debug)]
+pub struct Actor {
+    encoder: DepthEncoder,
+    mlp: Mlp,
+}
+
+impl Actor {
+    /// Builds the actor under `p` (`p / "encoder"`, `p / "mlp"`).
+    pub fn new(p: &nn::Path<'_>) -> Self {
+        Actor { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM) }
+    }
+
+    /// Actions `[B, ACTION_DIM]` for depth `[B, 1, H, W]` and state `[B, STATE_DIM]`.
+    pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
+        self.mlp.forward(&self.encoder.forward(depth, state)).tanh()
+    }
+}
+
+/// A state-action value network Q(s, a).
+#[derive(Debug)]
+pub struct Critic {
+    encoder: DepthEncoder,
+    mlp: Mlp,
+}
+
+impl Critic {
+    /// Builds the critic under `p` (`p / "encoder"`, `p / "mlp"`).
+    pub fn new(p: &nn::Path<'_>) -> Self {
+        Critic { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1) }
+    }
+
+    /// Q-values `[B, 1]`.
+    pub fn forward(&self, depth: &Tensor, state: &Tensor, action: &Tensor) -> Tensor {
+        let features = self.encoder.forward(depth, state);
+        self.mlp.forward(&Tensor::cat(&[features, action.shallow_clone()], 1))
+    }
+}
+
+impl Module for Actor {
+    /// Convenience for a packed input `[B, H*W + STATE_DIM]` of floats (depth already in [0, 1]).
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        let b = xs.size()[0];
+        let depth = xs.narrow(1, 0, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64).reshape([b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
+        let state = xs.narrow(1, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64, STATE_DIM as i64);
+        Actor::forward(self, &depth, &state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use tch::nn::OptimizerConfig;
+    use tch::{Device, Kind};
+
+    use super::*;
+
+    fn random_inputs(b: i64) -> (Tensor, Tensor) {
+        let depth = Tensor::randint(256, [b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64], (Kind::Uint8, Device::Cpu));
+        let state = Tensor::rand([b, STATE_DIM as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        (depth, state)
+    }
+
+    #[test]
+    fn shapes_and_ranges() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let actor = Actor::new(&(vs.root() / "actor"));
+        let critic = Critic::new(&(vs.root() / "critic1"));
+        let (depth, state) = random_inputs(5);
+        let a = actor.forward(&depth, &state);
+        assert_eq!(a.size(), [5, ACTION_DIM as i64]);
+        assert!(a.abs().max().double_value(&[]) <= 1.0);
+        assert_eq!(critic.forward(&depth, &state, &a).size(), [5, 1]);
+    }
+
+    #[test]
+    fn parameter_names_are_stable() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _actor = Actor::new(&(vs.root() / "actor"));
+        let mut names: Vec<_> = vs.variables().into_keys().collect();
+        names.sort();
+        let expected: Vec<String> = ["conv1", "conv2", "conv3", "fc"]
+            .iter()
+            .map(|l| format!("encoder.{l}"))
+            .chain(["fc1", "fc2", "head"].iter().map(|l| format!("mlp.{l}")))
+            .flat_map(|l| [format!("actor.{l}.bias"), format!("actor.{l}.weight")])
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        assert_eq!(names, expected);
+        assert_eq!(vs.variables()["actor.encoder.fc.weight"].size(), [DEPTH_FEATURES as i64, CONV_FLAT as i64]);
+    }
+
+    /// libtorch works end to end: forward, backward and an Adam step on CPU reduce a loss.
+    #[test]
+    fn adam_step_on_cpu_reduces_the_loss() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let actor = Actor::new(&(vs.root() / "actor"));
+        let mut opt = nn::Adam::default().build(&vs, 3e-4).unwrap();
+        let (depth, state) = random_inputs(16);
+        let target = Tensor::full([16, ACTION_DIM as i64], 0.5, (Kind::Float, Device::Cpu));
+        let loss_of = || (actor.forward(&depth, &state) - &target).square().mean(Kind::Float);
+        let before = loss_of().double_value(&[]);
+        let weight_before = vs.variables()["actor.mlp.head.weight"].copy();
+        for _ in 0..20 {
+            opt.backward_step(&loss_of());
+        }
+        let after = loss_of().double_value(&[]);
+        assert!(after < before, "loss did not fall: {before} -> {after}");
+        assert!(!vs.variables()["actor.mlp.head.weight"].allclose(&weight_before, 1e-9, 1e-9, false));
+    }
+}

@@ -1,0 +1,94 @@
+//! Domain types that exist because of a service boundary.
+//!
+//! They are plain Rust: services and clients work with these, [`crate::convert`] maps them to and
+//! from the wire and validates what arrives.
+
+use std::time::Duration;
+
+use bytes::Bytes;
+use sim::{EpisodeOutcome, Transition};
+
+/// Most transitions one insert request may carry.
+pub const MAX_TRANSITIONS_PER_INSERT: usize = 1024;
+/// Largest mini-batch a client may ask for.
+pub const MAX_SAMPLE_BATCH: usize = 4096;
+/// Most batches a streaming sampler may prepare ahead.
+pub const MAX_PREFETCH: usize = 64;
+/// Longest accepted actor identity, in bytes.
+pub const MAX_ACTOR_ID_LEN: usize = 128;
+
+/// A batch of transitions from one actor, with its place in that actor's sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InsertBatch {
+    /// Stable identity of the sending actor (e.g. `actor-3`); sequence numbers are per identity.
+    pub actor_id: String,
+    /// Increases by one per batch; a repeated sequence is a retry and is not stored again.
+    pub sequence: u64,
+    /// Policy version the transitions were collected with (0 = random or expert).
+    pub policy_version: u64,
+    /// The transitions, in the order they happened.
+    pub transitions: Vec<Transition>,
+}
+
+/// The replay server's answer to one [`InsertBatch`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InsertAck {
+    /// Every batch with a sequence at or below this one is stored.
+    pub acked_sequence: u64,
+    /// Transitions this batch added (0 for a retry).
+    pub stored: u32,
+    /// The batch had been stored before.
+    pub duplicate: bool,
+}
+
+/// A request for one uniformly sampled mini-batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleSpec {
+    /// Transitions in the batch, 1..=[`MAX_SAMPLE_BATCH`].
+    pub batch_size: usize,
+    /// How long to wait for the rate limiter; `None` = the server's default.
+    pub timeout: Option<Duration>,
+}
+
+/// A request for a stream of mini-batches prepared ahead of the consumer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleStreamSpec {
+    /// Transitions per batch, 1..=[`MAX_SAMPLE_BATCH`].
+    pub batch_size: usize,
+    /// Batches prepared ahead, 1..=[`MAX_PREFETCH`] (0 on the wire means 1).
+    pub prefetch: usize,
+    /// Stop after this many batches; `None` = until the client cancels.
+    pub max_batches: Option<u64>,
+}
+
+/// One version of the policy network's weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyWeights {
+    /// Increases with every broadcast; actors report the version they acted with.
+    pub version: u64,
+    /// Learner update step the weights were taken at.
+    pub update_step: u64,
+    /// `td3fd`, `td3` or `bc`.
+    pub algorithm: String,
+    /// The actor network's tensors in safetensors format (names in ARCHITECTURE.md).
+    pub safetensors: Bytes,
+}
+
+/// A finished episode, as an actor reports it to the learner.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeReport {
+    /// The reporting actor.
+    pub actor_id: String,
+    /// Policy version the episode was flown with.
+    pub policy_version: u64,
+    /// Seed the episode was reset with (reproduces it exactly).
+    pub seed: u64,
+    /// How it ended.
+    pub outcome: EpisodeOutcome,
+    /// Sum of rewards.
+    pub total_reward: f32,
+    /// Environment steps taken.
+    pub steps: u32,
+    /// Distance flown, in metres.
+    pub path_length: f32,
+}

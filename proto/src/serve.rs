@@ -1,0 +1,98 @@
+//! What every td3fd service serves besides its own API, and the shared server limits.
+//!
+//! - [`reflection_service`]: gRPC server reflection (v1) for `td3fd.v1` and `grpc.health.v1`,
+//!   so `grpcurl -plaintext HOST:PORT list` works without .proto files.
+//! - [`health_reporter`]: the standard `grpc.health.v1` service; each server marks its own
+//!   service serving once it is ready (docker and Kubernetes probe it).
+//! - [`invalid_argument`]: the one mapping from a rejected field to a gRPC status.
+
+use sim::InvalidField;
+use tonic::Status;
+
+pub use tonic_health::server::{HealthReporter, health_reporter};
+
+/// Largest message a td3fd server or client decodes or encodes: policy weights and large sample
+/// batches exceed tonic's 4 MiB default.
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// The reflection service for everything a td3fd server exposes.
+pub fn reflection_service()
+-> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor sets are valid")
+}
+
+/// `INVALID_ARGUMENT` whose message starts with the offending field's path.
+pub fn invalid_argument(e: &InvalidField) -> Status {
+    Status::invalid_argument(e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use tokio_stream::StreamExt;
+    use tokio_stream::wrappers::TcpListenerStream;
+    use tonic::transport::{Channel, Server};
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    use super::*;
+
+    #[tokio::test]
+    async fn health_and_reflection_are_served() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (reporter, health) = health_reporter();
+        reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(
+            Server::builder()
+                .add_service(health)
+                .add_service(reflection_service())
+                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async { stopped.await.ok(); }),
+        );
+
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        let status = HealthClient::new(channel.clone())
+            .check(HealthCheckRequest { service: "td3fd.v1.ReplayService".into() })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        assert_eq!(status, ServingStatus::Serving as i32);
+
+        let request = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut responses = ServerReflectionClient::new(channel)
+            .server_reflection_info(tokio_stream::iter([request]))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(MessageResponse::ListServicesResponse(list)) = responses.next().await.unwrap().unwrap().message_response
+        else {
+            panic!("expected a service list")
+        };
+        let names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();
+        for expected in ["td3fd.v1.ReplayService", "td3fd.v1.LearnerService", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == expected), "{expected} missing from {names:?}");
+        }
+        stop.send(()).unwrap();
+        server.await.unwrap().unwrap();
+    }
+
+    #[test]
+    fn invalid_argument_carries_the_field() {
+        let status = invalid_argument(&InvalidField::new("transitions[0].action", "entry 0 is NaN, not a finite number"));
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(status.message().starts_with("transitions[0].action:"));
+    }
+}

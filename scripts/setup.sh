@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# One-time (and idempotent) set-up of a checkout:
+#   1. a project-local virtual environment .venv with torch==2.15.0 (libtorch for tch) and the
+#      Python packages the tests use (scripts/requirements.txt);
+#   2. .cargo/config.toml pointing the build at that libtorch and giving every binary an rpath to
+#      it, so plain `cargo build`, `cargo test` and the built binaries work with no variables set.
+# Rerunning it changes nothing unless requirements.txt changed or the venv is missing.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv="$root/.venv"
+requirements="$root/scripts/requirements.txt"
+python=${PYTHON:-python3}
+
+say() { printf '[setup] %s\n' "$*"; }
+
+if [ ! -x "$venv/bin/python" ]; then
+  say "creating virtual environment $venv"
+  "$python" -m venv "$venv"
+fi
+
+stamp="$venv/.requirements.sha256"
+want=$(sha256sum "$requirements" | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
+  say "installing $(grep -cvE '^\s*(#|$)' "$requirements") Python requirements (torch is large: a few minutes the first time)"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$requirements"
+  echo "$want" > "$stamp"
+else
+  say "Python requirements already installed"
+fi
+
+torch_dir=$("$venv/bin/python" -c 'import pathlib, torch; print(pathlib.Path(torch.__file__).parent)' 2>/dev/null)
+torch_version=$("$venv/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null)
+if [ "$torch_version" != "2.15.0" ]; then
+  echo "[setup] error: .venv has torch $torch_version, tch 0.27 needs 2.15.0 (delete .venv and rerun)" >&2
+  exit 1
+fi
+
+mkdir -p "$root/.cargo"
+config="$root/.cargo/config.toml"
+new_config=$(cat <<TOML
+# Written by scripts/setup.sh for this checkout; rerun the script instead of editing.
+[env]
+# libtorch from the project venv (torch==$torch_version).
+LIBTORCH = "$torch_dir"
+
+[build]
+# Binaries and tests find libtorch (and the CUDA runtime libraries it names) without LD_LIBRARY_PATH.
+rustflags = ["-C", "link-arg=-Wl,-rpath,$torch_dir/lib"]
+TOML
+)
+if [ "$(cat "$config" 2>/dev/null || true)" != "$new_config" ]; then
+  printf '%s\n' "$new_config" > "$config"
+  say "wrote $config"
+else
+  say "$config is up to date"
+fi
+say "done: cargo build / cargo test now work in $root"

@@ -6,10 +6,22 @@
 //! - [`transition`]: the reinforcement-learning vocabulary shared by every service —
 //!   [`Observation`], [`Action`], [`Transition`], [`SampleBatch`], [`EpisodeOutcome`] — and
 //!   their validation ([`InvalidField`] names the offending field).
+//! - [`math`]: the scalar type and vector aliases (nalgebra).
+//! - [`shapes`]: obstacle shapes, analytic ray casts, parry3d colliders.
+//! - [`world`]: the four built-in worlds and scene files.
+//! - [`camera`]: the level depth camera and its fast renderer.
+//! - [`env`]: the Gymnasium-like environment (dynamics, collisions, reward, episode end).
 
+pub mod camera;
+pub mod env;
+pub mod math;
+pub mod shapes;
 pub mod transition;
+pub mod world;
 
+pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
 pub use transition::{
     ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField,
     Observation, STATE_DIM, SampleBatch, Transition,
 };
+pub use world::{World, WorldKind};

@@ -1,0 +1,539 @@
+//! Worlds: obstacles plus where goals lie. Generated from a seed, or loaded from a scene file.
+//!
+//! The four built-in worlds follow the paper's evaluation environments:
+//!
+//! | world | obstacles | goals |
+//! |---|---|---|
+//! | `world1` | boxes and cylinders of mixed heights, some low enough to fly over | circle, r = 40 m |
+//! | `world2` | `world1` plus a tall building (taller than the 15 m ceiling) | circle, r = 40 m |
+//! | `rocks` | irregular convex rocks | circle, r = 60 m |
+//! | `neighborhood` | houses with roofs, trees, garden fences | 10 fixed goals |
+//!
+//! Every world keeps a clear disc around the take-off point. A scene file is the same data as
+//! TOML or JSON (see [`SceneFile`]); `td3fd export-scene` writes one to start from.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::math::Real;
+use crate::shapes::{Obstacle, ObstacleSpec};
+
+/// No obstacle comes closer than this to the take-off point (horizontal), metres.
+pub const CLEAR_RADIUS: Real = 6.0;
+
+/// The built-in worlds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WorldKind {
+    /// The training world.
+    World1,
+    /// World1 with a tall building that cannot be flown over.
+    World2,
+    /// Rock field, goals at 60 m.
+    Rocks,
+    /// Houses, trees and fences; 10 fixed goals.
+    Neighborhood,
+}
+
+impl WorldKind {
+    /// All built-in worlds, in the paper's order.
+    pub const ALL: [WorldKind; 4] = [WorldKind::World1, WorldKind::World2, WorldKind::Rocks, WorldKind::Neighborhood];
+
+    /// The name used on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            WorldKind::World1 => "world1",
+            WorldKind::World2 => "world2",
+            WorldKind::Rocks => "rocks",
+            WorldKind::Neighborhood => "neighborhood",
+        }
+    }
+}
+
+impl std::str::FromStr for WorldKind {
+    type Err = WorldError;
+
+    fn from_str(s: &str) -> Result<Self, WorldError> {
+        WorldKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| WorldError::Invalid(format!("unknown world {s:?} (expected world1, world2, rocks or neighborhood)")))
+    }
+}
+
+/// Where episode goals are placed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum GoalSpec {
+    /// On a circle around the take-off point at take-off altitude, at a random bearing.
+    Circle {
+        /// Circle radius, metres.
+        radius: Real,
+    },
+    /// One of a fixed list of points, chosen at random.
+    Fixed {
+        /// Goal positions `[x, y, z]`, metres.
+        points: Vec<[Real; 3]>,
+    },
+}
+
+/// A world as a file: `name`, `goals`, and `[[obstacles]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneFile {
+    /// Scene format version; this build reads 1.
+    pub format_version: u32,
+    /// Display name.
+    pub name: String,
+    /// Goal placement.
+    pub goals: GoalSpec,
+    /// The obstacles.
+    pub obstacles: Vec<ObstacleSpec>,
+}
+
+/// The scene format version this build writes and reads.
+pub const SCENE_FORMAT_VERSION: u32 = 1;
+
+/// Why a world could not be built or loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum WorldError {
+    /// The file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML/JSON for a scene.
+    #[error("{path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// The parser's message (it names the line and the field).
+        message: String,
+    },
+    /// The scene parsed but describes something impossible.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// A world ready to simulate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct World {
+    name: String,
+    goals: GoalSpec,
+    obstacles: Vec<Obstacle>,
+}
+
+impl World {
+    /// Builds a world from its parts, validating every obstacle and goal.
+    pub fn from_scene(scene: SceneFile) -> Result<Self, WorldError> {
+        if scene.format_version != SCENE_FORMAT_VERSION {
+            return Err(WorldError::Invalid(format!(
+                "format_version {} is not supported (this build reads {SCENE_FORMAT_VERSION})",
+                scene.format_version
+            )));
+        }
+        match &scene.goals {
+            GoalSpec::Circle { radius } if !(radius.is_finite() && *radius > 2.0) => {
+                return Err(WorldError::Invalid(format!("goals.radius must be a finite number above 2 m, got {radius}")));
+            }
+            GoalSpec::Fixed { points } if points.is_empty() => {
+                return Err(WorldError::Invalid("goals.points is empty".into()));
+            }
+            GoalSpec::Fixed { points } => {
+                if let Some((i, p)) = points.iter().enumerate().find(|(_, p)| !p.iter().all(|x| x.is_finite()) || p[2] <= 0.5) {
+                    return Err(WorldError::Invalid(format!("goals.points[{i}] = {p:?} must be finite and above the ground")));
+                }
+            }
+            GoalSpec::Circle { .. } => {}
+        }
+        let obstacles = scene
+            .obstacles
+            .into_iter()
+            .enumerate()
+            .map(|(i, spec)| Obstacle::new(spec).map_err(|e| WorldError::Invalid(format!("obstacles[{i}]: {e}"))))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(World { name: scene.name, goals: scene.goals, obstacles })
+    }
+
+    /// The scene-file form of this world.
+    pub fn to_scene(&self) -> SceneFile {
+        SceneFile {
+            format_version: SCENE_FORMAT_VERSION,
+            name: self.name.clone(),
+            goals: self.goals.clone(),
+            obstacles: self.obstacles.iter().map(|o| o.spec().clone()).collect(),
+        }
+    }
+
+    /// Loads a scene file; `.json` is JSON, anything else TOML.
+    pub fn load(path: &Path) -> Result<Self, WorldError> {
+        let shown = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| WorldError::Io { path: shown.clone(), source })?;
+        let scene: SceneFile = if path.extension().is_some_and(|e| e == "json") {
+            serde_json::from_str(&text).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
+        } else {
+            toml::from_str(&text).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
+        };
+        World::from_scene(scene).map_err(|e| match e {
+            WorldError::Invalid(m) => WorldError::Invalid(format!("{shown}: {m}")),
+            other => other,
+        })
+    }
+
+    /// Writes the scene file; `.json` is JSON, anything else TOML.
+    pub fn save(&self, path: &Path) -> Result<(), WorldError> {
+        let shown = path.display().to_string();
+        let scene = self.to_scene();
+        let text = if path.extension().is_some_and(|e| e == "json") {
+            serde_json::to_string_pretty(&scene).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
+        } else {
+            toml::to_string(&scene).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
+        };
+        std::fs::write(path, text).map_err(|source| WorldError::Io { path: shown, source })
+    }
+
+    /// The built-in world `kind`, generated deterministically from `seed`.
+    pub fn generate(kind: WorldKind, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (kind as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let (goals, obstacles) = match kind {
+            WorldKind::World1 => (GoalSpec::Circle { radius: 40.0 }, field_of_blocks(&mut rng)),
+            WorldKind::World2 => {
+                let mut obstacles = field_of_blocks(&mut rng);
+                let building = tall_building(&mut rng);
+                obstacles.retain(|o| !overlaps(o, &building, 1.5));
+                obstacles.push(building);
+                (GoalSpec::Circle { radius: 40.0 }, obstacles)
+            }
+            WorldKind::Rocks => (GoalSpec::Circle { radius: 60.0 }, rock_field(&mut rng)),
+            WorldKind::Neighborhood => neighborhood(&mut rng),
+        };
+        let scene = SceneFile {
+            format_version: SCENE_FORMAT_VERSION,
+            name: kind.name().into(),
+            goals,
+            obstacles: obstacles.iter().map(|o| o.spec().clone()).collect(),
+        };
+        World::from_scene(scene).expect("generated worlds are valid")
+    }
+
+    /// Display name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Goal placement.
+    pub fn goals(&self) -> &GoalSpec {
+        &self.goals
+    }
+
+    /// The obstacles.
+    pub fn obstacles(&self) -> &[Obstacle] {
+        &self.obstacles
+    }
+
+    /// Writes the world as a Wavefront OBJ triangle mesh (obstacles and a ground square).
+    pub fn write_obj(&self, out: &mut impl std::io::Write) -> std::io::Result<()> {
+        writeln!(out, "# td3fd world {:?}: {} obstacles, z up, metres", self.name, self.obstacles.len())?;
+        let extent = self.extent() + 10.0;
+        writeln!(out, "o ground")?;
+        for (x, y) in [(-extent, -extent), (extent, -extent), (extent, extent), (-extent, extent)] {
+            writeln!(out, "v {x} {y} 0")?;
+        }
+        writeln!(out, "f 1 2 3\nf 1 3 4")?;
+        let mut base = 5;
+        for (i, o) in self.obstacles.iter().enumerate() {
+            let (vertices, triangles) = o.mesh();
+            writeln!(out, "o obstacle_{i}")?;
+            for v in vertices {
+                writeln!(out, "v {} {} {}", v.x, v.y, v.z)?;
+            }
+            for t in triangles {
+                writeln!(out, "f {} {} {}", base + t[0], base + t[1], base + t[2])?;
+            }
+            base += vertices.len() as u32;
+        }
+        Ok(())
+    }
+
+    /// Horizontal radius that holds every goal and obstacle.
+    pub fn extent(&self) -> Real {
+        let goals = match &self.goals {
+            GoalSpec::Circle { radius } => *radius,
+            GoalSpec::Fixed { points } => points.iter().map(|p| p[0].hypot(p[1])).fold(0.0, Real::max),
+        };
+        self.obstacles.iter().map(|o| {
+            let (x, y, r) = o.footprint();
+            x.hypot(y) + r
+        })
+        .fold(goals, Real::max)
+    }
+}
+
+/// True when two obstacles' footprints come within `margin` of each other.
+fn overlaps(a: &Obstacle, b: &Obstacle, margin: Real) -> bool {
+    let (ax, ay, ar) = a.footprint();
+    let (bx, by, br) = b.footprint();
+    (ax - bx).hypot(ay - by) < ar + br + margin
+}
+
+/// A uniformly random point in the annulus `[r_min, r_max]` around the take-off point.
+fn point_in_annulus(rng: &mut ChaCha8Rng, r_min: Real, r_max: Real) -> (Real, Real) {
+    let r = (rng.gen_range(r_min * r_min..r_max * r_max)).sqrt();
+    let a = rng.gen_range(0.0..std::f32::consts::TAU);
+    (r * a.cos(), r * a.sin())
+}
+
+/// Places obstacles made by `make` until `count` fit without overlapping (or attempts run out).
+fn scatter(
+    rng: &mut ChaCha8Rng,
+    count: usize,
+    gap: Real,
+    mut make: impl FnMut(&mut ChaCha8Rng) -> Obstacle,
+) -> Vec<Obstacle> {
+    let mut placed: Vec<Obstacle> = Vec::with_capacity(count);
+    let mut attempts = 0;
+    while placed.len() < count && attempts < count * 50 {
+        attempts += 1;
+        let o = make(rng);
+        let (x, y, r) = o.footprint();
+        if x.hypot(y) - r < CLEAR_RADIUS || placed.iter().any(|p| overlaps(p, &o, gap)) {
+            continue;
+        }
+        placed.push(o);
+    }
+    placed
+}
+
+/// world1: boxes and cylinders; about a third low (≤ 3.5 m, flown over at the 5 m take-off
+/// altitude), the rest 7–12 m (below the 15 m ceiling, so a climb clears everything).
+fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
+    scatter(rng, 150, 2.5, |rng| {
+        let (x, y) = point_in_annulus(rng, CLEAR_RADIUS, 52.0);
+        let height = if rng.gen_bool(0.3) { rng.gen_range(1.5..3.5) } else { rng.gen_range(7.0..12.0) };
+        let spec = if rng.gen_bool(0.5) {
+            ObstacleSpec::Box {
+                center: [x, y, height / 2.0],
+                half_extents: [rng.gen_range(0.5..2.2), rng.gen_range(0.5..2.2), height / 2.0],
+                yaw_deg: rng.gen_range(0.0..180.0),
+            }
+        } else {
+            ObstacleSpec::Cylinder { center: [x, y], radius: rng.gen_range(0.4..1.6), z_min: 0.0, z_max: height }
+        };
+        Obstacle::new(spec).expect("generated dimensions are valid")
+    })
+}
+
+/// world2's building: 32 m × 10 m × 22 m, its long side facing the take-off point at 22 m.
+fn tall_building(rng: &mut ChaCha8Rng) -> Obstacle {
+    let bearing: Real = rng.gen_range(0.0..360.0);
+    let (s, c) = bearing.to_radians().sin_cos();
+    Obstacle::new(ObstacleSpec::Box {
+        center: [22.0 * c, 22.0 * s, 11.0],
+        half_extents: [5.0, 16.0, 11.0],
+        yaw_deg: bearing,
+    })
+    .expect("building dimensions are valid")
+}
+
+/// rocks: convex hulls of jittered points on an ellipsoid, half of them taller than flight altitude.
+fn rock_field(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
+    scatter(rng, 160, 3.0, |rng| {
+        let (x, y) = point_in_annulus(rng, CLEAR_RADIUS + 1.0, 72.0);
+        let rx = rng.gen_range(1.0..3.5);
+        let ry = rng.gen_range(1.0..3.5);
+        let height = if rng.gen_bool(0.35) { rng.gen_range(1.0..3.5) } else { rng.gen_range(6.0..12.0) };
+        let mut points: Vec<[Real; 3]> = (0..14)
+            .map(|i| {
+                let a = i as Real / 14.0 * std::f32::consts::TAU + rng.gen_range(-0.2..0.2);
+                let lift = if i % 2 == 0 { 0.0 } else { rng.gen_range(0.3..1.0) * height };
+                let shrink = 1.0 - 0.6 * lift / height;
+                let jitter = rng.gen_range(0.75..1.0);
+                [x + rx * shrink * jitter * a.cos(), y + ry * shrink * jitter * a.sin(), lift]
+            })
+            .collect();
+        points.push([x + rng.gen_range(-0.3..0.3) * rx, y + rng.gen_range(-0.3..0.3) * ry, height]);
+        Obstacle::new(ObstacleSpec::Convex { points }).expect("rock hull spans a volume")
+    })
+}
+
+/// neighborhood: a grid of blocks with houses (box + gabled roof), trees (trunk + crown) and low
+/// garden fences, streets along the grid lines, and 10 goals on the streets 30–45 m out.
+fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
+    const BLOCK: Real = 24.0;
+    let mut obstacles: Vec<Obstacle> = Vec::new();
+    // Adds the obstacle unless it crowds the take-off point or another obstacle; says whether it did.
+    let push = |obstacles: &mut Vec<Obstacle>, spec: ObstacleSpec| -> bool {
+        let o = Obstacle::new(spec).expect("generated dimensions are valid");
+        let (x, y, r) = o.footprint();
+        let fits = x.hypot(y) - r >= CLEAR_RADIUS && !obstacles.iter().any(|p| overlaps(p, &o, 0.8));
+        if fits {
+            obstacles.push(o);
+        }
+        fits
+    };
+    for bx in -3..=3 {
+        for by in -3..=3 {
+            // Lots are the squares between streets centred on multiples of BLOCK.
+            let (lx, ly) = ((bx as Real + 0.5) * BLOCK, (by as Real + 0.5) * BLOCK);
+            if lx.hypot(ly) > 70.0 {
+                continue;
+            }
+            for (qx, qy) in [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)] {
+                let (hx, hy) = (lx + qx * BLOCK, ly + qy * BLOCK);
+                match rng.gen_range(0..10) {
+                    0..=5 => {
+                        let (w, d) = (rng.gen_range(3.0..4.5), rng.gen_range(3.0..4.5));
+                        let wall = rng.gen_range(5.5..7.5);
+                        let ridge = wall + rng.gen_range(2.0..3.5);
+                        let body = ObstacleSpec::Box { center: [hx, hy, wall / 2.0], half_extents: [w, d, wall / 2.0], yaw_deg: 0.0 };
+                        if !push(&mut obstacles, body) {
+                            continue;
+                        }
+                        let roof = vec![
+                            [hx - w, hy - d, wall], [hx + w, hy - d, wall], [hx - w, hy + d, wall], [hx + w, hy + d, wall],
+                            [hx - w, hy, ridge], [hx + w, hy, ridge],
+                        ];
+                                // The roof sits on its house: add it without the overlap check.
+                        obstacles.push(Obstacle::new(ObstacleSpec::Convex { points: roof }).expect("roof spans a volume"));
+                    }
+                    6..=8 => {
+                        let trunk = rng.gen_range(2.5..4.0);
+                        let crown = rng.gen_range(1.6..2.6);
+                        let (tx, ty) = (hx + rng.gen_range(-2.0..2.0), hy + rng.gen_range(-2.0..2.0));
+                        let trunk_spec = ObstacleSpec::Cylinder { center: [tx, ty], radius: 0.3, z_min: 0.0, z_max: trunk + crown };
+                        if !push(&mut obstacles, trunk_spec) {
+                            continue;
+                        }
+                        obstacles.push(
+                            Obstacle::new(ObstacleSpec::Ball { center: [tx, ty, trunk + crown * 0.8], radius: crown })
+                                .expect("crown is valid"),
+                        );
+                    }
+                    _ => {}
+                }
+            }
+            // A low fence along one side of the lot.
+            if rng.gen_bool(0.6) {
+                let along_x = rng.gen_bool(0.5);
+                let offset = if rng.gen_bool(0.5) { 0.45 } else { -0.45 } * BLOCK;
+                let (cx, cy, hx, hy) =
+                    if along_x { (lx, ly + offset, BLOCK * 0.4, 0.08) } else { (lx + offset, ly, 0.08, BLOCK * 0.4) };
+                push(&mut obstacles, ObstacleSpec::Box { center: [cx, cy, 0.75], half_extents: [hx, hy, 0.75], yaw_deg: 0.0 });
+            }
+        }
+    }
+    // Goals on street crossings and mid-street points, 30–45 m out, spread over bearings.
+    let mut candidates: Vec<[Real; 3]> = Vec::new();
+    for i in -3..=3 {
+        for j in -6..=6 {
+            let (x, y) = (i as Real * BLOCK, j as Real * BLOCK / 2.0);
+            for (gx, gy) in [(x, y), (y, x)] {
+                let r = gx.hypot(gy);
+                if (30.0..=45.0).contains(&r) && !candidates.iter().any(|c| c[0] == gx && c[1] == gy) {
+                    candidates.push([gx, gy, 5.0]);
+                }
+            }
+        }
+    }
+    candidates.sort_by(|a, b| a[1].atan2(a[0]).total_cmp(&b[1].atan2(b[0])));
+    let step = candidates.len() as Real / 10.0;
+    let points: Vec<[Real; 3]> = (0..10).map(|k| candidates[(k as Real * step) as usize]).collect();
+    (GoalSpec::Fixed { points }, obstacles)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn generation_is_deterministic() {
+        for kind in WorldKind::ALL {
+            assert_eq!(World::generate(kind, 7), World::generate(kind, 7));
+            assert_ne!(World::generate(kind, 7), World::generate(kind, 8));
+        }
+    }
+
+    #[test]
+    fn worlds_keep_take_off_clear_and_have_obstacles() {
+        for kind in WorldKind::ALL {
+            let w = World::generate(kind, 1);
+            assert!(w.obstacles().len() > 60, "{} has {} obstacles", kind.name(), w.obstacles().len());
+            // The vertical line through take-off keeps CLEAR_RADIUS from every obstacle.
+            let mast = parry3d::shape::Segment::new(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.0, 0.0, 30.0));
+            for o in w.obstacles() {
+                let (pose, shape) = o.collider();
+                let d = parry3d::query::distance(&nalgebra::Isometry3::identity(), &mast, pose, shape.as_ref()).unwrap();
+                assert!(d >= CLEAR_RADIUS - 1e-3, "{kind:?}: {:?} is {d} m from take-off", o.spec());
+            }
+        }
+    }
+
+    #[test]
+    fn world2_has_a_building_above_the_ceiling() {
+        let w = World::generate(WorldKind::World2, 1);
+        assert!(w.obstacles().iter().any(|o| o.z_range().1 > 15.0));
+        assert!(World::generate(WorldKind::World1, 1).obstacles().iter().all(|o| o.z_range().1 < 13.0));
+    }
+
+    #[test]
+    fn scene_file_round_trip_toml_and_json() {
+        let dir = std::env::temp_dir().join(format!("td3fd-scene-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for kind in WorldKind::ALL {
+            let w = World::generate(kind, 5);
+            for ext in ["toml", "json"] {
+                let path = dir.join(format!("{}.{ext}", kind.name()));
+                w.save(&path).unwrap();
+                assert_eq!(World::load(&path).unwrap(), w, "{kind:?} via {ext}");
+            }
+        }
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn malformed_scene_files_name_the_problem() {
+        let dir = std::env::temp_dir().join(format!("td3fd-bad-scene-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cases = [
+            ("unknown.toml", "format_version = 1\nname = \"x\"\ncolour = 3\ngoals = { type = \"circle\", radius = 40.0 }\nobstacles = []\n", "colour"),
+            ("typo.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"cylinder\"\ncenter = [1.0, 2.0]\nradius = 1.0\nz_min = 0.0\n", "z_max"),
+            ("shape.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"pyramid\"\n", "pyramid"),
+            ("negative.json", r#"{"format_version":1,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[{"type":"ball","center":[0,0,0],"radius":1.0},{"type":"cylinder","center":[9,0],"radius":-2.0,"z_min":0,"z_max":3}]}"#, "obstacles[1]: cylinder: needs radius > 0"),
+            ("version.json", r#"{"format_version":7,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[]}"#, "format_version 7"),
+            ("goals.json", r#"{"format_version":1,"name":"x","goals":{"type":"fixed","points":[]},"obstacles":[]}"#, "goals.points is empty"),
+            ("syntax.json", r#"{"format_version":1,"name":"x""#, "line 1"),
+        ];
+        for (file, text, needle) in cases {
+            let path = dir.join(file);
+            std::fs::write(&path, text).unwrap();
+            let message = World::load(&path).unwrap_err().to_string();
+            assert!(message.contains(needle), "{file}: {message:?} should mention {needle:?}");
+            assert!(message.contains(file), "{file}: {message:?} should name the file");
+        }
+        let missing = World::load(&dir.join("nope.toml")).unwrap_err().to_string();
+        assert!(missing.contains("nope.toml"), "{missing}");
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn obj_export_lists_every_obstacle() {
+        let w = World::generate(WorldKind::Neighborhood, 2);
+        let mut obj = Vec::new();
+        w.write_obj(&mut obj).unwrap();
+        let text = String::from_utf8(obj).unwrap();
+        assert_eq!(text.lines().filter(|l| l.starts_with("o obstacle_")).count(), w.obstacles().len());
+        let vertices = text.lines().filter(|l| l.starts_with("v ")).count();
+        for f in text.lines().filter(|l| l.starts_with("f ")) {
+            for idx in f[2..].split(' ') {
+                let i: usize = idx.parse().unwrap();
+                assert!((1..=vertices).contains(&i));
+            }
+        }
+    }
+}

@@ -11,15 +11,21 @@
 //! - [`world`]: the four built-in worlds and scene files.
 //! - [`camera`]: the level depth camera and its fast renderer.
 //! - [`env`]: the Gymnasium-like environment (dynamics, collisions, reward, episode end).
+//! - [`policy`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
+//! - [`expert`]: the 3DVFH*-style expert planner that records the demonstrations.
 
 pub mod camera;
 pub mod env;
+pub mod expert;
 pub mod math;
+pub mod policy;
 pub mod shapes;
 pub mod transition;
 pub mod world;
 
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
+pub use expert::{Expert, ExpertConfig};
+pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, evaluate};
 pub use transition::{
     ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField,
     Observation, STATE_DIM, SampleBatch, Transition,

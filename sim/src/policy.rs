@@ -1,0 +1,221 @@
+//! Policies that fly an [`Env`], and the evaluation of a policy over many episodes.
+//!
+//! A [`Policy`] maps the observation (and, for scripted and classical policies, the vehicle's own
+//! odometry and the goal, which a real flight stack also has) to an action. The learned policy
+//! lives in the learner crate; here are the scripted baselines the worlds are checked against and
+//! the [`evaluate`] loop that produces the paper's evaluation table.
+
+use serde::Serialize;
+
+use crate::env::{Env, StepResult};
+use crate::math::{Real, Vec3, wrap_angle};
+use crate::transition::{Action, EpisodeOutcome, Observation};
+
+/// Something that chooses actions.
+pub trait Policy {
+    /// Short name for tables and logs.
+    fn name(&self) -> &str;
+    /// Called after every [`Env::reset`], before the first action of the episode.
+    fn reset(&mut self, _env: &Env) {}
+    /// The action for the current step.
+    fn act(&mut self, env: &Env, observation: &Observation) -> Action;
+}
+
+/// Flies straight at the goal at take-off altitude and full cruise speed, ignoring obstacles.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct StraightLine;
+
+impl Policy for StraightLine {
+    fn name(&self) -> &str {
+        "straight-line"
+    }
+
+    fn act(&mut self, env: &Env, _observation: &Observation) -> Action {
+        let max = env.config().max_forward_speed;
+        head_for(env, env.goal(), max)
+    }
+}
+
+/// Climbs to `altitude` over take-off, flies straight over everything, then descends onto the goal.
+#[derive(Debug, Clone, Copy)]
+pub struct ClimbThenStraight {
+    /// Cruise altitude, metres (just under the 15 m ceiling by default).
+    pub altitude: Real,
+}
+
+impl Default for ClimbThenStraight {
+    fn default() -> Self {
+        ClimbThenStraight { altitude: 14.0 }
+    }
+}
+
+impl Policy for ClimbThenStraight {
+    fn name(&self) -> &str {
+        "climb-then-straight"
+    }
+
+    fn act(&mut self, env: &Env, _observation: &Observation) -> Action {
+        let p = env.vehicle().position;
+        let goal = env.goal();
+        let horizontal = (goal - p).xy().norm();
+        if horizontal < 1.0 {
+            return head_for(env, goal, 0.0);
+        }
+        let cruise = Vec3::new(goal.x, goal.y, self.altitude);
+        let climbing = p.z < self.altitude - 0.5;
+        head_for(env, cruise, if climbing { 0.0 } else { env.config().max_forward_speed })
+    }
+}
+
+/// Turns towards `target`, flies at up to `speed` once roughly facing it, and holds its altitude.
+pub(crate) fn head_for(env: &Env, target: Vec3, speed: Real) -> Action {
+    let v = env.vehicle();
+    let to = target - v.position;
+    let error = wrap_angle(to.y.atan2(to.x) - v.yaw);
+    let yaw_rate = 2.0 * error;
+    let forward = if error.abs() < 0.5 { speed * error.cos() } else { 0.0 };
+    let climb = to.z.clamp(-1.0, 1.0);
+    env.action_for(forward, climb, yaw_rate)
+}
+
+/// One flown episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeRecord {
+    /// Seed the episode was reset with.
+    pub seed: u64,
+    /// How it ended.
+    pub outcome: EpisodeOutcome,
+    /// Sum of rewards.
+    pub total_reward: Real,
+    /// Steps taken.
+    pub steps: u32,
+    /// Distance flown, metres.
+    pub path_length: Real,
+    /// Positions after reset and after every step (for trajectory plots).
+    #[serde(skip)]
+    pub trajectory: Vec<Vec3>,
+}
+
+/// Flies one episode of `policy` from `seed`; `on_step` sees every transition (s, a, result).
+pub fn run_episode(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    seed: u64,
+    mut on_step: impl FnMut(&Observation, &Action, &StepResult),
+) -> EpisodeRecord {
+    let mut observation = env.reset(seed);
+    policy.reset(env);
+    let mut trajectory = vec![env.vehicle().position];
+    let mut total_reward = 0.0;
+    loop {
+        let action = policy.act(env, &observation);
+        let result = env.step(&action);
+        total_reward += result.reward;
+        trajectory.push(env.vehicle().position);
+        on_step(&observation, &action, &result);
+        if let Some(outcome) = result.info.outcome {
+            return EpisodeRecord {
+                seed,
+                outcome,
+                total_reward,
+                steps: result.info.steps,
+                path_length: result.info.path_length,
+                trajectory,
+            };
+        }
+        observation = result.observation;
+    }
+}
+
+/// The paper's evaluation table row for one policy in one world.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// World name.
+    pub world: String,
+    /// Policy name.
+    pub policy: String,
+    /// Episodes flown.
+    pub episodes: usize,
+    /// Mean episode reward.
+    pub average_reward: Real,
+    /// Fraction of episodes that reached the goal.
+    pub success_rate: Real,
+    /// Fraction that crashed (obstacle, ground, ceiling, workspace).
+    pub crash_rate: Real,
+    /// Fraction cut by the step limit.
+    pub timeout_rate: Real,
+    /// Mean distance flown, metres.
+    pub mean_path_length: Real,
+    /// Every episode.
+    pub records: Vec<EpisodeRecord>,
+}
+
+impl EvalReport {
+    /// Summarises `records`.
+    pub fn new(world: &str, policy: &str, records: Vec<EpisodeRecord>) -> Self {
+        let n = records.len().max(1) as Real;
+        let rate = |o: EpisodeOutcome| records.iter().filter(|r| r.outcome == o).count() as Real / n;
+        EvalReport {
+            world: world.into(),
+            policy: policy.into(),
+            episodes: records.len(),
+            average_reward: records.iter().map(|r| r.total_reward).sum::<Real>() / n,
+            success_rate: rate(EpisodeOutcome::Success),
+            crash_rate: rate(EpisodeOutcome::Crash),
+            timeout_rate: rate(EpisodeOutcome::Timeout),
+            mean_path_length: records.iter().map(|r| r.path_length).sum::<Real>() / n,
+            records,
+        }
+    }
+
+    /// Header of the markdown table that [`EvalReport::markdown_row`] fills.
+    pub const MARKDOWN_HEADER: &'static str = "| world | policy | episodes | average reward | success | crash | timeout | mean path (m) |\n|---|---|---|---|---|---|---|---|";
+
+    /// One markdown table row.
+    pub fn markdown_row(&self) -> String {
+        format!(
+            "| {} | {} | {} | {:.2} | {:.0} % | {:.0} % | {:.0} % | {:.1} |",
+            self.world,
+            self.policy,
+            self.episodes,
+            self.average_reward,
+            self.success_rate * 100.0,
+            self.crash_rate * 100.0,
+            self.timeout_rate * 100.0,
+            self.mean_path_length
+        )
+    }
+}
+
+/// Flies `episodes` episodes with seeds `first_seed..first_seed + episodes`.
+pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, first_seed: u64, episodes: usize) -> EvalReport {
+    let records = (0..episodes as u64).map(|k| run_episode(env, policy, first_seed + k, |_, _, _| {})).collect();
+    EvalReport::new(env.world().name(), policy.name(), records)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::env::EnvConfig;
+    use crate::world::{GoalSpec, SCENE_FORMAT_VERSION, SceneFile, World};
+
+    #[test]
+    fn straight_line_reaches_a_goal_in_open_space() {
+        let world = World::from_scene(SceneFile {
+            format_version: SCENE_FORMAT_VERSION,
+            name: "open".into(),
+            goals: GoalSpec::Circle { radius: 40.0 },
+            obstacles: vec![],
+        })
+        .unwrap();
+        let mut env = Env::new(Arc::new(world), EnvConfig::default());
+        let report = evaluate(&mut env, &mut StraightLine, 0, 10);
+        assert_eq!(report.success_rate, 1.0, "{report:?}");
+        // ≈ 38 m of progress + 10 − 0.1 per step.
+        assert!(report.average_reward > 40.0 && report.average_reward < 48.0, "{}", report.average_reward);
+        let report = evaluate(&mut env, &mut ClimbThenStraight::default(), 0, 5);
+        assert_eq!(report.success_rate, 1.0, "{report:?}");
+    }
+}

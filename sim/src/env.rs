@@ -231,23 +231,37 @@ impl Env {
         self.observe()
     }
 
-    /// A goal on the circle, at a bearing whose surroundings are free of obstacles.
+    /// A goal on the circle at a random bearing whose surroundings are free of obstacles
+    /// (`success_radius + 1` m to the nearest footprint); if 64 draws find none, the draw with
+    /// the most room.
     fn clear_goal_on_circle(&self, rng: &mut ChaCha8Rng, radius: Real) -> Vec3 {
-        let clearance = self.config.success_radius + 1.5;
-        let mut goal = Vec3::zeros();
+        let wanted = self.config.success_radius + 1.0;
+        let z = self.config.takeoff_altitude;
+        let mut best = (Real::NEG_INFINITY, Vec3::zeros());
         for _ in 0..64 {
             let bearing: Real = rng.gen_range(0.0..std::f32::consts::TAU);
-            goal = Vec3::new(radius * bearing.cos(), radius * bearing.sin(), self.config.takeoff_altitude);
-            let blocked = self.world.obstacles().iter().any(|o| {
-                let (x, y, r) = o.footprint();
-                let (lo, hi) = o.z_range();
-                (x - goal.x).hypot(y - goal.y) < r + clearance && lo < goal.z + clearance && hi > goal.z - clearance
-            });
-            if !blocked {
-                break;
+            let goal = Vec3::new(radius * bearing.cos(), radius * bearing.sin(), z);
+            let room = self
+                .world
+                .obstacles()
+                .iter()
+                .filter(|o| {
+                    let (lo, hi) = o.z_range();
+                    lo < z + wanted && hi > z - wanted
+                })
+                .map(|o| {
+                    let (x, y, r) = o.footprint();
+                    (x - goal.x).hypot(y - goal.y) - r
+                })
+                .fold(Real::INFINITY, Real::min);
+            if room >= wanted {
+                return goal;
+            }
+            if room > best.0 {
+                best = (room, goal);
             }
         }
-        goal
+        best.1
     }
 
     /// Applies `action` for one control period.
@@ -553,15 +567,23 @@ mod tests {
     fn goals_avoid_obstacles() {
         let world = Arc::new(World::generate(WorldKind::World1, 0));
         let mut env = Env::new(world.clone(), EnvConfig::default());
+        let mut bearings = Vec::new();
         for seed in 0..200 {
             env.reset(seed);
             let g = env.goal();
+            bearings.push(g.y.atan2(g.x));
             assert_relative_eq!(g.xy().norm(), 40.0, epsilon = 1e-3);
             for o in world.obstacles() {
                 let (x, y, r) = o.footprint();
                 let (lo, hi) = o.z_range();
-                assert!((x - g.x).hypot(y - g.y) >= r + 3.5 || hi < g.z - 3.5 || lo > g.z + 3.5, "seed {seed}");
+                assert!((x - g.x).hypot(y - g.y) >= r + 3.0 || hi < g.z - 3.0 || lo > g.z + 3.0, "seed {seed}");
             }
+        }
+        // Bearings spread over the whole circle: every 30° sector gets some goals.
+        for sector in 0..12 {
+            let lo = -std::f32::consts::PI + sector as Real * std::f32::consts::PI / 6.0;
+            let n = bearings.iter().filter(|b| (lo..lo + std::f32::consts::PI / 6.0).contains(*b)).count();
+            assert!(n >= 4, "sector {sector} has {n} of 200 goals");
         }
     }
 }

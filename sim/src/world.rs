@@ -313,7 +313,7 @@ fn scatter(
 /// world1: boxes and cylinders; about a third low (≤ 3.5 m, flown over at the 5 m take-off
 /// altitude), the rest 7–12 m (below the 15 m ceiling, so a climb clears everything).
 fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
-    scatter(rng, 150, 2.5, |rng| {
+    scatter(rng, 170, 2.5, |rng| {
         let (x, y) = point_in_annulus(rng, CLEAR_RADIUS, 52.0);
         let height = if rng.gen_bool(0.3) { rng.gen_range(1.5..3.5) } else { rng.gen_range(7.0..12.0) };
         let spec = if rng.gen_bool(0.5) {
@@ -329,13 +329,13 @@ fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
     })
 }
 
-/// world2's building: 32 m × 10 m × 22 m, its long side facing the take-off point at 22 m.
+/// world2's building: 40 m × 10 m × 22 m, its long side facing the take-off point at 17 m.
 fn tall_building(rng: &mut ChaCha8Rng) -> Obstacle {
     let bearing: Real = rng.gen_range(0.0..360.0);
     let (s, c) = bearing.to_radians().sin_cos();
     Obstacle::new(ObstacleSpec::Box {
         center: [22.0 * c, 22.0 * s, 11.0],
-        half_extents: [5.0, 16.0, 11.0],
+        half_extents: [5.0, 20.0, 11.0],
         yaw_deg: bearing,
     })
     .expect("building dimensions are valid")
@@ -343,7 +343,7 @@ fn tall_building(rng: &mut ChaCha8Rng) -> Obstacle {
 
 /// rocks: convex hulls of jittered points on an ellipsoid, half of them taller than flight altitude.
 fn rock_field(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
-    scatter(rng, 160, 3.0, |rng| {
+    scatter(rng, 210, 3.0, |rng| {
         let (x, y) = point_in_annulus(rng, CLEAR_RADIUS + 1.0, 72.0);
         let rx = rng.gen_range(1.0..3.5);
         let ry = rng.gen_range(1.0..3.5);
@@ -387,7 +387,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
             for (qx, qy) in [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)] {
                 let (hx, hy) = (lx + qx * BLOCK, ly + qy * BLOCK);
                 match rng.gen_range(0..10) {
-                    0..=5 => {
+                    0..=6 => {
                         let (w, d) = (rng.gen_range(3.0..4.5), rng.gen_range(3.0..4.5));
                         let wall = rng.gen_range(5.5..7.5);
                         let ridge = wall + rng.gen_range(2.0..3.5);
@@ -402,7 +402,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
                                 // The roof sits on its house: add it without the overlap check.
                         obstacles.push(Obstacle::new(ObstacleSpec::Convex { points: roof }).expect("roof spans a volume"));
                     }
-                    6..=8 => {
+                    7..=8 => {
                         let trunk = rng.gen_range(2.5..4.0);
                         let crown = rng.gen_range(1.6..2.6);
                         let (tx, ty) = (hx + rng.gen_range(-2.0..2.0), hy + rng.gen_range(-2.0..2.0));

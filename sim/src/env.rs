@@ -231,11 +231,11 @@ impl Env {
         self.observe()
     }
 
-    /// A goal on the circle at a random bearing whose surroundings are free of obstacles
-    /// (`success_radius + 1` m to the nearest footprint); if 64 draws find none, the draw with
-    /// the most room.
+    /// A goal on the circle at a random bearing, at least the vehicle radius + 1 m from every
+    /// obstacle's footprint (so the goal can be reached); if 64 draws find none, the draw with the
+    /// most room.
     fn clear_goal_on_circle(&self, rng: &mut ChaCha8Rng, radius: Real) -> Vec3 {
-        let wanted = self.config.success_radius + 1.0;
+        let wanted = self.config.vehicle_radius + 1.0;
         let z = self.config.takeoff_altitude;
         let mut best = (Real::NEG_INFINITY, Vec3::zeros());
         for _ in 0..64 {
@@ -576,14 +576,18 @@ mod tests {
             for o in world.obstacles() {
                 let (x, y, r) = o.footprint();
                 let (lo, hi) = o.z_range();
-                assert!((x - g.x).hypot(y - g.y) >= r + 3.0 || hi < g.z - 3.0 || lo > g.z + 3.0, "seed {seed}");
+                assert!((x - g.x).hypot(y - g.y) >= r + 1.4 || hi < g.z - 1.4 || lo > g.z + 1.4, "seed {seed}");
             }
         }
-        // Bearings spread over the whole circle: every 30° sector gets some goals.
-        for sector in 0..12 {
-            let lo = -std::f32::consts::PI + sector as Real * std::f32::consts::PI / 6.0;
-            let n = bearings.iter().filter(|b| (lo..lo + std::f32::consts::PI / 6.0).contains(*b)).count();
-            assert!(n >= 4, "sector {sector} has {n} of 200 goals");
-        }
+        // Bearings spread over the circle: every 30° sector gets goals, none an outsized share
+        // (uniform: 16.7 of 200).
+        let counts: Vec<usize> = (0..12)
+            .map(|sector| {
+                let lo = -std::f32::consts::PI + sector as Real * std::f32::consts::PI / 6.0;
+                bearings.iter().filter(|b| (lo..lo + std::f32::consts::PI / 6.0).contains(*b)).count()
+            })
+            .collect();
+        assert!(counts.iter().all(|&n| n >= 5), "{counts:?}");
+        assert!(counts.iter().all(|&n| n <= 35), "{counts:?}");
     }
 }

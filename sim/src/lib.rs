@@ -13,8 +13,10 @@
 //! - [`env`]: the Gymnasium-like environment (dynamics, collisions, reward, episode end).
 //! - [`policy`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
 //! - [`expert`]: the 3DVFH*-style expert planner that records the demonstrations.
+//! - [`demos`]: recording demonstrations and the safetensors demonstration file.
 
 pub mod camera;
+pub mod demos;
 pub mod env;
 pub mod expert;
 pub mod math;
@@ -23,6 +25,7 @@ pub mod shapes;
 pub mod transition;
 pub mod world;
 
+pub use demos::Demonstrations;
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
 pub use expert::{Expert, ExpertConfig};
 pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, evaluate};

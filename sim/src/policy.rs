@@ -83,6 +83,8 @@ pub(crate) fn head_for(env: &Env, target: Vec3, speed: Real) -> Action {
 pub struct EpisodeRecord {
     /// Seed the episode was reset with.
     pub seed: u64,
+    /// The episode's goal, metres.
+    pub goal: [Real; 3],
     /// How it ended.
     pub outcome: EpisodeOutcome,
     /// Sum of rewards.
@@ -116,6 +118,7 @@ pub fn run_episode(
         if let Some(outcome) = result.info.outcome {
             return EpisodeRecord {
                 seed,
+                goal: env.goal().into(),
                 outcome,
                 total_reward,
                 steps: result.info.steps,

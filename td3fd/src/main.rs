@@ -1,0 +1,237 @@
+//! `td3fd`: the command line of the TD3fD cluster.
+//!
+//! ```text
+//! td3fd record-demos --world world1 --episodes 10 --out demos.safetensors
+//! td3fd eval --world world2 --policy expert --episodes 50 --markdown eval.md --json eval.json --plot traj.png
+//! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
+//! td3fd train            # the local cluster (not built yet)
+//! ```
+
+mod plot;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use sim::policy::{EvalReport, run_episode};
+use sim::{ClimbThenStraight, Demonstrations, Env, EnvConfig, Expert, Policy, StraightLine, World, WorldKind};
+use tracing::info;
+
+#[derive(Debug, Parser)]
+#[command(name = "td3fd", version, about = "TD3 from demonstrations for depth-camera UAV obstacle avoidance")]
+struct Cli {
+    /// Log as JSON lines instead of text.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Fly the expert planner and write every transition to a demonstration file.
+    RecordDemos(RecordDemos),
+    /// Fly a policy for N episodes without noise and report the paper's evaluation table.
+    Eval(Eval),
+    /// Write a world as a scene file (TOML or JSON) and optionally as an OBJ mesh.
+    ExportScene(ExportScene),
+    /// Run the local cluster: demonstrations, replay server, learner and actors.
+    Train,
+}
+
+/// Which world to fly in.
+#[derive(Debug, Args)]
+struct WorldArgs {
+    /// Built-in world: world1, world2, rocks or neighborhood.
+    #[arg(long, default_value = "world1", conflicts_with = "scene")]
+    world: String,
+    /// Seed the built-in world is generated from.
+    #[arg(long, default_value_t = 0)]
+    world_seed: u64,
+    /// A scene file (TOML or JSON) instead of a built-in world.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+}
+
+impl WorldArgs {
+    fn load(&self) -> Result<World> {
+        match &self.scene {
+            Some(path) => Ok(World::load(path)?),
+            None => Ok(World::generate(self.world.parse::<WorldKind>()?, self.world_seed)),
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+struct RecordDemos {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Episodes to fly (the paper: 10).
+    #[arg(long, default_value_t = 10)]
+    episodes: u64,
+    /// Seed of the first episode; episode k uses seed + k.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output file.
+    #[arg(long, default_value = "demos.safetensors")]
+    out: PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum PolicyChoice {
+    /// The 3DVFH*-style planner that records the demonstrations.
+    Expert,
+    /// Straight at the goal at take-off altitude (a baseline).
+    StraightLine,
+    /// Climb to 14 m, then straight at the goal (a baseline).
+    ClimbThenStraight,
+}
+
+#[derive(Debug, Args)]
+struct Eval {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// The policy to fly.
+    #[arg(long, value_enum, default_value = "expert")]
+    policy: PolicyChoice,
+    /// Episodes (the paper: 50).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Seed of the first episode (kept apart from the demonstration seeds by default).
+    #[arg(long, default_value_t = 10_000)]
+    seed: u64,
+    /// Write the report (summary and every episode) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write the summary as a markdown table here.
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+    /// Write a top-down trajectory plot (PNG) here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct ExportScene {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Scene file to write (.toml or .json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the obstacles and ground as a Wavefront OBJ mesh here.
+    #[arg(long)]
+    obj: Option<PathBuf>,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    init_logging(cli.log_json);
+    match cli.command {
+        Command::RecordDemos(args) => record_demos(&args),
+        Command::Eval(args) => eval(&args),
+        Command::ExportScene(args) => export_scene(&args),
+        Command::Train => bail!(
+            "the local cluster is not built yet: `td3fd train` becomes the main job once the replay server, \
+             learner and actors exist (see README.md, \"What works today\")"
+        ),
+    }
+}
+
+fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if json { builder.json().init() } else { builder.init() }
+}
+
+fn progress(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, eta {eta} {prefix}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn record_demos(args: &RecordDemos) -> Result<()> {
+    let world = Arc::new(args.world.load()?);
+    let mut env = Env::new(world.clone(), EnvConfig::default());
+    let mut expert = Expert::default();
+    let seeds: Vec<u64> = (args.seed..args.seed + args.episodes).collect();
+    let bar = progress(args.episodes, "recording");
+    let mut successes = 0;
+    let demos = Demonstrations::record(&mut env, &mut expert, &seeds, |record| {
+        successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
+        bar.set_prefix(format!("({successes} successful)"));
+        bar.inc(1);
+    });
+    bar.finish();
+    demos.save(&args.out)?;
+    info!(
+        path = %args.out.display(),
+        world = world.name(),
+        episodes = args.episodes,
+        transitions = demos.transitions.len(),
+        successes,
+        "demonstrations written"
+    );
+    Ok(())
+}
+
+fn eval(args: &Eval) -> Result<()> {
+    let world = Arc::new(args.world.load()?);
+    let mut env = Env::new(world.clone(), EnvConfig::default());
+    let mut policy: Box<dyn Policy> = match args.policy {
+        PolicyChoice::Expert => Box::new(Expert::default()),
+        PolicyChoice::StraightLine => Box::new(StraightLine),
+        PolicyChoice::ClimbThenStraight => Box::new(ClimbThenStraight::default()),
+    };
+    let bar = progress(args.episodes as u64, "evaluating");
+    let records = (0..args.episodes as u64)
+        .map(|k| {
+            let r = run_episode(&mut env, policy.as_mut(), args.seed + k, |_, _, _| {});
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    let report = EvalReport::new(world.name(), policy.name(), records);
+    let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
+    println!("{table}");
+    if let Some(path) = &args.markdown {
+        write(path, table.as_bytes())?;
+    }
+    if let Some(path) = &args.json {
+        let mut json = serde_json::to_value(&report)?;
+        json["command"] = serde_json::Value::String(std::env::args().collect::<Vec<_>>().join(" "));
+        write(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    }
+    if let Some(path) = &args.plot {
+        let title = format!("{} in {}: {:.0} % success over {} episodes", report.policy, report.world, report.success_rate * 100.0, report.episodes);
+        plot::trajectories(&world, &report.records, &title, path)?;
+        info!(path = %path.display(), "trajectory plot written");
+    }
+    Ok(())
+}
+
+fn export_scene(args: &ExportScene) -> Result<()> {
+    let world = args.world.load()?;
+    world.save(&args.out)?;
+    info!(path = %args.out.display(), obstacles = world.obstacles().len(), "scene written");
+    if let Some(path) = &args.obj {
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
+        world.write_obj(&mut out).with_context(|| format!("writing {}", path.display()))?;
+        info!(path = %path.display(), "mesh written");
+    }
+    Ok(())
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}

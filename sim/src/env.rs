@@ -232,8 +232,7 @@ impl Env {
     }
 
     /// A goal on the circle at a random bearing, at least the vehicle radius + 1 m from every
-    /// obstacle's footprint (so the goal can be reached); if 64 draws find none, the draw with the
-    /// most room.
+    /// obstacle (so the goal can be reached); if 64 draws find none, the draw with the most room.
     fn clear_goal_on_circle(&self, rng: &mut ChaCha8Rng, radius: Real) -> Vec3 {
         let wanted = self.config.vehicle_radius + 1.0;
         let z = self.config.takeoff_altitude;
@@ -246,13 +245,10 @@ impl Env {
                 .obstacles()
                 .iter()
                 .filter(|o| {
-                    let (lo, hi) = o.z_range();
-                    lo < z + wanted && hi > z - wanted
-                })
-                .map(|o| {
                     let (x, y, r) = o.footprint();
-                    (x - goal.x).hypot(y - goal.y) - r
+                    (x - goal.x).hypot(y - goal.y) < r + wanted
                 })
+                .map(|o| o.distance_to_point(&goal))
                 .fold(Real::INFINITY, Real::min);
             if room >= wanted {
                 return goal;
@@ -574,9 +570,7 @@ mod tests {
             bearings.push(g.y.atan2(g.x));
             assert_relative_eq!(g.xy().norm(), 40.0, epsilon = 1e-3);
             for o in world.obstacles() {
-                let (x, y, r) = o.footprint();
-                let (lo, hi) = o.z_range();
-                assert!((x - g.x).hypot(y - g.y) >= r + 1.4 || hi < g.z - 1.4 || lo > g.z + 1.4, "seed {seed}");
+                assert!(o.distance_to_point(&g) >= 1.4 - 1e-4, "seed {seed}: goal {g:?} near {:?}", o.spec());
             }
         }
         // Bearings spread over the circle: every 30° sector gets goals, none an outsized share

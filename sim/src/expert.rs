@@ -65,6 +65,8 @@ pub struct ExpertConfig {
     pub cruise_speed: Real,
     /// Lowest and highest altitude the planner flies at, metres.
     pub altitude_band: (Real, Real),
+    /// Steps without getting 1 m closer to the goal after which the planner commits to a detour.
+    pub stall_steps: u32,
 }
 
 impl Default for ExpertConfig {
@@ -81,12 +83,13 @@ impl Default for ExpertConfig {
             heuristic_weight: 35.0,
             histogram_range: 10.0,
             safety_distance: 1.3,
-            memory_steps: 25,
-            memory_radius: 15.0,
+            memory_steps: 75,
+            memory_radius: 20.0,
             voxel: 0.5,
             pixel_stride: 2,
             cruise_speed: 3.0,
             altitude_band: (1.5, 13.5),
+            stall_steps: 15,
         }
     }
 }
@@ -112,6 +115,12 @@ pub struct Expert {
     step: u32,
     /// The direction the last plan chose (smoothness reference).
     last_direction: Option<Vec3>,
+    /// Closest the vehicle has come to the goal, and the step it got there.
+    best_distance: (Real, u32),
+    /// Set when progress stalled (a local minimum, e.g. a long wall between vehicle and goal):
+    /// the plan then weighs direction continuity far more and the goal heuristic less, so the
+    /// vehicle keeps following the obstacle instead of oscillating in front of it.
+    detour: bool,
     points: Vec<Vec3>,
     nodes: Vec<Node>,
     azimuth_cells: usize,
@@ -133,6 +142,8 @@ impl Expert {
             memory: HashMap::new(),
             step: 0,
             last_direction: None,
+            best_distance: (Real::INFINITY, 0),
+            detour: false,
             points: Vec::new(),
             nodes: Vec::new(),
             azimuth_cells,
@@ -248,7 +259,9 @@ impl Expert {
         let c = self.config;
         let heading = Vec3::new(v.yaw.cos(), v.yaw.sin(), 0.0);
         let start_direction = self.last_direction.unwrap_or(heading);
-        let heuristic = |p: &Vec3| c.heuristic_weight * (goal - p).norm() / c.node_distance;
+        let (smoothness, heuristic_weight) =
+            if self.detour { (c.velocity_cost / 1000.0 * 8.0, c.heuristic_weight * 0.3) } else { (c.velocity_cost / 1000.0, c.heuristic_weight) };
+        let heuristic = |p: &Vec3| heuristic_weight * (goal - p).norm() / c.node_distance;
         self.nodes.clear();
         self.nodes.push(Node {
             position: v.position,
@@ -289,7 +302,7 @@ impl Expert {
                 let cost = c.obstacle_cost_param * self.smoothed[cell]
                     + c.yaw_cost * wrap_angle(az - goal_az).powi(2)
                     + c.pitch_cost * (el - goal_el).powi(2)
-                    + c.velocity_cost / 1000.0 * (1.0 - dir.dot(&node.direction));
+                    + smoothness * (1.0 - dir.dot(&node.direction));
                 scored.push((cost, cell));
             }
             scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
@@ -344,12 +357,21 @@ impl Policy for Expert {
         self.memory.clear();
         self.step = 0;
         self.last_direction = None;
+        self.best_distance = (Real::INFINITY, 0);
+        self.detour = false;
     }
 
     fn act(&mut self, env: &Env, observation: &Observation) -> Action {
         self.step += 1;
         self.remember(env, observation);
         let v = *env.vehicle();
+        let distance = (env.goal() - v.position).norm();
+        if distance < self.best_distance.0 - 1.0 {
+            self.best_distance = (distance, self.step);
+            self.detour = false;
+        } else if self.step - self.best_distance.1 > self.config.stall_steps {
+            self.detour = true;
+        }
         let Some(waypoint) = self.plan(env) else {
             // Boxed in: stop and turn on the spot to look for a way out.
             self.last_direction = None;
@@ -382,5 +404,38 @@ impl Policy for Expert {
             eprintln!("step {} pos {:.2?} yaw {:.2} wp {:.2?} err {:.2} ahead {:.2} fwd {:.2} climb {:.2} nodes {}", self.step, v.position.as_slice(), v.yaw, waypoint.as_slice(), error, nearest_ahead, forward, climb, self.nodes.len());
         }
         env.action_for(forward, climb, yaw_rate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::env::EnvConfig;
+    use crate::policy::evaluate;
+    use crate::world::{World, WorldKind};
+
+    /// Regression guard for the acceptance figures (50 episodes each, reported in BENCHMARKS.md):
+    /// 12 episodes per world here, on seeds the demonstrations do not use.
+    #[test]
+    fn expert_reaches_the_goal_in_every_world() {
+        for kind in WorldKind::ALL {
+            let mut env = Env::new(Arc::new(World::generate(kind, 0)), EnvConfig::default());
+            let report = evaluate(&mut env, &mut Expert::default(), 10_000, 12);
+            assert!(report.success_rate >= 11.0 / 12.0, "{}: {}", kind.name(), report.markdown_row());
+            assert_eq!(report.crash_rate, 0.0, "{}: {}", kind.name(), report.markdown_row());
+        }
+    }
+
+    #[test]
+    fn expert_is_deterministic() {
+        let world = Arc::new(World::generate(WorldKind::Neighborhood, 0));
+        let fly = || {
+            let mut env = Env::new(world.clone(), EnvConfig::default());
+            let r = crate::policy::run_episode(&mut env, &mut Expert::default(), 3, |_, _, _| {});
+            r.trajectory.iter().map(|p| p.map(f32::to_bits)).collect::<Vec<_>>()
+        };
+        assert_eq!(fly(), fly());
     }
 }

@@ -204,6 +204,26 @@ mod tests {
     use crate::env::EnvConfig;
     use crate::world::{GoalSpec, SCENE_FORMAT_VERSION, SceneFile, World};
 
+    /// The worlds are hard enough that avoidance matters (issue acceptance; 50-episode figures
+    /// are in BENCHMARKS.md): flying straight rarely works, and world2's building blocks a climb.
+    #[test]
+    fn avoidance_matters_in_every_world() {
+        use crate::world::WorldKind;
+        let mut climb_success = std::collections::HashMap::new();
+        for kind in WorldKind::ALL {
+            let mut env = Env::new(Arc::new(World::generate(kind, 0)), EnvConfig::default());
+            let straight = evaluate(&mut env, &mut StraightLine, 10_000, 50);
+            assert!(straight.success_rate <= 0.4, "{}", straight.markdown_row());
+            let climb = evaluate(&mut env, &mut ClimbThenStraight::default(), 10_000, 50);
+            climb_success.insert(kind, climb.success_rate);
+        }
+        // At least 5 of the 50 episodes more fail in world2 (the building is in the way).
+        assert!(
+            climb_success[&WorldKind::World2] <= climb_success[&WorldKind::World1] - 0.099,
+            "climb-then-straight: {climb_success:?}"
+        );
+    }
+
     #[test]
     fn straight_line_reaches_a_goal_in_open_space() {
         let world = World::from_scene(SceneFile {

@@ -244,6 +244,11 @@ impl Obstacle {
         (&self.collider.0, &self.collider.1)
     }
 
+    /// Exact distance from `point` to the obstacle's surface (0 inside).
+    pub fn distance_to_point(&self, point: &Vec3) -> Real {
+        self.collider.1.distance_to_point(&self.collider.0, &Point3::from(*point), true)
+    }
+
     /// Triangle mesh (vertices, counter-clockwise triangles seen from outside).
     pub fn mesh(&self) -> (&[Point3<Real>], &[[u32; 3]]) {
         (&self.mesh.0, &self.mesh.1)

@@ -329,13 +329,13 @@ fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
     })
 }
 
-/// world2's building: 40 m × 10 m × 22 m, its long side facing the take-off point at 17 m.
+/// world2's building: 50 m × 10 m × 22 m, its long side facing the take-off point at 15 m.
 fn tall_building(rng: &mut ChaCha8Rng) -> Obstacle {
     let bearing: Real = rng.gen_range(0.0..360.0);
     let (s, c) = bearing.to_radians().sin_cos();
     Obstacle::new(ObstacleSpec::Box {
-        center: [22.0 * c, 22.0 * s, 11.0],
-        half_extents: [5.0, 20.0, 11.0],
+        center: [20.0 * c, 20.0 * s, 11.0],
+        half_extents: [5.0, 25.0, 11.0],
         yaw_deg: bearing,
     })
     .expect("building dimensions are valid")
@@ -441,9 +441,20 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
             }
         }
     }
-    candidates.sort_by(|a, b| a[1].atan2(a[0]).total_cmp(&b[1].atan2(b[0])));
-    let step = candidates.len() as Real / 10.0;
-    let points: Vec<[Real; 3]> = (0..10).map(|k| candidates[(k as Real * step) as usize]).collect();
+    // One goal per 36° sector, preferring goals that a straight flight at 5 m cannot reach
+    // (a house or tree on the line), as the paper's goals lie behind houses.
+    let origin = crate::math::Vec3::new(0.0, 0.0, 5.0);
+    let blocked = |g: &[Real; 3]| {
+        let dir = crate::math::Vec3::from(*g) - origin;
+        obstacles.iter().any(|o| o.ray_entry(&origin, &dir, 1.0).is_some())
+    };
+    let sector = |g: &[Real; 3]| (((g[1].atan2(g[0]) + std::f32::consts::PI) / (std::f32::consts::TAU / 10.0)) as usize).min(9);
+    let points: Vec<[Real; 3]> = (0..10)
+        .filter_map(|k| {
+            let in_sector: Vec<&[Real; 3]> = candidates.iter().filter(|g| sector(g) == k).collect();
+            in_sector.iter().find(|g| blocked(g)).or(in_sector.first()).map(|g| **g)
+        })
+        .collect();
     (GoalSpec::Fixed { points }, obstacles)
 }
 

@@ -1,0 +1,33 @@
+//! Helpers for the cross-crate tests in `tests/tests/`.
+//!
+//! - [`repo_root`] and [`venv_python`]: where the checkout and its project venv are.
+//! - [`run_python`]: runs a Python snippet with the venv's interpreter and returns its stdout.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use anyhow::{Context, Result, bail};
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The project venv's Python (made by `scripts/setup.sh`).
+pub fn venv_python() -> Result<PathBuf> {
+    let python = repo_root().join(".venv/bin/python");
+    if !python.exists() {
+        bail!("{} is missing: run scripts/setup.sh first", python.display());
+    }
+    Ok(python)
+}
+
+/// Runs `code` with the venv's Python and `args` as `sys.argv[1:]`; fails with its stderr.
+pub fn run_python(code: &str, args: &[&str]) -> Result<String> {
+    let python = venv_python()?;
+    let out = Command::new(&python).arg("-c").arg(code).args(args).output().with_context(|| format!("running {}", python.display()))?;
+    if !out.status.success() {
+        bail!("python failed ({}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(String::from_utf8(out.stdout)?)
+}

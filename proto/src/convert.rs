@@ -403,7 +403,7 @@ mod tests {
             next_observation: obs(k + 1, -0.5),
             terminated: k % 3 == 1,
             truncated: k % 3 == 2,
-            is_demo: k % 2 == 0,
+            is_demo: k.is_multiple_of(2),
         }
     }
 
@@ -523,13 +523,16 @@ mod tests {
 
     // --- rejections -------------------------------------------------------------------------
 
+    /// Mutates a valid message into an invalid one.
+    type Breaker<T> = Box<dyn Fn(&mut T)>;
+
     fn wire_insert() -> v1::InsertRequest {
         v1::InsertRequest::from(&insert_batch())
     }
 
     #[test]
     fn malformed_inserts_name_the_field() {
-        let cases: Vec<(&str, Box<dyn Fn(&mut v1::InsertRequest)>)> = vec![
+        let cases: Vec<(&str, Breaker<v1::InsertRequest>)> = vec![
             ("actor_id", Box::new(|r| r.actor_id.clear())),
             ("actor_id", Box::new(|r| r.actor_id = "x".repeat(MAX_ACTOR_ID_LEN + 1))),
             ("actor_id", Box::new(|r| r.actor_id = "actor 1".into())),
@@ -581,7 +584,7 @@ mod tests {
         let mut b = SampleBatch::with_capacity(3);
         (0..3).for_each(|k| b.push(&transition(k)));
         let good = v1::SampleBatch::from(&b);
-        let cases: Vec<(&str, Box<dyn Fn(&mut v1::SampleBatch)>)> = vec![
+        let cases: Vec<(&str, Breaker<v1::SampleBatch>)> = vec![
             ("depth_width", Box::new(|w| w.depth_height = 60)),
             ("reward", Box::new(|w| w.batch_size = 4)),
             ("depth", Box::new(|w| w.depth = w.depth.slice(1..))),

@@ -112,7 +112,7 @@ impl Demonstrations {
         let n = self.transitions.len();
         let t = &self.transitions;
         let mut columns: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-        let floats = |f: &dyn Fn(&Transition) -> Vec<f32>| -> Vec<u8> { t.iter().flat_map(|x| f(x)).flat_map(f32::to_le_bytes).collect() };
+        let floats = |f: &dyn Fn(&Transition) -> Vec<f32>| -> Vec<u8> { t.iter().flat_map(f).flat_map(f32::to_le_bytes).collect() };
         columns.push(("depth", Dtype::U8, vec![n, DEPTH_HEIGHT, DEPTH_WIDTH], t.iter().flat_map(|x| x.observation.depth.iter().copied()).collect()));
         columns.push(("state", Dtype::F32, vec![n, STATE_DIM], floats(&|x| x.observation.state.to_vec())));
         columns.push(("action", Dtype::F32, vec![n, ACTION_DIM], floats(&|x| x.action.to_vec())));

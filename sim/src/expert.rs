@@ -400,9 +400,6 @@ impl Policy for Expert {
         let align = if error.abs() < 1.0 { error.cos().powi(4) } else { 0.0 };
         let forward = self.config.cruise_speed.min(brake) * align;
         let climb = (to.z / self.config.node_distance * self.config.cruise_speed.max(1.0)).clamp(-1.0, 1.0);
-        if std::env::var("EXPERT_DEBUG").is_ok() {
-            eprintln!("step {} pos {:.2?} yaw {:.2} wp {:.2?} err {:.2} ahead {:.2} fwd {:.2} climb {:.2} nodes {}", self.step, v.position.as_slice(), v.yaw, waypoint.as_slice(), error, nearest_ahead, forward, climb, self.nodes.len());
-        }
         env.action_for(forward, climb, yaw_rate)
     }
 }

@@ -85,7 +85,7 @@ pub struct Obstacle {
     /// Collision shape and its pose.
     collider: (Isometry3<Real>, SharedShape),
     /// Vertices and triangles, for mesh export.
-    mesh: (Vec<Point3<Real>>, Vec<[u32; 3]>),
+    mesh: Mesh,
 }
 
 impl std::fmt::Debug for Obstacle {
@@ -354,8 +354,11 @@ fn interval_1d(o: Real, d: Real, lo: Real, hi: Real) -> Option<(Real, Real)> {
     Some(if a <= b { (a, b) } else { (b, a) })
 }
 
+/// Vertices and outward-facing triangles.
+type Mesh = (Vec<Point3<Real>>, Vec<[u32; 3]>);
+
 /// Convex hull of `points` as a triangle mesh.
-fn hull_mesh(points: &[Point3<Real>]) -> Result<(Vec<Point3<Real>>, Vec<[u32; 3]>), ShapeError> {
+fn hull_mesh(points: &[Point3<Real>]) -> Result<Mesh, ShapeError> {
     let (vertices, triangles) = parry3d::transformation::convex_hull(points);
     // Volume by the divergence theorem: six times the sum of signed tetrahedra from the origin.
     let volume: Real = triangles

@@ -166,6 +166,7 @@ impl From<SampleSpec> for v1::SampleRequest {
         v1::SampleRequest {
             batch_size: s.batch_size as u32,
             timeout_ms: s.timeout.map_or(0, |t| t.as_millis().clamp(1, u32::MAX as u128) as u32),
+            imitation: s.imitation,
         }
     }
 }
@@ -177,6 +178,7 @@ impl TryFrom<v1::SampleRequest> for SampleSpec {
         Ok(SampleSpec {
             batch_size: validate_batch_size(r.batch_size)?,
             timeout: (r.timeout_ms > 0).then(|| Duration::from_millis(r.timeout_ms.into())),
+            imitation: r.imitation,
         })
     }
 }
@@ -187,6 +189,7 @@ impl From<SampleStreamSpec> for v1::SampleStreamRequest {
             batch_size: s.batch_size as u32,
             prefetch: s.prefetch as u32,
             max_batches: s.max_batches.unwrap_or(0),
+            imitation: s.imitation,
         }
     }
 }
@@ -203,6 +206,7 @@ impl TryFrom<v1::SampleStreamRequest> for SampleStreamSpec {
             batch_size: validate_batch_size(r.batch_size)?,
             prefetch,
             max_batches: (r.max_batches > 0).then_some(r.max_batches),
+            imitation: r.imitation,
         })
     }
 }
@@ -455,13 +459,13 @@ mod tests {
 
     #[test]
     fn sample_requests_round_trip() {
-        let s = SampleSpec { batch_size: 128, timeout: Some(Duration::from_millis(250)) };
+        let s = SampleSpec { batch_size: 128, timeout: Some(Duration::from_millis(250)), imitation: true };
         assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
-        let s = SampleSpec { batch_size: 1, timeout: None };
+        let s = SampleSpec { batch_size: 1, timeout: None, imitation: false };
         assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
-        let s = SampleStreamSpec { batch_size: 256, prefetch: 4, max_batches: Some(10) };
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 4, max_batches: Some(10), imitation: true };
         assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
-        let s = SampleStreamSpec { batch_size: 256, prefetch: 1, max_batches: None };
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 1, max_batches: None, imitation: false };
         assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
     }
 
@@ -570,12 +574,12 @@ mod tests {
 
     #[test]
     fn malformed_sample_requests_name_the_field() {
-        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: 0, timeout_ms: 0 }), "batch_size");
+        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: 0, ..Default::default() }), "batch_size");
         let too_big = MAX_SAMPLE_BATCH as u32 + 1;
-        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: too_big, timeout_ms: 0 }), "batch_size");
-        let r = v1::SampleStreamRequest { batch_size: 128, prefetch: MAX_PREFETCH as u32 + 1, max_batches: 0 };
+        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: too_big, ..Default::default() }), "batch_size");
+        let r = v1::SampleStreamRequest { batch_size: 128, prefetch: MAX_PREFETCH as u32 + 1, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "prefetch");
-        let r = v1::SampleStreamRequest { batch_size: 0, prefetch: 2, max_batches: 0 };
+        let r = v1::SampleStreamRequest { batch_size: 0, prefetch: 2, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "batch_size");
     }
 

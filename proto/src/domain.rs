@@ -48,6 +48,8 @@ pub struct SampleSpec {
     pub batch_size: usize,
     /// How long to wait for the rate limiter; `None` = the server's default.
     pub timeout: Option<Duration>,
+    /// Imitation-phase sampling: not counted against the samples-per-insert ratio.
+    pub imitation: bool,
 }
 
 /// A request for a stream of mini-batches prepared ahead of the consumer.
@@ -59,6 +61,8 @@ pub struct SampleStreamSpec {
     pub prefetch: usize,
     /// Stop after this many batches; `None` = until the client cancels.
     pub max_batches: Option<u64>,
+    /// Imitation-phase sampling: not counted against the samples-per-insert ratio.
+    pub imitation: bool,
 }
 
 /// One version of the policy network's weights.

@@ -1,0 +1,415 @@
+//! The replay buffer: a FIFO ring of transitions with depth frames stored once.
+//!
+//! - **FIFO**: at capacity the oldest transition goes (the paper: "overwriting oldest transition").
+//!   Demonstrations are ordinary transitions unless `pin_demos` is set, in which case they live in
+//!   a separate region that is never evicted (and counts towards capacity).
+//! - **Frames once**: s' of step t is s of step t+1. Each writer (an actor, or the demonstration
+//!   preload) remembers the last s' frame it stored; when the next transition's s has the same
+//!   bytes the frame is shared, not copied. A frame is freed when no transition holds it.
+//! - **Dedupe**: per writer, the highest stored batch sequence. A batch at or below it is a retry
+//!   and is acknowledged without being stored again.
+//!
+//! Everything here is synchronous; the service holds it behind a mutex and never across an await.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition};
+
+/// A depth frame shared by the transitions that contain it; counts itself in and out of
+/// [`FrameCounter`] so the buffer knows how many frames are alive.
+#[derive(Debug)]
+pub(crate) struct Frame {
+    pub(crate) bytes: Box<[u8]>,
+    counter: Arc<AtomicUsize>,
+}
+
+impl Frame {
+    fn new(bytes: &[u8], counter: &Arc<AtomicUsize>) -> Arc<Frame> {
+        counter.fetch_add(1, Ordering::Relaxed);
+        Arc::new(Frame { bytes: bytes.into(), counter: counter.clone() })
+    }
+}
+
+impl Drop for Frame {
+    fn drop(&mut self) {
+        self.counter.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// One stored transition; the two frames may be shared with neighbours.
+#[derive(Debug, Clone)]
+pub(crate) struct Stored {
+    pub(crate) depth: Arc<Frame>,
+    pub(crate) state: [f32; STATE_DIM],
+    pub(crate) action: Action,
+    pub(crate) reward: f32,
+    pub(crate) next_depth: Arc<Frame>,
+    pub(crate) next_state: [f32; STATE_DIM],
+    pub(crate) terminated: bool,
+    pub(crate) truncated: bool,
+    pub(crate) is_demo: bool,
+}
+
+impl Stored {
+    #[cfg(test)]
+    pub(crate) fn to_transition(&self) -> Transition {
+        Transition {
+            observation: sim::Observation { depth: self.depth.bytes.to_vec(), state: self.state },
+            action: self.action,
+            reward: self.reward,
+            next_observation: sim::Observation { depth: self.next_depth.bytes.to_vec(), state: self.next_state },
+            terminated: self.terminated,
+            truncated: self.truncated,
+            is_demo: self.is_demo,
+        }
+    }
+}
+
+/// Writer identity used for the demonstration preload.
+pub const DEMO_WRITER: &str = "demonstrations";
+
+/// The outcome of [`ReplayBuffer::insert_batch`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Inserted {
+    /// Highest sequence stored for this writer after the call.
+    pub acked_sequence: u64,
+    /// Transitions this call stored (0 for a duplicate).
+    pub stored: u32,
+    /// The batch had been stored before.
+    pub duplicate: bool,
+}
+
+/// FIFO replay storage with frame sharing and per-writer dedupe.
+#[derive(Debug)]
+pub struct ReplayBuffer {
+    capacity: usize,
+    pin_demos: bool,
+    ring: VecDeque<Stored>,
+    pinned: Vec<Stored>,
+    /// Per writer: the s' frame of its last stored transition (frame sharing) and its highest
+    /// stored sequence (dedupe).
+    writers: HashMap<String, (Option<Arc<Frame>>, u64)>,
+    frames_alive: Arc<AtomicUsize>,
+    inserts_total: u64,
+    duplicates_total: u64,
+}
+
+impl ReplayBuffer {
+    /// An empty buffer holding at most `capacity` transitions.
+    pub fn new(capacity: usize, pin_demos: bool) -> Self {
+        ReplayBuffer {
+            capacity: capacity.max(1),
+            pin_demos,
+            ring: VecDeque::with_capacity(capacity.min(1 << 20)),
+            pinned: Vec::new(),
+            writers: HashMap::new(),
+            frames_alive: Arc::new(AtomicUsize::new(0)),
+            inserts_total: 0,
+            duplicates_total: 0,
+        }
+    }
+
+    /// Transitions held.
+    pub fn len(&self) -> usize {
+        self.ring.len() + self.pinned.len()
+    }
+
+    /// True when nothing is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Maximum transitions held.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Whether demonstrations are pinned.
+    pub fn pins_demos(&self) -> bool {
+        self.pin_demos
+    }
+
+    /// Demonstration transitions held.
+    pub fn demos_held(&self) -> usize {
+        self.pinned.len() + self.ring.iter().filter(|t| t.is_demo).count()
+    }
+
+    /// Transitions stored since start (retries excluded).
+    pub fn inserts_total(&self) -> u64 {
+        self.inserts_total
+    }
+
+    /// Retried batches acknowledged without storing.
+    pub fn duplicates_total(&self) -> u64 {
+        self.duplicates_total
+    }
+
+    /// Writers (actors, the demonstration preload) seen so far.
+    pub fn writers(&self) -> usize {
+        self.writers.len()
+    }
+
+    /// Highest stored sequence of `writer` (0 = none).
+    pub fn acked_sequence(&self, writer: &str) -> u64 {
+        self.writers.get(writer).map_or(0, |w| w.1)
+    }
+
+    /// Depth frames alive (shared ones counted once).
+    pub fn frames_alive(&self) -> usize {
+        self.frames_alive.load(Ordering::Relaxed)
+    }
+
+    /// Memory per held transition: its share of frames plus the fixed-size fields.
+    pub fn bytes_per_transition(&self) -> f64 {
+        if self.is_empty() {
+            return 0.0;
+        }
+        let small = std::mem::size_of::<Stored>() as f64;
+        (self.frames_alive() * DEPTH_FRAME_BYTES) as f64 / self.len() as f64 + small
+    }
+
+    /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
+    /// stored. Transitions must be validated by the caller (the intake does it).
+    pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
+        let (last_frame, acked) = self.writers.entry(writer.to_owned()).or_insert((None, 0));
+        if sequence <= *acked {
+            self.duplicates_total += 1;
+            return Inserted { acked_sequence: *acked, stored: 0, duplicate: true };
+        }
+        let mut previous = last_frame.take();
+        let mut stored = Vec::with_capacity(transitions.len());
+        for t in transitions {
+            let depth = match &previous {
+                Some(f) if *f.bytes == *t.observation.depth => f.clone(),
+                _ => Frame::new(&t.observation.depth, &self.frames_alive),
+            };
+            let next_depth = Frame::new(&t.next_observation.depth, &self.frames_alive);
+            previous = Some(next_depth.clone());
+            stored.push(Stored {
+                depth,
+                state: t.observation.state,
+                action: t.action,
+                reward: t.reward,
+                next_depth,
+                next_state: t.next_observation.state,
+                terminated: t.terminated,
+                truncated: t.truncated,
+                is_demo: t.is_demo,
+            });
+        }
+        let entry = self.writers.get_mut(writer).expect("inserted above");
+        *entry = (previous, sequence);
+        for s in stored {
+            self.push(s);
+        }
+        self.inserts_total += transitions.len() as u64;
+        Inserted { acked_sequence: sequence, stored: transitions.len() as u32, duplicate: false }
+    }
+
+    fn push(&mut self, s: Stored) {
+        if self.pin_demos && s.is_demo {
+            if self.pinned.len() < self.capacity {
+                self.pinned.push(s);
+            }
+            return;
+        }
+        while self.len() >= self.capacity && !self.ring.is_empty() {
+            self.ring.pop_front();
+        }
+        if self.len() < self.capacity {
+            self.ring.push_back(s);
+        }
+    }
+
+    /// `batch_size` transitions drawn uniformly with replacement.
+    ///
+    /// # Panics
+    /// If the buffer is empty.
+    pub fn sample(&self, batch_size: usize, rng: &mut ChaCha8Rng) -> SampleBatch {
+        let n = self.len();
+        assert!(n > 0, "sample from an empty buffer");
+        let mut batch = SampleBatch::with_capacity(batch_size);
+        for _ in 0..batch_size {
+            let k = rng.gen_range(0..n);
+            let s = if k < self.pinned.len() { &self.pinned[k] } else { &self.ring[k - self.pinned.len()] };
+            batch.push_parts(&s.depth.bytes, &s.state, &s.action, s.reward, &s.next_depth.bytes, &s.next_state, s.terminated, s.truncated, s.is_demo);
+        }
+        debug_assert_eq!(batch.action.len(), batch_size * ACTION_DIM);
+        batch
+    }
+
+    /// Every held transition, oldest first (pinned demonstrations first), with frame sharing
+    /// visible as equal frame indices: `(frames, transitions as (depth index, next index, stored))`.
+    pub(crate) fn export(&self) -> (Vec<Arc<Frame>>, Vec<(u32, u32, Stored)>) {
+        let mut index: HashMap<*const Frame, u32> = HashMap::new();
+        let mut frames = Vec::new();
+        let mut id = |f: &Arc<Frame>, frames: &mut Vec<Arc<Frame>>| {
+            *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
+                frames.push(f.clone());
+                (frames.len() - 1) as u32
+            })
+        };
+        let mut out = Vec::with_capacity(self.len());
+        for s in self.pinned.iter().chain(self.ring.iter()) {
+            let d = id(&s.depth, &mut frames);
+            let n = id(&s.next_depth, &mut frames);
+            out.push((d, n, s.clone()));
+        }
+        (frames, out)
+    }
+
+    /// Per-writer acknowledged sequences (for snapshots).
+    pub(crate) fn writer_sequences(&self) -> Vec<(String, u64)> {
+        let mut v: Vec<_> = self.writers.iter().map(|(k, (_, s))| (k.clone(), *s)).collect();
+        v.sort();
+        v
+    }
+
+    /// Rebuilds a buffer from snapshot parts.
+    pub(crate) fn restore(
+        capacity: usize,
+        pin_demos: bool,
+        frames: Vec<Vec<u8>>,
+        transitions: Vec<(u32, u32, StoredFields)>,
+        writers: Vec<(String, u64)>,
+        inserts_total: u64,
+        duplicates_total: u64,
+    ) -> Self {
+        let mut buffer = ReplayBuffer::new(capacity, pin_demos);
+        let frames: Vec<Arc<Frame>> = frames.iter().map(|f| Frame::new(f, &buffer.frames_alive)).collect();
+        for (d, n, f) in transitions {
+            buffer.push(Stored {
+                depth: frames[d as usize].clone(),
+                state: f.state,
+                action: f.action,
+                reward: f.reward,
+                next_depth: frames[n as usize].clone(),
+                next_state: f.next_state,
+                terminated: f.terminated,
+                truncated: f.truncated,
+                is_demo: f.is_demo,
+            });
+        }
+        drop(frames);
+        buffer.writers = writers.into_iter().map(|(w, s)| (w, (None, s))).collect();
+        buffer.inserts_total = inserts_total;
+        buffer.duplicates_total = duplicates_total;
+        buffer
+    }
+}
+
+/// The fixed-size fields of a stored transition, as a snapshot holds them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct StoredFields {
+    pub(crate) state: [f32; STATE_DIM],
+    pub(crate) action: Action,
+    pub(crate) reward: f32,
+    pub(crate) next_state: [f32; STATE_DIM],
+    pub(crate) terminated: bool,
+    pub(crate) truncated: bool,
+    pub(crate) is_demo: bool,
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use rand::SeedableRng;
+    use sim::Observation;
+
+    use super::*;
+
+    /// An episode of `len` transitions whose frames chain (s' of t is s of t+1); `tag`
+    /// distinguishes frames of different episodes, `reward` encodes the step for order checks.
+    pub(crate) fn episode(tag: u8, len: usize, is_demo: bool) -> Vec<Transition> {
+        let frame = |k: usize| vec![tag.wrapping_mul(31).wrapping_add(k as u8); DEPTH_FRAME_BYTES];
+        (0..len)
+            .map(|k| Transition {
+                observation: Observation { depth: frame(k), state: [k as f32 * 0.01; STATE_DIM] },
+                action: [0.1, 0.2, -0.3],
+                reward: k as f32,
+                next_observation: Observation { depth: frame(k + 1), state: [(k + 1) as f32 * 0.01; STATE_DIM] },
+                terminated: k + 1 == len,
+                truncated: false,
+                is_demo,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn retried_batches_are_stored_once() {
+        let mut b = ReplayBuffer::new(100, false);
+        let e = episode(1, 5, false);
+        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 5, duplicate: false });
+        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 0, duplicate: true });
+        assert_eq!(b.len(), 5);
+        // Another actor's sequence 1 is its own.
+        assert!(!b.insert_batch("actor-2", 1, &e).duplicate);
+        assert_eq!(b.len(), 10);
+        // An older sequence after a newer one is a retry too.
+        b.insert_batch("actor-1", 2, &e);
+        assert!(b.insert_batch("actor-1", 1, &e).duplicate);
+        assert_eq!(b.duplicates_total(), 2);
+        assert_eq!(b.acked_sequence("actor-1"), 2);
+    }
+
+    #[test]
+    fn fifo_eviction_drops_the_oldest() {
+        let mut b = ReplayBuffer::new(10, false);
+        b.insert_batch("a", 1, &episode(1, 8, true));
+        b.insert_batch("a", 2, &episode(2, 8, false));
+        assert_eq!(b.len(), 10);
+        let (_, held) = b.export();
+        // The first 6 of episode 1 went; 2 of it and all 8 of episode 2 remain, in order.
+        let rewards: Vec<f32> = held.iter().map(|(_, _, s)| s.reward).collect();
+        assert_eq!(rewards, vec![6.0, 7.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]);
+        assert_eq!(b.demos_held(), 2, "demos are evicted like any transition");
+    }
+
+    #[test]
+    fn pinned_demos_survive_eviction() {
+        let mut b = ReplayBuffer::new(10, true);
+        b.insert_batch(DEMO_WRITER, 1, &episode(1, 4, true));
+        for seq in 1..=5 {
+            b.insert_batch("actor", seq, &episode(seq as u8 + 1, 8, false));
+        }
+        assert_eq!(b.len(), 10);
+        assert_eq!(b.demos_held(), 4);
+        let (_, held) = b.export();
+        assert!(held[..4].iter().all(|(_, _, s)| s.is_demo));
+        assert!(held[4..].iter().all(|(_, _, s)| !s.is_demo));
+    }
+
+    #[test]
+    fn chained_frames_are_stored_once() {
+        let mut b = ReplayBuffer::new(1000, false);
+        // Two batches of one episode: the chain continues across the batch boundary.
+        let e = episode(3, 100, false);
+        b.insert_batch("a", 1, &e[..50]);
+        b.insert_batch("a", 2, &e[50..]);
+        assert_eq!(b.frames_alive(), 101, "100 transitions of one episode need 101 frames");
+        let per = b.bytes_per_transition();
+        let limit = 1.2 * DEPTH_FRAME_BYTES as f64 + (2 * STATE_DIM + ACTION_DIM + 1) as f64 * 4.0 + 3.0;
+        assert!(per <= limit, "{per} bytes per transition, limit {limit}");
+        // Eviction frees frames.
+        let mut small = ReplayBuffer::new(10, false);
+        small.insert_batch("a", 1, &e);
+        assert_eq!(small.frames_alive(), 11, "10 held in a chain (the writer's last s' is the newest one's)");
+    }
+
+    #[test]
+    fn sampling_is_uniform_over_what_is_held() {
+        let mut b = ReplayBuffer::new(100, false);
+        b.insert_batch("a", 1, &episode(1, 4, true));
+        b.insert_batch("b", 1, &episode(2, 4, false));
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch = b.sample(4000, &mut rng);
+        batch.validate().unwrap();
+        let demos = batch.is_demo.iter().filter(|d| **d).count();
+        assert!((1800..2200).contains(&demos), "{demos} demos of 4000");
+        let t = batch.get(0);
+        assert_eq!(t.next_observation.depth.len(), DEPTH_FRAME_BYTES);
+    }
+}

@@ -1,0 +1,359 @@
+//! The replay core shared by every intake (gRPC today) and the sampling paths: the buffer, the
+//! rate limiter, counters, and the waits with deadlines.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use proto::domain::{InsertAck, InsertBatch, SampleSpec};
+use proto::v1;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use sim::{DEPTH_FRAME_BYTES, InvalidField, SampleBatch, Transition};
+use tokio::sync::Notify;
+use tracing::info;
+
+use crate::buffer::{DEMO_WRITER, ReplayBuffer};
+use crate::limiter::{RateLimiter, RateLimiterConfig};
+use crate::snapshot::{self, Counters, Exported, SnapshotError};
+
+/// Replay-server configuration (SPEC §3 defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayConfig {
+    /// FIFO capacity in transitions (the paper: 50 000).
+    pub buffer_size: usize,
+    /// Keep demonstrations forever instead of evicting them like any transition.
+    pub pin_demos: bool,
+    /// Rate limiting.
+    pub rate_limiter: RateLimiterConfig,
+    /// How long a sample or insert waits for the rate limiter by default.
+    pub default_timeout: Duration,
+    /// Demonstration file preloaded at start (when there is no snapshot to restore).
+    pub demos: Option<PathBuf>,
+    /// Snapshot file: restored at start, written on request, periodically and at shutdown.
+    pub snapshot_path: Option<PathBuf>,
+    /// Period of automatic snapshots; `None` = only on request and at shutdown.
+    pub snapshot_interval: Option<Duration>,
+    /// Seed of the sampling generator.
+    pub seed: u64,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig {
+            buffer_size: 50_000,
+            pin_demos: false,
+            rate_limiter: RateLimiterConfig::default(),
+            default_timeout: Duration::from_secs(10),
+            demos: None,
+            snapshot_path: None,
+            snapshot_interval: Some(Duration::from_secs(300)),
+            seed: 0,
+        }
+    }
+}
+
+/// Why a replay operation failed; mapped to a gRPC status in `grpc.rs`, and nowhere else.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// Malformed input; nothing was stored.
+    #[error("{0}")]
+    Invalid(#[from] InvalidField),
+    /// The rate limiter did not admit the call before its deadline.
+    #[error("{0}")]
+    DeadlineExceeded(String),
+    /// A snapshot could not be written or read.
+    #[error(transparent)]
+    Snapshot(#[from] SnapshotError),
+    /// The server is not configured for this (e.g. no snapshot path).
+    #[error("{0}")]
+    FailedPrecondition(String),
+    /// A demonstration file could not be loaded.
+    #[error(transparent)]
+    Demos(#[from] sim::demos::DemoError),
+}
+
+/// Events per second over a sliding 10 s window.
+#[derive(Debug, Default)]
+struct RateMeter {
+    events: VecDeque<(Instant, u64)>,
+}
+
+impl RateMeter {
+    const WINDOW: Duration = Duration::from_secs(10);
+
+    fn record(&mut self, n: u64) {
+        let now = Instant::now();
+        self.events.push_back((now, n));
+        self.trim(now);
+    }
+
+    fn trim(&mut self, now: Instant) {
+        while self.events.front().is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW) {
+            self.events.pop_front();
+        }
+    }
+
+    fn rate(&mut self) -> f64 {
+        self.trim(Instant::now());
+        self.events.iter().map(|(_, n)| *n).sum::<u64>() as f64 / Self::WINDOW.as_secs_f64()
+    }
+}
+
+#[derive(Debug)]
+struct State {
+    buffer: ReplayBuffer,
+    limiter: RateLimiter,
+    rng: ChaCha8Rng,
+    samples_total: u64,
+    rejects: BTreeMap<String, u64>,
+    insert_rate: RateMeter,
+    sample_rate: RateMeter,
+    last_snapshot_unix_ms: u64,
+    connected_writers: u32,
+}
+
+/// The shared replay core. Cheap calls hold the lock briefly and never across an await.
+#[derive(Debug)]
+pub struct Replay {
+    config: ReplayConfig,
+    state: Mutex<State>,
+    changed: Notify,
+    /// Serialises snapshot writers (a periodic one and a requested one never interleave).
+    snapshotting: tokio::sync::Mutex<()>,
+}
+
+impl Replay {
+    /// Builds the core: restores the snapshot if one exists, otherwise preloads the demonstrations.
+    pub fn open(config: ReplayConfig) -> Result<Replay, ReplayError> {
+        let restored = match &config.snapshot_path {
+            Some(path) if path.exists() => Some(snapshot::read(path, config.buffer_size, config.pin_demos)?),
+            _ => None,
+        };
+        let (buffer, counters) = match restored {
+            Some((buffer, counters)) => {
+                info!(transitions = buffer.len(), demos = buffer.demos_held(), "restored replay snapshot");
+                (buffer, counters)
+            }
+            None => {
+                let mut buffer = ReplayBuffer::new(config.buffer_size, config.pin_demos);
+                if let Some(path) = &config.demos {
+                    let demos = sim::Demonstrations::load(path)?;
+                    buffer.insert_batch(DEMO_WRITER, 1, &demos.transitions);
+                    info!(path = %path.display(), transitions = demos.transitions.len(), "preloaded demonstrations");
+                }
+                (buffer, Counters::default())
+            }
+        };
+        let state = State {
+            buffer,
+            limiter: RateLimiter::with_counts(config.rate_limiter, counters.limiter_inserts, counters.limiter_samples),
+            rng: ChaCha8Rng::seed_from_u64(config.seed),
+            samples_total: counters.samples_total,
+            rejects: BTreeMap::new(),
+            insert_rate: RateMeter::default(),
+            sample_rate: RateMeter::default(),
+            last_snapshot_unix_ms: 0,
+            connected_writers: 0,
+        };
+        Ok(Replay { config, state: Mutex::new(state), changed: Notify::new(), snapshotting: tokio::sync::Mutex::new(()) })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ReplayConfig {
+        &self.config
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Counts a rejected request under `reason` (its field path without indices).
+    pub fn record_reject(&self, reason: &str) {
+        let reason: String = {
+            let mut out = String::with_capacity(reason.len());
+            let mut depth = 0;
+            for c in reason.chars() {
+                match c {
+                    '[' => depth += 1,
+                    ']' => depth -= 1,
+                    _ if depth == 0 => out.push(c),
+                    _ => {}
+                }
+            }
+            out
+        };
+        *self.lock().rejects.entry(reason).or_default() += 1;
+    }
+
+    /// Tracks open insert streams for the stats.
+    pub fn writer_connected(&self, connected: bool) {
+        let mut s = self.lock();
+        if connected {
+            s.connected_writers += 1;
+        } else {
+            s.connected_writers = s.connected_writers.saturating_sub(1);
+        }
+    }
+
+    /// Stores a validated batch once the rate limiter admits it (a retry is acknowledged at once).
+    pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
+        let deadline = tokio::time::Instant::now() + timeout.unwrap_or(self.config.default_timeout);
+        loop {
+            let notified = self.changed.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            {
+                let mut s = self.lock();
+                let acked = s.buffer.acked_sequence(&batch.actor_id);
+                if batch.sequence <= acked {
+                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
+                }
+                if s.limiter.can_insert() {
+                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                    s.limiter.record_inserts(u64::from(r.stored));
+                    s.insert_rate.record(u64::from(r.stored));
+                    drop(s);
+                    self.changed.notify_waiters();
+                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
+                }
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                return Err(ReplayError::DeadlineExceeded(
+                    "insert: the rate limiter held the batch past its deadline (the learner is behind); retry".into(),
+                ));
+            }
+        }
+    }
+
+    /// Preloads transitions from a writer without rate limiting (demonstrations, tests).
+    pub fn preload(&self, writer: &str, transitions: &[Transition]) -> Result<(), ReplayError> {
+        for (i, t) in transitions.iter().enumerate() {
+            t.validate().map_err(|e| e.within(&format!("transitions[{i}]")))?;
+        }
+        let mut s = self.lock();
+        let next = s.buffer.acked_sequence(writer) + 1;
+        s.buffer.insert_batch(writer, next, transitions);
+        drop(s);
+        self.changed.notify_waiters();
+        Ok(())
+    }
+
+    /// Draws one uniformly sampled batch once the rate limiter allows it.
+    pub async fn sample(&self, spec: SampleSpec) -> Result<SampleBatch, ReplayError> {
+        let deadline = tokio::time::Instant::now() + spec.timeout.unwrap_or(self.config.default_timeout);
+        loop {
+            let notified = self.changed.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            {
+                let mut s = self.lock();
+                if s.limiter.can_sample(s.buffer.len(), spec.imitation) {
+                    let State { buffer, rng, .. } = &mut *s;
+                    let batch = buffer.sample(spec.batch_size, rng);
+                    s.limiter.record_sample(spec.imitation);
+                    s.samples_total += 1;
+                    s.sample_rate.record(1);
+                    drop(s);
+                    self.changed.notify_waiters();
+                    return Ok(batch);
+                }
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                let s = self.lock();
+                return Err(ReplayError::DeadlineExceeded(format!(
+                    "sample: not admitted before the deadline (size {} of min {}, rate-limiter diff {:.1}, error buffer {})",
+                    s.buffer.len(),
+                    s.limiter.config().min_size_to_sample,
+                    s.limiter.diff(),
+                    s.limiter.config().error_buffer
+                )));
+            }
+        }
+    }
+
+    /// The statistics message.
+    pub fn stats(&self) -> v1::ReplayStats {
+        let mut s = self.lock();
+        let limiter = s.limiter;
+        let size = s.buffer.len();
+        v1::ReplayStats {
+            size: size as u64,
+            capacity: s.buffer.capacity() as u64,
+            demos_held: s.buffer.demos_held() as u64,
+            inserts_total: s.buffer.inserts_total(),
+            samples_total: s.samples_total,
+            duplicates_total: s.buffer.duplicates_total(),
+            rejects: s.rejects.iter().map(|(reason, count)| v1::RejectCount { reason: reason.clone(), count: *count }).collect(),
+            insert_rate: s.insert_rate.rate(),
+            sample_rate: s.sample_rate.rate(),
+            rate_limiter: Some(v1::RateLimiterState {
+                min_size_to_sample: limiter.config().min_size_to_sample as u64,
+                samples_per_insert: limiter.config().samples_per_insert,
+                error_buffer: limiter.config().error_buffer,
+                diff: limiter.diff(),
+                can_sample: limiter.can_sample(size, false),
+                can_insert: limiter.can_insert(),
+            }),
+            bytes_per_transition: s.buffer.bytes_per_transition(),
+            depth_frame_bytes: DEPTH_FRAME_BYTES as u32,
+            demos_pinned: s.buffer.pins_demos(),
+            last_snapshot_unix_ms: s.last_snapshot_unix_ms,
+            connected_writers: s.connected_writers,
+        }
+    }
+
+    /// Writes a snapshot to the configured path (atomically, off the async threads).
+    pub async fn snapshot(&self) -> Result<v1::SnapshotResponse, ReplayError> {
+        let path = self
+            .config
+            .snapshot_path
+            .clone()
+            .ok_or_else(|| ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into()))?;
+        let _one_at_a_time = self.snapshotting.lock().await;
+        let started = Instant::now();
+        let exported = {
+            let s = self.lock();
+            let counters = Counters {
+                limiter_inserts: s.limiter.inserts(),
+                limiter_samples: s.limiter.samples(),
+                samples_total: s.samples_total,
+            };
+            Exported::of(&s.buffer, counters)
+        };
+        let transitions = exported.len() as u64;
+        let target = path.clone();
+        let bytes = tokio::task::spawn_blocking(move || snapshot::write(&target, &exported))
+            .await
+            .map_err(|e| ReplayError::FailedPrecondition(format!("snapshot task failed: {e}")))??;
+        let now_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+        self.lock().last_snapshot_unix_ms = now_ms;
+        let duration_ms = started.elapsed().as_millis() as u64;
+        info!(path = %path.display(), transitions, bytes, duration_ms, "snapshot written");
+        Ok(v1::SnapshotResponse { path: path.display().to_string(), transitions, bytes, duration_ms })
+    }
+
+    /// Prometheus text for `/metrics`.
+    pub fn metrics(&self) -> String {
+        use proto::serve::prometheus_metric as m;
+        let st = self.stats();
+        let mut out = String::new();
+        m(&mut out, "td3fd_replay_size", "gauge", "Transitions held.", st.size as f64);
+        m(&mut out, "td3fd_replay_capacity", "gauge", "Maximum transitions held.", st.capacity as f64);
+        m(&mut out, "td3fd_replay_demos_held", "gauge", "Demonstration transitions held.", st.demos_held as f64);
+        m(&mut out, "td3fd_replay_inserts_total", "counter", "Transitions stored.", st.inserts_total as f64);
+        m(&mut out, "td3fd_replay_samples_total", "counter", "Mini-batches sampled.", st.samples_total as f64);
+        m(&mut out, "td3fd_replay_duplicates_total", "counter", "Retried batches acknowledged without storing.", st.duplicates_total as f64);
+        m(&mut out, "td3fd_replay_rejects_total", "counter", "Rejected requests.", st.rejects.iter().map(|r| r.count).sum::<u64>() as f64);
+        m(&mut out, "td3fd_replay_insert_rate", "gauge", "Transitions stored per second (10 s window).", st.insert_rate);
+        m(&mut out, "td3fd_replay_sample_rate", "gauge", "Batches sampled per second (10 s window).", st.sample_rate);
+        m(&mut out, "td3fd_replay_bytes_per_transition", "gauge", "Memory per held transition.", st.bytes_per_transition);
+        m(&mut out, "td3fd_replay_connected_writers", "gauge", "Open insert streams.", f64::from(st.connected_writers));
+        if let Some(l) = st.rate_limiter {
+            m(&mut out, "td3fd_replay_rate_limiter_diff", "gauge", "samples_per_insert * inserts - samples.", l.diff);
+        }
+        out
+    }
+}

@@ -1,0 +1,137 @@
+//! `td3fd.v1.ReplayService` over tonic, on top of [`Replay`].
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use proto::domain::{InsertBatch, SampleSpec, SampleStreamSpec};
+use proto::v1;
+use proto::v1::replay_service_server::ReplayService;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+use tracing::{debug, warn};
+
+use crate::core::{Replay, ReplayError};
+
+/// The one mapping from replay errors to gRPC statuses.
+impl From<ReplayError> for Status {
+    fn from(e: ReplayError) -> Status {
+        match e {
+            ReplayError::Invalid(field) => proto::serve::invalid_argument(&field),
+            ReplayError::DeadlineExceeded(m) => Status::deadline_exceeded(m),
+            ReplayError::FailedPrecondition(m) => Status::failed_precondition(m),
+            e @ (ReplayError::Snapshot(_) | ReplayError::Demos(_)) => Status::internal(e.to_string()),
+        }
+    }
+}
+
+/// The gRPC face of the replay core.
+#[derive(Debug, Clone)]
+pub struct ReplayGrpc {
+    replay: Arc<Replay>,
+}
+
+impl ReplayGrpc {
+    /// Serves `replay`.
+    pub fn new(replay: Arc<Replay>) -> Self {
+        ReplayGrpc { replay }
+    }
+
+    fn reject(&self, e: sim::InvalidField) -> Status {
+        self.replay.record_reject(&e.field);
+        proto::serve::invalid_argument(&e)
+    }
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// Decrements the connected-writer count however an insert stream ends.
+struct WriterGuard(Arc<Replay>);
+
+impl Drop for WriterGuard {
+    fn drop(&mut self) {
+        self.0.writer_connected(false);
+    }
+}
+
+#[tonic::async_trait]
+impl ReplayService for ReplayGrpc {
+    type InsertStream = BoxStream<v1::InsertAck>;
+    type SampleStreamStream = BoxStream<v1::SampleBatch>;
+
+    async fn insert(&self, request: Request<Streaming<v1::InsertRequest>>) -> Result<Response<Self::InsertStream>, Status> {
+        let mut incoming = request.into_inner();
+        let replay = self.replay.clone();
+        let this = self.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        replay.writer_connected(true);
+        tokio::spawn(async move {
+            let _guard = WriterGuard(replay.clone());
+            while let Some(message) = incoming.next().await {
+                let reply = match message {
+                    Err(status) => {
+                        debug!(%status, "insert stream ended by the client");
+                        break;
+                    }
+                    Ok(wire) => match InsertBatch::try_from(wire) {
+                        Err(e) => Err(this.reject(e)),
+                        Ok(batch) => replay
+                            .insert(&batch, None)
+                            .await
+                            .map(|ack| proto::convert::insert_ack_to_wire(&batch.actor_id, ack))
+                            .map_err(Status::from),
+                    },
+                };
+                let failed = reply.is_err();
+                if tx.send(reply).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sample(&self, request: Request<v1::SampleRequest>) -> Result<Response<v1::SampleBatch>, Status> {
+        let spec = SampleSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
+        let batch = self.replay.sample(spec).await?;
+        Ok(Response::new(v1::SampleBatch::from(&batch)))
+    }
+
+    async fn sample_stream(&self, request: Request<v1::SampleStreamRequest>) -> Result<Response<Self::SampleStreamStream>, Status> {
+        let spec = SampleStreamSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
+        let (tx, rx) = tokio::sync::mpsc::channel(spec.prefetch);
+        let replay = self.replay.clone();
+        tokio::spawn(async move {
+            let mut sent = 0u64;
+            while spec.max_batches.is_none_or(|m| sent < m) {
+                let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };
+                let item = match replay.sample(one).await {
+                    Ok(batch) => Ok(v1::SampleBatch::from(&batch)),
+                    // A slow producer is normal for a stream: keep waiting unless the client left.
+                    Err(ReplayError::DeadlineExceeded(_)) if !tx.is_closed() => continue,
+                    Err(e) => Err(Status::from(e)),
+                };
+                let failed = item.is_err();
+                if tx.send(item).await.is_err() || failed {
+                    break;
+                }
+                sent += 1;
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn stats(&self, _request: Request<v1::StatsRequest>) -> Result<Response<v1::ReplayStats>, Status> {
+        Ok(Response::new(self.replay.stats()))
+    }
+
+    async fn snapshot(&self, _request: Request<v1::SnapshotRequest>) -> Result<Response<v1::SnapshotResponse>, Status> {
+        match self.replay.snapshot().await {
+            Ok(r) => Ok(Response::new(r)),
+            Err(e) => {
+                warn!(error = %e, "snapshot failed");
+                Err(e.into())
+            }
+        }
+    }
+}

@@ -1,0 +1,98 @@
+//! `replay_server`: the TD3fD replay service.
+//!
+//! - [`buffer`]: FIFO ring with shared depth frames, demo pinning and per-writer dedupe.
+//! - [`limiter`]: Reverb-style rate limiting (minimum size, samples-per-insert with error buffer).
+//! - [`snapshot`]: atomic, checksummed, versioned snapshots.
+//! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
+//! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
+//!
+//! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
+//! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
+
+pub mod buffer;
+pub mod core;
+pub mod grpc;
+pub mod limiter;
+pub mod snapshot;
+
+use std::future::Future;
+use std::sync::Arc;
+
+use anyhow::Result;
+use proto::auth::RequireBearer;
+use proto::serve::{MAX_MESSAGE_BYTES, health_reporter, reflection_service};
+use proto::v1::replay_service_server::ReplayServiceServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
+use tracing::{info, warn};
+
+pub use crate::core::{Replay, ReplayConfig, ReplayError};
+pub use crate::limiter::RateLimiterConfig;
+
+/// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`
+/// resolves; then stops accepting, lets in-flight calls end, and writes a final snapshot.
+pub async fn run(
+    listener: TcpListener,
+    metrics: Option<TcpListener>,
+    config: ReplayConfig,
+    token: Option<String>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let replay = Arc::new(Replay::open(config)?);
+    serve(listener, metrics, replay, token, shutdown).await
+}
+
+/// As [`run`], for an already opened core (tests keep a handle on it).
+pub async fn serve(
+    listener: TcpListener,
+    metrics: Option<TcpListener>,
+    replay: Arc<Replay>,
+    token: Option<String>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let addr = listener.local_addr()?;
+    let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
+    let (reporter, health) = health_reporter();
+    reporter.set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+
+    if let Some(metrics) = metrics {
+        info!(addr = %metrics.local_addr()?, "metrics at /metrics");
+        let r = replay.clone();
+        let mut stop = stop_tx.subscribe();
+        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || r.metrics()), async move {
+            let _ = stop.recv().await;
+        }));
+    }
+    if let Some(period) = replay.config().snapshot_interval.filter(|_| replay.config().snapshot_path.is_some()) {
+        let r = replay.clone();
+        let mut stop = stop_tx.subscribe();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(period);
+            tick.tick().await;
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => if let Err(e) = r.snapshot().await { warn!(error = %e, "periodic snapshot failed") },
+                    _ = stop.recv() => return,
+                }
+            }
+        });
+    }
+
+    let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    info!(%addr, "replay server listening");
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection_service())
+        .add_service(InterceptedService::new(service, RequireBearer::new(token)))
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await?;
+    let _ = stop_tx.send(());
+    if replay.config().snapshot_path.is_some() {
+        replay.snapshot().await?;
+    }
+    info!("replay server stopped");
+    Ok(())
+}

@@ -1,0 +1,151 @@
+//! Rate limiting with Reverb's `SampleToInsertRatio` semantics, in the units TD3fD needs.
+//!
+//! - **Units**: one *insert* is one transition from an actor (an environment step); one *sample*
+//!   is one mini-batch (one learner update). `samples_per_insert = 1` is the paper's "one update
+//!   per environment step". The demonstration preload and imitation-phase batches (Algorithm 1
+//!   samples N_imitation batches before any interaction) are not counted.
+//! - **Minimum size**: no batch until the buffer holds `min_size_to_sample` transitions.
+//! - **Ratio with an error buffer**: `diff = samples_per_insert · inserts − samples` must stay in
+//!   `[-error_buffer, +error_buffer]`: a batch may be drawn while `diff − 1 ≥ −error_buffer`
+//!   (the learner may run at most `error_buffer` updates ahead of the actors), and an insert is
+//!   admitted while `diff ≤ error_buffer` (actors may run at most that far ahead of the learner).
+//!   An insert batch is admitted whole once the condition holds, so large batches never deadlock.
+//! - `samples_per_insert = 0` turns the ratio off (minimum size still applies).
+//!
+//! Callers wait on [`tokio::sync::Notify`] with a deadline; nobody spins.
+
+/// Limiter parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLimiterConfig {
+    /// Transitions the buffer must hold before any batch is sampled.
+    pub min_size_to_sample: usize,
+    /// Batches per inserted transition; 0 = no ratio limit.
+    pub samples_per_insert: f64,
+    /// How far (in batches) sampling and inserting may drift apart.
+    pub error_buffer: f64,
+}
+
+impl Default for RateLimiterConfig {
+    fn default() -> Self {
+        RateLimiterConfig { min_size_to_sample: 128, samples_per_insert: 1.0, error_buffer: 256.0 }
+    }
+}
+
+/// Counts and decisions; the service keeps one behind its lock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLimiter {
+    config: RateLimiterConfig,
+    inserts: u64,
+    samples: u64,
+}
+
+impl RateLimiter {
+    /// A limiter with no history.
+    pub fn new(config: RateLimiterConfig) -> Self {
+        RateLimiter { config, inserts: 0, samples: 0 }
+    }
+
+    /// A limiter resumed with counted history (from a snapshot).
+    pub fn with_counts(config: RateLimiterConfig, inserts: u64, samples: u64) -> Self {
+        RateLimiter { config, inserts, samples }
+    }
+
+    /// The parameters.
+    pub fn config(&self) -> &RateLimiterConfig {
+        &self.config
+    }
+
+    /// Counted inserts (actor transitions).
+    pub fn inserts(&self) -> u64 {
+        self.inserts
+    }
+
+    /// Counted samples (rate-limited batches).
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    fn ratio_on(&self) -> bool {
+        self.config.samples_per_insert > 0.0
+    }
+
+    /// `samples_per_insert · inserts − samples`.
+    pub fn diff(&self) -> f64 {
+        self.config.samples_per_insert * self.inserts as f64 - self.samples as f64
+    }
+
+    /// Whether a batch may be drawn from a buffer of `size` transitions now.
+    pub fn can_sample(&self, size: usize, imitation: bool) -> bool {
+        size > 0
+            && size >= self.config.min_size_to_sample
+            && (imitation || !self.ratio_on() || self.diff() - 1.0 >= -self.config.error_buffer)
+    }
+
+    /// Whether an insert is admitted now.
+    pub fn can_insert(&self) -> bool {
+        !self.ratio_on() || self.diff() <= self.config.error_buffer
+    }
+
+    /// Records `n` inserted transitions.
+    pub fn record_inserts(&mut self, n: u64) {
+        self.inserts += n;
+    }
+
+    /// Records one drawn batch (imitation batches are not counted).
+    pub fn record_sample(&mut self, imitation: bool) {
+        if !imitation {
+            self.samples += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limiter(min: usize, spi: f64, err: f64) -> RateLimiter {
+        RateLimiter::new(RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err })
+    }
+
+    #[test]
+    fn minimum_size_gates_every_sample() {
+        let l = limiter(100, 0.0, 0.0);
+        assert!(!l.can_sample(99, false));
+        assert!(!l.can_sample(99, true), "imitation batches also need the minimum size");
+        assert!(l.can_sample(100, false));
+        assert!(!limiter(0, 0.0, 0.0).can_sample(0, true), "never from an empty buffer");
+    }
+
+    #[test]
+    fn ratio_with_error_buffer() {
+        let mut l = limiter(1, 1.0, 2.0);
+        // No inserts yet: diff 0, the learner may run 2 batches ahead.
+        assert!(l.can_sample(10, false));
+        l.record_sample(false);
+        assert!(l.can_sample(10, false));
+        l.record_sample(false);
+        assert!(!l.can_sample(10, false), "diff -2 is the floor");
+        assert!(l.can_sample(10, true), "imitation batches are not limited");
+        l.record_sample(true);
+        assert_eq!(l.samples(), 2);
+        // Actors may run 2 ahead of the learner.
+        l.record_inserts(4);
+        assert_eq!(l.diff(), 2.0);
+        assert!(l.can_insert());
+        l.record_inserts(1);
+        assert!(!l.can_insert(), "diff 3 exceeds the buffer");
+        l.record_sample(false);
+        assert!(l.can_insert());
+    }
+
+    #[test]
+    fn zero_ratio_turns_the_ratio_off() {
+        let mut l = limiter(1, 0.0, 0.0);
+        for _ in 0..1000 {
+            assert!(l.can_sample(5, false));
+            l.record_sample(false);
+        }
+        l.record_inserts(1_000_000);
+        assert!(l.can_insert());
+    }
+}

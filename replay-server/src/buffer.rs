@@ -69,6 +69,9 @@ impl Stored {
     }
 }
 
+/// A stored transition with the indices of its two frames in an exported frame list.
+pub(crate) type IndexedTransition = (u32, u32, Stored);
+
 /// Writer identity used for the demonstration preload.
 pub const DEMO_WRITER: &str = "demonstrations";
 
@@ -244,7 +247,7 @@ impl ReplayBuffer {
 
     /// Every held transition, oldest first (pinned demonstrations first), with frame sharing
     /// visible as equal frame indices: `(frames, transitions as (depth index, next index, stored))`.
-    pub(crate) fn export(&self) -> (Vec<Arc<Frame>>, Vec<(u32, u32, Stored)>) {
+    pub(crate) fn export(&self) -> (Vec<Arc<Frame>>, Vec<IndexedTransition>) {
         let mut index: HashMap<*const Frame, u32> = HashMap::new();
         let mut frames = Vec::new();
         let mut id = |f: &Arc<Frame>, frames: &mut Vec<Arc<Frame>>| {

@@ -357,3 +357,113 @@ impl Replay {
         out
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::buffer::tests::episode;
+
+    fn replay(min: usize, spi: f64, err: f64) -> Arc<Replay> {
+        let config = ReplayConfig {
+            rate_limiter: RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err },
+            default_timeout: Duration::from_secs(5),
+            ..ReplayConfig::default()
+        };
+        Arc::new(Replay::open(config).unwrap())
+    }
+
+    fn batch(actor: &str, sequence: u64, tag: u8, len: usize) -> InsertBatch {
+        InsertBatch { actor_id: actor.into(), sequence, policy_version: 0, transitions: episode(tag, len, false) }
+    }
+
+    fn spec(imitation: bool, timeout_ms: u64) -> SampleSpec {
+        SampleSpec { batch_size: 8, timeout: Some(Duration::from_millis(timeout_ms)), imitation }
+    }
+
+    /// A sampler blocks (without spinning) until inserts reach the minimum size, then proceeds.
+    #[tokio::test(start_paused = true)]
+    async fn sample_waits_for_the_minimum_size() {
+        let r = replay(10, 0.0, 0.0);
+        let waiting = tokio::spawn({
+            let r = r.clone();
+            async move { r.sample(spec(false, 60_000)).await }
+        });
+        tokio::time::sleep(Duration::from_secs(30)).await;
+        assert!(!waiting.is_finished(), "sampled from 0 of 10");
+        r.insert(&batch("a", 1, 1, 5), None).await.unwrap();
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        assert!(!waiting.is_finished(), "sampled from 5 of 10");
+        r.insert(&batch("a", 2, 2, 5), None).await.unwrap();
+        let sampled = waiting.await.unwrap().unwrap();
+        assert_eq!(sampled.len(), 8);
+    }
+
+    /// The deadline is honoured, with a message that says why.
+    #[tokio::test(start_paused = true)]
+    async fn sample_deadline_expires_with_a_reason() {
+        let r = replay(10, 0.0, 0.0);
+        let started = tokio::time::Instant::now();
+        let e = r.sample(spec(false, 250)).await.unwrap_err();
+        assert_eq!(started.elapsed(), Duration::from_millis(250));
+        assert!(e.to_string().contains("size 0 of min 10"), "{e}");
+    }
+
+    /// With samples_per_insert = 1 and an error buffer of 4, the learner runs at most 4 batches
+    /// ahead of the actors, and actors at most 4 transitions ahead of the learner.
+    #[tokio::test(start_paused = true)]
+    async fn ratio_and_error_buffer_pace_both_sides() {
+        let r = replay(1, 1.0, 4.0);
+        r.preload("demonstrations", &episode(9, 20, true)).unwrap();
+        // Demonstrations do not count as inserts: the learner gets the error buffer's worth.
+        for _ in 0..4 {
+            r.sample(spec(false, 10)).await.unwrap();
+        }
+        assert!(matches!(r.sample(spec(false, 100)).await, Err(ReplayError::DeadlineExceeded(_))));
+        // Imitation batches are not limited.
+        for _ in 0..50 {
+            r.sample(spec(true, 10)).await.unwrap();
+        }
+        // One insert of 3 transitions buys three batches.
+        r.insert(&batch("a", 1, 1, 3), None).await.unwrap();
+        for _ in 0..3 {
+            r.sample(spec(false, 10)).await.unwrap();
+        }
+        assert!(r.sample(spec(false, 10)).await.is_err());
+        // Actors run ahead until diff exceeds the buffer, then wait for the learner.
+        r.insert(&batch("a", 2, 2, 9), None).await.unwrap();
+        let blocked = tokio::spawn({
+            let r = r.clone();
+            async move { r.insert(&batch("a", 3, 3, 1), Some(Duration::from_secs(60))).await }
+        });
+        tokio::time::sleep(Duration::from_secs(10)).await;
+        assert!(!blocked.is_finished(), "insert admitted at diff 5, above the error buffer of 4");
+        for _ in 0..4 {
+            r.sample(spec(false, 10)).await.unwrap();
+        }
+        let ack = blocked.await.unwrap().unwrap();
+        assert_eq!(ack.acked_sequence, 3);
+        // A retry is acknowledged at once even when the limiter is closed.
+        let retry = r.insert(&batch("a", 2, 2, 9), Some(Duration::from_millis(1))).await.unwrap();
+        assert!(retry.duplicate);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn insert_deadline_expires() {
+        let r = replay(1, 1.0, 0.0);
+        r.insert(&batch("a", 1, 1, 2), None).await.unwrap();
+        let e = r.insert(&batch("a", 2, 2, 2), Some(Duration::from_millis(300))).await.unwrap_err();
+        assert!(matches!(e, ReplayError::DeadlineExceeded(_)), "{e}");
+        assert_eq!(r.stats().size, 2, "the refused batch is not stored");
+    }
+
+    #[test]
+    fn reject_reasons_drop_indices() {
+        let r = replay(1, 0.0, 0.0);
+        r.record_reject("transitions[3].action");
+        r.record_reject("transitions[7].action");
+        let stats = r.stats();
+        assert_eq!(stats.rejects, vec![v1::RejectCount { reason: "transitions.action".into(), count: 2 }]);
+    }
+}

@@ -68,7 +68,7 @@ pub struct Exported {
     duplicates_total: u64,
     writers: Vec<(String, u64)>,
     frames: Vec<std::sync::Arc<crate::buffer::Frame>>,
-    transitions: Vec<(u32, u32, crate::buffer::Stored)>,
+    transitions: Vec<crate::buffer::IndexedTransition>,
     counters: Counters,
 }
 

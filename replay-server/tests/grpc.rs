@@ -1,0 +1,270 @@
+//! The replay service over real gRPC on 127.0.0.1:0: acks and dedupe, validation, auth,
+//! sampling, snapshots, and a `kill -9` in the middle of a snapshot.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use proto::auth::AttachBearer;
+use proto::domain::InsertBatch;
+use proto::v1;
+use proto::v1::replay_service_client::ReplayServiceClient;
+use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
+use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+use tokio_stream::StreamExt;
+use tonic::Code;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+const TOKEN: &str = "test-token";
+
+type Client = ReplayServiceClient<InterceptedService<Channel, AttachBearer>>;
+
+fn episode(tag: u8, len: usize) -> Vec<Transition> {
+    let frame = |k: usize| vec![tag.wrapping_mul(17).wrapping_add(k as u8); DEPTH_FRAME_BYTES];
+    (0..len)
+        .map(|k| Transition {
+            observation: Observation { depth: frame(k), state: [0.1; STATE_DIM] },
+            action: [0.5, 0.0, -0.5],
+            reward: -0.1,
+            next_observation: Observation { depth: frame(k + 1), state: [0.2; STATE_DIM] },
+            terminated: k + 1 == len,
+            truncated: false,
+            is_demo: false,
+        })
+        .collect()
+}
+
+fn request(actor: &str, sequence: u64, tag: u8, len: usize) -> v1::InsertRequest {
+    v1::InsertRequest::from(&InsertBatch { actor_id: actor.into(), sequence, policy_version: 1, transitions: episode(tag, len) })
+}
+
+struct Server {
+    addr: std::net::SocketAddr,
+    replay: Arc<Replay>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl Server {
+    async fn start(config: ReplayConfig) -> Server {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let replay = Arc::new(Replay::open(config).unwrap());
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+            stopped.await.ok();
+        }));
+        Server { addr, replay, stop: Some(stop), task }
+    }
+
+    async fn client(&self, token: Option<&str>) -> Client {
+        let channel = Channel::from_shared(format!("http://{}", self.addr)).unwrap().connect().await.unwrap();
+        ReplayServiceClient::with_interceptor(channel, AttachBearer::new(token).unwrap())
+            .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+    }
+
+    async fn stop(mut self) {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.task.await.unwrap().unwrap();
+    }
+}
+
+fn open_config() -> ReplayConfig {
+    ReplayConfig {
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 0.0, error_buffer: 0.0 },
+        default_timeout: Duration::from_secs(5),
+        ..ReplayConfig::default()
+    }
+}
+
+async fn insert_all(client: &mut Client, requests: Vec<v1::InsertRequest>) -> Result<Vec<v1::InsertAck>, tonic::Status> {
+    let mut acks = client.insert(tokio_stream::iter(requests)).await?.into_inner();
+    let mut out = Vec::new();
+    while let Some(ack) = acks.next().await {
+        out.push(ack?);
+    }
+    Ok(out)
+}
+
+#[tokio::test]
+async fn acks_in_order_and_retries_are_stored_once() {
+    let server = Server::start(open_config()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    let acks = insert_all(&mut c, vec![request("actor-1", 1, 1, 10), request("actor-1", 2, 2, 5), request("actor-1", 2, 2, 5)])
+        .await
+        .unwrap();
+    assert_eq!(acks.iter().map(|a| (a.acked_sequence, a.stored, a.duplicate)).collect::<Vec<_>>(), vec![(1, 10, false), (2, 5, false), (2, 0, true)]);
+    // A reconnecting actor resends its unacknowledged tail, overlapping what was stored.
+    let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, 5), request("actor-1", 3, 3, 4)]).await.unwrap();
+    assert_eq!(acks.iter().map(|a| a.duplicate).collect::<Vec<_>>(), vec![true, false]);
+    let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(stats.size, 19);
+    assert_eq!(stats.inserts_total, 19);
+    assert_eq!(stats.duplicates_total, 2);
+    let frame = DEPTH_FRAME_BYTES as f64;
+    assert!(stats.bytes_per_transition <= 1.2 * frame + 100.0, "{} bytes per transition", stats.bytes_per_transition);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
+    let server = Server::start(open_config()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    insert_all(&mut c, vec![request("actor-1", 1, 1, 6)]).await.unwrap();
+    let before = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+
+    let mut nan = request("actor-1", 2, 2, 3);
+    nan.transitions[1].observation.as_mut().unwrap().state[2] = f32::NAN;
+    let mut wide = request("actor-1", 2, 2, 3);
+    wide.transitions[2].action[0] = 1.5;
+    let mut shape = request("actor-1", 2, 2, 3);
+    shape.transitions[0].next_observation.as_mut().unwrap().depth = bytes::Bytes::from(vec![0u8; 100]);
+    let mut nobody = request("actor-1", 2, 2, 3);
+    nobody.actor_id.clear();
+    for (bad, field) in [
+        (nan, "transitions[1].observation.state"),
+        (wide, "transitions[2].action"),
+        (shape, "transitions[0].next_observation.depth"),
+        (nobody, "actor_id"),
+    ] {
+        let status = insert_all(&mut c, vec![bad]).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument);
+        assert!(status.message().starts_with(field), "{:?} should name {field}", status.message());
+    }
+    let status = c.sample(v1::SampleRequest { batch_size: 0, ..Default::default() }).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("batch_size"));
+
+    let after = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(after.size, before.size);
+    assert_eq!(after.inserts_total, before.inserts_total);
+    let rejects: u64 = after.rejects.iter().map(|r| r.count).sum();
+    assert_eq!(rejects, 5);
+    assert!(after.rejects.iter().any(|r| r.reason == "transitions.action"));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn missing_or_wrong_token_is_unauthenticated() {
+    let server = Server::start(open_config()).await;
+    for token in [None, Some("wrong")] {
+        let mut c = server.client(token).await;
+        assert_eq!(c.stats(v1::StatsRequest {}).await.unwrap_err().code(), Code::Unauthenticated);
+        assert_eq!(insert_all(&mut c, vec![request("a", 1, 1, 2)]).await.unwrap_err().code(), Code::Unauthenticated);
+    }
+    assert_eq!(server.replay.stats().size, 0);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn unary_and_streaming_sampling() {
+    let server = Server::start(open_config()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    insert_all(&mut c, vec![request("a", 1, 1, 50)]).await.unwrap();
+    let batch = c.sample(v1::SampleRequest { batch_size: 128, ..Default::default() }).await.unwrap().into_inner();
+    let batch = sim::SampleBatch::try_from(batch).unwrap();
+    assert_eq!(batch.len(), 128);
+    let mut stream = c
+        .sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0;
+    while let Some(b) = stream.next().await {
+        assert_eq!(sim::SampleBatch::try_from(b.unwrap()).unwrap().len(), 64);
+        n += 1;
+    }
+    assert_eq!(n, 10);
+    assert_eq!(server.replay.stats().samples_total, 11);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn snapshot_on_request_and_at_shutdown_restores_everything() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("replay.snap");
+    let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
+    let server = Server::start(config.clone()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    insert_all(&mut c, vec![request("a", 1, 1, 30), request("b", 1, 2, 20)]).await.unwrap();
+    let reply = c.snapshot(v1::SnapshotRequest {}).await.unwrap().into_inner();
+    assert_eq!(reply.transitions, 50);
+    insert_all(&mut c, vec![request("a", 2, 3, 5)]).await.unwrap();
+    server.stop().await; // writes the final snapshot
+
+    let server = Server::start(config).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(stats.size, 55);
+    // Dedupe state survived: a resent batch is still a duplicate.
+    let acks = insert_all(&mut c, vec![request("a", 2, 3, 5)]).await.unwrap();
+    assert!(acks[0].duplicate);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn snapshot_without_a_path_is_a_failed_precondition() {
+    let server = Server::start(open_config()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    assert_eq!(c.snapshot(v1::SnapshotRequest {}).await.unwrap_err().code(), Code::FailedPrecondition);
+    server.stop().await;
+}
+
+/// `kill -9` of the server process while it writes a snapshot: the previous snapshot still loads.
+#[tokio::test]
+async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    // A large demonstration preload makes each snapshot take a while to write.
+    let demos_path = dir.path().join("demos.safetensors");
+    let transitions: Vec<Transition> = (0..40u8).flat_map(|e| episode(e, 100)).map(|t| Transition { is_demo: true, ..t }).collect();
+    sim::Demonstrations { episode: vec![0; transitions.len()], transitions, metadata: Default::default() }.save(&demos_path).unwrap();
+
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    drop(listener);
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
+        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--snapshot-interval-s", "0"])
+        .arg("--demos")
+        .arg(&demos_path)
+        .arg("--snapshot")
+        .arg(&snap)
+        .env("TD3FD_TOKEN", TOKEN)
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let channel = async {
+        for _ in 0..200 {
+            if let Ok(ch) = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await {
+                return ch;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("replay-server did not start");
+    }
+    .await;
+    let mut c = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(Some(TOKEN)).unwrap());
+    let first = c.snapshot(v1::SnapshotRequest {}).await.unwrap().into_inner();
+    assert_eq!(first.transitions, 4000);
+    insert_all(&mut c, vec![request("a", 1, 200, 10)]).await.unwrap();
+
+    // Ask for a second snapshot and kill the process as soon as its staging file appears.
+    let tmp = replay_server::snapshot::tmp_path(&snap);
+    let pending = tokio::spawn(async move { c.snapshot(v1::SnapshotRequest {}).await });
+    let mut killed_mid_write = false;
+    for _ in 0..2000 {
+        if tmp.exists() {
+            killed_mid_write = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_micros(200)).await;
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let _ = pending.await;
+
+    let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).expect("the snapshot on disk is whole");
+    assert!(buffer.len() == 4000 || buffer.len() == 4010, "{} transitions", buffer.len());
+    eprintln!("killed while the staging file existed: {killed_mid_write}; snapshot holds {}", buffer.len());
+}

@@ -29,12 +29,15 @@ impl From<ReplayError> for Status {
 #[derive(Debug, Clone)]
 pub struct ReplayGrpc {
     replay: Arc<Replay>,
+    /// Becomes true at shutdown: open insert and sample streams end so the server can stop
+    /// (graceful shutdown waits for every open stream).
+    closing: tokio::sync::watch::Receiver<bool>,
 }
 
 impl ReplayGrpc {
-    /// Serves `replay`.
-    pub fn new(replay: Arc<Replay>) -> Self {
-        ReplayGrpc { replay }
+    /// Serves `replay` until `closing` turns true.
+    pub fn new(replay: Arc<Replay>, closing: tokio::sync::watch::Receiver<bool>) -> Self {
+        ReplayGrpc { replay, closing }
     }
 
     fn reject(&self, e: sim::InvalidField) -> Status {
@@ -65,9 +68,14 @@ impl ReplayService for ReplayGrpc {
         let this = self.clone();
         let (tx, rx) = tokio::sync::mpsc::channel(16);
         replay.writer_connected(true);
+        let mut closing = self.closing.clone();
         tokio::spawn(async move {
             let _guard = WriterGuard(replay.clone());
-            while let Some(message) = incoming.next().await {
+            loop {
+                let message = tokio::select! {
+                    m = incoming.next() => match m { Some(m) => m, None => break },
+                    _ = closing.wait_for(|c| *c) => break,
+                };
                 let reply = match message {
                     Err(status) => {
                         debug!(%status, "insert stream ended by the client");
@@ -101,11 +109,16 @@ impl ReplayService for ReplayGrpc {
         let spec = SampleStreamSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
         let (tx, rx) = tokio::sync::mpsc::channel(spec.prefetch);
         let replay = self.replay.clone();
+        let mut closing = self.closing.clone();
         tokio::spawn(async move {
             let mut sent = 0u64;
             while spec.max_batches.is_none_or(|m| sent < m) {
                 let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };
-                let item = match replay.sample(one).await {
+                let sampled = tokio::select! {
+                    r = replay.sample(one) => r,
+                    _ = closing.wait_for(|c| *c) => break,
+                };
+                let item = match sampled {
                     Ok(batch) => Ok(v1::SampleBatch::from(&batch)),
                     // A slow producer is normal for a stream: keep waiting unless the client left.
                     Err(ReplayError::DeadlineExceeded(_)) if !tx.is_closed() => continue,

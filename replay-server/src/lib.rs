@@ -5,11 +5,14 @@
 //! - [`snapshot`]: atomic, checksummed, versioned snapshots.
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
+//! - [`client`]: [`ReplayWriter`](client::ReplayWriter), the actors' side: sequence numbers,
+//!   acks, resend after reconnect.
 //!
 //! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
 //! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
 
 pub mod buffer;
+pub mod client;
 pub mod core;
 pub mod grpc;
 pub mod limiter;
@@ -79,7 +82,13 @@ pub async fn serve(
         });
     }
 
-    let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone()))
+    let (closing_tx, closing) = tokio::sync::watch::channel(false);
+    let shutdown = async move {
+        shutdown.await;
+        info!("shutting down: closing open streams");
+        let _ = closing_tx.send(true);
+    };
+    let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     info!(%addr, "replay server listening");

@@ -268,3 +268,83 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     assert!(buffer.len() == 4000 || buffer.len() == 4010, "{} transitions", buffer.len());
     eprintln!("killed while the staging file existed: {killed_mid_write}; snapshot holds {}", buffer.len());
 }
+
+/// The writer keeps unacknowledged batches across a server restart and resends them; every
+/// transition it counts as acknowledged is counted by the (restored) server exactly once.
+#[tokio::test]
+async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("replay.snap");
+    let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
+    let server = Server::start(config.clone()).await;
+    let addr = server.addr;
+    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), Some(TOKEN.into()), "actor-7").unwrap();
+    for k in 0..20u8 {
+        writer.send(episode(k, 5), 1).await;
+    }
+    writer.flush().await;
+    assert_eq!(writer.acked_transitions(), 100);
+    server.stop().await;
+
+    // While the server is down the writer keeps what it cannot deliver.
+    let resend = tokio::spawn(async move {
+        for k in 20..30u8 {
+            writer.send(episode(k, 5), 1).await;
+        }
+        writer.flush().await;
+        writer
+    });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let replay = Arc::new(Replay::open(config).unwrap());
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+        stopped.await.ok();
+    }));
+    let writer = tokio::time::timeout(Duration::from_secs(30), resend).await.unwrap().unwrap();
+    assert_eq!(writer.acked_transitions(), 150);
+    assert_eq!(writer.unacked(), 0);
+    let stats = replay.stats();
+    assert_eq!(stats.inserts_total, 150);
+    assert_eq!(stats.size, 150);
+    stop.send(()).unwrap();
+    task.await.unwrap().unwrap();
+}
+
+/// SIGTERM with a writer still connected: the process closes the stream, writes its snapshot and
+/// exits 0.
+#[tokio::test]
+async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    drop(listener);
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
+        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0"])
+        .arg("--snapshot")
+        .arg(&snap)
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    let mut connected = false;
+    for _ in 0..100 {
+        if tokio::net::TcpStream::connect(addr).await.is_ok() {
+            connected = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(connected, "replay-server did not start");
+    for k in 0..5u8 {
+        writer.send(episode(k, 4), 0).await;
+    }
+    writer.flush().await;
+    let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let exited = tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap();
+    assert!(exited.success(), "{exited:?}");
+    let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).unwrap();
+    assert_eq!(buffer.len(), 20);
+}

@@ -1,0 +1,153 @@
+//! The writer side, for actors: batches with sequence numbers, kept until acknowledged, resent
+//! after a reconnect.
+//!
+//! - **Sequence numbers** start at the writer's creation time in microseconds, so a restarted
+//!   actor with the same identity never collides with what it stored before (the server dedupes
+//!   per identity on "sequence ≤ highest stored").
+//! - **Nothing acknowledged is lost, nothing is stored twice**: a batch stays in `unacked` until
+//!   an ack covers it; after any error the writer reconnects with exponential backoff and resends
+//!   every unacknowledged batch in order — the server acks the ones it already has as duplicates.
+//! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
+
+use std::collections::VecDeque;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use proto::auth::AttachBearer;
+use proto::domain::InsertBatch;
+use proto::v1;
+use proto::v1::replay_service_client::ReplayServiceClient;
+use sim::Transition;
+use tokio::sync::mpsc;
+use tonic::Streaming;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+use tracing::{error, info, warn};
+
+type Client = ReplayServiceClient<InterceptedService<Channel, AttachBearer>>;
+
+/// An open insert stream.
+struct Link {
+    requests: mpsc::Sender<v1::InsertRequest>,
+    acks: Streaming<v1::InsertAck>,
+    /// Index into `unacked` of the first batch not yet sent on this link.
+    sent: usize,
+}
+
+/// Writes transitions to a replay server over gRPC, with acks, retries and dedupe.
+pub struct ReplayWriter {
+    endpoint: Endpoint,
+    token: Option<String>,
+    actor_id: String,
+    next_sequence: u64,
+    unacked: VecDeque<InsertBatch>,
+    link: Option<Link>,
+    acked_transitions: u64,
+    max_in_flight: usize,
+}
+
+impl std::fmt::Debug for ReplayWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReplayWriter").field("actor_id", &self.actor_id).field("unacked", &self.unacked.len()).finish()
+    }
+}
+
+impl ReplayWriter {
+    /// A writer for `actor_id` to the server at `url` (e.g. `http://127.0.0.1:50051`). It
+    /// connects lazily, on the first send.
+    pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
+        proto::convert::validate_actor_id(actor_id)?;
+        let endpoint = Endpoint::from_shared(url.to_owned())?.connect_timeout(Duration::from_secs(5));
+        let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
+        Ok(ReplayWriter {
+            endpoint,
+            token,
+            actor_id: actor_id.to_owned(),
+            next_sequence: start,
+            unacked: VecDeque::new(),
+            link: None,
+            acked_transitions: 0,
+            max_in_flight: 8,
+        })
+    }
+
+    /// Transitions the server has acknowledged (stored now or before).
+    pub fn acked_transitions(&self) -> u64 {
+        self.acked_transitions
+    }
+
+    /// Batches waiting for an ack.
+    pub fn unacked(&self) -> usize {
+        self.unacked.len()
+    }
+
+    /// Queues a batch and sends what the in-flight window allows; waits for acks only when the
+    /// window is full. Never drops a batch: errors are retried with backoff.
+    pub async fn send(&mut self, transitions: Vec<Transition>, policy_version: u64) {
+        if transitions.is_empty() {
+            return;
+        }
+        let batch = InsertBatch { actor_id: self.actor_id.clone(), sequence: self.next_sequence, policy_version, transitions };
+        self.next_sequence += 1;
+        self.unacked.push_back(batch);
+        self.pump(self.max_in_flight).await;
+    }
+
+    /// Waits until every queued batch is acknowledged.
+    pub async fn flush(&mut self) {
+        self.pump(0).await;
+    }
+
+    /// Sends unsent batches and reads acks until at most `in_flight` remain unacknowledged.
+    async fn pump(&mut self, in_flight: usize) {
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            match self.try_pump(in_flight).await {
+                Ok(()) => return,
+                Err(e) => {
+                    warn!(actor = %self.actor_id, error = %e, unacked = self.unacked.len(), retry_in_ms = backoff.as_millis() as u64, "replay link failed; reconnecting");
+                    self.link = None;
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                }
+            }
+        }
+    }
+
+    async fn try_pump(&mut self, in_flight: usize) -> anyhow::Result<()> {
+        if self.link.is_none() {
+            let channel = self.endpoint.connect().await?;
+            let mut client: Client = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(self.token.as_deref())?)
+                .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+                .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+            let (tx, rx) = mpsc::channel(64);
+            let acks = client.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
+            info!(actor = %self.actor_id, resending = self.unacked.len(), "connected to the replay server");
+            self.link = Some(Link { requests: tx, acks, sent: 0 });
+        }
+        let link = self.link.as_mut().expect("connected above");
+        while link.sent < self.unacked.len() {
+            let request = v1::InsertRequest::from(&self.unacked[link.sent]);
+            link.requests.send(request).await.map_err(|_| anyhow::anyhow!("insert stream closed"))?;
+            link.sent += 1;
+        }
+        while self.unacked.len() > in_flight {
+            let ack = match link.acks.message().await {
+                Ok(Some(ack)) => ack,
+                Ok(None) => anyhow::bail!("insert stream ended"),
+                Err(status) if status.code() == tonic::Code::InvalidArgument => {
+                    // The oldest unacknowledged batch is the one refused; resending it cannot help.
+                    let dropped = self.unacked.pop_front();
+                    error!(actor = %self.actor_id, %status, sequence = dropped.map(|b| b.sequence), "replay server refused a batch; dropped it");
+                    anyhow::bail!("batch refused: {status}");
+                }
+                Err(status) => return Err(status.into()),
+            };
+            while self.unacked.front().is_some_and(|b| b.sequence <= ack.acked_sequence) {
+                let done = self.unacked.pop_front().expect("front exists");
+                self.acked_transitions += done.transitions.len() as u64;
+                link.sent -= 1;
+            }
+        }
+        Ok(())
+    }
+}

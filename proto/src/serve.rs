@@ -15,6 +15,29 @@ pub use tonic_health::server::{HealthReporter, health_reporter};
 /// batches exceed tonic's 4 MiB default.
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
+/// HTTP/2 flow-control windows for every td3fd server and client. The 64 KiB default stalls a
+/// stream of megabyte batches (64 transitions of two depth frames each) on round trips.
+pub const STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
+/// Connection-level window (several streams share a connection).
+pub const CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
+
+/// A server builder with the td3fd transport settings.
+pub fn server_builder() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .tcp_nodelay(true)
+}
+
+/// A client endpoint with the td3fd transport settings.
+pub fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transport::Error> {
+    Ok(tonic::transport::Endpoint::from_shared(url.to_owned())?
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .tcp_nodelay(true)
+        .connect_timeout(std::time::Duration::from_secs(5)))
+}
+
 /// The reflection service for everything a td3fd server exposes.
 pub fn reflection_service()
 -> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {

@@ -56,7 +56,7 @@ impl ReplayWriter {
     /// connects lazily, on the first send.
     pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
         proto::convert::validate_actor_id(actor_id)?;
-        let endpoint = Endpoint::from_shared(url.to_owned())?.connect_timeout(Duration::from_secs(5));
+        let endpoint = proto::serve::endpoint(url)?;
         let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
         Ok(ReplayWriter {
             endpoint,

@@ -92,7 +92,7 @@ pub async fn serve(
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     info!(%addr, "replay server listening");
-    tonic::transport::Server::builder()
+    proto::serve::server_builder()
         .add_service(health)
         .add_service(reflection_service())
         .add_service(InterceptedService::new(service, RequireBearer::new(token)))

@@ -1,0 +1,151 @@
+//! Replay-server throughput over gRPC: inserts from 1 and 4 client processes, and mini-batches
+//! of 128 per second on the streaming sample path.
+//!
+//! `cargo bench -p replay-server --bench replay` prints one JSON line. The server runs in its own
+//! process (the `replay-server` binary, rate limiter off), as Reverb's does in its peer
+//! (`bench/peers/reverb_replay.py`). Each transition is one 100 × 80 u8 frame for s and one for
+//! s' (our wire carries both; the server stores shared frames once), 6 + 6 state floats, 3 action
+//! floats, reward and flags; clients send batches of 64.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+
+const SECONDS: f64 = 5.0;
+
+fn transitions(tag: u64, n: usize) -> Vec<Transition> {
+    let frame = |k: u64| vec![(tag.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES];
+    (0..n as u64)
+        .map(|k| Transition {
+            observation: Observation { depth: frame(k), state: [0.1; STATE_DIM] },
+            action: [0.5, 0.0, -0.5],
+            reward: -0.1,
+            next_observation: Observation { depth: frame(k + 1), state: [0.2; STATE_DIM] },
+            terminated: false,
+            truncated: false,
+            is_demo: false,
+        })
+        .collect()
+}
+
+/// Client role: insert for SECONDS, print the number of acknowledged transitions.
+fn client(url: &str, id: &str) {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut writer = replay_server::client::ReplayWriter::new(url, None, id).unwrap();
+        let batch = transitions(7, 64);
+        let start = Instant::now();
+        while start.elapsed().as_secs_f64() < SECONDS {
+            writer.send(batch.clone(), 0).await;
+        }
+        writer.flush().await;
+        println!("{} {}", writer.acked_transitions(), start.elapsed().as_secs_f64());
+    });
+}
+
+fn insert_rate(url: &str, processes: usize) -> f64 {
+    let me = std::env::current_exe().unwrap();
+    let children: Vec<_> = (0..processes)
+        .map(|k| {
+            Command::new(&me)
+                .env("REPLAY_BENCH_CLIENT", format!("{url} bench-{processes}-{k}"))
+                .stdout(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut total = 0.0;
+    let mut longest: f64 = 0.0;
+    for c in children {
+        let out = c.wait_with_output().unwrap();
+        let text = String::from_utf8(out.stdout).unwrap();
+        let mut parts = text.split_whitespace();
+        total += parts.next().unwrap().parse::<f64>().unwrap();
+        longest = longest.max(parts.next().unwrap().parse().unwrap());
+    }
+    total / longest
+}
+
+fn main() {
+    if let Ok(spec) = std::env::var("REPLAY_BENCH_CLIENT") {
+        let (url, id) = spec.split_once(' ').unwrap();
+        return client(url, id);
+    }
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    drop(listener);
+    let mut server = Command::new(env!("CARGO_BIN_EXE_replay-server"))
+        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0", "--snapshot-interval-s", "0"])
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let url = format!("http://{addr}");
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        for _ in 0..100 {
+            if tokio::net::TcpStream::connect(addr).await.is_ok() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("replay-server did not start");
+    });
+
+    let insert_1 = insert_rate(&url, 1);
+    let insert_4 = insert_rate(&url, 4);
+
+    let sample_rate = rt.block_on(async {
+        use proto::v1;
+        use tokio_stream::StreamExt;
+        let channel = proto::serve::endpoint(&url).unwrap().connect().await.unwrap();
+        let mut c = v1::replay_service_client::ReplayServiceClient::new(channel).max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+        let mut stream = c
+            .sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true })
+            .await
+            .unwrap()
+            .into_inner();
+        let _ = stream.next().await;
+        let start = Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < SECONDS {
+            let batch = stream.next().await.unwrap().unwrap();
+            // Decode as the learner does.
+            let batch = sim::SampleBatch::try_from(batch).unwrap();
+            assert_eq!(batch.len(), 128);
+            n += 1;
+        }
+        n as f64 / start.elapsed().as_secs_f64()
+    });
+    server.kill().ok();
+    server.wait().ok();
+
+    // The peer, in the same run, after ours has released the machine.
+    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv-peers/bin/python");
+    let reverb: Option<serde_json::Value> = if python.exists() {
+        let out = Command::new(&python).arg(root.join("bench/peers/reverb_replay.py")).stderr(Stdio::null()).output().unwrap();
+        assert!(out.status.success(), "reverb peer failed");
+        let text = String::from_utf8(out.stdout).unwrap();
+        Some(serde_json::from_str(text.trim().lines().last().unwrap()).unwrap())
+    } else {
+        eprintln!("no .venv-peers: run scripts/setup-peers.sh for the Reverb comparison");
+        None
+    };
+    let ratio = |ours: f64, key: &str| {
+        reverb.as_ref().and_then(|r| r[key].as_f64()).map(|theirs| (ours / theirs * 100.0).round() / 100.0)
+    };
+    println!(
+        "{}",
+        serde_json::json!({
+            "bench": "replay",
+            "insert_transitions_per_second_1_process": insert_1.round(),
+            "insert_transitions_per_second_4_processes": insert_4.round(),
+            "sample_batches_of_128_per_second": (sample_rate * 10.0).round() / 10.0,
+            "reverb": reverb,
+            "ratio_insert_1_process": ratio(insert_1, "insert_items_per_second_1_process"),
+            "ratio_insert_4_processes": ratio(insert_4, "insert_items_per_second_4_processes"),
+            "ratio_sample": ratio(sample_rate, "sample_batches_of_128_per_second"),
+        })
+    );
+}

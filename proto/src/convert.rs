@@ -66,6 +66,7 @@ impl From<&Transition> for v1::Transition {
             terminated: t.terminated,
             truncated: t.truncated,
             is_demo: t.is_demo,
+            observation_is_previous_next: false,
         }
     }
 }
@@ -74,18 +75,27 @@ impl TryFrom<v1::Transition> for Transition {
     type Error = InvalidField;
 
     fn try_from(t: v1::Transition) -> Result<Self, InvalidField> {
-        let transition = Transition {
-            observation: observation_from_wire(t.observation, "observation")?,
-            action: fixed::<ACTION_DIM>(t.action, "action")?,
-            reward: t.reward,
-            next_observation: observation_from_wire(t.next_observation, "next_observation")?,
-            terminated: t.terminated,
-            truncated: t.truncated,
-            is_demo: t.is_demo,
-        };
-        transition.validate()?;
-        Ok(transition)
+        transition_from_wire(t, None)
     }
+}
+
+/// Decodes a transition; `observation` (s, already decoded) replaces the wire's when given.
+fn transition_from_wire(t: v1::Transition, observation: Option<Observation>) -> Result<Transition, InvalidField> {
+    let observation = match observation {
+        Some(o) => o,
+        None => observation_from_wire(t.observation, "observation")?,
+    };
+    let transition = Transition {
+        observation,
+        action: fixed::<ACTION_DIM>(t.action, "action")?,
+        reward: t.reward,
+        next_observation: observation_from_wire(t.next_observation, "next_observation")?,
+        terminated: t.terminated,
+        truncated: t.truncated,
+        is_demo: t.is_demo,
+    };
+    transition.validate()?;
+    Ok(transition)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -93,13 +103,29 @@ impl TryFrom<v1::Transition> for Transition {
 // ---------------------------------------------------------------------------------------------
 
 impl From<&InsertBatch> for v1::InsertRequest {
+    /// Consecutive steps of an episode send their shared frame once
+    /// (`observation_is_previous_next`).
     fn from(b: &InsertBatch) -> Self {
-        v1::InsertRequest {
-            actor_id: b.actor_id.clone(),
-            sequence: b.sequence,
-            transitions: b.transitions.iter().map(Into::into).collect(),
-            policy_version: b.policy_version,
-        }
+        let mut previous: Option<&Transition> = None;
+        let transitions = b
+            .transitions
+            .iter()
+            .map(|t| {
+                let chained = previous.is_some_and(|p| p.next_observation == t.observation);
+                previous = Some(t);
+                v1::Transition {
+                    observation: (!chained).then(|| (&t.observation).into()),
+                    action: t.action.to_vec(),
+                    reward: t.reward,
+                    next_observation: Some((&t.next_observation).into()),
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    is_demo: t.is_demo,
+                    observation_is_previous_next: chained,
+                }
+            })
+            .collect();
+        v1::InsertRequest { actor_id: b.actor_id.clone(), sequence: b.sequence, transitions, policy_version: b.policy_version }
     }
 }
 
@@ -117,12 +143,22 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
                 format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len()),
             ));
         }
-        let transitions = r
-            .transitions
-            .into_iter()
-            .enumerate()
-            .map(|(i, t)| Transition::try_from(t).map_err(|e| e.within(&format!("transitions[{i}]"))))
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut transitions: Vec<Transition> = Vec::with_capacity(r.transitions.len());
+        for (i, t) in r.transitions.into_iter().enumerate() {
+            let within = |e: InvalidField| e.within(&format!("transitions[{i}]"));
+            if t.observation_is_previous_next {
+                if t.observation.is_some() {
+                    return Err(within(InvalidField::new("observation", "must be left out when observation_is_previous_next is set")));
+                }
+                let previous = transitions.last().ok_or_else(|| {
+                    within(InvalidField::new("observation_is_previous_next", "the first transition of a request has no previous one"))
+                })?;
+                let observation = previous.next_observation.clone();
+                transitions.push(transition_from_wire(t, Some(observation)).map_err(within)?);
+                continue;
+            }
+            transitions.push(Transition::try_from(t).map_err(within)?);
+        }
         Ok(InsertBatch { actor_id: r.actor_id, sequence: r.sequence, policy_version: r.policy_version, transitions })
     }
 }
@@ -450,6 +486,18 @@ mod tests {
     }
 
     #[test]
+    fn chained_steps_send_each_frame_once() {
+        let first = transition(0);
+        let mut second = transition(1);
+        second.observation = first.next_observation.clone();
+        let b = InsertBatch { actor_id: "a".into(), sequence: 1, policy_version: 0, transitions: vec![first, second] };
+        let wire = v1::InsertRequest::from(&b);
+        assert!(wire.transitions[1].observation.is_none() && wire.transitions[1].observation_is_previous_next);
+        assert!(wire.transitions[0].observation.is_some());
+        assert_eq!(InsertBatch::try_from(through_wire(wire)).unwrap(), b);
+    }
+
+    #[test]
     fn insert_ack_round_trip() {
         let ack = InsertAck { acked_sequence: 9, stored: 128, duplicate: false };
         let wire = through_wire(insert_ack_to_wire("actor-1", ack));
@@ -546,6 +594,11 @@ mod tests {
                 r.transitions = vec![t; MAX_TRANSITIONS_PER_INSERT + 1];
             })),
             ("transitions[2].observation", Box::new(|r| r.transitions[2].observation = None)),
+            ("transitions[0].observation_is_previous_next", Box::new(|r| {
+                r.transitions[0].observation = None;
+                r.transitions[0].observation_is_previous_next = true;
+            })),
+            ("transitions[1].observation", Box::new(|r| r.transitions[1].observation_is_previous_next = true)),
             ("transitions[1].observation.depth", Box::new(|r| {
                 r.transitions[1].observation.as_mut().unwrap().depth = Bytes::from(vec![0u8; 10]);
             })),

@@ -3,9 +3,9 @@
 //!
 //! `cargo bench -p replay-server --bench replay` prints one JSON line. The server runs in its own
 //! process (the `replay-server` binary, rate limiter off), as Reverb's does in its peer
-//! (`bench/peers/reverb_replay.py`). Each transition is one 100 × 80 u8 frame for s and one for
-//! s' (our wire carries both; the server stores shared frames once), 6 + 6 state floats, 3 action
-//! floats, reward and flags; clients send batches of 64.
+//! (`bench/peers/reverb_replay.py`). Each transition is s and s' (100 × 80 u8 frame + 6 floats
+//! each), 3 action floats, reward and flags; consecutive steps share a frame, which the wire sends
+//! once (as an actor's episode does); clients send batches of 64.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -18,10 +18,10 @@ fn transitions(tag: u64, n: usize) -> Vec<Transition> {
     let frame = |k: u64| vec![(tag.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES];
     (0..n as u64)
         .map(|k| Transition {
-            observation: Observation { depth: frame(k), state: [0.1; STATE_DIM] },
+            observation: Observation { depth: frame(k), state: [k as f32 * 0.01; STATE_DIM] },
             action: [0.5, 0.0, -0.5],
             reward: -0.1,
-            next_observation: Observation { depth: frame(k + 1), state: [0.2; STATE_DIM] },
+            next_observation: Observation { depth: frame(k + 1), state: [(k + 1) as f32 * 0.01; STATE_DIM] },
             terminated: false,
             truncated: false,
             is_demo: false,

@@ -58,16 +58,21 @@ fn observation_from_wire(o: Option<v1::Observation>, field: &str) -> Result<Obse
 
 impl From<&Transition> for v1::Transition {
     fn from(t: &Transition) -> Self {
-        v1::Transition {
-            observation: Some((&t.observation).into()),
-            action: t.action.to_vec(),
-            reward: t.reward,
-            next_observation: Some((&t.next_observation).into()),
-            terminated: t.terminated,
-            truncated: t.truncated,
-            is_demo: t.is_demo,
-            observation_is_previous_next: false,
-        }
+        transition_to_wire(t, false)
+    }
+}
+
+/// The wire form; `chained` leaves s out (it is the previous transition's s').
+fn transition_to_wire(t: &Transition, chained: bool) -> v1::Transition {
+    v1::Transition {
+        observation: (!chained).then(|| (&t.observation).into()),
+        action: t.action.to_vec(),
+        reward: t.reward,
+        next_observation: Some((&t.next_observation).into()),
+        terminated: t.terminated,
+        truncated: t.truncated,
+        is_demo: t.is_demo,
+        observation_is_previous_next: chained,
     }
 }
 
@@ -113,16 +118,7 @@ impl From<&InsertBatch> for v1::InsertRequest {
             .map(|t| {
                 let chained = previous.is_some_and(|p| p.next_observation == t.observation);
                 previous = Some(t);
-                v1::Transition {
-                    observation: (!chained).then(|| (&t.observation).into()),
-                    action: t.action.to_vec(),
-                    reward: t.reward,
-                    next_observation: Some((&t.next_observation).into()),
-                    terminated: t.terminated,
-                    truncated: t.truncated,
-                    is_demo: t.is_demo,
-                    observation_is_previous_next: chained,
-                }
+                transition_to_wire(t, chained)
             })
             .collect();
         v1::InsertRequest { actor_id: b.actor_id.clone(), sequence: b.sequence, transitions, policy_version: b.policy_version }

@@ -249,24 +249,30 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     assert_eq!(first.transitions, 4000);
     insert_all(&mut c, vec![request("a", 1, 200, 10)]).await.unwrap();
 
-    // Ask for a second snapshot and kill the process as soon as its staging file appears.
+    // Ask for another snapshot and kill the process as soon as its staging file appears; if a
+    // write finishes before the poll sees it, ask again.
     let tmp = replay_server::snapshot::tmp_path(&snap);
-    let pending = tokio::spawn(async move { c.snapshot(v1::SnapshotRequest {}).await });
     let mut killed_mid_write = false;
-    for _ in 0..2000 {
-        if tmp.exists() {
-            killed_mid_write = true;
+    for _attempt in 0..10 {
+        let mut client = c.clone();
+        let pending = tokio::spawn(async move { client.snapshot(v1::SnapshotRequest {}).await });
+        while !pending.is_finished() {
+            if tmp.exists() {
+                killed_mid_write = true;
+                break;
+            }
+            tokio::time::sleep(Duration::from_micros(100)).await;
+        }
+        if killed_mid_write {
             break;
         }
-        tokio::time::sleep(Duration::from_micros(200)).await;
     }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    let _ = pending.await;
+    assert!(killed_mid_write, "never caught the server while it wrote a snapshot");
 
     let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).expect("the snapshot on disk is whole");
     assert!(buffer.len() == 4000 || buffer.len() == 4010, "{} transitions", buffer.len());
-    eprintln!("killed while the staging file existed: {killed_mid_write}; snapshot holds {}", buffer.len());
 }
 
 /// The writer keeps unacknowledged batches across a server restart and resends them; every

@@ -253,6 +253,11 @@ impl Agent {
         loss.double_value(&[])
     }
 
+    /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
+    pub fn policy_safetensors(&self) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+        export_safetensors(&self.actor_vs)
+    }
+
     /// Polyak averaging of both target sets: θ_targ ← τ θ + (1 − τ) θ_targ.
     pub fn soft_update(&mut self) {
         let tau = self.config.tau;
@@ -266,6 +271,41 @@ impl Agent {
             }
         });
     }
+}
+
+/// Every variable of `vs` as f32 safetensors bytes, sorted by name.
+pub fn export_safetensors(vs: &nn::VarStore) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    let data: Vec<(String, Vec<usize>, Vec<u8>)> = variables
+        .iter()
+        .map(|(name, t)| {
+            let shape = t.size().iter().map(|&d| d as usize).collect();
+            let values = Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1)).expect("float tensor");
+            (name.clone(), shape, values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        })
+        .collect();
+    let views = data
+        .iter()
+        .map(|(name, shape, bytes)| Ok((name.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)?)))
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    safetensors::serialize(views, &None)
+}
+
+/// Loads safetensors bytes into `vs`: every variable of `vs` must be present with its shape.
+pub fn load_safetensors(vs: &nn::VarStore, bytes: &[u8]) -> anyhow::Result<()> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
+    tch::no_grad(|| {
+        for (name, mut var) in vs.variables() {
+            let view = st.tensor(&name).map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
+            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+            anyhow::ensure!(view.dtype() == safetensors::Dtype::F32, "tensor {name} is {:?}, expected F32", view.dtype());
+            anyhow::ensure!(shape == var.size(), "tensor {name} has shape {shape:?}, expected {:?}", var.size());
+            let values: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            var.copy_(&Tensor::from_slice(&values).reshape(&shape).to_device(var.device()));
+        }
+        Ok(())
+    })
 }
 
 #[cfg(test)]
@@ -390,6 +430,21 @@ mod tests {
             after = agent.bc_update(&b);
         }
         assert!(after < before * 0.7, "L_BC {before} -> {after}");
+    }
+
+    #[test]
+    fn policy_weights_round_trip_through_safetensors() {
+        tch::manual_seed(3);
+        let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let bytes = agent.policy_safetensors().unwrap();
+        let other = nn::VarStore::new(Device::Cpu);
+        let actor = Actor::new(&(other.root() / "actor"));
+        load_safetensors(&other, &bytes).unwrap();
+        let b = batch(4);
+        assert!(actor.forward(&b.depth, &b.state).equal(&agent.actor().forward(&b.depth, &b.state)));
+        let wrong = nn::VarStore::new(Device::Cpu);
+        let _critic = Critic::new(&(wrong.root() / "critic1"));
+        assert!(load_safetensors(&wrong, &bytes).unwrap_err().to_string().contains("missing"));
     }
 
     #[test]

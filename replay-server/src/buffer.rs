@@ -97,6 +97,8 @@ pub struct ReplayBuffer {
     /// stored sequence (dedupe).
     writers: HashMap<String, (Option<Arc<Frame>>, u64)>,
     frames_alive: Arc<AtomicUsize>,
+    /// Demonstrations in `ring` (kept as a count so stats never scan the ring).
+    demos_in_ring: usize,
     inserts_total: u64,
     duplicates_total: u64,
 }
@@ -111,6 +113,7 @@ impl ReplayBuffer {
             pinned: Vec::new(),
             writers: HashMap::new(),
             frames_alive: Arc::new(AtomicUsize::new(0)),
+            demos_in_ring: 0,
             inserts_total: 0,
             duplicates_total: 0,
         }
@@ -138,7 +141,7 @@ impl ReplayBuffer {
 
     /// Demonstration transitions held.
     pub fn demos_held(&self) -> usize {
-        self.pinned.len() + self.ring.iter().filter(|t| t.is_demo).count()
+        self.pinned.len() + self.demos_in_ring
     }
 
     /// Transitions stored since start (retries excluded).
@@ -220,10 +223,14 @@ impl ReplayBuffer {
             }
             return;
         }
-        while self.len() >= self.capacity && !self.ring.is_empty() {
-            self.ring.pop_front();
+        while self.len() >= self.capacity {
+            match self.ring.pop_front() {
+                Some(evicted) => self.demos_in_ring -= usize::from(evicted.is_demo),
+                None => break,
+            }
         }
         if self.len() < self.capacity {
+            self.demos_in_ring += usize::from(s.is_demo);
             self.ring.push_back(s);
         }
     }

@@ -47,7 +47,11 @@ struct Server {
 
 impl Server {
     async fn start(config: ReplayConfig) -> Server {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        Server::start_on("127.0.0.1:0".parse().unwrap(), config).await
+    }
+
+    async fn start_on(addr: std::net::SocketAddr, config: ReplayConfig) -> Server {
+        let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
         let addr = listener.local_addr().unwrap();
         let replay = Arc::new(Replay::open(config).unwrap());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -68,6 +72,27 @@ impl Server {
         self.stop.take().unwrap().send(()).unwrap();
         self.task.await.unwrap().unwrap();
     }
+}
+
+/// Starts the `replay-server` binary on a free loopback port with `args` (metrics off) and waits
+/// until it accepts connections.
+async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::process::Child, std::net::SocketAddr) {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
+    command.args(["--addr", &addr.to_string(), "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
+    if let Some(token) = token {
+        command.env("TD3FD_TOKEN", token);
+    }
+    let mut child = command.spawn().unwrap();
+    for _ in 0..200 {
+        if tokio::net::TcpStream::connect(addr).await.is_ok() {
+            return (child, addr);
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    child.kill().ok();
+    child.wait().ok();
+    panic!("replay-server did not start on {addr}");
 }
 
 fn open_config() -> ReplayConfig {
@@ -221,29 +246,9 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     let transitions: Vec<Transition> = (0..40u8).flat_map(|e| episode(e, 100)).map(|t| Transition { is_demo: true, ..t }).collect();
     sim::Demonstrations { episode: vec![0; transitions.len()], transitions, metadata: Default::default() }.save(&demos_path).unwrap();
 
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let addr = listener.local_addr().unwrap();
-    drop(listener);
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
-        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--snapshot-interval-s", "0"])
-        .arg("--demos")
-        .arg(&demos_path)
-        .arg("--snapshot")
-        .arg(&snap)
-        .env("TD3FD_TOKEN", TOKEN)
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .unwrap();
-    let channel = async {
-        for _ in 0..200 {
-            if let Ok(ch) = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await {
-                return ch;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        panic!("replay-server did not start");
-    }
-    .await;
+    let demos_arg = demos_path.to_str().unwrap();
+    let (mut child, addr) = spawn_replay_server(&["--snapshot-interval-s", "0", "--demos", demos_arg, "--snapshot", snap.to_str().unwrap()], Some(TOKEN)).await;
+    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
     let mut c = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(Some(TOKEN)).unwrap());
     let first = c.snapshot(v1::SnapshotRequest {}).await.unwrap().into_inner();
     assert_eq!(first.transitions, 4000);
@@ -301,20 +306,14 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
         writer
     });
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
-    let replay = Arc::new(Replay::open(config).unwrap());
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
-        stopped.await.ok();
-    }));
+    let server = Server::start_on(addr, config).await;
     let writer = tokio::time::timeout(Duration::from_secs(30), resend).await.unwrap().unwrap();
     assert_eq!(writer.acked_transitions(), 150);
     assert_eq!(writer.unacked(), 0);
-    let stats = replay.stats();
+    let stats = server.replay.stats();
     assert_eq!(stats.inserts_total, 150);
     assert_eq!(stats.size, 150);
-    stop.send(()).unwrap();
-    task.await.unwrap().unwrap();
+    server.stop().await;
 }
 
 /// SIGTERM with a writer still connected: the process closes the stream, writes its snapshot and
@@ -323,26 +322,8 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
 async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let snap = dir.path().join("replay.snap");
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let addr = listener.local_addr().unwrap();
-    drop(listener);
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
-        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0"])
-        .arg("--snapshot")
-        .arg(&snap)
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .unwrap();
+    let (mut child, addr) = spawn_replay_server(&["--samples-per-insert", "0", "--snapshot", snap.to_str().unwrap()], None).await;
     let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
-    let mut connected = false;
-    for _ in 0..100 {
-        if tokio::net::TcpStream::connect(addr).await.is_ok() {
-            connected = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert!(connected, "replay-server did not start");
     for k in 0..5u8 {
         writer.send(episode(k, 4), 0).await;
     }

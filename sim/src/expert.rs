@@ -129,6 +129,9 @@ pub struct Expert {
     counts: Vec<u32>,
     closeness: Vec<Real>,
     smoothed: Vec<Real>,
+    /// Candidate directions (cells within ±45° elevation): (cell, azimuth, elevation, unit vector),
+    /// computed once.
+    candidates: Vec<(usize, Real, Real, Vec3)>,
 }
 
 impl Expert {
@@ -137,6 +140,16 @@ impl Expert {
         let azimuth_cells = (360.0 / config.cell_deg).round() as usize;
         let elevation_cells = (180.0 / config.cell_deg).round() as usize;
         let cells = azimuth_cells * elevation_cells;
+        let cell = config.cell_deg.to_radians();
+        let max_elevation = 45.0f32.to_radians();
+        let candidates = (0..cells)
+            .filter_map(|index| {
+                let (i, j) = (index % azimuth_cells, index / azimuth_cells);
+                let az = -std::f32::consts::PI + (i as Real + 0.5) * cell;
+                let el = -std::f32::consts::FRAC_PI_2 + (j as Real + 0.5) * cell;
+                (el.abs() <= max_elevation).then(|| (index, az, el, Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())))
+            })
+            .collect();
         Expert {
             config,
             memory: HashMap::new(),
@@ -152,6 +165,7 @@ impl Expert {
             counts: vec![0; cells],
             closeness: vec![0.0; cells],
             smoothed: vec![0.0; cells],
+            candidates,
         }
     }
 
@@ -190,14 +204,6 @@ impl Expert {
         j * self.azimuth_cells + i
     }
 
-    fn cell_direction(&self, index: usize) -> (Real, Real, Vec3) {
-        let cell = self.config.cell_deg.to_radians();
-        let (i, j) = (index % self.azimuth_cells, index / self.azimuth_cells);
-        let az = -std::f32::consts::PI + (i as Real + 0.5) * cell;
-        let el = -std::f32::consts::FRAC_PI_2 + (j as Real + 0.5) * cell;
-        (az, el, Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()))
-    }
-
     /// Builds the smoothed closeness histogram around `at`.
     fn histogram(&mut self, at: &Vec3) {
         self.sums.iter_mut().for_each(|s| *s = 0.0);
@@ -216,9 +222,14 @@ impl Expert {
         for c in 0..self.sums.len() {
             self.closeness[c] = if self.counts[c] > 0 { 1.0 - self.sums[c] / self.counts[c] as Real / range } else { 0.0 };
         }
-        // Max filter over ±2 cells, fading by a quarter per cell of offset.
+        // Max filter over ±2 cells, fading by a quarter per cell of offset; only the rows that hold
+        // candidate directions are read, so only those are filtered.
         let (na, ne) = (self.azimuth_cells as i32, self.elevation_cells as i32);
-        for j in 0..ne {
+        let rows = match (self.candidates.first(), self.candidates.last()) {
+            (Some(first), Some(last)) => (first.0 as i32 / na)..=(last.0 as i32 / na),
+            _ => 0..=-1,
+        };
+        for j in rows {
             for i in 0..na {
                 let mut best: Real = 0.0;
                 for dj in -2..=2 {
@@ -273,7 +284,6 @@ impl Expert {
         });
         let mut near: Vec<Vec3> = Vec::new();
         let mut scored: Vec<(Real, usize)> = Vec::new();
-        let max_elevation = 45.0f32.to_radians();
         for _ in 0..c.tree_expansions {
             let Some(index) = (0..self.nodes.len())
                 .filter(|&i| !self.nodes[i].expanded)
@@ -294,24 +304,20 @@ impl Expert {
             let goal_az = to_goal.y.atan2(to_goal.x);
             let goal_el = to_goal.z.atan2(to_goal.xy().norm());
             scored.clear();
-            for cell in 0..self.smoothed.len() {
-                let (az, el, dir) = self.cell_direction(cell);
-                if el.abs() > max_elevation {
-                    continue;
-                }
+            for (k, &(cell, az, el, dir)) in self.candidates.iter().enumerate() {
                 let cost = c.obstacle_cost_param * self.smoothed[cell]
                     + c.yaw_cost * wrap_angle(az - goal_az).powi(2)
                     + c.pitch_cost * (el - goal_el).powi(2)
                     + smoothness * (1.0 - dir.dot(&node.direction));
-                scored.push((cost, cell));
+                scored.push((cost, k));
             }
             scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
             let mut children = 0;
-            for &(cost, cell) in scored.iter() {
+            for &(cost, k) in scored.iter() {
                 if children == c.children_per_node {
                     break;
                 }
-                let (_, _, dir) = self.cell_direction(cell);
+                let dir = self.candidates[k].3;
                 let child = node.position + dir * c.node_distance;
                 if child.z < c.altitude_band.0 || child.z > c.altitude_band.1 {
                     continue;

@@ -225,11 +225,9 @@ impl Expert {
         // Max filter over ±2 cells, fading by a quarter per cell of offset; only the rows that hold
         // candidate directions are read, so only those are filtered.
         let (na, ne) = (self.azimuth_cells as i32, self.elevation_cells as i32);
-        let rows = match (self.candidates.first(), self.candidates.last()) {
-            (Some(first), Some(last)) => (first.0 as i32 / na)..=(last.0 as i32 / na),
-            _ => 0..=-1,
-        };
-        for j in rows {
+        let first_row = self.candidates.first().map_or(0, |c| c.0 as i32 / na);
+        let last_row = self.candidates.last().map_or(-1, |c| c.0 as i32 / na);
+        for j in first_row..=last_row {
             for i in 0..na {
                 let mut best: Real = 0.0;
                 for dj in -2..=2 {

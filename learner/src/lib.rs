@@ -3,11 +3,20 @@
 //! - [`networks`]: the actor and twin-critic networks of SPEC §4 with stable parameter names.
 //! - [`td3fd`]: the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
 //!   term, Polyak targets), and the BC baseline's update.
-//!
-//! The learner service, policy broadcast, status and checkpoints are built on top of these (see
-//! ARCHITECTURE.md for what exists today).
+//! - [`adam`]: Adam with readable state (checkpoints hold the moments).
+//! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
+//! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
+//! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
+//! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
+//! - [`train`]: the learner process: sampler, trainer thread, checkpoints, resume.
 
+pub mod adam;
+pub mod checkpoint;
+pub mod config;
 pub mod networks;
+pub mod scalars;
+pub mod service;
 pub mod td3fd;
+pub mod train;
 
 pub use networks::{Actor, Critic, DepthEncoder};

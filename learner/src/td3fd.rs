@@ -11,9 +11,10 @@
 //!   Then the targets move by Polyak averaging with τ.
 //! - `td3` is the same update with w = 0; `bc` trains the actor on L_BC alone.
 
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::networks::{Actor, Critic};
 
 /// Hyper-parameters, named as Stable-Baselines3 users know them (paper's values by default).
@@ -150,8 +151,8 @@ pub struct Agent {
     critic2: Critic,
     critic1_target: Critic,
     critic2_target: Critic,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
+    actor_opt: Adam,
+    critic_opt: Adam,
     updates: u64,
 }
 
@@ -178,8 +179,8 @@ impl Agent {
         critic_target_vs.copy(&critic_vs)?;
         actor_target_vs.freeze();
         critic_target_vs.freeze();
-        let actor_opt = nn::Adam::default().build(&actor_vs, config.learning_rate)?;
-        let critic_opt = nn::Adam::default().build(&critic_vs, config.learning_rate)?;
+        let actor_opt = Adam::new(&actor_vs, config.learning_rate);
+        let critic_opt = Adam::new(&critic_vs, config.learning_rate);
         Ok(Agent {
             config,
             actor_vs,
@@ -209,8 +210,21 @@ impl Agent {
     }
 
     /// One TD3fD update with BC weight factor `lambda` (1 in the imitation phase; eq. (7)'s λ
-    /// after; pass 0 for plain TD3).
+    /// after; pass 0 for plain TD3): [`Agent::critic_step`], then every `policy_delay` updates
+    /// [`Agent::actor_step`].
     pub fn update(&mut self, batch: &Batch, lambda: f64) -> Losses {
+        let mut losses = self.critic_step(batch);
+        if self.actor_due() {
+            let (actor, bc) = self.actor_step(batch, lambda);
+            losses.actor = Some(actor);
+            losses.bc = Some(bc);
+        }
+        losses
+    }
+
+    /// Eq. (1)–(3): one gradient step of both critics towards the clipped double-Q target.
+    /// Counts as an update.
+    pub fn critic_step(&mut self, batch: &Batch) -> Losses {
         let c = self.config;
         let y = tch::no_grad(|| {
             let pi = self.actor_target.forward(&batch.next_depth, &batch.next_state);
@@ -225,22 +239,30 @@ impl Agent {
         let critic_loss = (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
         self.critic_opt.backward_step(&critic_loss);
         self.updates += 1;
+        Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), ..Default::default() }
+    }
 
-        let mut losses = Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), ..Default::default() };
-        if self.updates.is_multiple_of(c.policy_delay.max(1)) {
-            let pi = self.actor.forward(&batch.depth, &batch.state);
-            let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
-            let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
-            let bc = bc_loss(&pi, &batch.action, &mask);
-            let actor_loss = -q + &bc * (lambda * c.bc_weight);
-            self.actor_opt.backward_step(&actor_loss);
-            // The actor step must not move the critics: their gradients from it are discarded.
-            self.critic_opt.zero_grad();
-            self.soft_update();
-            losses.actor = Some(actor_loss.double_value(&[]));
-            losses.bc = Some(bc.double_value(&[]));
-        }
-        losses
+    /// Whether the update just counted is one that also moves the actor (policy delay).
+    pub fn actor_due(&self) -> bool {
+        self.updates.is_multiple_of(self.config.policy_delay.max(1))
+    }
+
+    /// Eq. (6)/(7): one actor step on −Q₁(s, π(s)) + λ·w·L_BC, then Polyak averaging of the
+    /// targets. Returns (actor loss, L_BC).
+    pub fn actor_step(&mut self, batch: &Batch, lambda: f64) -> (f64, f64) {
+        let c = self.config;
+        // The actor step must not move the critics. With their parameters untracked for this
+        // pass, autograd also skips the critic encoder's backward (its input is data).
+        self.critic_vs.freeze();
+        let pi = self.actor.forward(&batch.depth, &batch.state);
+        let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
+        let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
+        let bc = bc_loss(&pi, &batch.action, &mask);
+        let actor_loss = -q + &bc * (lambda * c.bc_weight);
+        self.actor_opt.backward_step(&actor_loss);
+        self.critic_vs.unfreeze();
+        self.soft_update();
+        (actor_loss.double_value(&[]), bc.double_value(&[]))
     }
 
     /// Pure behaviour cloning on `batch` (the `bc` baseline): one actor step on L_BC.
@@ -254,8 +276,40 @@ impl Agent {
     }
 
     /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
-    pub fn policy_safetensors(&self) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+    pub fn policy_safetensors(&self) -> anyhow::Result<Vec<u8>> {
         export_safetensors(&self.actor_vs)
+    }
+
+    /// Everything a resumed learner needs, as named tensors: the networks (`actor.*`,
+    /// `critic1.*`, `critic2.*`), the targets (`target.…`), both optimisers' moments and steps
+    /// (`adam.actor.…`, `adam.critic.…`) and the update counter (`updates`).
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = vec![("updates".to_string(), Tensor::from_slice(&[self.updates as i64]))];
+        for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
+            out.extend(vs.variables().into_iter().map(|(name, t)| (format!("{prefix}{name}"), t)));
+        }
+        out.extend(self.actor_opt.state("adam.actor"));
+        out.extend(self.critic_opt.state("adam.critic"));
+        out
+    }
+
+    /// Restores what [`Agent::state`] wrote; `get` looks a tensor up by name.
+    pub fn load_state(&mut self, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
+        let updates = get("updates")?.to_kind(Kind::Int64).int64_value(&[0]);
+        self.updates = u64::try_from(updates).map_err(|_| anyhow::anyhow!("updates is negative"))?;
+        tch::no_grad(|| {
+            for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
+                for (name, mut var) in vs.variables() {
+                    let full = format!("{prefix}{name}");
+                    let value = get(&full)?;
+                    anyhow::ensure!(value.size() == var.size(), "{full} has shape {:?}, expected {:?}", value.size(), var.size());
+                    var.copy_(&value.to_device(var.device()));
+                }
+            }
+            anyhow::Ok(())
+        })?;
+        self.actor_opt.load_state("adam.actor", get)?;
+        self.critic_opt.load_state("adam.critic", get)
     }
 
     /// Polyak averaging of both target sets: θ_targ ← τ θ + (1 − τ) θ_targ.
@@ -274,22 +328,9 @@ impl Agent {
 }
 
 /// Every variable of `vs` as f32 safetensors bytes, sorted by name.
-pub fn export_safetensors(vs: &nn::VarStore) -> Result<Vec<u8>, safetensors::SafeTensorError> {
-    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    variables.sort_by(|a, b| a.0.cmp(&b.0));
-    let data: Vec<(String, Vec<usize>, Vec<u8>)> = variables
-        .iter()
-        .map(|(name, t)| {
-            let shape = t.size().iter().map(|&d| d as usize).collect();
-            let values = Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1)).expect("float tensor");
-            (name.clone(), shape, values.iter().flat_map(|v| v.to_le_bytes()).collect())
-        })
-        .collect();
-    let views = data
-        .iter()
-        .map(|(name, shape, bytes)| Ok((name.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)?)))
-        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    safetensors::serialize(views, &None)
+pub fn export_safetensors(vs: &nn::VarStore) -> anyhow::Result<Vec<u8>> {
+    let variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    crate::checkpoint::to_safetensors(&variables, None)
 }
 
 /// Loads safetensors bytes into `vs`: every variable of `vs` must be present with its shape.
@@ -297,12 +338,10 @@ pub fn load_safetensors(vs: &nn::VarStore, bytes: &[u8]) -> anyhow::Result<()> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
     tch::no_grad(|| {
         for (name, mut var) in vs.variables() {
-            let view = st.tensor(&name).map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
-            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-            anyhow::ensure!(view.dtype() == safetensors::Dtype::F32, "tensor {name} is {:?}, expected F32", view.dtype());
-            anyhow::ensure!(shape == var.size(), "tensor {name} has shape {shape:?}, expected {:?}", var.size());
-            let values: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            var.copy_(&Tensor::from_slice(&values).reshape(&shape).to_device(var.device()));
+            let value = crate::checkpoint::tensor_from(&st, &name)?;
+            anyhow::ensure!(value.kind() == Kind::Float, "tensor {name} is {:?}, expected F32", value.kind());
+            anyhow::ensure!(value.size() == var.size(), "tensor {name} has shape {:?}, expected {:?}", value.size(), var.size());
+            var.copy_(&value.to_device(var.device()));
         }
         Ok(())
     })
@@ -383,6 +422,43 @@ mod tests {
 
     fn same(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
         a.iter().zip(b).all(|((_, x), (_, y))| x.equal(y))
+    }
+
+    /// A checkpoint restores networks, targets, optimiser moments and the counter: the next
+    /// update from the restored agent is bit-identical to the original's.
+    #[test]
+    fn restored_state_continues_with_identical_updates() {
+        tch::manual_seed(0);
+        let config = Td3fdConfig::default();
+        let mut original = Agent::new(config, Device::Cpu).unwrap();
+        let b = batch(8);
+        for _ in 0..5 {
+            original.update(&b, 0.5);
+        }
+        let bytes = crate::checkpoint::to_safetensors(&original.state(), None).unwrap();
+        tch::manual_seed(99);
+        let mut restored = Agent::new(config, Device::Cpu).unwrap();
+        assert!(!same(&snapshot(&restored.actor_vs), &snapshot(&original.actor_vs)));
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        restored.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap();
+        assert_eq!(restored.updates(), 5);
+        for _ in 0..2 {
+            tch::manual_seed(7);
+            original.update(&b, 0.5);
+            tch::manual_seed(7);
+            restored.update(&b, 0.5);
+        }
+        for (a, r) in [(&original.actor_vs, &restored.actor_vs), (&original.critic_vs, &restored.critic_vs), (&original.actor_target_vs, &restored.actor_target_vs), (&original.critic_target_vs, &restored.critic_target_vs)] {
+            assert!(same(&snapshot(a), &snapshot(r)), "parameters diverged after the restore");
+        }
+        // A checkpoint without the optimiser moments is refused, naming what is missing.
+        tch::manual_seed(99);
+        let mut fresh_moments = Agent::new(config, Device::Cpu).unwrap();
+        let mut state = original.state();
+        state.retain(|(name, _)| !name.starts_with("adam."));
+        let partial = crate::checkpoint::to_safetensors(&state, None).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&partial).unwrap();
+        assert!(fresh_moments.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap_err().to_string().contains("adam."));
     }
 
     #[test]

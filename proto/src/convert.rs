@@ -324,6 +324,7 @@ impl From<&PolicyWeights> for v1::PolicyUpdate {
             update_step: p.update_step,
             algorithm: p.algorithm.clone(),
             safetensors: p.safetensors.clone(),
+            explore_randomly: p.explore_randomly,
         }
     }
 }
@@ -341,10 +342,20 @@ impl TryFrom<v1::PolicyUpdate> for PolicyWeights {
                 format!("unknown algorithm {:?} (expected one of {})", p.algorithm, ALGORITHMS.join(", ")),
             ));
         }
-        if let Err(e) = safetensors::SafeTensors::deserialize(&p.safetensors) {
+        if p.explore_randomly {
+            if !p.safetensors.is_empty() {
+                return Err(InvalidField::new("safetensors", "must be empty when explore_randomly is set"));
+            }
+        } else if let Err(e) = safetensors::SafeTensors::deserialize(&p.safetensors) {
             return Err(InvalidField::new("safetensors", format!("not a safetensors payload: {e:?}")));
         }
-        Ok(PolicyWeights { version: p.version, update_step: p.update_step, algorithm: p.algorithm, safetensors: p.safetensors })
+        Ok(PolicyWeights {
+            version: p.version,
+            update_step: p.update_step,
+            algorithm: p.algorithm,
+            safetensors: p.safetensors,
+            explore_randomly: p.explore_randomly,
+        })
     }
 }
 
@@ -522,7 +533,7 @@ mod tests {
 
     #[test]
     fn policy_update_round_trip() {
-        let p = PolicyWeights { version: 5, update_step: 1000, algorithm: "td3fd".into(), safetensors: safetensors_payload() };
+        let p = PolicyWeights { version: 5, update_step: 1000, algorithm: "td3fd".into(), safetensors: safetensors_payload(), explore_randomly: false };
         assert_eq!(PolicyWeights::try_from(through_wire(v1::PolicyUpdate::from(&p))).unwrap(), p);
     }
 
@@ -658,11 +669,14 @@ mod tests {
 
     #[test]
     fn malformed_policy_updates_name_the_field() {
-        let good = v1::PolicyUpdate { version: 1, update_step: 0, algorithm: "bc".into(), safetensors: safetensors_payload() };
+        let good = v1::PolicyUpdate { version: 1, update_step: 0, algorithm: "bc".into(), safetensors: safetensors_payload(), explore_randomly: false };
         assert_eq!(rejected_field::<PolicyWeights, _>(v1::PolicyUpdate { version: 0, ..good.clone() }), "version");
         assert_eq!(rejected_field::<PolicyWeights, _>(v1::PolicyUpdate { algorithm: "ppo".into(), ..good.clone() }), "algorithm");
         let garbage = v1::PolicyUpdate { safetensors: Bytes::from_static(b"\x10\0\0\0\0\0\0\0not json"), ..good.clone() };
         assert_eq!(rejected_field::<PolicyWeights, _>(garbage), "safetensors");
+        let random_with_weights = v1::PolicyUpdate { explore_randomly: true, ..good.clone() };
+        assert_eq!(rejected_field::<PolicyWeights, _>(random_with_weights), "safetensors");
+        PolicyWeights::try_from(v1::PolicyUpdate { explore_randomly: true, safetensors: Bytes::new(), ..good.clone() }).unwrap();
         PolicyWeights::try_from(good).unwrap();
     }
 

@@ -74,8 +74,11 @@ pub struct PolicyWeights {
     pub update_step: u64,
     /// `td3fd`, `td3` or `bc`.
     pub algorithm: String,
-    /// The actor network's tensors in safetensors format (names in ARCHITECTURE.md).
+    /// The actor network's tensors in safetensors format (names in ARCHITECTURE.md); empty
+    /// when `explore_randomly`.
     pub safetensors: Bytes,
+    /// TD3's warm-up: act uniformly at random until the next version.
+    pub explore_randomly: bool,
 }
 
 /// A finished episode, as an actor reports it to the learner.

@@ -7,12 +7,14 @@
 //! - [`domain`]: domain types that exist only because of a service boundary (an insert batch,
 //!   policy weights, an episode report, a sample request).
 //! - [`auth`]: bearer-token interceptors, server side and client side.
+//! - [`clients`]: connected replay and learner clients (transport settings, limits, token).
 //! - [`serve`]: what every service serves beside its own API (health, reflection), message
 //!   size limits, and the single mapping from a rejected field to `INVALID_ARGUMENT`.
 //!
 //! Nothing outside this crate names a prost type except through these modules.
 
 pub mod auth;
+pub mod clients;
 pub mod convert;
 pub mod domain;
 pub mod serve;

@@ -302,6 +302,7 @@ impl Replay {
             demos_pinned: s.buffer.pins_demos(),
             last_snapshot_unix_ms: s.last_snapshot_unix_ms,
             connected_writers: s.connected_writers,
+            actor_inserts_total: limiter.inserts(),
         }
     }
 
@@ -344,6 +345,7 @@ impl Replay {
         m(&mut out, "td3fd_replay_capacity", "gauge", "Maximum transitions held.", st.capacity as f64);
         m(&mut out, "td3fd_replay_demos_held", "gauge", "Demonstration transitions held.", st.demos_held as f64);
         m(&mut out, "td3fd_replay_inserts_total", "counter", "Transitions stored.", st.inserts_total as f64);
+        m(&mut out, "td3fd_replay_actor_inserts_total", "counter", "Transitions inserted by actors (env steps).", st.actor_inserts_total as f64);
         m(&mut out, "td3fd_replay_samples_total", "counter", "Mini-batches sampled.", st.samples_total as f64);
         m(&mut out, "td3fd_replay_duplicates_total", "counter", "Retried batches acknowledged without storing.", st.duplicates_total as f64);
         m(&mut out, "td3fd_replay_rejects_total", "counter", "Rejected requests.", st.rejects.iter().map(|r| r.count).sum::<u64>() as f64);

@@ -52,9 +52,7 @@ struct Args {
 #[tokio::main]
 async fn main() -> Result<()> {
     let args = Args::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let logs = tracing_subscriber::fmt().with_env_filter(filter);
-    if args.log_json { logs.json().init() } else { logs.init() }
+    proto::serve::init_logging(args.log_json);
 
     let config = ReplayConfig {
         buffer_size: args.buffer_size,
@@ -76,14 +74,5 @@ async fn main() -> Result<()> {
     } else {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    replay_server::run(listener, metrics, config, proto::auth::token_from_env(), shutdown_signal()).await
-}
-
-/// Resolves on SIGTERM or Ctrl-C.
-async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("install SIGTERM handler");
-    tokio::select! {
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-        _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: shutting down"),
-    }
+    replay_server::run(listener, metrics, config, proto::auth::token_from_env(), proto::serve::shutdown_signal()).await
 }

@@ -1,0 +1,143 @@
+//! Learner updates per second at batch 128, against Stable-Baselines3's TD3 with an identical
+//! network, the same torch (the venv's 2.15.0) and the same thread count, side by side.
+//!
+//! `cargo bench -p learner --bench updates` (after `scripts/setup-peers.sh` for the SB3 side)
+//! prints a table and one JSON line. Both sides sample from an in-memory replay of 5 000 random
+//! transitions (ours: the replay server's own buffer type, frames shared; SB3: its
+//! `DictReplayBuffer`) and time each update split into sampling (to tensors), the critic step,
+//! and the actor step with the Polyak update (every `policy_delay` = 2 updates, so its time is
+//! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300) and
+//! `BENCH_THREADS` (default 2); `BENCH_DEVICE=cuda` times ours on a GPU.
+
+use std::process::Command;
+use std::time::Instant;
+
+use learner::td3fd::{Agent, Batch, Td3fdConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use replay_server::buffer::ReplayBuffer;
+use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+
+const FILL: usize = 5000;
+const BATCH: usize = 128;
+
+#[derive(Debug, Default, Clone, Copy)]
+struct Split {
+    sample_ms: f64,
+    critic_ms: f64,
+    actor_ms: f64,
+    updates_per_second: f64,
+}
+
+fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
+    std::env::var(key).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+fn filled_buffer() -> ReplayBuffer {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut buffer = ReplayBuffer::new(FILL, false);
+    let mut frame = || (0..DEPTH_FRAME_BYTES).map(|_| rng.r#gen::<u8>()).collect::<Vec<u8>>();
+    let episodes = FILL / 100;
+    for e in 0..episodes {
+        let frames: Vec<Vec<u8>> = (0..=100).map(|_| frame()).collect();
+        let transitions: Vec<Transition> = (0..100)
+            .map(|k| Transition {
+                observation: Observation { depth: frames[k].clone(), state: [0.1; STATE_DIM] },
+                action: [0.2, -0.3, 0.1],
+                reward: -0.05,
+                next_observation: Observation { depth: frames[k + 1].clone(), state: [0.2; STATE_DIM] },
+                terminated: k == 99,
+                truncated: false,
+                is_demo: e % 2 == 0,
+            })
+            .collect();
+        buffer.insert_batch("bench", e as u64 + 1, &transitions);
+    }
+    buffer
+}
+
+fn ours(updates: usize, threads: i32, device: tch::Device) -> Split {
+    tch::set_num_threads(threads);
+    tch::manual_seed(0);
+    let buffer = filled_buffer();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut agent = Agent::new(Td3fdConfig::default(), device).unwrap();
+    let warmup = 20;
+    let (mut sample, mut critic, mut actor, mut actor_steps) = (0.0, 0.0, 0.0, 0usize);
+    let start = Instant::now();
+    let mut timed_start = start;
+    for i in 0..warmup + updates {
+        if i == warmup {
+            timed_start = Instant::now();
+        }
+        let t0 = Instant::now();
+        let batch = Batch::from_sample(&buffer.sample(BATCH, &mut rng), device);
+        let t1 = Instant::now();
+        agent.critic_step(&batch);
+        let t2 = Instant::now();
+        if agent.actor_due() {
+            agent.actor_step(&batch, 0.5);
+        }
+        let t3 = Instant::now();
+        if i >= warmup {
+            sample += (t1 - t0).as_secs_f64();
+            critic += (t2 - t1).as_secs_f64();
+            if agent.actor_due() {
+                actor += (t3 - t2).as_secs_f64();
+                actor_steps += 1;
+            }
+        }
+    }
+    let total = timed_start.elapsed().as_secs_f64();
+    let n = updates as f64;
+    Split { sample_ms: 1e3 * sample / n, critic_ms: 1e3 * critic / n, actor_ms: 1e3 * actor / actor_steps.max(1) as f64, updates_per_second: n / total }
+}
+
+fn sb3(updates: usize, threads: i32) -> Option<Split> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv/bin/python");
+    let script = root.join("bench/peers/sb3_td3.py");
+    let out = Command::new(&python).arg(&script).args(["--updates", &updates.to_string(), "--threads", &threads.to_string(), "--fill", &FILL.to_string()]).output().ok()?;
+    if !out.status.success() {
+        eprintln!("SB3 peer failed (run scripts/setup-peers.sh):\n{}", String::from_utf8_lossy(&out.stderr));
+        return None;
+    }
+    let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty())?).ok()?;
+    Some(Split {
+        sample_ms: v["sample_ms"].as_f64()?,
+        critic_ms: v["critic_ms"].as_f64()?,
+        actor_ms: v["actor_ms"].as_f64()?,
+        updates_per_second: v["updates_per_second"].as_f64()?,
+    })
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return;
+    }
+    let updates = env_or("BENCH_UPDATES", 300usize);
+    let threads = env_or("BENCH_THREADS", 2i32);
+    let device = match std::env::var("BENCH_DEVICE").as_deref() {
+        Ok("cuda") => tch::Device::Cuda(0),
+        _ => tch::Device::Cpu,
+    };
+    let peer = if device == tch::Device::Cpu { sb3(updates, threads) } else { None };
+    let us = ours(updates, threads, device);
+    println!("| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |");
+    println!("|---|---|---|---|---|");
+    let row = |name: &str, s: &Split| println!("| {name} | {:.1} | {:.2} | {:.2} | {:.2} |", s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms);
+    row("td3fd (tch)", &us);
+    if let Some(p) = &peer {
+        row("Stable-Baselines3 TD3", p);
+        println!("ratio: {:.2}x", us.updates_per_second / p.updates_per_second);
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "updates": updates, "threads": threads, "device": format!("{device:?}"),
+            "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms},
+            "sb3": peer.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
+            "ratio": peer.map(|p| us.updates_per_second / p.updates_per_second),
+        })
+    );
+}

@@ -1,0 +1,198 @@
+//! Learner checkpoints: networks, targets, optimiser moments and the schedule's counters in one
+//! safetensors file, written atomically.
+//!
+//! The file is ordinary safetensors (PyTorch's `safetensors.torch.load_file` opens it): tensors
+//! named as in [`Agent::state`](crate::td3fd::Agent::state), and the counters as JSON under the
+//! metadata key `td3fd` ([`CheckpointMeta`]). safetensors checks the header and every tensor's
+//! extent when it parses; the metadata's `format` and `version` reject foreign files.
+//!
+//! Writing goes to `<path>.tmp`, is synced, and renamed over `<path>`: a crash or `kill -9` at any
+//! point leaves the previous checkpoint whole.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail, ensure};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// `format` of every checkpoint this crate writes.
+pub const FORMAT: &str = "td3fd-checkpoint";
+/// Checkpoint layout version this build writes and reads.
+pub const VERSION: u32 = 1;
+
+/// The schedule's position, stored beside the tensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`] when written by this build.
+    pub version: u32,
+    /// `td3fd`, `td3` or `bc`.
+    pub algorithm: String,
+    /// Phase at the checkpoint (`imitation`, `warmup`, `reinforcement`, `finished`).
+    pub phase: String,
+    /// Updates done (the agent's own counter is in the tensors as well).
+    pub update_step: u64,
+    /// Updates done in the reinforcement phase (λ's `t`).
+    pub reinforcement_updates: u64,
+    /// Environment steps the replay server had counted.
+    pub env_steps: u64,
+    /// λ at the checkpoint.
+    pub bc_lambda: f64,
+    /// Last policy version broadcast.
+    pub policy_version: u64,
+    /// The training configuration, as TOML.
+    pub config: String,
+    /// Wall-clock time of writing, ms since the Unix epoch.
+    pub written_unix_ms: u64,
+}
+
+/// Serialises named tensors (f32 or i64) and `metadata` into safetensors bytes, sorted by name.
+pub fn to_safetensors(tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
+    let mut sorted: Vec<&(String, Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(&b.0));
+    let data = sorted
+        .iter()
+        .map(|(name, t)| {
+            let t = t.to_device(Device::Cpu).contiguous();
+            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+            let (dtype, bytes) = match t.kind() {
+                Kind::Int64 => (Dtype::I64, Vec::<i64>::try_from(t.flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()),
+                _ => (Dtype::F32, Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+            };
+            Ok((name.as_str(), dtype, shape, bytes))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let views = data
+        .iter()
+        .map(|(name, dtype, shape, bytes)| Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?)))
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    safetensors::serialize(views, &metadata).map_err(|e| anyhow::anyhow!("{e:?}"))
+}
+
+/// One tensor of a parsed safetensors file as a CPU tensor (f32 or i64).
+pub fn tensor_from(st: &SafeTensors<'_>, name: &str) -> Result<Tensor> {
+    let view = st.tensor(name).map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
+    let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+    let data = view.data();
+    Ok(match view.dtype() {
+        Dtype::F32 => Tensor::from_slice(&data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<f32>>()).reshape(&shape),
+        Dtype::I64 => Tensor::from_slice(&data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect::<Vec<i64>>()).reshape(&shape),
+        other => bail!("tensor {name} is {other:?}, expected F32 or I64"),
+    })
+}
+
+/// Writes `path` atomically (staged at `<path>.tmp`, synced, renamed, directory synced); returns
+/// the bytes written.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<u64> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tmp = tmp_path(path);
+    {
+        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes).and_then(|()| f.sync_all()).with_context(|| format!("writing {}", tmp.display()))?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(bytes.len() as u64)
+}
+
+/// Where a checkpoint is staged before its rename.
+pub fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+/// Writes a checkpoint of `tensors` with `meta` to `path`; returns the bytes written.
+pub fn save(path: &Path, tensors: &[(String, Tensor)], meta: &CheckpointMeta) -> Result<u64> {
+    let metadata = HashMap::from([("td3fd".to_string(), serde_json::to_string(meta)?)]);
+    write_atomic(path, &to_safetensors(tensors, Some(metadata))?)
+}
+
+/// A checkpoint read back: its metadata and the raw file (tensors are parsed on demand).
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// The schedule's position.
+    pub meta: CheckpointMeta,
+    bytes: Vec<u8>,
+}
+
+impl Checkpoint {
+    /// Reads and checks `path`: a file that is not a checkpoint of this format and version is an
+    /// error naming the file and what is wrong.
+    pub fn read(path: &Path) -> Result<Checkpoint> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+        let meta = Self::parse_meta(&bytes).with_context(|| format!("{} is not a usable learner checkpoint", path.display()))?;
+        Ok(Checkpoint { meta, bytes })
+    }
+
+    fn parse_meta(bytes: &[u8]) -> Result<CheckpointMeta> {
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow::anyhow!("not a safetensors file ({e:?})"))?;
+        SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("tensor data is damaged ({e:?})"))?;
+        let json = header.metadata().as_ref().and_then(|m| m.get("td3fd")).context("metadata key `td3fd` is missing")?;
+        let meta: CheckpointMeta = serde_json::from_str(json).context("metadata `td3fd` is malformed")?;
+        ensure!(meta.format == FORMAT, "format is {:?}, expected {FORMAT:?}", meta.format);
+        ensure!(meta.version == VERSION, "checkpoint version {} cannot be read by this build (reads {VERSION})", meta.version);
+        Ok(meta)
+    }
+
+    /// Looks up one tensor by name (a CPU tensor).
+    pub fn tensor(&self, name: &str) -> Result<Tensor> {
+        let st = SafeTensors::deserialize(&self.bytes).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        tensor_from(&st, name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> CheckpointMeta {
+        CheckpointMeta {
+            format: FORMAT.into(),
+            version: VERSION,
+            algorithm: "td3fd".into(),
+            phase: "imitation".into(),
+            update_step: 7,
+            reinforcement_updates: 0,
+            env_steps: 0,
+            bc_lambda: 1.0,
+            policy_version: 1,
+            config: String::new(),
+            written_unix_ms: 1,
+        }
+    }
+
+    #[test]
+    fn round_trip_and_foreign_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ckpt.safetensors");
+        let tensors = vec![("a".to_string(), Tensor::from_slice(&[1.5f32, -2.0])), ("n".to_string(), Tensor::from_slice(&[42i64]))];
+        save(&path, &tensors, &meta()).unwrap();
+        let c = Checkpoint::read(&path).unwrap();
+        assert_eq!(c.meta, meta());
+        assert_eq!(Vec::<f32>::try_from(c.tensor("a").unwrap()).unwrap(), vec![1.5, -2.0]);
+        assert_eq!(c.tensor("n").unwrap().int64_value(&[0]), 42);
+        assert!(c.tensor("missing").unwrap_err().to_string().contains("missing"));
+        assert!(!tmp_path(&path).exists());
+
+        // Truncated, foreign and future files are refused with the reason.
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+        let e = format!("{:#}", Checkpoint::read(&path).unwrap_err());
+        assert!(e.contains("not a usable learner checkpoint"), "{e}");
+        std::fs::write(&path, b"hello").unwrap();
+        assert!(format!("{:#}", Checkpoint::read(&path).unwrap_err()).contains("not a safetensors file"));
+        let mut future = meta();
+        future.version = VERSION + 1;
+        save(&path, &tensors, &future).unwrap();
+        assert!(format!("{:#}", Checkpoint::read(&path).unwrap_err()).contains("cannot be read by this build"));
+    }
+}

@@ -1,0 +1,313 @@
+//! The training configuration (one TOML file for all three algorithms) and the schedule it
+//! implies (Algorithm 1's phases and λ).
+//!
+//! Names follow Stable-Baselines3 where SB3 has the knob (`learning_rate`, `buffer_size`,
+//! `learning_starts`, `batch_size`, `tau`, `gamma`, `gradient_steps`, `policy_delay`,
+//! `target_policy_noise`, `target_noise_clip`, `total_timesteps`, `seed`, `device`); the
+//! demonstration terms take the paper's names. Defaults are the paper's table (SPEC §4).
+//! Unknown keys are errors that name the key; `--set key=value` overrides any key.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail, ensure};
+use serde::{Deserialize, Serialize};
+
+use crate::td3fd::{Td3fdConfig, bc_lambda};
+
+/// Which learner runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Imitation phase on the demonstrations, then TD3 with a decaying BC term (the paper).
+    Td3fd,
+    /// Plain TD3: no demonstrations, uniform random actions for `learning_starts` env steps.
+    Td3,
+    /// Behaviour cloning on the demonstrations only.
+    Bc,
+}
+
+impl Algorithm {
+    /// The name used on the wire and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Td3fd => "td3fd",
+            Algorithm::Td3 => "td3",
+            Algorithm::Bc => "bc",
+        }
+    }
+
+    /// Whether the replay server is preloaded with demonstrations for this algorithm.
+    pub fn uses_demonstrations(self) -> bool {
+        self != Algorithm::Td3
+    }
+}
+
+/// The whole training configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// `td3fd`, `td3` or `bc`.
+    pub algorithm: Algorithm,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Replay capacity (the replay server's FIFO size).
+    pub buffer_size: usize,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Adam learning rate (actor and critics).
+    pub learning_rate: f64,
+    /// Polyak coefficient τ.
+    pub tau: f64,
+    /// Critic updates per actor and target update.
+    pub policy_delay: u64,
+    /// σ of the target policy smoothing noise.
+    pub target_policy_noise: f64,
+    /// Clip of that noise.
+    pub target_noise_clip: f64,
+    /// σ of the Gaussian exploration noise the actors add.
+    pub action_noise_sigma: f64,
+    /// `td3`: env steps of uniform random actions before the first update.
+    pub learning_starts: u64,
+    /// N_imitation: updates on the demonstrations before interaction (`bc`: all its updates).
+    pub imitation_updates: u64,
+    /// w, the weight of the behaviour-cloning loss.
+    pub bc_weight: f64,
+    /// N_decay: reinforcement-phase updates over which λ falls from 1 to 0.
+    pub bc_decay_steps: u64,
+    /// Apply L_BC to every sampled transition (the authors' code) instead of demos only.
+    pub bc_on_all_transitions: bool,
+    /// Env steps of the reinforcement phase (training ends when the actors have taken them).
+    pub total_timesteps: u64,
+    /// Updates per env step (the replay server's samples-per-insert ratio).
+    pub gradient_steps: f64,
+    /// Updates between policy broadcasts to the actors.
+    pub policy_broadcast_interval: u64,
+    /// Updates between checkpoints (0: only at phase changes and on shutdown).
+    pub checkpoint_interval: u64,
+    /// Updates between logged scalars (TensorBoard, CSV).
+    pub log_interval: u64,
+    /// Seed of the networks' initialisation and the learner's noise.
+    pub seed: u64,
+    /// `cpu`, `cuda` or `cuda:N`.
+    pub device: String,
+    /// libtorch intra-op threads (0: libtorch's default).
+    pub threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        let t = Td3fdConfig::default();
+        TrainConfig {
+            algorithm: Algorithm::Td3fd,
+            batch_size: 128,
+            buffer_size: 50_000,
+            gamma: t.gamma,
+            learning_rate: t.learning_rate,
+            tau: t.tau,
+            policy_delay: t.policy_delay,
+            target_policy_noise: t.target_policy_noise,
+            target_noise_clip: t.target_noise_clip,
+            action_noise_sigma: 0.1,
+            learning_starts: 1000,
+            imitation_updates: 5000,
+            bc_weight: t.bc_weight,
+            bc_decay_steps: t.bc_decay_steps,
+            bc_on_all_transitions: t.bc_on_all_transitions,
+            total_timesteps: 50_000,
+            gradient_steps: 1.0,
+            policy_broadcast_interval: 100,
+            checkpoint_interval: 1000,
+            log_interval: 50,
+            seed: 0,
+            device: "cpu".into(),
+            threads: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML file (missing keys take their defaults), then applies `overrides`
+    /// (`key=value`, the value in TOML syntax or a bare string).
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<TrainConfig> {
+        let mut table = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+                text.parse::<toml::Table>().with_context(|| format!("{} is not valid TOML", p.display()))?
+            }
+            None => toml::Table::new(),
+        };
+        for o in overrides {
+            let (key, value) = o.split_once('=').with_context(|| format!("override {o:?} is not key=value"))?;
+            let value = value.trim();
+            let parsed = format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+            table.insert(key.trim().to_string(), parsed);
+        }
+        let shown = path.map_or("the configuration".to_string(), |p| p.display().to_string());
+        let config: TrainConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{shown}: {}", e.message()))?;
+        config.validate().with_context(|| format!("{shown} is not usable"))?;
+        Ok(config)
+    }
+
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [("batch_size", self.batch_size as f64), ("buffer_size", self.buffer_size as f64), ("learning_rate", self.learning_rate), ("gradient_steps", self.gradient_steps), ("policy_broadcast_interval", self.policy_broadcast_interval as f64), ("log_interval", self.log_interval as f64), ("policy_delay", self.policy_delay as f64)];
+        for (key, v) in positive {
+            ensure!(v.is_finite() && v > 0.0, "{key} must be positive, got {v}");
+        }
+        ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
+        ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
+        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight)] {
+            ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
+        }
+        ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);
+        if self.algorithm == Algorithm::Bc {
+            ensure!(self.imitation_updates > 0, "imitation_updates must be positive for bc (they are all its updates)");
+        }
+        if !(self.device == "cpu" || self.device == "cuda" || self.device.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok())) {
+            bail!("device must be cpu, cuda or cuda:N, got {:?}", self.device);
+        }
+        Ok(())
+    }
+
+    /// The update's hyper-parameters (w = 0 for `td3`).
+    pub fn update_config(&self) -> Td3fdConfig {
+        Td3fdConfig {
+            gamma: self.gamma,
+            tau: self.tau,
+            policy_delay: self.policy_delay,
+            target_policy_noise: self.target_policy_noise,
+            target_noise_clip: self.target_noise_clip,
+            learning_rate: self.learning_rate,
+            bc_weight: if self.algorithm == Algorithm::Td3 { 0.0 } else { self.bc_weight },
+            bc_decay_steps: self.bc_decay_steps,
+            bc_on_all_transitions: self.bc_on_all_transitions,
+        }
+    }
+
+    /// The configuration as TOML (what run directories and checkpoints keep).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the configuration serialises")
+    }
+
+    /// Where the schedule stands after `updates` updates (`reinforcement_updates` of them in the
+    /// reinforcement phase) with `env_steps` actor transitions stored.
+    pub fn phase(&self, updates: u64, env_steps: u64) -> Phase {
+        match self.algorithm {
+            Algorithm::Td3fd if updates < self.imitation_updates => Phase::Imitation,
+            Algorithm::Bc if updates < self.imitation_updates => Phase::Imitation,
+            Algorithm::Bc => Phase::Finished,
+            Algorithm::Td3 if env_steps < self.learning_starts => Phase::Warmup,
+            _ if env_steps < self.total_timesteps => Phase::Reinforcement,
+            _ => Phase::Finished,
+        }
+    }
+
+    /// λ of eq. (7) for the actor update in `phase` after `reinforcement_updates`.
+    pub fn lambda(&self, phase: Phase, reinforcement_updates: u64) -> f64 {
+        match (self.algorithm, phase) {
+            (Algorithm::Td3, _) => 0.0,
+            (_, Phase::Imitation) => 1.0,
+            (Algorithm::Bc, _) => 1.0,
+            _ => bc_lambda(reinforcement_updates, self.bc_decay_steps),
+        }
+    }
+
+    /// Updates the schedule plans: imitation updates plus one per reinforcement env step.
+    pub fn planned_updates(&self) -> u64 {
+        let imitation = if self.algorithm.uses_demonstrations() { self.imitation_updates } else { 0 };
+        let reinforcement = match self.algorithm {
+            Algorithm::Bc => 0,
+            Algorithm::Td3 => ((self.total_timesteps.saturating_sub(self.learning_starts)) as f64 * self.gradient_steps) as u64,
+            Algorithm::Td3fd => (self.total_timesteps as f64 * self.gradient_steps) as u64,
+        };
+        imitation + reinforcement
+    }
+}
+
+/// A phase of Algorithm 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Updates on the demonstrations, no interaction.
+    Imitation,
+    /// `td3`: actors explore at random; no updates yet.
+    Warmup,
+    /// Actors interact; updates paced by the samples-per-insert ratio.
+    Reinforcement,
+    /// The budget is spent.
+    Finished,
+}
+
+impl Phase {
+    /// The name shown in status and logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Imitation => "imitation",
+            Phase::Warmup => "warmup",
+            Phase::Reinforcement => "reinforcement",
+            Phase::Finished => "finished",
+        }
+    }
+
+    /// Parses [`Phase::name`].
+    pub fn from_name(name: &str) -> Option<Phase> {
+        [Phase::Imitation, Phase::Warmup, Phase::Reinforcement, Phase::Finished].into_iter().find(|p| p.name() == name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_table() {
+        let c = TrainConfig::default();
+        assert_eq!((c.batch_size, c.buffer_size, c.imitation_updates, c.bc_decay_steps, c.total_timesteps), (128, 50_000, 5000, 5000, 50_000));
+        assert_eq!((c.gamma, c.learning_rate, c.tau, c.bc_weight, c.action_noise_sigma), (0.99, 3e-4, 0.005, 20.0, 0.1));
+        assert_eq!((c.policy_delay, c.target_policy_noise, c.target_noise_clip, c.learning_starts), (2, 0.2, 0.5, 1000));
+    }
+
+    #[test]
+    fn toml_file_and_overrides() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("run.toml");
+        std::fs::write(&path, "algorithm = \"td3\"\nbatch_size = 64\n").unwrap();
+        let c = TrainConfig::load(Some(&path), &["batch_size=32".into(), "device=cpu".into(), "bc_on_all_transitions=true".into()]).unwrap();
+        assert_eq!((c.algorithm, c.batch_size, c.bc_on_all_transitions), (Algorithm::Td3, 32, true));
+        assert_eq!(c.update_config().bc_weight, 0.0, "td3 has no BC term");
+        let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+
+        std::fs::write(&path, "batch_sise = 64\n").unwrap();
+        let e = format!("{:#}", TrainConfig::load(Some(&path), &[]).unwrap_err());
+        assert!(e.contains("batch_sise") && e.contains("run.toml"), "{e}");
+        let e = format!("{:#}", TrainConfig::load(None, &["gamma=1.5".into()]).unwrap_err());
+        assert!(e.contains("gamma"), "{e}");
+        let e = format!("{:#}", TrainConfig::load(None, &["algorithm=ppo".into()]).unwrap_err());
+        assert!(e.contains("ppo") || e.contains("algorithm"), "{e}");
+    }
+
+    #[test]
+    fn phases_follow_algorithm_1() {
+        let c = TrainConfig { imitation_updates: 10, total_timesteps: 100, learning_starts: 5, ..Default::default() };
+        assert_eq!(c.phase(0, 0), Phase::Imitation);
+        assert_eq!(c.phase(9, 0), Phase::Imitation);
+        assert_eq!(c.phase(10, 0), Phase::Reinforcement);
+        assert_eq!(c.phase(500, 100), Phase::Finished);
+        let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c.clone() };
+        assert_eq!(td3.phase(0, 4), Phase::Warmup);
+        assert_eq!(td3.phase(0, 5), Phase::Reinforcement);
+        let bc = TrainConfig { algorithm: Algorithm::Bc, ..c.clone() };
+        assert_eq!(bc.phase(9, 0), Phase::Imitation);
+        assert_eq!(bc.phase(10, 0), Phase::Finished);
+    }
+
+    #[test]
+    fn lambda_schedule_at_0_half_n_and_2n() {
+        let c = TrainConfig { bc_decay_steps: 100, ..Default::default() };
+        assert_eq!(c.lambda(Phase::Imitation, 0), 1.0);
+        let at = |t| c.lambda(Phase::Reinforcement, t);
+        assert_eq!((at(0), at(50), at(100), at(200)), (1.0, 0.5, 0.0, 0.0));
+        let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c };
+        assert_eq!(td3.lambda(Phase::Reinforcement, 0), 0.0);
+    }
+}

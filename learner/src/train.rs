@@ -1,0 +1,536 @@
+//! The learner process: Algorithm 1's schedule driving [`Agent`] updates on batches streamed from
+//! the replay server, with policy broadcast, status, scalars and checkpoints.
+//!
+//! Threads and tasks:
+//! - the **trainer** (one blocking thread) owns the agent; per iteration it reads the phase from
+//!   the counters ([`TrainConfig::phase`]), takes one prefetched batch and updates;
+//! - the **sampler** task keeps one `SampleStream` open in the mode the trainer asks for
+//!   (imitation batches bypass the rate limiter; reinforcement batches are paced by it) and
+//!   reopens it after a replay restart;
+//! - the **stats** task polls the replay server's `Stats` for env steps and insert rate;
+//! - the gRPC server answers `StreamPolicy`, `ReportEpisodes`, `Status` from [`Shared`].
+//!
+//! A checkpoint is written every `checkpoint_interval` updates, at every phase change and at
+//! shutdown; at start the newest checkpoint in the run directory is resumed: same update step,
+//! phase, λ, networks, targets and optimiser moments.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+use bytes::Bytes;
+use proto::domain::{PolicyWeights, SampleStreamSpec};
+use proto::v1;
+use tch::Device;
+use tokio::sync::{mpsc, watch};
+use tracing::{info, warn};
+
+use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
+use crate::config::{Algorithm, Phase, TrainConfig};
+use crate::scalars::{COLUMNS, Row, ScalarLog};
+use crate::service::{Progress, Shared};
+use crate::td3fd::{Agent, Batch, Losses};
+
+/// Where the learner keeps its files inside the run directory.
+#[derive(Debug, Clone)]
+pub struct RunPaths {
+    /// The run directory.
+    pub dir: PathBuf,
+}
+
+impl RunPaths {
+    /// The latest checkpoint.
+    pub fn checkpoint(&self) -> PathBuf {
+        self.dir.join("checkpoints").join("learner.safetensors")
+    }
+    /// TensorBoard event files and `scalars.csv`.
+    pub fn tensorboard(&self) -> PathBuf {
+        self.dir.join("tensorboard")
+    }
+    /// The latest policy weights (what actors receive), for `td3fd eval`.
+    pub fn policy(&self) -> PathBuf {
+        self.dir.join("policy.safetensors")
+    }
+    /// The configuration in effect.
+    pub fn config(&self) -> PathBuf {
+        self.dir.join("config.toml")
+    }
+}
+
+/// What the learner process needs besides its listeners.
+#[derive(Debug, Clone)]
+pub struct LearnerOptions {
+    /// The training configuration.
+    pub config: TrainConfig,
+    /// Replay server URL (`http://127.0.0.1:50051`).
+    pub replay_url: String,
+    /// Bearer token for the replay server and for this service's callers.
+    pub token: Option<String>,
+    /// Run directory (checkpoints, TensorBoard logs, config, policy).
+    pub run_dir: PathBuf,
+}
+
+/// The libtorch device named by `device` (`cpu`, `cuda`, `cuda:N`); CUDA that is not present is
+/// an error, not a silent fallback.
+pub fn device(device: &str) -> Result<Device> {
+    if device == "cpu" {
+        return Ok(Device::Cpu);
+    }
+    let index = match device.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(n) => n.strip_prefix(':').and_then(|n| n.parse().ok()).with_context(|| format!("device {device:?} is not cpu, cuda or cuda:N"))?,
+        None => bail!("device {device:?} is not cpu, cuda or cuda:N"),
+    };
+    if !tch::Cuda::is_available() {
+        bail!("device {device:?} was asked for, but libtorch sees no CUDA device");
+    }
+    let count = tch::Cuda::device_count() as usize;
+    if index >= count {
+        bail!("device {device:?} was asked for, but only {count} CUDA device(s) exist");
+    }
+    Ok(Device::Cuda(index))
+}
+
+/// The replay server as the stats task last saw it.
+#[derive(Debug, Default)]
+struct ReplayView {
+    /// Highest actor-insert count seen (never goes back, even if the server restarts empty).
+    env_steps: AtomicU64,
+    /// Insert rate, f64 bits.
+    insert_rate: AtomicU64,
+    /// Whether a `Stats` call has succeeded yet.
+    reached: AtomicBool,
+}
+
+/// A sampled batch and the mode it was asked for in.
+struct Sampled {
+    imitation: bool,
+    batch: sim::SampleBatch,
+}
+
+/// Runs the learner: serves `td3fd.v1.LearnerService` on `listener` (plus metrics) and trains
+/// until `shutdown` resolves; then writes a checkpoint and stops.
+pub async fn run(
+    listener: tokio::net::TcpListener,
+    metrics: Option<tokio::net::TcpListener>,
+    options: LearnerOptions,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let paths = RunPaths { dir: options.run_dir.clone() };
+    std::fs::create_dir_all(&paths.dir).with_context(|| format!("creating run directory {}", paths.dir.display()))?;
+    checkpoint::write_atomic(&paths.config(), options.config.to_toml().as_bytes())?;
+    let device = device(&options.config.device)?;
+    if options.config.threads > 0 {
+        tch::set_num_threads(options.config.threads as i32);
+    }
+    let shared = Arc::new(Shared::default());
+    let view = Arc::new(ReplayView::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let (mode_tx, mode_rx) = watch::channel(None::<bool>);
+    let (batch_tx, batch_rx) = mpsc::channel::<Sampled>(4);
+
+    // The trainer is built (and a checkpoint resumed) before anything is served, so that the
+    // first status already shows the resumed counters.
+    let mut trainer = Trainer::new(&options, paths, device, shared.clone(), view.clone(), mode_tx, batch_rx)?;
+
+    let addr = listener.local_addr()?;
+    let (closing_tx, closing) = watch::channel(false);
+    let (reporter, health) = proto::serve::health_reporter();
+    reporter.set_serving::<v1::learner_service_server::LearnerServiceServer<crate::service::LearnerGrpc>>().await;
+    if let Some(metrics) = metrics {
+        info!(addr = %metrics.local_addr()?, "metrics at /metrics");
+        let s = shared.clone();
+        let mut c = closing.clone();
+        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || s.metrics()), async move {
+            let _ = c.wait_for(|v| *v).await;
+        }));
+    }
+    let service = v1::learner_service_server::LearnerServiceServer::new(crate::service::LearnerGrpc::new(shared.clone(), closing.clone()))
+        .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+    let mut server_closing = closing.clone();
+    let server = tokio::spawn(
+        proto::serve::server_builder()
+            .add_service(health)
+            .add_service(proto::serve::reflection_service())
+            .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.token.clone())))
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+                let _ = server_closing.wait_for(|v| *v).await;
+            }),
+    );
+    info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), "learner listening");
+
+    tokio::spawn(sample_loop(options.replay_url.clone(), options.token.clone(), options.config.batch_size, mode_rx, batch_tx));
+    tokio::spawn(stats_loop(options.replay_url.clone(), options.token.clone(), view, closing.clone()));
+
+    let handle = tokio::runtime::Handle::current();
+    let stop_trainer = stop.clone();
+    let mut training = tokio::task::spawn_blocking(move || trainer.run(&stop_trainer, &handle));
+    let result = tokio::select! {
+        r = &mut training => r,
+        () = shutdown => {
+            info!("shutting down: finishing the current update and writing a checkpoint");
+            stop.store(true, Ordering::SeqCst);
+            training.await
+        }
+    };
+    let _ = closing_tx.send(true);
+    let _ = server.await;
+    let outcome = result.context("the training thread panicked")?;
+    info!("learner stopped");
+    outcome
+}
+
+/// Keeps one sample stream open in the mode the trainer asks for.
+async fn sample_loop(url: String, token: Option<String>, batch_size: usize, mut mode: watch::Receiver<Option<bool>>, out: mpsc::Sender<Sampled>) {
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        let Some(imitation) = *mode.borrow_and_update() else {
+            if mode.changed().await.is_err() {
+                return;
+            }
+            continue;
+        };
+        let opened = async {
+            let mut client = proto::clients::replay(&url, token.as_deref()).await?;
+            let spec = SampleStreamSpec { batch_size, prefetch: 4, max_batches: None, imitation };
+            anyhow::Ok(client.sample_stream(v1::SampleStreamRequest::from(spec)).await?.into_inner())
+        };
+        let mut stream = match opened.await {
+            Ok(s) => s,
+            Err(e) => {
+                warn!(error = %e, retry_in_ms = backoff.as_millis() as u64, "cannot sample from the replay server; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        };
+        backoff = Duration::from_millis(100);
+        loop {
+            tokio::select! {
+                message = stream.message() => match message {
+                    Ok(Some(wire)) => match sim::SampleBatch::try_from(wire) {
+                        Ok(batch) => if out.send(Sampled { imitation, batch }).await.is_err() { return },
+                        Err(e) => { warn!(error = %e, "replay server sent a malformed batch"); break }
+                    },
+                    Ok(None) => break,
+                    Err(status) => { warn!(code = ?status.code(), message = status.message(), "sample stream ended"); tokio::time::sleep(backoff).await; break }
+                },
+                changed = mode.changed() => if changed.is_err() { return } else { break },
+            }
+        }
+    }
+}
+
+/// Polls the replay server's stats twice a second.
+async fn stats_loop(url: String, token: Option<String>, view: Arc<ReplayView>, mut closing: watch::Receiver<bool>) {
+    let mut client = None;
+    let mut tick = tokio::time::interval(Duration::from_millis(500));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = closing.wait_for(|v| *v) => return,
+        }
+        if client.is_none() {
+            client = proto::clients::replay(&url, token.as_deref()).await.ok();
+        }
+        let Some(c) = client.as_mut() else { continue };
+        match c.stats(v1::StatsRequest {}).await {
+            Ok(s) => {
+                let s = s.into_inner();
+                view.env_steps.fetch_max(s.actor_inserts_total, Ordering::Relaxed);
+                view.insert_rate.store(s.insert_rate.to_bits(), Ordering::Relaxed);
+                if !view.reached.swap(true, Ordering::Relaxed) {
+                    info!(size = s.size, demos = s.demos_held, env_steps = s.actor_inserts_total, "replay server reached");
+                }
+            }
+            Err(status) => {
+                warn!(code = ?status.code(), message = status.message(), "replay stats failed");
+                client = None;
+            }
+        }
+    }
+}
+
+/// The training loop's state.
+struct Trainer {
+    config: TrainConfig,
+    paths: RunPaths,
+    device: Device,
+    agent: Agent,
+    shared: Arc<Shared>,
+    view: Arc<ReplayView>,
+    mode: watch::Sender<Option<bool>>,
+    batches: mpsc::Receiver<Sampled>,
+    scalars: ScalarLog,
+    phase: Option<Phase>,
+    reinforcement_updates: u64,
+    policy_version: u64,
+    last: Losses,
+    lambda: f64,
+    rate_mark: (Instant, u64),
+    updates_per_second: f64,
+}
+
+impl Trainer {
+    fn new(options: &LearnerOptions, paths: RunPaths, device: Device, shared: Arc<Shared>, view: Arc<ReplayView>, mode: watch::Sender<Option<bool>>, batches: mpsc::Receiver<Sampled>) -> Result<Trainer> {
+        let config = options.config.clone();
+        tch::manual_seed(config.seed as i64);
+        let mut agent = Agent::new(config.update_config(), device)?;
+        let mut reinforcement_updates = 0;
+        let mut policy_version = 0;
+        let path = paths.checkpoint();
+        if path.exists() {
+            let ckpt = Checkpoint::read(&path)?;
+            let m = &ckpt.meta;
+            if m.algorithm != config.algorithm.name() {
+                bail!("{} is a {} checkpoint but the configuration says {}; use another run directory", path.display(), m.algorithm, config.algorithm.name());
+            }
+            agent.load_state(&|name| ckpt.tensor(name)).with_context(|| format!("restoring {}", path.display()))?;
+            reinforcement_updates = m.reinforcement_updates;
+            policy_version = m.policy_version;
+            view.env_steps.store(m.env_steps, Ordering::Relaxed);
+            // A resumed run draws fresh (but reproducible) noise from where it stopped.
+            tch::manual_seed(config.seed.wrapping_add(m.update_step) as i64);
+            info!(update_step = m.update_step, phase = %m.phase, bc_lambda = m.bc_lambda, env_steps = m.env_steps, policy_version, "resumed from checkpoint {}", path.display());
+        }
+        let scalars = ScalarLog::create(&paths.tensorboard())?;
+        let lambda = config.lambda(config.phase(agent.updates(), view.env_steps.load(Ordering::Relaxed)), reinforcement_updates);
+        let trainer = Trainer {
+            rate_mark: (Instant::now(), agent.updates()),
+            config,
+            paths,
+            device,
+            agent,
+            shared,
+            view,
+            mode,
+            batches,
+            scalars,
+            phase: None,
+            reinforcement_updates,
+            policy_version,
+            last: Losses::default(),
+            lambda,
+            updates_per_second: 0.0,
+        };
+        trainer.publish_progress("starting");
+        Ok(trainer)
+    }
+
+    fn env_steps(&self) -> u64 {
+        self.view.env_steps.load(Ordering::Relaxed)
+    }
+
+    fn run(&mut self, stop: &AtomicBool, rt: &tokio::runtime::Handle) -> Result<()> {
+        let mut waiting_logged = false;
+        while !stop.load(Ordering::SeqCst) {
+            if !self.view.reached.load(Ordering::Relaxed) {
+                if !waiting_logged {
+                    info!("waiting for the replay server");
+                    waiting_logged = true;
+                }
+                self.publish_progress("waiting for replay");
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            }
+            let phase = self.config.phase(self.agent.updates(), self.env_steps());
+            // Phases only move forward, whatever the replay server reports after a restart.
+            let phase = match self.phase {
+                Some(current) if phase_rank(phase) < phase_rank(current) => current,
+                _ => phase,
+            };
+            if self.phase != Some(phase) {
+                self.enter(phase)?;
+            }
+            match phase {
+                Phase::Warmup | Phase::Finished => {
+                    self.publish_progress(phase.name());
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                Phase::Imitation | Phase::Reinforcement => {
+                    let Some(sampled) = rt.block_on(async { tokio::time::timeout(Duration::from_millis(200), self.batches.recv()).await.ok().flatten() }) else {
+                        self.publish_progress(phase.name());
+                        continue;
+                    };
+                    if sampled.imitation != (phase == Phase::Imitation) {
+                        continue; // prefetched in the previous phase's mode
+                    }
+                    self.update(phase, &sampled.batch)?;
+                }
+            }
+        }
+        self.save_checkpoint()
+    }
+
+    fn enter(&mut self, phase: Phase) -> Result<()> {
+        let from = self.phase.map_or("start", Phase::name);
+        info!(from, to = phase.name(), update_step = self.agent.updates(), env_steps = self.env_steps(), "phase");
+        let resumed_or_moved = self.phase.is_some() || self.agent.updates() > 0;
+        self.phase = Some(phase);
+        match phase {
+            Phase::Imitation => {
+                let _ = self.mode.send(Some(true));
+            }
+            Phase::Warmup => {
+                let _ = self.mode.send(None);
+                self.publish_policy(true)?;
+            }
+            Phase::Reinforcement => {
+                let _ = self.mode.send(Some(false));
+                self.publish_policy(false)?;
+            }
+            Phase::Finished => {
+                let _ = self.mode.send(None);
+                self.publish_policy(false)?;
+                info!(update_step = self.agent.updates(), env_steps = self.env_steps(), "training finished; serving the final policy until stopped");
+            }
+        }
+        if resumed_or_moved {
+            self.save_checkpoint()?;
+        }
+        self.publish_progress(phase.name());
+        Ok(())
+    }
+
+    fn update(&mut self, phase: Phase, sample: &sim::SampleBatch) -> Result<()> {
+        let batch = Batch::from_sample(sample, self.device);
+        self.lambda = self.config.lambda(phase, self.reinforcement_updates);
+        if self.config.algorithm == Algorithm::Bc {
+            let bc = self.agent.bc_update(&batch);
+            self.last = Losses { bc: Some(bc), actor: Some(bc), ..self.last };
+        } else {
+            let l = self.agent.update(&batch, self.lambda);
+            self.last = Losses { critic: l.critic, mean_q: l.mean_q, actor: l.actor.or(self.last.actor), bc: l.bc.or(self.last.bc) };
+        }
+        if phase == Phase::Reinforcement {
+            self.reinforcement_updates += 1;
+        }
+        let step = self.agent.updates();
+        if step.is_multiple_of(self.config.log_interval) {
+            self.log(phase)?;
+        }
+        // td3fd's imitation phase has no interaction: its policy goes out when the phase ends.
+        let interacting = phase == Phase::Reinforcement || self.config.algorithm == Algorithm::Bc;
+        if interacting && step.is_multiple_of(self.config.policy_broadcast_interval) {
+            self.publish_policy(false)?;
+        }
+        if self.config.checkpoint_interval > 0 && step.is_multiple_of(self.config.checkpoint_interval) {
+            self.save_checkpoint()?;
+        }
+        self.publish_progress(phase.name());
+        Ok(())
+    }
+
+    fn log(&mut self, phase: Phase) -> Result<()> {
+        let (now, step) = (Instant::now(), self.agent.updates());
+        let dt = now.duration_since(self.rate_mark.0).as_secs_f64();
+        if dt > 0.0 {
+            self.updates_per_second = (step - self.rate_mark.1) as f64 / dt;
+        }
+        self.rate_mark = (now, step);
+        let (episodes, _) = self.shared.episode_summary();
+        let has_episodes = episodes.episodes > 0;
+        let mut row: Row = [None; COLUMNS.len()];
+        let values = [
+            Some(self.last.critic).filter(|_| self.config.algorithm != Algorithm::Bc),
+            self.last.actor,
+            self.last.bc,
+            Some(self.last.mean_q).filter(|_| self.config.algorithm != Algorithm::Bc),
+            Some(self.lambda),
+            Some(self.updates_per_second),
+            Some(self.env_steps() as f64),
+            Some(f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed))),
+            Some(self.policy_version as f64),
+            Some(episodes.success_rate).filter(|_| has_episodes),
+            Some(episodes.crash_rate).filter(|_| has_episodes),
+            Some(episodes.timeout_rate).filter(|_| has_episodes),
+            Some(episodes.mean_reward).filter(|_| has_episodes),
+        ];
+        row.copy_from_slice(&values);
+        self.scalars.log(step, phase.name(), &row)?;
+        info!(
+            phase = phase.name(),
+            update_step = step,
+            env_steps = self.env_steps(),
+            bc_lambda = self.lambda,
+            critic_loss = self.last.critic,
+            actor_loss = self.last.actor.unwrap_or(f64::NAN),
+            updates_per_second = format!("{:.1}", self.updates_per_second),
+            "progress"
+        );
+        Ok(())
+    }
+
+    fn publish_progress(&self, phase: &str) {
+        self.shared.set_progress(Progress {
+            phase: phase.to_string(),
+            algorithm: self.config.algorithm.name().to_string(),
+            update_step: self.agent.updates(),
+            env_steps: self.env_steps(),
+            bc_lambda: self.lambda,
+            critic_loss: self.last.critic,
+            actor_loss: self.last.actor.unwrap_or(0.0),
+            bc_loss: self.last.bc.unwrap_or(0.0),
+            mean_q: self.last.mean_q,
+            updates_per_second: self.updates_per_second,
+            env_steps_per_second: f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed)),
+            total_updates_planned: self.config.planned_updates(),
+        });
+    }
+
+    /// Broadcasts a new version: the current weights, or (TD3's warm-up) "explore at random".
+    fn publish_policy(&mut self, explore_randomly: bool) -> Result<()> {
+        self.policy_version += 1;
+        let safetensors = if explore_randomly { Bytes::new() } else { Bytes::from(self.agent.policy_safetensors()?) };
+        if !explore_randomly {
+            checkpoint::write_atomic(&self.paths.policy(), &safetensors)?;
+        }
+        self.shared.publish(&PolicyWeights {
+            version: self.policy_version,
+            update_step: self.agent.updates(),
+            algorithm: self.config.algorithm.name().to_string(),
+            safetensors,
+            explore_randomly,
+        });
+        Ok(())
+    }
+
+    fn save_checkpoint(&mut self) -> Result<()> {
+        let started = Instant::now();
+        let phase = self.phase.map_or("imitation", Phase::name);
+        let meta = CheckpointMeta {
+            format: checkpoint::FORMAT.into(),
+            version: checkpoint::VERSION,
+            algorithm: self.config.algorithm.name().into(),
+            phase: phase.into(),
+            update_step: self.agent.updates(),
+            reinforcement_updates: self.reinforcement_updates,
+            env_steps: self.env_steps(),
+            bc_lambda: self.lambda,
+            policy_version: self.policy_version,
+            config: self.config.to_toml(),
+            written_unix_ms: SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0),
+        };
+        let path = self.paths.checkpoint();
+        let bytes = checkpoint::save(&path, &self.agent.state(), &meta)?;
+        info!(update_step = meta.update_step, phase, bytes, ms = started.elapsed().as_millis() as u64, "checkpoint written to {}", path.display());
+        Ok(())
+    }
+}
+
+fn phase_rank(p: Phase) -> u8 {
+    match p {
+        Phase::Imitation => 0,
+        Phase::Warmup => 1,
+        Phase::Reinforcement => 2,
+        Phase::Finished => 3,
+    }
+}
+
+/// Reads a checkpoint's metadata (for `td3fd status --checkpoint` and tests).
+pub fn checkpoint_meta(path: &Path) -> Result<CheckpointMeta> {
+    Ok(Checkpoint::read(path)?.meta)
+}

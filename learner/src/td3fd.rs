@@ -84,7 +84,8 @@ pub fn bc_loss(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor
 /// A mini-batch as tensors on the learner's device.
 #[derive(Debug)]
 pub struct Batch {
-    /// s depth, u8 `[B, 1, H, W]`.
+    /// s depth as floats in [0, 1] (the u8 frame / 255) `[B, 1, H, W]`: converted once per batch
+    /// rather than in each of the seven encoder passes of an update.
     pub depth: Tensor,
     /// s state `[B, 6]`.
     pub state: Tensor,
@@ -107,13 +108,18 @@ impl Batch {
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
         let (h, w) = (sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64);
+        let normalised = |frames: &[u8]| {
+            let mut x = Tensor::from_slice(frames).reshape([n, 1, h, w]).to(device).to_kind(Kind::Float);
+            let _ = x.g_div_scalar_(255.0);
+            x
+        };
         let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
-            depth: Tensor::from_slice(&b.depth).reshape([n, 1, h, w]).to(device),
+            depth: normalised(&b.depth),
             state: Tensor::from_slice(&b.state).reshape([n, sim::STATE_DIM as i64]).to(device),
             action: Tensor::from_slice(&b.action).reshape([n, sim::ACTION_DIM as i64]).to(device),
             reward: Tensor::from_slice(&b.reward).reshape([n, 1]).to(device),
-            next_depth: Tensor::from_slice(&b.next_depth).reshape([n, 1, h, w]).to(device),
+            next_depth: normalised(&b.next_depth),
             next_state: Tensor::from_slice(&b.next_state).reshape([n, sim::STATE_DIM as i64]).to(device),
             terminated: flag(&b.terminated).to(device),
             is_demo: flag(&b.is_demo).to(device),
@@ -539,7 +545,8 @@ mod tests {
         s.push(&sim::Transition { terminated: false, is_demo: false, ..t.clone() });
         let b = Batch::from_sample(&s, Device::Cpu);
         assert_eq!(b.depth.size(), [2, 1, 80, 100]);
-        assert_eq!(b.depth.kind(), Kind::Uint8);
+        assert_eq!(b.depth.kind(), Kind::Float);
+        assert!((b.depth.max().double_value(&[]) - 3.0 / 255.0).abs() < 1e-7, "u8 / 255");
         assert_eq!(values(&b.terminated), vec![1.0, 0.0]);
         assert_eq!(values(&b.is_demo), vec![1.0, 0.0]);
         assert_eq!(values(&b.action.get(0)), vec![1.0, 0.0, -1.0]);

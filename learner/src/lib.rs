@@ -8,10 +8,12 @@
 //! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
 //! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
 //! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
+//! - [`cli`]: the command line (the binary and `td3fd learner`).
 //! - [`train`]: the learner process: sampler, trainer thread, checkpoints, resume.
 
 pub mod adam;
 pub mod checkpoint;
+pub mod cli;
 pub mod config;
 pub mod networks;
 pub mod scalars;

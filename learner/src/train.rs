@@ -177,7 +177,10 @@ pub async fn run(
         }
     };
     let _ = closing_tx.send(true);
-    let _ = server.await;
+    // Graceful shutdown waits for clients to hang up; a stuck client does not hold the exit.
+    if tokio::time::timeout(Duration::from_secs(5), server).await.is_err() {
+        warn!("clients still connected after 5 s; stopping anyway");
+    }
     let outcome = result.context("the training thread panicked")?;
     info!("learner stopped");
     outcome

@@ -8,6 +8,9 @@
 //!   an ack covers it; after any error the writer reconnects with exponential backoff and resends
 //!   every unacknowledged batch in order — the server acks the ones it already has as duplicates.
 //! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
+//!
+//! [`Writer`] is what actors hold: this gRPC writer or the iceoryx2
+//! [`ShmWriter`](crate::shm::ShmWriter), with one contract.
 
 use std::collections::VecDeque;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -149,5 +152,48 @@ impl ReplayWriter {
             }
         }
         Ok(())
+    }
+}
+
+/// An actor's writer over either transport.
+#[derive(Debug)]
+pub enum Writer {
+    /// gRPC (any host).
+    Grpc(ReplayWriter),
+    /// iceoryx2 shared memory (same host as the replay server).
+    Iceoryx2(crate::shm::ShmWriter),
+}
+
+impl Writer {
+    /// Queues and sends a batch; waits for acks only when the in-flight window is full.
+    pub async fn send(&mut self, transitions: Vec<Transition>, policy_version: u64) {
+        match self {
+            Writer::Grpc(w) => w.send(transitions, policy_version).await,
+            Writer::Iceoryx2(w) => w.send(transitions, policy_version).await,
+        }
+    }
+
+    /// Waits until every queued batch is acknowledged.
+    pub async fn flush(&mut self) {
+        match self {
+            Writer::Grpc(w) => w.flush().await,
+            Writer::Iceoryx2(w) => w.flush().await,
+        }
+    }
+
+    /// Transitions the server has acknowledged.
+    pub fn acked_transitions(&self) -> u64 {
+        match self {
+            Writer::Grpc(w) => w.acked_transitions(),
+            Writer::Iceoryx2(w) => w.acked_transitions(),
+        }
+    }
+
+    /// Batches waiting for an ack.
+    pub fn unacked(&self) -> usize {
+        match self {
+            Writer::Grpc(w) => w.unacked(),
+            Writer::Iceoryx2(w) => w.unacked(),
+        }
     }
 }

@@ -37,6 +37,8 @@ pub struct ReplayConfig {
     pub snapshot_interval: Option<Duration>,
     /// Seed of the sampling generator.
     pub seed: u64,
+    /// Also take inserts over iceoryx2 shared memory under this service name (same host).
+    pub iceoryx2_service: Option<String>,
 }
 
 impl Default for ReplayConfig {
@@ -50,6 +52,7 @@ impl Default for ReplayConfig {
             snapshot_path: None,
             snapshot_interval: Some(Duration::from_secs(300)),
             seed: 0,
+            iceoryx2_service: None,
         }
     }
 }

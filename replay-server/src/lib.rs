@@ -1,21 +1,25 @@
 //! `replay_server`: the TD3fD replay service.
 //!
+//! - [`cli`]: the command line (the binary and `td3fd replay-server`).
 //! - [`buffer`]: FIFO ring with shared depth frames, demo pinning and per-writer dedupe.
 //! - [`limiter`]: Reverb-style rate limiting (minimum size, samples-per-insert with error buffer).
 //! - [`snapshot`]: atomic, checksummed, versioned snapshots.
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
-//! - [`client`]: [`ReplayWriter`](client::ReplayWriter), the actors' side: sequence numbers,
-//!   acks, resend after reconnect.
+//! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, and its writer.
+//! - [`client`]: [`Writer`](client::Writer), the actors' side over either transport: sequence
+//!   numbers, acks, resend after reconnect.
 //!
 //! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
 //! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
 
 pub mod buffer;
+pub mod cli;
 pub mod client;
 pub mod core;
 pub mod grpc;
 pub mod limiter;
+pub mod shm;
 pub mod snapshot;
 
 use std::future::Future;
@@ -82,6 +86,14 @@ pub async fn serve(
         });
     }
 
+    let shm_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let shm = match replay.config().iceoryx2_service.clone() {
+        Some(name) => {
+            let (r, stop, handle) = (replay.clone(), shm_stop.clone(), tokio::runtime::Handle::current());
+            Some(std::thread::Builder::new().name("iceoryx2-intake".into()).spawn(move || shm::serve(r, &name, handle, stop))?)
+        }
+        None => None,
+    };
     let (closing_tx, closing) = tokio::sync::watch::channel(false);
     let shutdown = async move {
         shutdown.await;
@@ -99,6 +111,15 @@ pub async fn serve(
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await?;
     let _ = stop_tx.send(());
+    shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(thread) = shm {
+        let r = tokio::task::spawn_blocking(move || thread.join()).await?;
+        match r {
+            Ok(Err(e)) => warn!(error = %e, "iceoryx2 intake failed"),
+            Err(_) => warn!("iceoryx2 intake thread panicked"),
+            Ok(Ok(())) => {}
+        }
+    }
     if replay.config().snapshot_path.is_some() {
         replay.snapshot().await?;
     }

@@ -1,78 +1,21 @@
-//! `replay-server`: parses arguments, installs signal handling and calls [`replay_server::run`].
+//! `replay-server`: the replay service as its own binary (containers); `td3fd replay-server` is
+//! the same command.
 
-use std::path::PathBuf;
-use std::time::Duration;
-
-use anyhow::{Context, Result};
 use clap::Parser;
-use replay_server::{RateLimiterConfig, ReplayConfig};
 
-/// TD3fD replay server: gRPC intake from actors, sampling for the learner, snapshots.
+/// TD3fD replay server: gRPC and iceoryx2 intake from actors, sampling for the learner, snapshots.
 #[derive(Debug, Parser)]
 #[command(version)]
-struct Args {
-    /// gRPC address.
-    #[arg(long, env = "TD3FD_REPLAY_ADDR", default_value = "127.0.0.1:50051")]
-    addr: String,
-    /// Prometheus metrics address (`/metrics`); empty = off.
-    #[arg(long, env = "TD3FD_REPLAY_METRICS_ADDR", default_value = "127.0.0.1:9151")]
-    metrics_addr: String,
-    /// FIFO capacity in transitions.
-    #[arg(long, default_value_t = 50_000)]
-    buffer_size: usize,
-    /// Keep demonstrations forever instead of evicting them like other transitions.
-    #[arg(long)]
-    pin_demos: bool,
-    /// Demonstration file to preload (ignored when a snapshot is restored).
-    #[arg(long, env = "TD3FD_DEMOS")]
-    demos: Option<PathBuf>,
-    /// Snapshot file: restored at start, written periodically, on request and on SIGTERM.
-    #[arg(long, env = "TD3FD_REPLAY_SNAPSHOT")]
-    snapshot: Option<PathBuf>,
-    /// Seconds between automatic snapshots (0 = only on request and at shutdown).
-    #[arg(long, default_value_t = 300)]
-    snapshot_interval_s: u64,
-    /// Transitions held before any batch is sampled.
-    #[arg(long, default_value_t = 128)]
-    min_size_to_sample: usize,
-    /// Batches per inserted transition (1 = one update per environment step; 0 = off).
-    #[arg(long, default_value_t = 1.0)]
-    samples_per_insert: f64,
-    /// How far, in batches, sampling and inserting may drift apart.
-    #[arg(long, default_value_t = 256.0)]
-    error_buffer: f64,
-    /// Seed of the sampler.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+struct Cli {
+    #[command(flatten)]
+    args: replay_server::cli::Args,
     /// Log JSON lines.
     #[arg(long)]
     log_json: bool,
 }
 
-#[tokio::main]
-async fn main() -> Result<()> {
-    let args = Args::parse();
-    proto::serve::init_logging(args.log_json);
-
-    let config = ReplayConfig {
-        buffer_size: args.buffer_size,
-        pin_demos: args.pin_demos,
-        rate_limiter: RateLimiterConfig {
-            min_size_to_sample: args.min_size_to_sample,
-            samples_per_insert: args.samples_per_insert,
-            error_buffer: args.error_buffer,
-        },
-        demos: args.demos,
-        snapshot_path: args.snapshot,
-        snapshot_interval: (args.snapshot_interval_s > 0).then(|| Duration::from_secs(args.snapshot_interval_s)),
-        seed: args.seed,
-        ..ReplayConfig::default()
-    };
-    let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
-    let metrics = if args.metrics_addr.is_empty() {
-        None
-    } else {
-        Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
-    };
-    replay_server::run(listener, metrics, config, proto::auth::token_from_env(), proto::serve::shutdown_signal()).await
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    proto::serve::init_logging(cli.log_json);
+    replay_server::cli::main(cli.args)
 }

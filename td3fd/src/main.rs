@@ -4,15 +4,18 @@
 //! td3fd record-demos --world world1 --episodes 10 --out demos.safetensors
 //! td3fd eval --world world2 --policy expert --episodes 50 --markdown eval.md --json eval.json --plot traj.png
 //! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
-//! td3fd train            # the local cluster (not built yet)
+//! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
+//! td3fd status            # the learner's status (--json for scripts)
+//! td3fd replay-server | learner | actor   # one service (what `train` and the containers run)
 //! ```
 
+mod cluster;
 mod plot;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use sim::policy::{EvalReport, run_episode};
@@ -38,7 +41,15 @@ enum Command {
     /// Write a world as a scene file (TOML or JSON) and optionally as an OBJ mesh.
     ExportScene(ExportScene),
     /// Run the local cluster: demonstrations, replay server, learner and actors.
-    Train,
+    Train(cluster::Train),
+    /// Show the learner's status (phase, step, λ, losses, rates, episodes, actors).
+    Status(cluster::Status),
+    /// Run the replay server (the `replay-server` binary's command).
+    ReplayServer(replay_server::cli::Args),
+    /// Run the learner (the `learner` binary's command).
+    Learner(learner::cli::Args),
+    /// Run one actor (the `actor` binary's command).
+    Actor(actor::cli::Args),
 }
 
 /// Which world to fly in.
@@ -94,8 +105,11 @@ struct Eval {
     #[command(flatten)]
     world: WorldArgs,
     /// The policy to fly.
-    #[arg(long, value_enum, default_value = "expert")]
+    #[arg(long, value_enum, default_value = "expert", conflicts_with = "weights")]
     policy: PolicyChoice,
+    /// Fly a learned policy instead: the learner's `policy.safetensors` (in its run directory).
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Episodes (the paper: 50).
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -127,22 +141,17 @@ struct ExportScene {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    init_logging(cli.log_json);
+    proto::serve::init_logging(cli.log_json);
     match cli.command {
         Command::RecordDemos(args) => record_demos(&args),
         Command::Eval(args) => eval(&args),
         Command::ExportScene(args) => export_scene(&args),
-        Command::Train => bail!(
-            "the local cluster is not built yet: `td3fd train` becomes the main job once the replay server, \
-             learner and actors exist (see README.md, \"What works today\")"
-        ),
+        Command::Train(args) => cluster::train(&args),
+        Command::Status(args) => cluster::status(&args),
+        Command::ReplayServer(args) => replay_server::cli::main(args),
+        Command::Learner(args) => learner::cli::main(args),
+        Command::Actor(args) => actor::cli::main(args),
     }
-}
-
-fn init_logging(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    if json { builder.json().init() } else { builder.init() }
 }
 
 fn progress(len: u64, what: &str) -> ProgressBar {
@@ -184,10 +193,11 @@ fn record_demos(args: &RecordDemos) -> Result<()> {
 fn eval(args: &Eval) -> Result<()> {
     let world = Arc::new(args.world.load()?);
     let mut env = Env::new(world.clone(), EnvConfig::default());
-    let mut policy: Box<dyn Policy> = match args.policy {
-        PolicyChoice::Expert => Box::new(Expert::default()),
-        PolicyChoice::StraightLine => Box::new(StraightLine),
-        PolicyChoice::ClimbThenStraight => Box::new(ClimbThenStraight::default()),
+    let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
+        (Some(path), _) => Box::new(actor::NetworkPolicy::new(actor::LoadedPolicy::from_file(path, tch::Device::Cpu)?, format!("learned ({})", path.display()))),
+        (None, PolicyChoice::Expert) => Box::new(Expert::default()),
+        (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
+        (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
     };
     let bar = progress(args.episodes as u64, "evaluating");
     let records = (0..args.episodes as u64)

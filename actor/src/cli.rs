@@ -1,0 +1,92 @@
+//! The actor's command line, shared by the `actor` binary and `td3fd actor`.
+
+use std::hash::{Hash, Hasher};
+use std::sync::Arc;
+
+use anyhow::Result;
+use sim::{World, WorldKind};
+
+/// TD3fD actor: flies simulated UAVs with the learner's latest policy and sends transitions to
+/// the replay server.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Identity (default: host name and process id).
+    #[arg(long, env = "TD3FD_ACTOR_ID")]
+    pub id: Option<String>,
+    /// Replay server URL (gRPC transport).
+    #[arg(long, env = "TD3FD_REPLAY_URL", default_value = "http://127.0.0.1:50051")]
+    pub replay: String,
+    /// Learner URL.
+    #[arg(long, env = "TD3FD_LEARNER_URL", default_value = "http://127.0.0.1:50052")]
+    pub learner: String,
+    /// Transport for transitions: grpc, or iceoryx2 (same host as the replay server).
+    #[arg(long, env = "TD3FD_TRANSPORT", default_value = "grpc", value_parser = ["grpc", "iceoryx2"])]
+    pub transport: String,
+    /// iceoryx2 service name of the replay server's intake.
+    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", default_value = replay_server::shm::SERVICE_NAME)]
+    pub iceoryx2_service: String,
+    /// Built-in world to fly in.
+    #[arg(long, env = "TD3FD_WORLD", default_value = "world1")]
+    pub world: WorldKind,
+    /// Seed the world is generated from (the learner's world must match the actors').
+    #[arg(long, default_value_t = 0)]
+    pub world_seed: u64,
+    /// Environments stepped together (one batched forward pass per step).
+    #[arg(long, env = "TD3FD_ENVS", default_value_t = 4)]
+    pub envs: usize,
+    /// Seed of this actor's episodes and noise (default: derived from the identity).
+    #[arg(long, env = "TD3FD_ACTOR_SEED")]
+    pub seed: Option<u64>,
+    /// σ of the Gaussian exploration noise.
+    #[arg(long, env = "TD3FD_ACTION_NOISE_SIGMA", default_value_t = 0.1)]
+    pub action_noise_sigma: f64,
+    /// Transitions per insert batch.
+    #[arg(long, default_value_t = 64)]
+    pub batch_transitions: usize,
+    /// Stop after this many env steps (default: run until SIGTERM).
+    #[arg(long)]
+    pub max_env_steps: Option<u64>,
+}
+
+/// Runs the actor until SIGTERM, Ctrl-C or `--max-env-steps`; prints its summary as one JSON
+/// line on stdout (logging is the caller's).
+pub fn main(args: Args) -> Result<()> {
+    tch::set_num_threads(1);
+    let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "actor".into());
+    let actor_id = args.id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
+    let seed = args.seed.unwrap_or_else(|| {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        actor_id.hash(&mut h);
+        h.finish()
+    });
+    let transport = match args.transport.as_str() {
+        "iceoryx2" => crate::Transport::Iceoryx2(args.iceoryx2_service),
+        _ => crate::Transport::Grpc(args.replay),
+    };
+    let options = crate::ActorOptions {
+        actor_id,
+        transport,
+        learner_url: args.learner,
+        token: proto::auth::token_from_env(),
+        envs: args.envs,
+        seed,
+        action_noise_sigma: args.action_noise_sigma,
+        batch_transitions: args.batch_transitions.max(1),
+        device: tch::Device::Cpu,
+        max_env_steps: args.max_env_steps,
+    };
+    let world = Arc::new(World::generate(args.world, args.world_seed));
+    // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's
+    // main future; the policy and report tasks run on the worker threads.
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let summary = runtime.block_on(async {
+        let (stop_tx, stop) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            proto::serve::shutdown_signal().await;
+            let _ = stop_tx.send(true);
+        });
+        crate::run::run(world, options, stop).await
+    })?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}

@@ -1,0 +1,90 @@
+//! The policy an actor flies with: the learner's network (batched, no_grad inference) or, during
+//! TD3's warm-up, uniform random actions.
+
+use anyhow::{Context, Result};
+use learner::Actor;
+use proto::domain::PolicyWeights;
+use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
+use tch::{Device, Kind, Tensor, nn};
+
+/// One policy version, ready to act.
+pub struct LoadedPolicy {
+    /// Version the learner gave it.
+    pub version: u64,
+    network: Option<(nn::VarStore, Actor)>,
+}
+
+impl std::fmt::Debug for LoadedPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LoadedPolicy").field("version", &self.version).field("random", &self.network.is_none()).finish()
+    }
+}
+
+impl LoadedPolicy {
+    /// Builds the network from broadcast weights (or the random-exploration marker).
+    pub fn from_weights(weights: &PolicyWeights, device: Device) -> Result<LoadedPolicy> {
+        if weights.explore_randomly {
+            return Ok(LoadedPolicy { version: weights.version, network: None });
+        }
+        Ok(LoadedPolicy { version: weights.version, network: Some(load_network(&weights.safetensors, device)?) })
+    }
+
+    /// Loads a policy file written by the learner (`policy.safetensors` in a run directory).
+    pub fn from_file(path: &std::path::Path, device: Device) -> Result<LoadedPolicy> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading policy weights {}", path.display()))?;
+        let network = load_network(&bytes, device).with_context(|| format!("{} is not a td3fd policy", path.display()))?;
+        Ok(LoadedPolicy { version: 0, network: Some(network) })
+    }
+
+    /// Whether this version explores uniformly at random.
+    pub fn is_random(&self) -> bool {
+        self.network.is_none()
+    }
+
+    /// Deterministic actions for a batch of observations (`None` for the random policy).
+    pub fn act_batch(&self, observations: &[&Observation]) -> Option<Vec<Action>> {
+        let (vs, actor) = self.network.as_ref()?;
+        let n = observations.len() as i64;
+        let device = vs.device();
+        let depth: Vec<u8> = observations.iter().flat_map(|o| o.depth.iter().copied()).collect();
+        let state: Vec<f32> = observations.iter().flat_map(|o| o.state).collect();
+        let out = tch::no_grad(|| {
+            let depth = Tensor::from_slice(&depth).reshape([n, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]).to(device).to_kind(Kind::Float) / 255.0;
+            let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
+            actor.forward(&depth, &state).to_device(Device::Cpu)
+        });
+        let flat = Vec::<f32>::try_from(out.flatten(0, -1)).expect("float actions");
+        Some(flat.chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2]]).collect())
+    }
+}
+
+fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
+    let vs = nn::VarStore::new(device);
+    let actor = Actor::new(&(vs.root() / "actor"));
+    learner::td3fd::load_safetensors(&vs, bytes)?;
+    Ok((vs, actor))
+}
+
+/// A learned policy as a [`sim::Policy`], for `td3fd eval` (no noise).
+#[derive(Debug)]
+pub struct NetworkPolicy {
+    policy: LoadedPolicy,
+    name: String,
+}
+
+impl NetworkPolicy {
+    /// Wraps a loaded network under `name` (shown in tables).
+    pub fn new(policy: LoadedPolicy, name: impl Into<String>) -> NetworkPolicy {
+        NetworkPolicy { policy, name: name.into() }
+    }
+}
+
+impl sim::Policy for NetworkPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn act(&mut self, _env: &Env, observation: &Observation) -> Action {
+        self.policy.act_batch(&[observation]).and_then(|a| a.into_iter().next()).expect("a network policy acts")
+    }
+}

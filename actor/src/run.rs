@@ -1,0 +1,283 @@
+//! The actor loop: several environments stepped together, one batched forward pass per step,
+//! Gaussian exploration noise, transitions to the replay server, policy updates from the learner,
+//! episode reports back to it.
+//!
+//! Tasks: the **policy** task keeps a `StreamPolicy` stream open (reconnecting with backoff) and
+//! swaps in each new version; the **report** task sends finished episodes every second (kept and
+//! retried when the learner is away); the main loop steps the environments and writes through a
+//! [`Writer`] (gRPC or iceoryx2), which keeps unacknowledged batches and resends them. On
+//! shutdown the loop stops stepping, flushes (bounded) and returns its counters.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use proto::domain::{EpisodeReport, PolicyWeights};
+use proto::v1;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use replay_server::client::Writer;
+use sim::{Env, EnvConfig, Observation, Transition, World};
+use tch::Device;
+use tokio::sync::watch;
+use tracing::{info, warn};
+
+use crate::policy::LoadedPolicy;
+
+/// Which transport the actor writes transitions over.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Transport {
+    /// gRPC to this URL.
+    Grpc(String),
+    /// iceoryx2 shared memory, this service name.
+    Iceoryx2(String),
+}
+
+/// Everything an actor process needs.
+#[derive(Debug, Clone)]
+pub struct ActorOptions {
+    /// Identity (sequence numbers, reports, status).
+    pub actor_id: String,
+    /// Where transitions go.
+    pub transport: Transport,
+    /// Learner URL (policy stream, episode reports).
+    pub learner_url: String,
+    /// Bearer token for both services.
+    pub token: Option<String>,
+    /// Environments stepped together.
+    pub envs: usize,
+    /// Seed of this actor's episodes and noise.
+    pub seed: u64,
+    /// σ of the Gaussian exploration noise.
+    pub action_noise_sigma: f64,
+    /// Transitions per insert batch (an environment's batch also goes at episode end).
+    pub batch_transitions: usize,
+    /// Inference device.
+    pub device: Device,
+    /// Stop after this many env steps (all environments together); `None` = until shutdown.
+    pub max_env_steps: Option<u64>,
+}
+
+/// What an actor did, reported at exit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ActorSummary {
+    /// Env steps taken.
+    pub env_steps: u64,
+    /// Transitions the replay server acknowledged.
+    pub acked_transitions: u64,
+    /// Transitions still unacknowledged at exit (0 after a successful flush).
+    pub unacked_batches: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Highest policy version acted with.
+    pub policy_version: u64,
+}
+
+/// splitmix64: distinct, reproducible episode seeds from (actor seed, env, episode).
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed of episode `episode` of environment `env` of an actor seeded `seed`.
+pub fn episode_seed(seed: u64, env: usize, episode: u64) -> u64 {
+    mix(mix(seed) ^ mix(((env as u64) << 40) ^ episode))
+}
+
+struct Slot {
+    env: Env,
+    observation: Observation,
+    pending: Vec<Transition>,
+    episode: u64,
+    seed: u64,
+    reward: f32,
+}
+
+/// Runs the actor until `stop` turns true (or `max_env_steps`).
+pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
+    let mut writer = match &options.transport {
+        Transport::Grpc(url) => Writer::Grpc(replay_server::client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
+        Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, &options.actor_id)?),
+    };
+    let policy: Arc<Mutex<Option<LoadedPolicy>>> = Arc::default();
+    tokio::spawn(policy_loop(options.clone(), policy.clone(), stop.clone()));
+    let reports: Arc<Mutex<Vec<EpisodeReport>>> = Arc::default();
+    let reporter = tokio::spawn(report_loop(options.clone(), reports.clone(), stop.clone()));
+
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(options.seed));
+    let normal = rand_distr_normal(options.action_noise_sigma);
+    let mut slots: Vec<Slot> = (0..options.envs.max(1))
+        .map(|k| {
+            let mut env = Env::new(world.clone(), EnvConfig::default());
+            let seed = episode_seed(options.seed, k, 0);
+            let observation = env.reset(seed);
+            Slot { env, observation, pending: Vec::new(), episode: 0, seed, reward: 0.0 }
+        })
+        .collect();
+    let mut summary = ActorSummary::default();
+    let mut waiting_since = Some(Instant::now());
+    let mut last_log = Instant::now();
+    info!(actor = %options.actor_id, envs = slots.len(), transport = ?options.transport, "actor started; waiting for the first policy");
+
+    while !*stop.borrow() && options.max_env_steps.is_none_or(|m| summary.env_steps < m) {
+        // Inference holds the lock for one forward pass; the policy task swaps versions between.
+        let decided = policy.lock().expect("policy lock").as_ref().map(|p| (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| &s.observation).collect::<Vec<_>>())));
+        let Some((version, random, actions)) = decided else {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+                _ = stop.changed() => {}
+            }
+            continue;
+        };
+        if let Some(since) = waiting_since.take() {
+            info!(version, random, waited_s = since.elapsed().as_secs_f64(), "first policy received; flying");
+        }
+        summary.policy_version = summary.policy_version.max(version);
+        let actions: Vec<[f32; 3]> = match actions {
+            Some(actions) => actions
+                .into_iter()
+                .map(|a| a.map(|x| (x + normal(&mut rng)).clamp(-1.0, 1.0)))
+                .collect(),
+            None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
+        };
+        for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
+            let step = slot.env.step(&action);
+            summary.env_steps += 1;
+            slot.reward += step.reward;
+            let observation = std::mem::replace(&mut slot.observation, step.observation.clone());
+            slot.pending.push(Transition {
+                observation,
+                action,
+                reward: step.reward,
+                next_observation: step.observation,
+                terminated: step.terminated,
+                truncated: step.truncated,
+                is_demo: false,
+            });
+            let done = step.terminated || step.truncated;
+            if done {
+                reports.lock().expect("reports lock").push(EpisodeReport {
+                    actor_id: options.actor_id.clone(),
+                    policy_version: version,
+                    seed: slot.seed,
+                    outcome: step.info.outcome.unwrap_or(sim::EpisodeOutcome::Timeout),
+                    total_reward: slot.reward,
+                    steps: step.info.steps,
+                    path_length: step.info.path_length,
+                });
+                summary.episodes += 1;
+                slot.episode += 1;
+                slot.seed = episode_seed(options.seed, index, slot.episode);
+                slot.observation = slot.env.reset(slot.seed);
+                slot.reward = 0.0;
+            }
+            if done || slot.pending.len() >= options.batch_transitions {
+                let batch = std::mem::take(&mut slot.pending);
+                writer.send(batch, version).await;
+            }
+        }
+        if last_log.elapsed() > Duration::from_secs(10) {
+            info!(actor = %options.actor_id, env_steps = summary.env_steps, episodes = summary.episodes, acked = writer.acked_transitions(), policy_version = summary.policy_version, "actor progress");
+            last_log = Instant::now();
+        }
+    }
+
+    // Shutdown: what was stepped goes out, then wait (bounded) for the acks.
+    for slot in &mut slots {
+        let batch = std::mem::take(&mut slot.pending);
+        writer.send(batch, summary.policy_version).await;
+    }
+    if tokio::time::timeout(Duration::from_secs(15), writer.flush()).await.is_err() {
+        warn!(actor = %options.actor_id, unacked = writer.unacked(), "replay server did not acknowledge everything before the deadline");
+    }
+    summary.acked_transitions = writer.acked_transitions();
+    summary.unacked_batches = writer.unacked() as u64;
+    let _ = tokio::time::timeout(Duration::from_secs(5), reporter).await;
+    info!(actor = %options.actor_id, env_steps = summary.env_steps, acked = summary.acked_transitions, episodes = summary.episodes, "actor stopped");
+    Ok(summary)
+}
+
+/// A sampler of N(0, σ) from two uniforms (Box–Muller), so no extra distribution crate is needed.
+fn rand_distr_normal(sigma: f64) -> impl Fn(&mut ChaCha8Rng) -> f32 {
+    move |rng: &mut ChaCha8Rng| {
+        let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.r#gen();
+        (sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+    }
+}
+
+/// Keeps a policy stream open and swaps each new version in.
+async fn policy_loop(options: ActorOptions, policy: Arc<Mutex<Option<LoadedPolicy>>>, mut stop: watch::Receiver<bool>) {
+    let mut backoff = Duration::from_millis(200);
+    let mut have = 0u64;
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        let opened = async {
+            let mut client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await?;
+            anyhow::Ok(client.stream_policy(v1::PolicyRequest { actor_id: options.actor_id.clone(), have_version: have }).await?.into_inner())
+        };
+        let mut stream = match opened.await {
+            Ok(s) => s,
+            Err(e) => {
+                warn!(actor = %options.actor_id, error = %e, retry_in_ms = backoff.as_millis() as u64, "cannot reach the learner; retrying");
+                tokio::select! { _ = tokio::time::sleep(backoff) => {}, _ = stop.changed() => return }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        };
+        backoff = Duration::from_millis(200);
+        loop {
+            let message = tokio::select! { m = stream.message() => m, _ = stop.changed() => return };
+            match message {
+                Ok(Some(update)) => match PolicyWeights::try_from(update) {
+                    Ok(weights) => match LoadedPolicy::from_weights(&weights, options.device) {
+                        Ok(loaded) => {
+                            have = loaded.version;
+                            *policy.lock().expect("policy lock") = Some(loaded);
+                        }
+                        Err(e) => warn!(version = weights.version, error = %e, "policy update not usable; keeping the previous one"),
+                    },
+                    Err(e) => warn!(error = %e, "malformed policy update"),
+                },
+                Ok(None) => break,
+                Err(status) => {
+                    warn!(code = ?status.code(), message = status.message(), "policy stream ended; reconnecting");
+                    break;
+                }
+            }
+        }
+        tokio::select! { _ = tokio::time::sleep(backoff) => {}, _ = stop.changed() => return }
+    }
+}
+
+/// Sends finished episodes to the learner every second; keeps them while it is away.
+async fn report_loop(options: ActorOptions, reports: Arc<Mutex<Vec<EpisodeReport>>>, mut stop: watch::Receiver<bool>) {
+    let mut client = None;
+    loop {
+        let stopping = tokio::select! { _ = tokio::time::sleep(Duration::from_secs(1)) => false, _ = stop.changed() => true };
+        let batch: Vec<EpisodeReport> = std::mem::take(&mut *reports.lock().expect("reports lock"));
+        if !batch.is_empty() {
+            if client.is_none() {
+                client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await.ok();
+            }
+            let request = v1::ReportEpisodesRequest { episodes: batch.iter().map(v1::EpisodeReport::from).collect() };
+            let sent = match client.as_mut() {
+                Some(c) => c.report_episodes(request).await.is_ok(),
+                None => false,
+            };
+            if !sent {
+                client = None;
+                let mut r = reports.lock().expect("reports lock");
+                let newer = std::mem::take(&mut *r);
+                *r = batch.into_iter().chain(newer).collect();
+            }
+        }
+        if stopping || *stop.borrow() {
+            return;
+        }
+    }
+}

@@ -1,0 +1,48 @@
+//! The learner's command line, shared by the `learner` binary and `td3fd learner`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+use crate::config::TrainConfig;
+use crate::train::LearnerOptions;
+
+/// TD3fD learner: trains on batches from the replay server and streams policy weights to actors.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// gRPC address of the learner service.
+    #[arg(long, env = "TD3FD_LEARNER_ADDR", default_value = "127.0.0.1:50052")]
+    pub addr: String,
+    /// Prometheus metrics address (`/metrics`); empty = off.
+    #[arg(long, env = "TD3FD_LEARNER_METRICS_ADDR", default_value = "127.0.0.1:9152")]
+    pub metrics_addr: String,
+    /// Replay server URL.
+    #[arg(long, env = "TD3FD_REPLAY_URL", default_value = "http://127.0.0.1:50051")]
+    pub replay: String,
+    /// Run directory: checkpoints (resumed at start), TensorBoard logs, config, latest policy.
+    #[arg(long, env = "TD3FD_RUN_DIR", default_value = "runs/learner")]
+    pub run_dir: PathBuf,
+    /// Training configuration (TOML); missing keys take the paper's defaults.
+    #[arg(long, env = "TD3FD_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Override one configuration key (`--set batch_size=64`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+/// Runs the learner until SIGTERM or Ctrl-C (logging is the caller's).
+pub fn main(args: Args) -> Result<()> {
+    tokio::runtime::Runtime::new()?.block_on(serve_args(args))
+}
+
+async fn serve_args(args: Args) -> Result<()> {
+    let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
+    let metrics = if args.metrics_addr.is_empty() {
+        None
+    } else {
+        Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
+    };
+    let options = LearnerOptions { config, replay_url: args.replay, token: proto::auth::token_from_env(), run_dir: args.run_dir };
+    crate::train::run(listener, metrics, options, proto::serve::shutdown_signal()).await
+}

@@ -1,0 +1,80 @@
+//! The replay server's command line, shared by the `replay-server` binary and `td3fd replay-server`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+
+use crate::{RateLimiterConfig, ReplayConfig};
+
+/// TD3fD replay server: gRPC intake from actors, sampling for the learner, snapshots.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// gRPC address.
+    #[arg(long, env = "TD3FD_REPLAY_ADDR", default_value = "127.0.0.1:50051")]
+    pub addr: String,
+    /// Prometheus metrics address (`/metrics`); empty = off.
+    #[arg(long, env = "TD3FD_REPLAY_METRICS_ADDR", default_value = "127.0.0.1:9151")]
+    pub metrics_addr: String,
+    /// FIFO capacity in transitions.
+    #[arg(long, default_value_t = 50_000)]
+    pub buffer_size: usize,
+    /// Keep demonstrations forever instead of evicting them like other transitions.
+    #[arg(long)]
+    pub pin_demos: bool,
+    /// Demonstration file to preload (ignored when a snapshot is restored).
+    #[arg(long, env = "TD3FD_DEMOS")]
+    pub demos: Option<PathBuf>,
+    /// Snapshot file: restored at start, written periodically, on request and on SIGTERM.
+    #[arg(long, env = "TD3FD_REPLAY_SNAPSHOT")]
+    pub snapshot: Option<PathBuf>,
+    /// Seconds between automatic snapshots (0 = only on request and at shutdown).
+    #[arg(long, default_value_t = 300)]
+    pub snapshot_interval_s: u64,
+    /// Transitions held before any batch is sampled.
+    #[arg(long, default_value_t = 128)]
+    pub min_size_to_sample: usize,
+    /// Batches per inserted transition (1 = one update per environment step; 0 = off).
+    #[arg(long, default_value_t = 1.0)]
+    pub samples_per_insert: f64,
+    /// How far, in batches, sampling and inserting may drift apart.
+    #[arg(long, default_value_t = 256.0)]
+    pub error_buffer: f64,
+    /// Seed of the sampler.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also accept inserts over iceoryx2 shared memory (same host) under this service name.
+    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", num_args = 0..=1, default_missing_value = crate::shm::SERVICE_NAME)]
+    pub iceoryx2: Option<String>,
+}
+
+/// Runs the replay server until SIGTERM or Ctrl-C (logging is the caller's).
+pub fn main(args: Args) -> Result<()> {
+    tokio::runtime::Runtime::new()?.block_on(serve_args(args))
+}
+
+async fn serve_args(args: Args) -> Result<()> {
+
+    let config = ReplayConfig {
+        buffer_size: args.buffer_size,
+        pin_demos: args.pin_demos,
+        rate_limiter: RateLimiterConfig {
+            min_size_to_sample: args.min_size_to_sample,
+            samples_per_insert: args.samples_per_insert,
+            error_buffer: args.error_buffer,
+        },
+        demos: args.demos,
+        snapshot_path: args.snapshot,
+        snapshot_interval: (args.snapshot_interval_s > 0).then(|| Duration::from_secs(args.snapshot_interval_s)),
+        seed: args.seed,
+        iceoryx2_service: args.iceoryx2,
+        ..ReplayConfig::default()
+    };
+    let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
+    let metrics = if args.metrics_addr.is_empty() {
+        None
+    } else {
+        Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
+    };
+    crate::run(listener, metrics, config, proto::auth::token_from_env(), proto::serve::shutdown_signal()).await
+}

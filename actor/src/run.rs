@@ -189,7 +189,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
         let batch = std::mem::take(&mut slot.pending);
         writer.send(batch, summary.policy_version).await;
     }
-    if tokio::time::timeout(Duration::from_secs(15), writer.flush()).await.is_err() {
+    if tokio::time::timeout(Duration::from_secs(30), writer.flush()).await.is_err() {
         warn!(actor = %options.actor_id, unacked = writer.unacked(), "replay server did not acknowledge everything before the deadline");
     }
     summary.acked_transitions = writer.acked_transitions();

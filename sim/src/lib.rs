@@ -28,7 +28,7 @@ pub mod world;
 pub use demos::Demonstrations;
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
 pub use expert::{Expert, ExpertConfig};
-pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, evaluate};
+pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
 pub use transition::{
     ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField,
     Observation, STATE_DIM, SampleBatch, Transition,

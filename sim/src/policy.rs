@@ -36,6 +36,30 @@ impl Policy for StraightLine {
     }
 }
 
+/// Uniform random actions in [-1, 1]³ (what an untrained policy does; TD3's warm-up), seeded.
+#[derive(Debug, Clone)]
+pub struct UniformRandom {
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl UniformRandom {
+    /// A random policy whose action sequence is fixed by `seed`.
+    pub fn new(seed: u64) -> Self {
+        UniformRandom { rng: rand::SeedableRng::seed_from_u64(seed) }
+    }
+}
+
+impl Policy for UniformRandom {
+    fn name(&self) -> &str {
+        "random"
+    }
+
+    fn act(&mut self, _env: &Env, _observation: &Observation) -> Action {
+        use rand::Rng;
+        [self.rng.gen_range(-1.0..=1.0), self.rng.gen_range(-1.0..=1.0), self.rng.gen_range(-1.0..=1.0)]
+    }
+}
+
 /// Climbs to `altitude` over take-off, flies straight over everything, then descends onto the goal.
 #[derive(Debug, Clone, Copy)]
 pub struct ClimbThenStraight {

@@ -327,7 +327,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         let _ = Command::new("kill").args(["-TERM", &a.child.id().to_string()]).status();
     }
     for a in &mut actors {
-        a.terminate(Duration::from_secs(20));
+        a.terminate(Duration::from_secs(40));
     }
     let finished = outcome.as_ref().is_ok_and(|f| *f);
     learner.terminate(Duration::from_secs(60));

@@ -98,6 +98,8 @@ enum PolicyChoice {
     StraightLine,
     /// Climb to 14 m, then straight at the goal (a baseline).
     ClimbThenStraight,
+    /// Uniform random actions (what an untrained policy flies like).
+    Random,
 }
 
 #[derive(Debug, Args)]
@@ -198,6 +200,7 @@ fn eval(args: &Eval) -> Result<()> {
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),
         (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
+        (None, PolicyChoice::Random) => Box::new(sim::UniformRandom::new(args.seed)),
     };
     let bar = progress(args.episodes as u64, "evaluating");
     let records = (0..args.episodes as u64)

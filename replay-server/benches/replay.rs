@@ -1,4 +1,5 @@
-//! Replay-server throughput over gRPC: inserts from 1 and 4 client processes, and mini-batches
+//! Replay-server throughput: inserts from 1 and 4 client processes over gRPC and over iceoryx2,
+//! and mini-batches
 //! of 128 per second on the streaming sample path.
 //!
 //! `cargo bench -p replay-server --bench replay` prints one JSON line. The server runs in its own
@@ -29,11 +30,15 @@ fn transitions(tag: u64, n: usize) -> Vec<Transition> {
         .collect()
 }
 
-/// Client role: insert for SECONDS, print the number of acknowledged transitions.
+/// Client role: insert for SECONDS, print the number of acknowledged transitions. `url` is a
+/// gRPC URL or `iceoryx2:<service name>`.
 fn client(url: &str, id: &str) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
-        let mut writer = replay_server::client::ReplayWriter::new(url, None, id).unwrap();
+        let mut writer = match url.strip_prefix("iceoryx2:") {
+            Some(name) => replay_server::client::Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, id).unwrap()),
+            None => replay_server::client::Writer::Grpc(replay_server::client::ReplayWriter::new(url, None, id).unwrap()),
+        };
         let batch = transitions(7, 64);
         let start = Instant::now();
         while start.elapsed().as_secs_f64() < SECONDS {
@@ -75,8 +80,9 @@ fn main() {
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
     drop(listener);
+    let shm = format!("td3fd-bench/{}/intake", std::process::id());
     let mut server = Command::new(env!("CARGO_BIN_EXE_replay-server"))
-        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0", "--snapshot-interval-s", "0"])
+        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0", "--snapshot-interval-s", "0", "--iceoryx2", &shm])
         .env("RUST_LOG", "warn")
         .spawn()
         .unwrap();
@@ -94,6 +100,9 @@ fn main() {
 
     let insert_1 = insert_rate(&url, 1);
     let insert_4 = insert_rate(&url, 4);
+    let shm_url = format!("iceoryx2:{shm}");
+    let shm_1 = insert_rate(&shm_url, 1);
+    let shm_4 = insert_rate(&shm_url, 4);
 
     let sample_rate = rt.block_on(async {
         use proto::v1;
@@ -142,6 +151,10 @@ fn main() {
             "insert_transitions_per_second_1_process": insert_1.round(),
             "insert_transitions_per_second_4_processes": insert_4.round(),
             "sample_batches_of_128_per_second": (sample_rate * 10.0).round() / 10.0,
+            "iceoryx2_insert_transitions_per_second_1_publisher": shm_1.round(),
+            "iceoryx2_insert_transitions_per_second_4_publishers": shm_4.round(),
+            "ratio_iceoryx2_to_grpc_1": (shm_1 / insert_1 * 100.0).round() / 100.0,
+            "ratio_iceoryx2_to_grpc_4": (shm_4 / insert_4 * 100.0).round() / 100.0,
             "reverb": reverb,
             "ratio_insert_1_process": ratio(insert_1, "insert_items_per_second_1_process"),
             "ratio_insert_4_processes": ratio(insert_4, "insert_items_per_second_4_processes"),

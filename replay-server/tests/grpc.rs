@@ -335,3 +335,25 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
     let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).unwrap();
     assert_eq!(buffer.len(), 20);
 }
+
+/// Same-host actors over iceoryx2 shared memory and remote ones over gRPC fill one buffer, each
+/// batch acknowledged once (malformed shared-memory batches: `shm::tests`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn iceoryx2_and_grpc_feed_one_buffer() {
+    let name = format!("td3fd-test/{}/grpc-and-shm", std::process::id());
+    let server = Server::start(ReplayConfig { iceoryx2_service: Some(name.clone()), ..open_config() }).await;
+    let mut grpc = replay_server::client::ReplayWriter::new(&format!("http://{}", server.addr), Some(TOKEN.into()), "grpc-actor").unwrap();
+    let mut shm = replay_server::shm::ShmWriter::new(&name, "shm-actor").unwrap();
+    for k in 0..5u8 {
+        grpc.send(episode(k, 20), 1).await;
+        shm.send(episode(100 + k, 30), 1).await;
+    }
+    grpc.flush().await;
+    shm.flush().await;
+    assert_eq!((grpc.acked_transitions(), shm.acked_transitions()), (100, 150));
+    let stats = server.replay.stats();
+    assert_eq!((stats.size, stats.actor_inserts_total, stats.duplicates_total), (250, 250, 0));
+    // Frames are still stored once per step over shared memory: ≈ one frame per transition.
+    assert!(stats.bytes_per_transition < 1.2 * DEPTH_FRAME_BYTES as f64 + 200.0, "{}", stats.bytes_per_transition);
+    server.stop().await;
+}

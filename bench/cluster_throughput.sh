@@ -9,6 +9,14 @@ td3fd="$root/target/release/td3fd"
 window=${1:-30}
 shift || true
 field() { python3 -c "import json,sys; print(json.load(sys.stdin)['$1'])"; }
+# The learner's status as JSON, retried while the learner is busy starting.
+status() {
+  for _ in $(seq 20); do
+    if out=$("$td3fd" status --learner "$1" --json 2>/dev/null); then echo "$out"; return 0; fi
+    sleep 0.5
+  done
+  return 1
+}
 echo "| actors | env steps/s | updates/s |"
 echo "|---|---|---|"
 for n in 1 2 4; do
@@ -17,14 +25,14 @@ for n in 1 2 4; do
   pid=$!
   url=http://127.0.0.1:50062
   for _ in $(seq 600); do
-    phase=$("$td3fd" status --learner $url --json 2>/dev/null | field phase || true)
+    phase=$(status $url | field phase || true)
     [ "$phase" = reinforcement ] && break
     sleep 1
   done
   sleep 5
-  s0=$("$td3fd" status --learner $url --json); t0=$(date +%s.%N)
+  s0=$(status $url); t0=$(date +%s.%N)
   sleep "$window"
-  s1=$("$td3fd" status --learner $url --json); t1=$(date +%s.%N)
+  s1=$(status $url); t1=$(date +%s.%N)
   python3 - "$n" "$t0" "$t1" <<PY
 import json, sys
 a, b = json.loads('''$s0'''), json.loads('''$s1''')

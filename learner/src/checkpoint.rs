@@ -6,12 +6,11 @@
 //! metadata key `td3fd` ([`CheckpointMeta`]). safetensors checks the header and every tensor's
 //! extent when it parses; the metadata's `format` and `version` reject foreign files.
 //!
-//! Writing goes to `<path>.tmp`, is synced, and renamed over `<path>`: a crash or `kill -9` at any
-//! point leaves the previous checkpoint whole.
+//! Writing goes through [`sim::files::write_atomic`]: a crash or `kill -9` at any point leaves
+//! the previous checkpoint whole.
 
 use std::collections::HashMap;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail, ensure};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -86,28 +85,9 @@ pub fn tensor_from(st: &SafeTensors<'_>, name: &str) -> Result<Tensor> {
     })
 }
 
-/// Writes `path` atomically (staged at `<path>.tmp`, synced, renamed, directory synced); returns
-/// the bytes written.
+/// Writes `path` atomically ([`sim::files::write_atomic`]); the error names the file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<u64> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = tmp_path(path);
-    {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).and_then(|()| f.sync_all()).with_context(|| format!("writing {}", tmp.display()))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(bytes.len() as u64)
-}
-
-/// Where a checkpoint is staged before its rename.
-pub fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
+    sim::files::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Writes a checkpoint of `tensors` with `meta` to `path`; returns the bytes written.
@@ -181,7 +161,7 @@ mod tests {
         assert_eq!(Vec::<f32>::try_from(c.tensor("a").unwrap()).unwrap(), vec![1.5, -2.0]);
         assert_eq!(c.tensor("n").unwrap().int64_value(&[0]), 42);
         assert!(c.tensor("missing").unwrap_err().to_string().contains("missing"));
-        assert!(!tmp_path(&path).exists());
+        assert!(!sim::files::staging_path(&path).exists());
 
         // Truncated, foreign and future files are refused with the reason.
         let bytes = std::fs::read(&path).unwrap();

@@ -15,7 +15,6 @@
 //! Reading checks magic, version, length and checksum before parsing, validates every field, and
 //! builds a fresh buffer: a corrupt or foreign file is an error, never a half-loaded buffer.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, STATE_DIM};
@@ -139,28 +138,12 @@ pub fn encode(e: &Exported) -> Vec<u8> {
 
 /// Writes a snapshot atomically; returns its size in bytes.
 pub fn write(path: &Path, exported: &Exported) -> Result<u64, SnapshotError> {
-    let bytes = encode(exported);
-    let io = |source| SnapshotError::Io { path: path.to_owned(), source };
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io)?;
-    let tmp = tmp_path(path);
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(&bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(bytes.len() as u64)
+    sim::files::write_atomic(path, &encode(exported)).map_err(|source| SnapshotError::Io { path: path.to_owned(), source })
 }
 
 /// Where a snapshot is staged before its rename.
 pub fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
+    sim::files::staging_path(path)
 }
 
 /// Reads a snapshot into a new buffer with the given capacity and pinning (the snapshot's own are

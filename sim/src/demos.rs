@@ -132,13 +132,7 @@ impl Demonstrations {
         metadata.insert("transitions".into(), n.to_string());
         let bytes = safetensors::serialize(views, &Some(metadata))
             .map_err(|e| DemoError::Invalid { path: shown.clone(), message: format!("cannot serialise: {e:?}") })?;
-        let tmp = path.with_extension("safetensors.tmp");
-        let io = |source| DemoError::Io { path: shown.clone(), source };
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(io)?;
-        }
-        std::fs::write(&tmp, bytes).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        crate::files::write_atomic(path, &bytes).map(|_| ()).map_err(|source| DemoError::Io { path: shown.clone(), source })
     }
 
     /// Reads and validates a file written by [`Demonstrations::save`] (or by anyone following the

@@ -19,6 +19,7 @@ pub mod camera;
 pub mod demos;
 pub mod env;
 pub mod expert;
+pub mod files;
 pub mod math;
 pub mod policy;
 pub mod shapes;

@@ -24,8 +24,9 @@ use proto::v1;
 use sim::{Env, EnvConfig, Expert, World, WorldKind};
 use tracing::{info, warn};
 
-/// Budgets of `--quick`: a look at every phase in minutes on a laptop CPU.
-const QUICK: [&str; 6] = ["imitation_updates=300", "bc_decay_steps=300", "total_timesteps=1500", "checkpoint_interval=200", "log_interval=20", "policy_broadcast_interval=25"];
+/// Budgets of `--quick`: every phase in a few minutes on a laptop CPU. λ decays over the whole
+/// short reinforcement phase, so the policy keeps what imitation taught it.
+const QUICK: [&str; 6] = ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
 
 #[derive(Debug, Args)]
 pub(crate) struct Train {
@@ -36,8 +37,8 @@ pub(crate) struct Train {
     /// `--quick` and the file.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
-    /// Short budgets for a quick look (300 imitation updates, 1 500 env steps, 5 demonstration
-    /// episodes, 10 evaluation episodes) instead of the paper's.
+    /// Short budgets for a quick look (1 000 imitation updates, 1 500 env steps, 10 evaluation
+    /// episodes) instead of the paper's.
     #[arg(long)]
     quick: bool,
     /// Run directory (default: runs/<unix time>).
@@ -106,7 +107,7 @@ impl Proc {
             }
             std::thread::sleep(Duration::from_millis(50));
         }
-        warn!(process = %self.name, "did not stop in time; killing it");
+        info!(process = %self.name, "did not stop within its grace period; killing it");
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
@@ -175,7 +176,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, config.to_toml())?;
     let world = Arc::new(World::generate(args.world, 0));
-    let demo_episodes = args.demo_episodes.unwrap_or(if args.quick { 5 } else { 10 });
+    let demo_episodes = args.demo_episodes.unwrap_or(10);
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = args.world.name(), actors = args.actors, iceoryx2_actors = args.iceoryx2_actors, "starting the local cluster");
 
@@ -323,13 +324,18 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     // Close the status connection first: a server's graceful shutdown waits for open connections.
     drop(client);
     drop(rt);
+    let finished = outcome.as_ref().is_ok_and(|f| *f);
     for a in &mut actors {
         let _ = Command::new("kill").args(["-TERM", &a.child.id().to_string()]).status();
     }
+    // Stopped mid-run, actors flush what they stepped (the learner still samples, so the rate
+    // limiter lets it in). After the last update nothing samples any more: what they still hold
+    // is not needed, so they get a short grace.
+    let grace = if finished { Duration::from_secs(5) } else { Duration::from_secs(40) };
+    let deadline = Instant::now() + grace;
     for a in &mut actors {
-        a.terminate(Duration::from_secs(40));
+        a.terminate(deadline.saturating_duration_since(Instant::now()));
     }
-    let finished = outcome.as_ref().is_ok_and(|f| *f);
     learner.terminate(Duration::from_secs(60));
     replay.terminate(Duration::from_secs(60));
     let finished = finished && outcome?;

@@ -65,7 +65,7 @@ pub struct ActorSummary {
     pub env_steps: u64,
     /// Transitions the replay server acknowledged.
     pub acked_transitions: u64,
-    /// Transitions still unacknowledged at exit (0 after a successful flush).
+    /// Batches still unacknowledged at exit (0 after a successful flush).
     pub unacked_batches: u64,
     /// Episodes finished.
     pub episodes: u64,

@@ -14,7 +14,7 @@
 //! shutdown; at start the newest checkpoint in the run directory is resumed: same update step,
 //! phase, λ, networks, targets and optimiser moments.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -531,9 +531,4 @@ fn phase_rank(p: Phase) -> u8 {
         Phase::Reinforcement => 2,
         Phase::Finished => 3,
     }
-}
-
-/// Reads a checkpoint's metadata (for `td3fd status --checkpoint` and tests).
-pub fn checkpoint_meta(path: &Path) -> Result<CheckpointMeta> {
-    Ok(Checkpoint::read(path)?.meta)
 }

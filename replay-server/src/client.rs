@@ -15,18 +15,13 @@
 use std::collections::VecDeque;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use proto::auth::AttachBearer;
 use proto::domain::InsertBatch;
 use proto::v1;
-use proto::v1::replay_service_client::ReplayServiceClient;
 use sim::Transition;
 use tokio::sync::mpsc;
 use tonic::Streaming;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
 use tracing::{error, info, warn};
 
-type Client = ReplayServiceClient<InterceptedService<Channel, AttachBearer>>;
 
 /// An open insert stream.
 struct Link {
@@ -38,7 +33,7 @@ struct Link {
 
 /// Writes transitions to a replay server over gRPC, with acks, retries and dedupe.
 pub struct ReplayWriter {
-    endpoint: Endpoint,
+    url: String,
     token: Option<String>,
     actor_id: String,
     next_sequence: u64,
@@ -59,10 +54,10 @@ impl ReplayWriter {
     /// connects lazily, on the first send.
     pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
         proto::convert::validate_actor_id(actor_id)?;
-        let endpoint = proto::serve::endpoint(url)?;
+        proto::serve::endpoint(url)?; // a malformed URL is refused here, not at first send
         let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
         Ok(ReplayWriter {
-            endpoint,
+            url: url.to_owned(),
             token,
             actor_id: actor_id.to_owned(),
             next_sequence: start,
@@ -118,10 +113,7 @@ impl ReplayWriter {
 
     async fn try_pump(&mut self, in_flight: usize) -> anyhow::Result<()> {
         if self.link.is_none() {
-            let channel = self.endpoint.connect().await?;
-            let mut client: Client = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(self.token.as_deref())?)
-                .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
-                .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+            let mut client = proto::clients::replay(&self.url, self.token.as_deref()).await?;
             let (tx, rx) = mpsc::channel(64);
             let acks = client.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
             info!(actor = %self.actor_id, resending = self.unacked.len(), "connected to the replay server");

@@ -152,7 +152,10 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
     for i in 0..count {
         let field = |e: InvalidField| e.within(&format!("transitions[{i}]"));
         let flags = take(at, 1).map_err(field)?[0];
-        let floats: Vec<f32> = (0..STATE_DIM + ACTION_DIM + 1 + STATE_DIM).map(|k| f32_at(at + 4 + 4 * k)).collect::<Result<_, _>>().map_err(field)?;
+        let mut floats = [0f32; STATE_DIM + ACTION_DIM + 1 + STATE_DIM];
+        for (k, v) in floats.iter_mut().enumerate() {
+            *v = f32_at(at + 4 + 4 * k).map_err(field)?;
+        }
         at += META;
         let next_depth = take(at, DEPTH_FRAME_BYTES).map_err(field)?.to_vec();
         at += DEPTH_FRAME_BYTES;

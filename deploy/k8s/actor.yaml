@@ -1,0 +1,35 @@
+# Actors: stateless, as many as the learner can use. Each pod's name is its identity (episode
+# and noise seeds derive from it); transitions it has not had acknowledged are flushed on SIGTERM.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: actor
+  labels: {app.kubernetes.io/name: actor, app.kubernetes.io/part-of: td3fd}
+spec:
+  replicas: 2
+  selector:
+    matchLabels: {app.kubernetes.io/name: actor}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: actor, app.kubernetes.io/part-of: td3fd}
+    spec:
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true}
+      terminationGracePeriodSeconds: 45
+      containers:
+        - name: actor
+          image: td3fd
+          args: ["actor"]
+          env:
+            - name: TD3FD_REPLAY_URL
+              value: http://replay-server:50051
+            - name: TD3FD_LEARNER_URL
+              value: http://learner:50052
+            - name: TD3FD_WORLD
+              valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_WORLD}}
+            - name: TD3FD_ENVS
+              valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_ENVS}}
+            - name: TD3FD_TOKEN
+              valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
+          resources:
+            requests: {cpu: "1", memory: 512Mi}
+            limits: {memory: 1Gi}

@@ -1,0 +1,31 @@
+# The td3fd cluster on Kubernetes: `kubectl apply -k deploy/k8s` (after writing token.env, below).
+#
+#   replay-server  StatefulSet, 1 replica, a persistent volume for demonstrations and snapshots;
+#                  an init container records the expert's demonstrations on first start
+#   learner        StatefulSet, 1 replica, a persistent volume for checkpoints and TensorBoard logs
+#   actor          Deployment: `kubectl -n td3fd scale deployment/actor --replicas=N`
+#   td3fd-config   ConfigMap: world, limiter, learner overrides and the learner's TOML
+#   td3fd-token    Secret, generated from token.env (not in git):
+#                    printf 'token=%s\n' "$(od -An -N24 -tx1 /dev/urandom | tr -d ' \n')" > deploy/k8s/token.env
+#
+# Images: td3fd:latest and td3fd-replay-server:latest (deploy/build.sh); push them to your
+# registry and set `images:` below (or `kustomize edit set image`).
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+namespace: td3fd
+resources:
+  - namespace.yaml
+  - config.yaml
+  - replay-server.yaml
+  - learner.yaml
+  - actor.yaml
+secretGenerator:
+  - name: td3fd-token
+    envs: [token.env]
+generatorOptions:
+  disableNameSuffixHash: true
+images:
+  - name: td3fd
+    newTag: latest
+  - name: td3fd-replay-server
+    newTag: latest

@@ -1,0 +1,432 @@
+//! The compose cluster of `deploy/` on the local Docker engine, as an operator drives it:
+//! images built with `deploy/build.sh` (no registry: a debootstrap base when none can be pulled),
+//! `up` with two actors → the reinforcement phase with rising env steps → `--scale actor=4`: four
+//! distinct actors report episodes and the insert rate rises → one actor on iceoryx2 shared memory
+//! (profile `iceoryx2`) → one actor container killed, training goes on → the replay-server
+//! container restarted, back from its snapshot, training goes on → `down --volumes`.
+//! Status is read from the host, through the published ports, with `td3fd status` and its client.
+//!
+//! The images take the workspace's test build of `td3fd`, `replay-server` and `td3fd-health`
+//! (`cargo test --workspace` builds all three). Needs a Docker engine and `docker compose` or
+//! `docker-compose`; `TD3FD_SKIP_DOCKER_TESTS=1` leaves it out on a machine without them.
+//! Every wait is bounded; the cluster and the test images are removed even when it fails.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use proto::v1;
+
+const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
+const TOKEN: &str = "compose-test-token";
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn deploy_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .join("deploy")
+}
+
+/// Runs `command` to completion within `limit`, killing it past that.
+fn run_bounded(mut command: Command, limit: Duration, what: &str) -> Output {
+    let mut child = command
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{what}: {e}"));
+    let deadline = Instant::now() + limit;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!(
+                "{what}: still running after {limit:?}\n{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// One compose project, torn down with its volumes (and the test's images) when dropped.
+struct Cluster {
+    compose: Vec<String>,
+    project: String,
+    tag: String,
+    env: Vec<(&'static str, String)>,
+    learner_url: String,
+    replay_url: String,
+}
+
+impl Cluster {
+    fn command(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(&self.compose[0]);
+        c.args(&self.compose[1..])
+            .args(["--project-name", &self.project])
+            .args(args)
+            .current_dir(deploy_dir());
+        c.envs(self.env.iter().map(|(k, v)| (*k, v.as_str())));
+        c
+    }
+
+    /// Runs a compose command that must succeed within `limit`; returns its stdout.
+    fn compose(&self, args: &[&str], limit: Duration) -> String {
+        let what = format!("{} {}", self.compose.join(" "), args.join(" "));
+        let out = run_bounded(self.command(args), limit, &what);
+        assert!(
+            out.status.success(),
+            "{what} failed:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    fn container_ids(&self, service: &str) -> Vec<String> {
+        self.compose(&["ps", "-q", service], Duration::from_secs(60))
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .map(String::from)
+            .collect()
+    }
+
+    fn logs(&self, service: &str) -> String {
+        let out = run_bounded(
+            self.command(&["logs", "--no-color", service]),
+            Duration::from_secs(60),
+            "compose logs",
+        );
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    }
+
+    /// The last lines of every service's log, for a failure message.
+    fn all_logs(&self) -> String {
+        ["demos", "replay-server", "learner", "actor", "actor-shm"]
+            .iter()
+            .map(|s| {
+                let log = self.logs(s);
+                let tail: Vec<&str> = log.lines().rev().take(25).collect();
+                format!(
+                    "--- {s} ---\n{}",
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("{}", self.all_logs());
+        }
+        let _ = run_bounded(
+            self.command(&[
+                "--profile",
+                "iceoryx2",
+                "down",
+                "--volumes",
+                "--remove-orphans",
+                "--timeout",
+                "20",
+            ]),
+            Duration::from_secs(300),
+            "compose down",
+        );
+        for image in ["td3fd", "td3fd-replay-server"] {
+            let _ = Command::new("docker")
+                .args(["rmi", &format!("{image}:{}", self.tag)])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .status();
+        }
+    }
+}
+
+/// `docker compose` where the plugin is installed, else `docker-compose`; None without either.
+fn compose_program() -> Option<Vec<String>> {
+    let works = |args: &[&str]| {
+        Command::new(args[0])
+            .args(&args[1..])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if works(&["docker", "compose", "version"]) {
+        Some(vec!["docker".into(), "compose".into()])
+    } else if works(&["docker-compose", "version"]) {
+        Some(vec!["docker-compose".into()])
+    } else {
+        None
+    }
+}
+
+async fn learner_status(url: &str) -> Option<v1::LearnerStatus> {
+    let mut c = proto::clients::learner(url, Some(TOKEN)).await.ok()?;
+    c.status(v1::StatusRequest {})
+        .await
+        .ok()
+        .map(|r| r.into_inner())
+}
+
+async fn replay_stats(url: &str) -> Option<v1::ReplayStats> {
+    let mut c = proto::clients::replay(url, Some(TOKEN)).await.ok()?;
+    c.stats(v1::StatsRequest {})
+        .await
+        .ok()
+        .map(|r| r.into_inner())
+}
+
+async fn wait_for<T: std::fmt::Debug, F: std::future::Future<Output = Option<T>>>(
+    limit: Duration,
+    what: &str,
+    mut poll: impl FnMut() -> F,
+    done: impl Fn(&T) -> bool,
+) -> T {
+    let deadline = Instant::now() + limit;
+    let mut last = None;
+    while Instant::now() < deadline {
+        if let Some(value) = poll().await {
+            if done(&value) {
+                return value;
+            }
+            last = Some(value);
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    panic!("timed out after {limit:?} waiting for {what}; last seen {last:?}");
+}
+
+/// Transitions per second the actors insert, measured on the replay server over `window`.
+async fn insert_rate(replay_url: &str, window: Duration) -> f64 {
+    let before = replay_stats(replay_url).await.expect("replay stats");
+    let started = Instant::now();
+    tokio::time::sleep(window).await;
+    let after = replay_stats(replay_url).await.expect("replay stats");
+    (after.actor_inserts_total - before.actor_inserts_total) as f64
+        / started.elapsed().as_secs_f64()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
+    if std::env::var("TD3FD_SKIP_DOCKER_TESTS").is_ok_and(|v| v == "1") {
+        eprintln!("TD3FD_SKIP_DOCKER_TESTS=1: compose test left out");
+        return;
+    }
+    let compose = compose_program().expect("neither `docker compose` nor `docker-compose` works (set TD3FD_SKIP_DOCKER_TESTS=1 on a machine without Docker)");
+    let tag = format!("test-{}", std::process::id());
+
+    // Images from this build's binaries.
+    let binaries = Path::new(TD3FD).parent().unwrap();
+    let mut build = Command::new(deploy_dir().join("build.sh"));
+    build.args(["--binaries", &binaries.display().to_string(), "--tag", &tag]);
+    let out = run_bounded(build, Duration::from_secs(900), "deploy/build.sh");
+    let build_log = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "deploy/build.sh failed:\n{build_log}");
+    eprintln!("{build_log}");
+
+    let (learner_port, replay_port) = (free_port(), free_port());
+    let cluster = Cluster {
+        compose,
+        project: format!("td3fd-test-{}", std::process::id()),
+        tag: tag.clone(),
+        env: vec![
+            ("TD3FD_TOKEN", TOKEN.to_string()),
+            ("TD3FD_IMAGE_TAG", tag),
+            ("TD3FD_LEARNER_PORT", learner_port.to_string()),
+            ("TD3FD_REPLAY_PORT", replay_port.to_string()),
+            ("TD3FD_LEARNER_METRICS_PORT", free_port().to_string()),
+            ("TD3FD_REPLAY_METRICS_PORT", free_port().to_string()),
+            ("TD3FD_DEMO_EPISODES", "3".into()),
+            ("TD3FD_ENVS", "2".into()),
+            // On CPU the learner sets the pace: the limiter off lets more actors insert more.
+            ("TD3FD_SAMPLES_PER_INSERT", "0".into()),
+            ("TD3FD_LEARNER_SET", "imitation_updates=60 batch_size=64 bc_decay_steps=100000 total_timesteps=10000000 policy_broadcast_interval=10 threads=1 log_interval=20".into()),
+        ],
+        learner_url: format!("http://127.0.0.1:{learner_port}"),
+        replay_url: format!("http://127.0.0.1:{replay_port}"),
+    };
+    let (learner_url, replay_url) = (cluster.learner_url.clone(), cluster.replay_url.clone());
+    let learner = || learner_status(&learner_url);
+    let replay = || replay_stats(&replay_url);
+
+    // Two actors: imitation on the recorded demonstrations, then reinforcement with rising env steps.
+    cluster.compose(
+        &["up", "-d", "--scale", "actor=2"],
+        Duration::from_secs(600),
+    );
+    let s = wait_for(
+        Duration::from_secs(300),
+        "the reinforcement phase with env steps",
+        learner,
+        |s| s.phase == "reinforcement" && s.env_steps > 0,
+    )
+    .await;
+    wait_for(
+        Duration::from_secs(120),
+        "env steps to rise",
+        learner,
+        |t| t.env_steps > s.env_steps + 50,
+    )
+    .await;
+
+    // Status from the host, through the published ports.
+    let out = Command::new(TD3FD)
+        .args(["status", "--learner", &learner_url, "--replay", &replay_url])
+        .env("TD3FD_TOKEN", TOKEN)
+        .output()
+        .unwrap();
+    let shown = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && shown.contains("reinforcement") && shown.contains("inserts/s"),
+        "td3fd status:\n{shown}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = Command::new(TD3FD)
+        .args(["status", "--learner", &learner_url, "--replay", &replay_url])
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("token"),
+        "status without the token must be refused"
+    );
+
+    let rate_with_two = insert_rate(&replay_url, Duration::from_secs(30)).await;
+
+    // Four actors: four distinct identities report episodes; the insert rate rises.
+    cluster.compose(
+        &["up", "-d", "--no-recreate", "--scale", "actor=4"],
+        Duration::from_secs(300),
+    );
+    let s = wait_for(
+        Duration::from_secs(300),
+        "four actors reporting episodes",
+        learner,
+        |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4,
+    )
+    .await;
+    let ids: HashSet<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
+    assert_eq!(
+        ids.len(),
+        s.actors.len(),
+        "actor identities are distinct: {ids:?}"
+    );
+    let rate_with_four = insert_rate(&replay_url, Duration::from_secs(30)).await;
+    eprintln!("insert rate: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
+    assert!(
+        rate_with_four > rate_with_two,
+        "insert rate {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4"
+    );
+
+    // One actor on the replay server's host inserts over iceoryx2 shared memory.
+    let before = replay().await.expect("replay stats");
+    cluster.compose(
+        &[
+            "--profile",
+            "iceoryx2",
+            "up",
+            "-d",
+            "--no-recreate",
+            "--scale",
+            "actor=4",
+            "--scale",
+            "actor-shm=1",
+        ],
+        Duration::from_secs(300),
+    );
+    let shm_ids = cluster.container_ids("actor-shm");
+    assert_eq!(shm_ids.len(), 1);
+    let known: HashSet<String> = ids.iter().map(|s| s.to_string()).collect();
+    wait_for(
+        Duration::from_secs(240),
+        "the iceoryx2 actor reporting episodes",
+        learner,
+        |s| {
+            s.actors
+                .iter()
+                .any(|a| !known.contains(&a.actor_id) && a.episodes > 0)
+        },
+    )
+    .await;
+    let shm_log = cluster.logs("actor-shm");
+    assert!(
+        shm_log.to_lowercase().contains("iceoryx2"),
+        "the shm actor says its transport:\n{shm_log}"
+    );
+    wait_for(
+        Duration::from_secs(60),
+        "inserts after the shm actor joined",
+        replay,
+        |r| r.actor_inserts_total > before.actor_inserts_total,
+    )
+    .await;
+
+    // Kill one gRPC actor container: updates and env steps go on.
+    let victim = cluster
+        .container_ids("actor")
+        .pop()
+        .expect("an actor container");
+    assert!(
+        Command::new("docker")
+            .args(["kill", &victim])
+            .stdout(Stdio::null())
+            .status()
+            .unwrap()
+            .success()
+    );
+    let s = learner().await.expect("learner status");
+    wait_for(
+        Duration::from_secs(120),
+        "training to go on after an actor was killed",
+        learner,
+        |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50,
+    )
+    .await;
+
+    // Restart the replay server: it writes its snapshot on SIGTERM and comes back from it.
+    let before = replay().await.expect("replay stats");
+    cluster.compose(&["restart", "replay-server"], Duration::from_secs(300));
+    let after = wait_for(
+        Duration::from_secs(180),
+        "the replay server back",
+        replay,
+        |_| true,
+    )
+    .await;
+    let log = cluster.logs("replay-server");
+    assert!(
+        log.contains("restored replay snapshot"),
+        "replay-server log:\n{log}"
+    );
+    assert!(
+        after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total,
+        "before {before:?}\nafter {after:?}"
+    );
+    let s = learner().await.expect("learner status");
+    wait_for(
+        Duration::from_secs(180),
+        "training to go on after the replay restart",
+        learner,
+        |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50,
+    )
+    .await;
+    drop(cluster);
+}

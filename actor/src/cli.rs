@@ -14,18 +14,10 @@ pub struct Args {
     #[arg(long, env = "TD3FD_ACTOR_ID")]
     pub id: Option<String>,
     /// Replay server URL (gRPC transport).
-    #[arg(
-        long,
-        env = "TD3FD_REPLAY_URL",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    #[arg(long, env = "TD3FD_REPLAY_URL", default_value = "http://127.0.0.1:50051")]
     pub replay: String,
     /// Learner URL.
-    #[arg(
-        long,
-        env = "TD3FD_LEARNER_URL",
-        default_value = "http://127.0.0.1:50052"
-    )]
+    #[arg(long, env = "TD3FD_LEARNER_URL", default_value = "http://127.0.0.1:50052")]
     pub learner: String,
     /// Transport for transitions: grpc, or iceoryx2 (same host as the replay server).
     #[arg(long, env = "TD3FD_TRANSPORT", default_value = "grpc", value_parser = ["grpc", "iceoryx2"])]
@@ -60,12 +52,8 @@ pub struct Args {
 /// line on stdout (logging is the caller's).
 pub fn main(args: Args) -> Result<()> {
     tch::set_num_threads(1);
-    let host = std::fs::read_to_string("/etc/hostname")
-        .map(|h| h.trim().to_string())
-        .unwrap_or_else(|_| "actor".into());
-    let actor_id = args
-        .id
-        .unwrap_or_else(|| format!("{host}-{}", std::process::id()));
+    let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "actor".into());
+    let actor_id = args.id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
     let seed = args.seed.unwrap_or_else(|| {
         let mut h = std::collections::hash_map::DefaultHasher::new();
         actor_id.hash(&mut h);
@@ -90,10 +78,7 @@ pub fn main(args: Args) -> Result<()> {
     let world = Arc::new(World::generate(args.world, args.world_seed));
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's
     // main future; the policy and report tasks run on the worker threads.
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let summary = runtime.block_on(async {
         let (stop_tx, stop) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {

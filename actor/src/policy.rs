@@ -16,10 +16,7 @@ pub struct LoadedPolicy {
 
 impl std::fmt::Debug for LoadedPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("LoadedPolicy")
-            .field("version", &self.version)
-            .field("random", &self.network.is_none())
-            .finish()
+        f.debug_struct("LoadedPolicy").field("version", &self.version).field("random", &self.network.is_none()).finish()
     }
 }
 
@@ -27,27 +24,16 @@ impl LoadedPolicy {
     /// Builds the network from broadcast weights (or the random-exploration marker).
     pub fn from_weights(weights: &PolicyWeights, device: Device) -> Result<LoadedPolicy> {
         if weights.explore_randomly {
-            return Ok(LoadedPolicy {
-                version: weights.version,
-                network: None,
-            });
+            return Ok(LoadedPolicy { version: weights.version, network: None });
         }
-        Ok(LoadedPolicy {
-            version: weights.version,
-            network: Some(load_network(&weights.safetensors, device)?),
-        })
+        Ok(LoadedPolicy { version: weights.version, network: Some(load_network(&weights.safetensors, device)?) })
     }
 
     /// Loads a policy file written by the learner (`policy.safetensors` in a run directory).
     pub fn from_file(path: &std::path::Path, device: Device) -> Result<LoadedPolicy> {
-        let bytes = std::fs::read(path)
-            .with_context(|| format!("reading policy weights {}", path.display()))?;
-        let network = load_network(&bytes, device)
-            .with_context(|| format!("{} is not a td3fd policy", path.display()))?;
-        Ok(LoadedPolicy {
-            version: 0,
-            network: Some(network),
-        })
+        let bytes = std::fs::read(path).with_context(|| format!("reading policy weights {}", path.display()))?;
+        let network = load_network(&bytes, device).with_context(|| format!("{} is not a td3fd policy", path.display()))?;
+        Ok(LoadedPolicy { version: 0, network: Some(network) })
     }
 
     /// Whether this version explores uniformly at random.
@@ -60,28 +46,15 @@ impl LoadedPolicy {
         let (vs, actor) = self.network.as_ref()?;
         let n = observations.len() as i64;
         let device = vs.device();
-        let depth: Vec<u8> = observations
-            .iter()
-            .flat_map(|o| o.depth.iter().copied())
-            .collect();
+        let depth: Vec<u8> = observations.iter().flat_map(|o| o.depth.iter().copied()).collect();
         let state: Vec<f32> = observations.iter().flat_map(|o| o.state).collect();
         let out = tch::no_grad(|| {
-            let depth = Tensor::from_slice(&depth)
-                .reshape([n, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64])
-                .to(device)
-                .to_kind(Kind::Float)
-                / 255.0;
-            let state = Tensor::from_slice(&state)
-                .reshape([n, STATE_DIM as i64])
-                .to(device);
+            let depth = Tensor::from_slice(&depth).reshape([n, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]).to(device).to_kind(Kind::Float) / 255.0;
+            let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
             actor.forward(&depth, &state).to_device(Device::Cpu)
         });
         let flat = Vec::<f32>::try_from(out.flatten(0, -1)).expect("float actions");
-        Some(
-            flat.chunks_exact(ACTION_DIM)
-                .map(|c| [c[0], c[1], c[2]])
-                .collect(),
-        )
+        Some(flat.chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2]]).collect())
     }
 }
 
@@ -102,10 +75,7 @@ pub struct NetworkPolicy {
 impl NetworkPolicy {
     /// Wraps a loaded network under `name` (shown in tables).
     pub fn new(policy: LoadedPolicy, name: impl Into<String>) -> NetworkPolicy {
-        NetworkPolicy {
-            policy,
-            name: name.into(),
-        }
+        NetworkPolicy { policy, name: name.into() }
     }
 }
 
@@ -115,9 +85,6 @@ impl sim::Policy for NetworkPolicy {
     }
 
     fn act(&mut self, _env: &Env, observation: &Observation) -> Action {
-        self.policy
-            .act_batch(&[observation])
-            .and_then(|a| a.into_iter().next())
-            .expect("a network policy acts")
+        self.policy.act_batch(&[observation]).and_then(|a| a.into_iter().next()).expect("a network policy acts")
     }
 }

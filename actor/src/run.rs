@@ -96,20 +96,10 @@ struct Slot {
 }
 
 /// Runs the actor until `stop` turns true (or `max_env_steps`).
-pub async fn run(
-    world: Arc<World>,
-    options: ActorOptions,
-    mut stop: watch::Receiver<bool>,
-) -> Result<ActorSummary> {
+pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
     let mut writer = match &options.transport {
-        Transport::Grpc(url) => Writer::Grpc(replay_server::client::ReplayWriter::new(
-            url,
-            options.token.clone(),
-            &options.actor_id,
-        )?),
-        Transport::Iceoryx2(name) => {
-            Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, &options.actor_id)?)
-        }
+        Transport::Grpc(url) => Writer::Grpc(replay_server::client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
+        Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, &options.actor_id)?),
     };
     let policy: Arc<Mutex<Option<LoadedPolicy>>> = Arc::default();
     tokio::spawn(policy_loop(options.clone(), policy.clone(), stop.clone()));
@@ -123,14 +113,7 @@ pub async fn run(
             let mut env = Env::new(world.clone(), EnvConfig::default());
             let seed = episode_seed(options.seed, k, 0);
             let observation = env.reset(seed);
-            Slot {
-                env,
-                observation,
-                pending: Vec::new(),
-                episode: 0,
-                seed,
-                reward: 0.0,
-            }
+            Slot { env, observation, pending: Vec::new(), episode: 0, seed, reward: 0.0 }
         })
         .collect();
     let mut summary = ActorSummary::default();
@@ -140,13 +123,7 @@ pub async fn run(
 
     while !*stop.borrow() && options.max_env_steps.is_none_or(|m| summary.env_steps < m) {
         // Inference holds the lock for one forward pass; the policy task swaps versions between.
-        let decided = policy.lock().expect("policy lock").as_ref().map(|p| {
-            (
-                p.version,
-                p.is_random(),
-                p.act_batch(&slots.iter().map(|s| &s.observation).collect::<Vec<_>>()),
-            )
-        });
+        let decided = policy.lock().expect("policy lock").as_ref().map(|p| (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| &s.observation).collect::<Vec<_>>())));
         let Some((version, random, actions)) = decided else {
             tokio::select! {
                 _ = tokio::time::sleep(Duration::from_millis(100)) => {}
@@ -155,12 +132,7 @@ pub async fn run(
             continue;
         };
         if let Some(since) = waiting_since.take() {
-            info!(
-                version,
-                random,
-                waited_s = since.elapsed().as_secs_f64(),
-                "first policy received; flying"
-            );
+            info!(version, random, waited_s = since.elapsed().as_secs_f64(), "first policy received; flying");
         }
         summary.policy_version = summary.policy_version.max(version);
         let actions: Vec<[f32; 3]> = match actions {
@@ -168,16 +140,7 @@ pub async fn run(
                 .into_iter()
                 .map(|a| a.map(|x| (x + normal(&mut rng)).clamp(-1.0, 1.0)))
                 .collect(),
-            None => slots
-                .iter()
-                .map(|_| {
-                    [
-                        rng.gen_range(-1.0f32..=1.0),
-                        rng.gen_range(-1.0f32..=1.0),
-                        rng.gen_range(-1.0f32..=1.0),
-                    ]
-                })
-                .collect(),
+            None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
             let step = slot.env.step(&action);
@@ -226,10 +189,7 @@ pub async fn run(
         let batch = std::mem::take(&mut slot.pending);
         writer.send(batch, summary.policy_version).await;
     }
-    if tokio::time::timeout(Duration::from_secs(30), writer.flush())
-        .await
-        .is_err()
-    {
+    if tokio::time::timeout(Duration::from_secs(30), writer.flush()).await.is_err() {
         warn!(actor = %options.actor_id, unacked = writer.unacked(), "replay server did not acknowledge everything before the deadline");
     }
     summary.acked_transitions = writer.acked_transitions();
@@ -249,11 +209,7 @@ fn rand_distr_normal(sigma: f64) -> impl Fn(&mut ChaCha8Rng) -> f32 {
 }
 
 /// Keeps a policy stream open and swaps each new version in.
-async fn policy_loop(
-    options: ActorOptions,
-    policy: Arc<Mutex<Option<LoadedPolicy>>>,
-    mut stop: watch::Receiver<bool>,
-) {
+async fn policy_loop(options: ActorOptions, policy: Arc<Mutex<Option<LoadedPolicy>>>, mut stop: watch::Receiver<bool>) {
     let mut backoff = Duration::from_millis(200);
     let mut have = 0u64;
     loop {
@@ -261,17 +217,8 @@ async fn policy_loop(
             return;
         }
         let opened = async {
-            let mut client =
-                proto::clients::learner(&options.learner_url, options.token.as_deref()).await?;
-            anyhow::Ok(
-                client
-                    .stream_policy(v1::PolicyRequest {
-                        actor_id: options.actor_id.clone(),
-                        have_version: have,
-                    })
-                    .await?
-                    .into_inner(),
-            )
+            let mut client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await?;
+            anyhow::Ok(client.stream_policy(v1::PolicyRequest { actor_id: options.actor_id.clone(), have_version: have }).await?.into_inner())
         };
         let mut stream = match opened.await {
             Ok(s) => s,
@@ -284,8 +231,7 @@ async fn policy_loop(
         };
         backoff = Duration::from_millis(200);
         loop {
-            let message =
-                tokio::select! { m = stream.message() => m, _ = stop.changed() => return };
+            let message = tokio::select! { m = stream.message() => m, _ = stop.changed() => return };
             match message {
                 Ok(Some(update)) => match PolicyWeights::try_from(update) {
                     Ok(weights) => match LoadedPolicy::from_weights(&weights, options.device) {
@@ -293,9 +239,7 @@ async fn policy_loop(
                             have = loaded.version;
                             *policy.lock().expect("policy lock") = Some(loaded);
                         }
-                        Err(e) => {
-                            warn!(version = weights.version, error = %e, "policy update not usable; keeping the previous one")
-                        }
+                        Err(e) => warn!(version = weights.version, error = %e, "policy update not usable; keeping the previous one"),
                     },
                     Err(e) => warn!(error = %e, "malformed policy update"),
                 },
@@ -311,24 +255,16 @@ async fn policy_loop(
 }
 
 /// Sends finished episodes to the learner every second; keeps them while it is away.
-async fn report_loop(
-    options: ActorOptions,
-    reports: Arc<Mutex<Vec<EpisodeReport>>>,
-    mut stop: watch::Receiver<bool>,
-) {
+async fn report_loop(options: ActorOptions, reports: Arc<Mutex<Vec<EpisodeReport>>>, mut stop: watch::Receiver<bool>) {
     let mut client = None;
     loop {
         let stopping = tokio::select! { _ = tokio::time::sleep(Duration::from_secs(1)) => false, _ = stop.changed() => true };
         let batch: Vec<EpisodeReport> = std::mem::take(&mut *reports.lock().expect("reports lock"));
         if !batch.is_empty() {
             if client.is_none() {
-                client = proto::clients::learner(&options.learner_url, options.token.as_deref())
-                    .await
-                    .ok();
+                client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await.ok();
             }
-            let request = v1::ReportEpisodesRequest {
-                episodes: batch.iter().map(v1::EpisodeReport::from).collect(),
-            };
+            let request = v1::ReportEpisodesRequest { episodes: batch.iter().map(v1::EpisodeReport::from).collect() };
             let sent = match client.as_mut() {
                 Some(c) => c.report_episodes(request).await.is_ok(),
                 None => false,

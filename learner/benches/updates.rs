@@ -30,35 +30,22 @@ struct Split {
 }
 
 fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
-    std::env::var(key)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+    std::env::var(key).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
 fn filled_buffer() -> ReplayBuffer {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut buffer = ReplayBuffer::new(FILL, false);
-    let mut frame = || {
-        (0..DEPTH_FRAME_BYTES)
-            .map(|_| rng.r#gen::<u8>())
-            .collect::<Vec<u8>>()
-    };
+    let mut frame = || (0..DEPTH_FRAME_BYTES).map(|_| rng.r#gen::<u8>()).collect::<Vec<u8>>();
     let episodes = FILL / 100;
     for e in 0..episodes {
         let frames: Vec<Vec<u8>> = (0..=100).map(|_| frame()).collect();
         let transitions: Vec<Transition> = (0..100)
             .map(|k| Transition {
-                observation: Observation {
-                    depth: frames[k].clone(),
-                    state: [0.1; STATE_DIM],
-                },
+                observation: Observation { depth: frames[k].clone(), state: [0.1; STATE_DIM] },
                 action: [0.2, -0.3, 0.1],
                 reward: -0.05,
-                next_observation: Observation {
-                    depth: frames[k + 1].clone(),
-                    state: [0.2; STATE_DIM],
-                },
+                next_observation: Observation { depth: frames[k + 1].clone(), state: [0.2; STATE_DIM] },
                 terminated: k == 99,
                 truncated: false,
                 is_demo: e % 2 == 0,
@@ -103,39 +90,19 @@ fn ours(updates: usize, threads: i32, device: tch::Device) -> Split {
     }
     let total = timed_start.elapsed().as_secs_f64();
     let n = updates as f64;
-    Split {
-        sample_ms: 1e3 * sample / n,
-        critic_ms: 1e3 * critic / n,
-        actor_ms: 1e3 * actor / actor_steps.max(1) as f64,
-        updates_per_second: n / total,
-    }
+    Split { sample_ms: 1e3 * sample / n, critic_ms: 1e3 * critic / n, actor_ms: 1e3 * actor / actor_steps.max(1) as f64, updates_per_second: n / total }
 }
 
 fn sb3(updates: usize, threads: i32) -> Option<Split> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv/bin/python");
     let script = root.join("bench/peers/sb3_td3.py");
-    let out = Command::new(&python)
-        .arg(&script)
-        .args([
-            "--updates",
-            &updates.to_string(),
-            "--threads",
-            &threads.to_string(),
-            "--fill",
-            &FILL.to_string(),
-        ])
-        .output()
-        .ok()?;
+    let out = Command::new(&python).arg(&script).args(["--updates", &updates.to_string(), "--threads", &threads.to_string(), "--fill", &FILL.to_string()]).output().ok()?;
     if !out.status.success() {
-        eprintln!(
-            "SB3 peer failed (run scripts/setup-peers.sh):\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        eprintln!("SB3 peer failed (run scripts/setup-peers.sh):\n{}", String::from_utf8_lossy(&out.stderr));
         return None;
     }
-    let v: serde_json::Value =
-        serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty())?).ok()?;
+    let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty())?).ok()?;
     Some(Split {
         sample_ms: v["sample_ms"].as_f64()?,
         critic_ms: v["critic_ms"].as_f64()?,
@@ -154,29 +121,15 @@ fn main() {
         Ok("cuda") => tch::Device::Cuda(0),
         _ => tch::Device::Cpu,
     };
-    let peer = if device == tch::Device::Cpu {
-        sb3(updates, threads)
-    } else {
-        None
-    };
+    let peer = if device == tch::Device::Cpu { sb3(updates, threads) } else { None };
     let us = ours(updates, threads, device);
-    println!(
-        "| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |"
-    );
+    println!("| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |");
     println!("|---|---|---|---|---|");
-    let row = |name: &str, s: &Split| {
-        println!(
-            "| {name} | {:.1} | {:.2} | {:.2} | {:.2} |",
-            s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms
-        )
-    };
+    let row = |name: &str, s: &Split| println!("| {name} | {:.1} | {:.2} | {:.2} | {:.2} |", s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms);
     row("td3fd (tch)", &us);
     if let Some(p) = &peer {
         row("Stable-Baselines3 TD3", p);
-        println!(
-            "ratio: {:.2}x",
-            us.updates_per_second / p.updates_per_second
-        );
+        println!("ratio: {:.2}x", us.updates_per_second / p.updates_per_second);
     }
     println!(
         "{}",

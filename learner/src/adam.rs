@@ -36,11 +36,7 @@ struct Slot {
 
 impl std::fmt::Debug for Adam {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Adam")
-            .field("learning_rate", &self.learning_rate)
-            .field("step", &self.step)
-            .field("parameters", &self.slots.len())
-            .finish()
+        f.debug_struct("Adam").field("learning_rate", &self.learning_rate).field("step", &self.step).field("parameters", &self.slots.len()).finish()
     }
 }
 
@@ -51,18 +47,9 @@ impl Adam {
         variables.sort_by(|a, b| a.0.cmp(&b.0));
         let slots = variables
             .into_iter()
-            .map(|(name, param)| Slot {
-                exp_avg: param.zeros_like(),
-                exp_avg_sq: param.zeros_like(),
-                name,
-                param,
-            })
+            .map(|(name, param)| Slot { exp_avg: param.zeros_like(), exp_avg_sq: param.zeros_like(), name, param })
             .collect();
-        Adam {
-            learning_rate,
-            step: 0,
-            slots,
-        }
+        Adam { learning_rate, step: 0, slots }
     }
 
     /// Steps taken.
@@ -99,9 +86,7 @@ impl Adam {
                 let _ = slot.exp_avg.lerp_(&grad, 1.0 - BETA1);
                 let _ = slot.exp_avg_sq.lerp_(&grad.square(), 1.0 - BETA2);
                 let mut denom = slot.exp_avg_sq.sqrt();
-                let _ = denom
-                    .g_div_scalar_(bias_correction2_sqrt)
-                    .g_add_scalar_(EPS);
+                let _ = denom.g_div_scalar_(bias_correction2_sqrt).g_add_scalar_(EPS);
                 let _ = slot.param.addcdiv_(&(&slot.exp_avg * -step_size), &denom);
             }
         });
@@ -110,46 +95,24 @@ impl Adam {
     /// The state as named tensors: `<prefix>.<parameter>.exp_avg`, `….exp_avg_sq`, and
     /// `<prefix>.step` (a 1-element i64 tensor).
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = vec![(
-            format!("{prefix}.step"),
-            Tensor::from_slice(&[self.step as i64]),
-        )];
+        let mut out = vec![(format!("{prefix}.step"), Tensor::from_slice(&[self.step as i64]))];
         for slot in &self.slots {
-            out.push((
-                format!("{prefix}.{}.exp_avg", slot.name),
-                slot.exp_avg.shallow_clone(),
-            ));
-            out.push((
-                format!("{prefix}.{}.exp_avg_sq", slot.name),
-                slot.exp_avg_sq.shallow_clone(),
-            ));
+            out.push((format!("{prefix}.{}.exp_avg", slot.name), slot.exp_avg.shallow_clone()));
+            out.push((format!("{prefix}.{}.exp_avg_sq", slot.name), slot.exp_avg_sq.shallow_clone()));
         }
         out
     }
 
     /// Restores the state written by [`Adam::state`]; `get` looks a tensor up by name.
-    pub fn load_state(
-        &mut self,
-        prefix: &str,
-        get: &dyn Fn(&str) -> anyhow::Result<Tensor>,
-    ) -> anyhow::Result<()> {
+    pub fn load_state(&mut self, prefix: &str, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
         let step = get(&format!("{prefix}.step"))?;
-        self.step = u64::try_from(step.to_kind(Kind::Int64).int64_value(&[0]))
-            .map_err(|_| anyhow::anyhow!("{prefix}.step is negative"))?;
+        self.step = u64::try_from(step.to_kind(Kind::Int64).int64_value(&[0])).map_err(|_| anyhow::anyhow!("{prefix}.step is negative"))?;
         tch::no_grad(|| {
             for slot in &mut self.slots {
-                for (suffix, target) in [
-                    ("exp_avg", &mut slot.exp_avg),
-                    ("exp_avg_sq", &mut slot.exp_avg_sq),
-                ] {
+                for (suffix, target) in [("exp_avg", &mut slot.exp_avg), ("exp_avg_sq", &mut slot.exp_avg_sq)] {
                     let name = format!("{prefix}.{}.{suffix}", slot.name);
                     let value = get(&name)?;
-                    anyhow::ensure!(
-                        value.size() == target.size(),
-                        "{name} has shape {:?}, expected {:?}",
-                        value.size(),
-                        target.size()
-                    );
+                    anyhow::ensure!(value.size() == target.size(), "{name} has shape {:?}, expected {:?}", value.size(), target.size());
                     target.copy_(&value.to_device(target.device()));
                 }
             }

@@ -50,10 +50,7 @@ pub struct CheckpointMeta {
 }
 
 /// Serialises named tensors (f32 or i64) and `metadata` into safetensors bytes, sorted by name.
-pub fn to_safetensors(
-    tensors: &[(String, Tensor)],
-    metadata: Option<HashMap<String, String>>,
-) -> Result<Vec<u8>> {
+pub fn to_safetensors(tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
     let mut sorted: Vec<&(String, Tensor)> = tensors.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(&b.0));
     let data = sorted
@@ -62,29 +59,15 @@ pub fn to_safetensors(
             let t = t.to_device(Device::Cpu).contiguous();
             let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
             let (dtype, bytes) = match t.kind() {
-                Kind::Int64 => (
-                    Dtype::I64,
-                    Vec::<i64>::try_from(t.flatten(0, -1))?
-                        .iter()
-                        .flat_map(|v| v.to_le_bytes())
-                        .collect::<Vec<u8>>(),
-                ),
-                _ => (
-                    Dtype::F32,
-                    Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?
-                        .iter()
-                        .flat_map(|v| v.to_le_bytes())
-                        .collect(),
-                ),
+                Kind::Int64 => (Dtype::I64, Vec::<i64>::try_from(t.flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()),
+                _ => (Dtype::F32, Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
             };
             Ok((name.as_str(), dtype, shape, bytes))
         })
         .collect::<Result<Vec<_>>>()?;
     let views = data
         .iter()
-        .map(|(name, dtype, shape, bytes)| {
-            Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?))
-        })
+        .map(|(name, dtype, shape, bytes)| Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?)))
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     safetensors::serialize(views, &metadata).map_err(|e| anyhow::anyhow!("{e:?}"))
@@ -92,26 +75,12 @@ pub fn to_safetensors(
 
 /// One tensor of a parsed safetensors file as a CPU tensor (f32 or i64).
 pub fn tensor_from(st: &SafeTensors<'_>, name: &str) -> Result<Tensor> {
-    let view = st
-        .tensor(name)
-        .map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
+    let view = st.tensor(name).map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
     let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
     let data = view.data();
     Ok(match view.dtype() {
-        Dtype::F32 => Tensor::from_slice(
-            &data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect::<Vec<f32>>(),
-        )
-        .reshape(&shape),
-        Dtype::I64 => Tensor::from_slice(
-            &data
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect::<Vec<i64>>(),
-        )
-        .reshape(&shape),
+        Dtype::F32 => Tensor::from_slice(&data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<f32>>()).reshape(&shape),
+        Dtype::I64 => Tensor::from_slice(&data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect::<Vec<i64>>()).reshape(&shape),
         other => bail!("tensor {name} is {other:?}, expected F32 or I64"),
     })
 }
@@ -139,35 +108,18 @@ impl Checkpoint {
     /// Reads and checks `path`: a file that is not a checkpoint of this format and version is an
     /// error naming the file and what is wrong.
     pub fn read(path: &Path) -> Result<Checkpoint> {
-        let bytes = std::fs::read(path)
-            .with_context(|| format!("reading checkpoint {}", path.display()))?;
-        let meta = Self::parse_meta(&bytes)
-            .with_context(|| format!("{} is not a usable learner checkpoint", path.display()))?;
+        let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+        let meta = Self::parse_meta(&bytes).with_context(|| format!("{} is not a usable learner checkpoint", path.display()))?;
         Ok(Checkpoint { meta, bytes })
     }
 
     fn parse_meta(bytes: &[u8]) -> Result<CheckpointMeta> {
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| anyhow::anyhow!("not a safetensors file ({e:?})"))?;
-        SafeTensors::deserialize(bytes)
-            .map_err(|e| anyhow::anyhow!("tensor data is damaged ({e:?})"))?;
-        let json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("td3fd"))
-            .context("metadata key `td3fd` is missing")?;
-        let meta: CheckpointMeta =
-            serde_json::from_str(json).context("metadata `td3fd` is malformed")?;
-        ensure!(
-            meta.format == FORMAT,
-            "format is {:?}, expected {FORMAT:?}",
-            meta.format
-        );
-        ensure!(
-            meta.version == VERSION,
-            "checkpoint version {} cannot be read by this build (reads {VERSION})",
-            meta.version
-        );
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow::anyhow!("not a safetensors file ({e:?})"))?;
+        SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("tensor data is damaged ({e:?})"))?;
+        let json = header.metadata().as_ref().and_then(|m| m.get("td3fd")).context("metadata key `td3fd` is missing")?;
+        let meta: CheckpointMeta = serde_json::from_str(json).context("metadata `td3fd` is malformed")?;
+        ensure!(meta.format == FORMAT, "format is {:?}, expected {FORMAT:?}", meta.format);
+        ensure!(meta.version == VERSION, "checkpoint version {} cannot be read by this build (reads {VERSION})", meta.version);
         Ok(meta)
     }
 
@@ -202,24 +154,13 @@ mod tests {
     fn round_trip_and_foreign_files() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ckpt.safetensors");
-        let tensors = vec![
-            ("a".to_string(), Tensor::from_slice(&[1.5f32, -2.0])),
-            ("n".to_string(), Tensor::from_slice(&[42i64])),
-        ];
+        let tensors = vec![("a".to_string(), Tensor::from_slice(&[1.5f32, -2.0])), ("n".to_string(), Tensor::from_slice(&[42i64]))];
         save(&path, &tensors, &meta()).unwrap();
         let c = Checkpoint::read(&path).unwrap();
         assert_eq!(c.meta, meta());
-        assert_eq!(
-            Vec::<f32>::try_from(c.tensor("a").unwrap()).unwrap(),
-            vec![1.5, -2.0]
-        );
+        assert_eq!(Vec::<f32>::try_from(c.tensor("a").unwrap()).unwrap(), vec![1.5, -2.0]);
         assert_eq!(c.tensor("n").unwrap().int64_value(&[0]), 42);
-        assert!(
-            c.tensor("missing")
-                .unwrap_err()
-                .to_string()
-                .contains("missing")
-        );
+        assert!(c.tensor("missing").unwrap_err().to_string().contains("missing"));
         assert!(!sim::files::staging_path(&path).exists());
 
         // Truncated, foreign and future files are refused with the reason.
@@ -228,16 +169,10 @@ mod tests {
         let e = format!("{:#}", Checkpoint::read(&path).unwrap_err());
         assert!(e.contains("not a usable learner checkpoint"), "{e}");
         std::fs::write(&path, b"hello").unwrap();
-        assert!(
-            format!("{:#}", Checkpoint::read(&path).unwrap_err())
-                .contains("not a safetensors file")
-        );
+        assert!(format!("{:#}", Checkpoint::read(&path).unwrap_err()).contains("not a safetensors file"));
         let mut future = meta();
         future.version = VERSION + 1;
         save(&path, &tensors, &future).unwrap();
-        assert!(
-            format!("{:#}", Checkpoint::read(&path).unwrap_err())
-                .contains("cannot be read by this build")
-        );
+        assert!(format!("{:#}", Checkpoint::read(&path).unwrap_err()).contains("cannot be read by this build"));
     }
 }

@@ -48,44 +48,20 @@ impl DepthEncoder {
     /// Builds the encoder's parameters under `p` (`p / "conv1"`, …, `p / "fc"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
         let conv = |name: &str, c_in, c_out, k, stride| {
-            nn::conv2d(
-                p / name,
-                c_in,
-                c_out,
-                k,
-                nn::ConvConfig {
-                    stride,
-                    ..Default::default()
-                },
-            )
+            nn::conv2d(p / name, c_in, c_out, k, nn::ConvConfig { stride, ..Default::default() })
         };
         DepthEncoder {
             conv1: conv("conv1", 1, 8, 8, 4),
             conv2: conv("conv2", 8, 8, 4, 2),
             conv3: conv("conv3", 8, 16, 3, 1),
-            fc: nn::linear(
-                p / "fc",
-                CONV_FLAT as i64,
-                DEPTH_FEATURES as i64,
-                Default::default(),
-            ),
+            fc: nn::linear(p / "fc", CONV_FLAT as i64, DEPTH_FEATURES as i64, Default::default()),
         }
     }
 
     /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1]; `state`: `[B, STATE_DIM]` float.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
-        let x = if depth.kind() == Kind::Uint8 {
-            depth.to_kind(Kind::Float) / 255.0
-        } else {
-            depth.shallow_clone()
-        };
-        let x = x
-            .apply(&self.conv1)
-            .relu()
-            .apply(&self.conv2)
-            .relu()
-            .apply(&self.conv3)
-            .relu();
+        let x = if depth.kind() == Kind::Uint8 { depth.to_kind(Kind::Float) / 255.0 } else { depth.shallow_clone() };
+        let x = x.apply(&self.conv1).relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
         let x = x.flatten(1, -1).apply(&self.fc).relu();
         Tensor::cat(&[x, state.shallow_clone()], 1)
     }
@@ -102,33 +78,14 @@ struct Mlp {
 impl Mlp {
     fn new(p: &nn::Path<'_>, inputs: usize, outputs: usize) -> Self {
         Mlp {
-            fc1: nn::linear(
-                p / "fc1",
-                inputs as i64,
-                HIDDEN[0] as i64,
-                Default::default(),
-            ),
-            fc2: nn::linear(
-                p / "fc2",
-                HIDDEN[0] as i64,
-                HIDDEN[1] as i64,
-                Default::default(),
-            ),
-            head: nn::linear(
-                p / "head",
-                HIDDEN[1] as i64,
-                outputs as i64,
-                Default::default(),
-            ),
+            fc1: nn::linear(p / "fc1", inputs as i64, HIDDEN[0] as i64, Default::default()),
+            fc2: nn::linear(p / "fc2", HIDDEN[0] as i64, HIDDEN[1] as i64, Default::default()),
+            head: nn::linear(p / "head", HIDDEN[1] as i64, outputs as i64, Default::default()),
         }
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        x.apply(&self.fc1)
-            .relu()
-            .apply(&self.fc2)
-            .relu()
-            .apply(&self.head)
+        x.apply(&self.fc1).relu().apply(&self.fc2).relu().apply(&self.head)
     }
 }
 
@@ -142,10 +99,7 @@ pub struct Actor {
 impl Actor {
     /// Builds the actor under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Actor {
-            encoder: DepthEncoder::new(&(p / "encoder")),
-            mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM),
-        }
+        Actor { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM) }
     }
 
     /// Actions `[B, ACTION_DIM]` for depth `[B, 1, H, W]` and state `[B, STATE_DIM]`.
@@ -164,17 +118,13 @@ pub struct Critic {
 impl Critic {
     /// Builds the critic under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Critic {
-            encoder: DepthEncoder::new(&(p / "encoder")),
-            mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1),
-        }
+        Critic { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1) }
     }
 
     /// Q-values `[B, 1]`.
     pub fn forward(&self, depth: &Tensor, state: &Tensor, action: &Tensor) -> Tensor {
         let features = self.encoder.forward(depth, state);
-        self.mlp
-            .forward(&Tensor::cat(&[features, action.shallow_clone()], 1))
+        self.mlp.forward(&Tensor::cat(&[features, action.shallow_clone()], 1))
     }
 }
 
@@ -182,9 +132,7 @@ impl Module for Actor {
     /// Convenience for a packed input `[B, H*W + STATE_DIM]` of floats (depth already in [0, 1]).
     fn forward(&self, xs: &Tensor) -> Tensor {
         let b = xs.size()[0];
-        let depth = xs
-            .narrow(1, 0, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64)
-            .reshape([b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
+        let depth = xs.narrow(1, 0, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64).reshape([b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
         let state = xs.narrow(1, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64, STATE_DIM as i64);
         Actor::forward(self, &depth, &state)
     }
@@ -198,11 +146,7 @@ mod tests {
     use super::*;
 
     fn random_inputs(b: i64) -> (Tensor, Tensor) {
-        let depth = Tensor::randint(
-            256,
-            [b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64],
-            (Kind::Uint8, Device::Cpu),
-        );
+        let depth = Tensor::randint(256, [b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64], (Kind::Uint8, Device::Cpu));
         let state = Tensor::rand([b, STATE_DIM as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
         (depth, state)
     }
@@ -234,10 +178,7 @@ mod tests {
             .into_iter()
             .collect();
         assert_eq!(names, expected);
-        assert_eq!(
-            vs.variables()["actor.encoder.fc.weight"].size(),
-            [DEPTH_FEATURES as i64, CONV_FLAT as i64]
-        );
+        assert_eq!(vs.variables()["actor.encoder.fc.weight"].size(), [DEPTH_FEATURES as i64, CONV_FLAT as i64]);
     }
 
     /// libtorch works end to end: forward, backward and an Adam step on CPU reduce a loss.
@@ -249,11 +190,7 @@ mod tests {
         let mut opt = nn::Adam::default().build(&vs, 3e-4).unwrap();
         let (depth, state) = random_inputs(16);
         let target = Tensor::full([16, ACTION_DIM as i64], 0.5, (Kind::Float, Device::Cpu));
-        let loss_of = || {
-            (actor.forward(&depth, &state) - &target)
-                .square()
-                .mean(Kind::Float)
-        };
+        let loss_of = || (actor.forward(&depth, &state) - &target).square().mean(Kind::Float);
         let before = loss_of().double_value(&[]);
         let weight_before = vs.variables()["actor.mlp.head.weight"].copy();
         for _ in 0..20 {
@@ -261,11 +198,6 @@ mod tests {
         }
         let after = loss_of().double_value(&[]);
         assert!(after < before, "loss did not fall: {before} -> {after}");
-        assert!(!vs.variables()["actor.mlp.head.weight"].allclose(
-            &weight_before,
-            1e-9,
-            1e-9,
-            false
-        ));
+        assert!(!vs.variables()["actor.mlp.head.weight"].allclose(&weight_before, 1e-9, 1e-9, false));
     }
 }

@@ -68,11 +68,7 @@ fn crc32c(data: &[u8]) -> u32 {
             let mut crc = i as u32;
             let mut k = 0;
             while k < 8 {
-                crc = if crc & 1 != 0 {
-                    (crc >> 1) ^ 0x82F6_3B78
-                } else {
-                    crc >> 1
-                };
+                crc = if crc & 1 != 0 { (crc >> 1) ^ 0x82F6_3B78 } else { crc >> 1 };
                 k += 1;
             }
             table[i] = crc;
@@ -80,9 +76,7 @@ fn crc32c(data: &[u8]) -> u32 {
         }
         table
     };
-    !data.iter().fold(!0u32, |crc, &b| {
-        TABLE[((crc ^ u32::from(b)) & 0xFF) as usize] ^ (crc >> 8)
-    })
+    !data.iter().fold(!0u32, |crc, &b| TABLE[((crc ^ u32::from(b)) & 0xFF) as usize] ^ (crc >> 8))
 }
 
 fn masked_crc(data: &[u8]) -> u32 {
@@ -91,10 +85,7 @@ fn masked_crc(data: &[u8]) -> u32 {
 }
 
 fn now() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
 /// Writes scalars to `<dir>/events.out.tfevents.<time>.td3fd` and `<dir>/scalars.csv`.
@@ -111,32 +102,12 @@ impl ScalarLog {
     pub fn create(dir: &Path) -> Result<ScalarLog> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let events_path = dir.join(format!("events.out.tfevents.{}.td3fd", now() as u64));
-        let events = File::options()
-            .create(true)
-            .append(true)
-            .open(&events_path)
-            .with_context(|| format!("creating {}", events_path.display()))?;
+        let events = File::options().create(true).append(true).open(&events_path).with_context(|| format!("creating {}", events_path.display()))?;
         let csv_path = dir.join("scalars.csv");
-        let new_csv = !csv_path.exists()
-            || std::fs::metadata(&csv_path)
-                .map(|m| m.len() == 0)
-                .unwrap_or(true);
-        let csv = File::options()
-            .create(true)
-            .append(true)
-            .open(&csv_path)
-            .with_context(|| format!("opening {}", csv_path.display()))?;
-        let mut log = ScalarLog {
-            events: BufWriter::new(events),
-            csv: BufWriter::new(csv),
-            events_path,
-        };
-        log.record(&Event {
-            wall_time: now(),
-            step: 0,
-            file_version: Some("brain.Event:2".into()),
-            summary: None,
-        })?;
+        let new_csv = !csv_path.exists() || std::fs::metadata(&csv_path).map(|m| m.len() == 0).unwrap_or(true);
+        let csv = File::options().create(true).append(true).open(&csv_path).with_context(|| format!("opening {}", csv_path.display()))?;
+        let mut log = ScalarLog { events: BufWriter::new(events), csv: BufWriter::new(csv), events_path };
+        log.record(&Event { wall_time: now(), step: 0, file_version: Some("brain.Event:2".into()), summary: None })?;
         if new_csv {
             writeln!(log.csv, "step,wall_time,phase,{}", COLUMNS.join(","))?;
         }
@@ -165,28 +136,11 @@ impl ScalarLog {
         let value = COLUMNS
             .iter()
             .zip(row)
-            .filter_map(|(name, v)| {
-                v.map(|v| SummaryValue {
-                    tag: format!("train/{name}"),
-                    simple_value: v as f32,
-                })
-            })
+            .filter_map(|(name, v)| v.map(|v| SummaryValue { tag: format!("train/{name}"), simple_value: v as f32 }))
             .collect();
-        self.record(&Event {
-            wall_time,
-            step: step as i64,
-            file_version: None,
-            summary: Some(Summary { value }),
-        })?;
-        let cells: Vec<String> = row
-            .iter()
-            .map(|v| v.map(|v| format!("{v}")).unwrap_or_default())
-            .collect();
-        writeln!(
-            self.csv,
-            "{step},{wall_time:.3},{phase},{}",
-            cells.join(",")
-        )?;
+        self.record(&Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value }) })?;
+        let cells: Vec<String> = row.iter().map(|v| v.map(|v| format!("{v}")).unwrap_or_default()).collect();
+        writeln!(self.csv, "{step},{wall_time:.3},{phase},{}", cells.join(","))?;
         self.flush()
     }
 
@@ -213,14 +167,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut row: Row = [None; COLUMNS.len()];
         row[0] = Some(1.5);
-        ScalarLog::create(dir.path())
-            .unwrap()
-            .log(10, "imitation", &row)
-            .unwrap();
-        ScalarLog::create(dir.path())
-            .unwrap()
-            .log(20, "imitation", &row)
-            .unwrap();
+        ScalarLog::create(dir.path()).unwrap().log(10, "imitation", &row).unwrap();
+        ScalarLog::create(dir.path()).unwrap().log(20, "imitation", &row).unwrap();
         let csv = std::fs::read_to_string(dir.path().join("scalars.csv")).unwrap();
         let lines: Vec<&str> = csv.lines().collect();
         assert_eq!(lines.len(), 3, "{csv}");

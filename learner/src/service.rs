@@ -76,10 +76,7 @@ pub struct Shared {
 }
 
 fn now_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
 }
 
 /// Episode statistics over a window of reports.
@@ -100,8 +97,7 @@ pub struct EpisodeSummary {
 impl EpisodeSummary {
     /// Summarises `reports`.
     pub fn of<'a>(reports: impl IntoIterator<Item = &'a EpisodeReport>) -> EpisodeSummary {
-        let (mut n, mut success, mut crash, mut timeout, mut reward) =
-            (0usize, 0usize, 0usize, 0usize, 0.0f64);
+        let (mut n, mut success, mut crash, mut timeout, mut reward) = (0usize, 0usize, 0usize, 0usize, 0.0f64);
         for r in reports {
             n += 1;
             reward += f64::from(r.total_reward);
@@ -115,27 +111,13 @@ impl EpisodeSummary {
             return EpisodeSummary::default();
         }
         let f = |k: usize| k as f64 / n as f64;
-        EpisodeSummary {
-            episodes: n,
-            success_rate: f(success),
-            crash_rate: f(crash),
-            timeout_rate: f(timeout),
-            mean_reward: reward / n as f64,
-        }
+        EpisodeSummary { episodes: n, success_rate: f(success), crash_rate: f(crash), timeout_rate: f(timeout), mean_reward: reward / n as f64 }
     }
 }
 
 impl Default for Shared {
     fn default() -> Self {
-        Shared {
-            progress: Mutex::new(Progress {
-                phase: "starting".into(),
-                ..Default::default()
-            }),
-            episodes: Mutex::default(),
-            policy: watch::channel(None).0,
-            connected: AtomicU32::new(0),
-        }
+        Shared { progress: Mutex::new(Progress { phase: "starting".into(), ..Default::default() }), episodes: Mutex::default(), policy: watch::channel(None).0, connected: AtomicU32::new(0) }
     }
 }
 
@@ -152,8 +134,7 @@ impl Shared {
 
     /// Publishes a policy version to every connected (and future) actor.
     pub fn publish(&self, weights: &PolicyWeights) {
-        self.policy
-            .send_replace(Some(Arc::new(v1::PolicyUpdate::from(weights))));
+        self.policy.send_replace(Some(Arc::new(v1::PolicyUpdate::from(weights))));
     }
 
     /// The latest published version (0 before the first).
@@ -190,13 +171,7 @@ impl Shared {
     }
 
     fn seen(&self, actor_id: &str) {
-        self.episodes
-            .lock()
-            .expect("episodes lock")
-            .actors
-            .entry(actor_id.to_string())
-            .or_default()
-            .last_seen_unix_ms = now_ms();
+        self.episodes.lock().expect("episodes lock").actors.entry(actor_id.to_string()).or_default().last_seen_unix_ms = now_ms();
     }
 
     /// The `Status` message.
@@ -207,12 +182,7 @@ impl Shared {
         let mut actors: Vec<v1::ActorInfo> = e
             .actors
             .iter()
-            .map(|(id, a)| v1::ActorInfo {
-                actor_id: id.clone(),
-                policy_version: a.policy_version,
-                episodes: a.episodes,
-                last_seen_unix_ms: a.last_seen_unix_ms,
-            })
+            .map(|(id, a)| v1::ActorInfo { actor_id: id.clone(), policy_version: a.policy_version, episodes: a.episodes, last_seen_unix_ms: a.last_seen_unix_ms })
             .collect();
         actors.sort_by(|a, b| a.actor_id.cmp(&b.actor_id));
         v1::LearnerStatus {
@@ -249,90 +219,18 @@ impl Shared {
         let e = s.episodes.unwrap_or_default();
         let mut out = String::new();
         let m = proto::serve::prometheus_metric;
-        m(
-            &mut out,
-            "td3fd_learner_update_step",
-            "counter",
-            "Updates done.",
-            s.update_step as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_env_steps",
-            "counter",
-            "Env steps the replay server counted.",
-            s.env_steps as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_bc_lambda",
-            "gauge",
-            "λ of eq. (7).",
-            s.bc_lambda,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_critic_loss",
-            "gauge",
-            "Last critic loss.",
-            s.critic_loss,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_actor_loss",
-            "gauge",
-            "Last actor loss.",
-            s.actor_loss,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_mean_q",
-            "gauge",
-            "Last mean Q.",
-            s.mean_q,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_updates_per_second",
-            "gauge",
-            "Updates per second.",
-            s.updates_per_second,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_env_steps_per_second",
-            "gauge",
-            "Env steps per second.",
-            s.env_steps_per_second,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_policy_version",
-            "gauge",
-            "Latest policy version.",
-            s.policy_version as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_connected_actors",
-            "gauge",
-            "Actors with an open policy stream.",
-            f64::from(s.connected_actors),
-        );
-        m(
-            &mut out,
-            "td3fd_learner_episodes_total",
-            "counter",
-            "Episodes reported.",
-            e.episodes_total as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_learner_success_rate",
-            "gauge",
-            "Success rate over the last 100 episodes.",
-            e.success_rate,
-        );
+        m(&mut out, "td3fd_learner_update_step", "counter", "Updates done.", s.update_step as f64);
+        m(&mut out, "td3fd_learner_env_steps", "counter", "Env steps the replay server counted.", s.env_steps as f64);
+        m(&mut out, "td3fd_learner_bc_lambda", "gauge", "λ of eq. (7).", s.bc_lambda);
+        m(&mut out, "td3fd_learner_critic_loss", "gauge", "Last critic loss.", s.critic_loss);
+        m(&mut out, "td3fd_learner_actor_loss", "gauge", "Last actor loss.", s.actor_loss);
+        m(&mut out, "td3fd_learner_mean_q", "gauge", "Last mean Q.", s.mean_q);
+        m(&mut out, "td3fd_learner_updates_per_second", "gauge", "Updates per second.", s.updates_per_second);
+        m(&mut out, "td3fd_learner_env_steps_per_second", "gauge", "Env steps per second.", s.env_steps_per_second);
+        m(&mut out, "td3fd_learner_policy_version", "gauge", "Latest policy version.", s.policy_version as f64);
+        m(&mut out, "td3fd_learner_connected_actors", "gauge", "Actors with an open policy stream.", f64::from(s.connected_actors));
+        m(&mut out, "td3fd_learner_episodes_total", "counter", "Episodes reported.", e.episodes_total as f64);
+        m(&mut out, "td3fd_learner_success_rate", "gauge", "Success rate over the last 100 episodes.", e.success_rate);
         out
     }
 }
@@ -367,13 +265,9 @@ type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 impl LearnerService for LearnerGrpc {
     type StreamPolicyStream = BoxStream<v1::PolicyUpdate>;
 
-    async fn stream_policy(
-        &self,
-        request: Request<v1::PolicyRequest>,
-    ) -> Result<Response<Self::StreamPolicyStream>, Status> {
+    async fn stream_policy(&self, request: Request<v1::PolicyRequest>) -> Result<Response<Self::StreamPolicyStream>, Status> {
         let r = request.into_inner();
-        proto::convert::validate_actor_id(&r.actor_id)
-            .map_err(|e| proto::serve::invalid_argument(&e.within("actor_id")))?;
+        proto::convert::validate_actor_id(&r.actor_id).map_err(|e| proto::serve::invalid_argument(&e.within("actor_id")))?;
         self.shared.connected.fetch_add(1, Ordering::Relaxed);
         self.shared.seen(&r.actor_id);
         info!(actor = %r.actor_id, have = r.have_version, "actor connected for policy updates");
@@ -400,21 +294,14 @@ impl LearnerService for LearnerGrpc {
         Ok(Response::new(stream))
     }
 
-    async fn report_episodes(
-        &self,
-        request: Request<v1::ReportEpisodesRequest>,
-    ) -> Result<Response<v1::ReportEpisodesResponse>, Status> {
-        let reports = proto::convert::episode_reports_from_wire(request.into_inner())
-            .map_err(|e| proto::serve::invalid_argument(&e))?;
+    async fn report_episodes(&self, request: Request<v1::ReportEpisodesRequest>) -> Result<Response<v1::ReportEpisodesResponse>, Status> {
+        let reports = proto::convert::episode_reports_from_wire(request.into_inner()).map_err(|e| proto::serve::invalid_argument(&e))?;
         let accepted = reports.len() as u32;
         self.shared.record_episodes(reports);
         Ok(Response::new(v1::ReportEpisodesResponse { accepted }))
     }
 
-    async fn status(
-        &self,
-        _request: Request<v1::StatusRequest>,
-    ) -> Result<Response<v1::LearnerStatus>, Status> {
+    async fn status(&self, _request: Request<v1::StatusRequest>) -> Result<Response<v1::LearnerStatus>, Status> {
         Ok(Response::new(self.shared.status()))
     }
 }
@@ -436,44 +323,18 @@ mod tests {
     use super::*;
 
     fn report(actor: &str, outcome: EpisodeOutcome, reward: f32) -> EpisodeReport {
-        EpisodeReport {
-            actor_id: actor.into(),
-            policy_version: 3,
-            seed: 1,
-            outcome,
-            total_reward: reward,
-            steps: 10,
-            path_length: 5.0,
-        }
+        EpisodeReport { actor_id: actor.into(), policy_version: 3, seed: 1, outcome, total_reward: reward, steps: 10, path_length: 5.0 }
     }
 
     #[test]
     fn episode_window_keeps_the_last_hundred() {
         let shared = Shared::default();
-        shared.record_episodes(
-            (0..50)
-                .map(|_| report("a", EpisodeOutcome::Crash, -1.0))
-                .collect(),
-        );
-        shared.record_episodes(
-            (0..100)
-                .map(|_| report("b", EpisodeOutcome::Success, 3.0))
-                .collect(),
-        );
+        shared.record_episodes((0..50).map(|_| report("a", EpisodeOutcome::Crash, -1.0)).collect());
+        shared.record_episodes((0..100).map(|_| report("b", EpisodeOutcome::Success, 3.0)).collect());
         let (s, total) = shared.episode_summary();
         assert_eq!((s.episodes, total), (100, 150));
-        assert_eq!(
-            (s.success_rate, s.crash_rate, s.mean_reward),
-            (1.0, 0.0, 3.0)
-        );
+        assert_eq!((s.success_rate, s.crash_rate, s.mean_reward), (1.0, 0.0, 3.0));
         let status = shared.status();
-        assert_eq!(
-            status
-                .actors
-                .iter()
-                .map(|a| (a.actor_id.as_str(), a.episodes))
-                .collect::<Vec<_>>(),
-            vec![("a", 50), ("b", 100)]
-        );
+        assert_eq!(status.actors.iter().map(|a| (a.actor_id.as_str(), a.episodes)).collect::<Vec<_>>(), vec![("a", 50), ("b", 100)]);
     }
 }

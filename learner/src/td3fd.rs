@@ -70,22 +70,14 @@ pub fn smoothed_target_action(target_action: &Tensor, noise: &Tensor, noise_clip
 }
 
 /// Eq. (2): `r + γ (1 − terminated) min(q1, q2)`; all `[B, 1]`.
-pub fn td_target(
-    reward: &Tensor,
-    terminated: &Tensor,
-    q1: &Tensor,
-    q2: &Tensor,
-    gamma: f64,
-) -> Tensor {
+pub fn td_target(reward: &Tensor, terminated: &Tensor, q1: &Tensor, q2: &Tensor, gamma: f64) -> Tensor {
     reward + (1.0 - terminated) * gamma * q1.minimum(q2)
 }
 
 /// Mean behaviour-cloning loss `(a − π(s))²` over the rows selected by `mask` (`[B, 1]`, 0/1);
 /// 0 when no row is selected.
 pub fn bc_loss(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor {
-    let per_row = (policy_action - action)
-        .square()
-        .sum_dim_intlist(1, true, Kind::Float);
+    let per_row = (policy_action - action).square().sum_dim_intlist(1, true, Kind::Float);
     (per_row * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
@@ -117,34 +109,18 @@ impl Batch {
         let n = b.len() as i64;
         let (h, w) = (sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64);
         let normalised = |frames: &[u8]| {
-            let mut x = Tensor::from_slice(frames)
-                .reshape([n, 1, h, w])
-                .to(device)
-                .to_kind(Kind::Float);
+            let mut x = Tensor::from_slice(frames).reshape([n, 1, h, w]).to(device).to_kind(Kind::Float);
             let _ = x.g_div_scalar_(255.0);
             x
         };
-        let flag = |v: &[bool]| {
-            Tensor::from_slice(
-                &v.iter()
-                    .map(|&x| f32::from(u8::from(x)))
-                    .collect::<Vec<f32>>(),
-            )
-            .reshape([n, 1])
-        };
+        let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
             depth: normalised(&b.depth),
-            state: Tensor::from_slice(&b.state)
-                .reshape([n, sim::STATE_DIM as i64])
-                .to(device),
-            action: Tensor::from_slice(&b.action)
-                .reshape([n, sim::ACTION_DIM as i64])
-                .to(device),
+            state: Tensor::from_slice(&b.state).reshape([n, sim::STATE_DIM as i64]).to(device),
+            action: Tensor::from_slice(&b.action).reshape([n, sim::ACTION_DIM as i64]).to(device),
             reward: Tensor::from_slice(&b.reward).reshape([n, 1]).to(device),
             next_depth: normalised(&b.next_depth),
-            next_state: Tensor::from_slice(&b.next_state)
-                .reshape([n, sim::STATE_DIM as i64])
-                .to(device),
+            next_state: Tensor::from_slice(&b.next_state).reshape([n, sim::STATE_DIM as i64]).to(device),
             terminated: flag(&b.terminated).to(device),
             is_demo: flag(&b.is_demo).to(device),
         }
@@ -188,10 +164,7 @@ pub struct Agent {
 
 impl std::fmt::Debug for Agent {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Agent")
-            .field("config", &self.config)
-            .field("updates", &self.updates)
-            .finish()
+        f.debug_struct("Agent").field("config", &self.config).field("updates", &self.updates).finish()
     }
 }
 
@@ -260,34 +233,19 @@ impl Agent {
     pub fn critic_step(&mut self, batch: &Batch) -> Losses {
         let c = self.config;
         let y = tch::no_grad(|| {
-            let pi = self
-                .actor_target
-                .forward(&batch.next_depth, &batch.next_state);
+            let pi = self.actor_target.forward(&batch.next_depth, &batch.next_state);
             let noise = pi.randn_like() * c.target_policy_noise;
             let next_action = smoothed_target_action(&pi, &noise, c.target_noise_clip);
-            let q1 =
-                self.critic1_target
-                    .forward(&batch.next_depth, &batch.next_state, &next_action);
-            let q2 =
-                self.critic2_target
-                    .forward(&batch.next_depth, &batch.next_state, &next_action);
+            let q1 = self.critic1_target.forward(&batch.next_depth, &batch.next_state, &next_action);
+            let q2 = self.critic2_target.forward(&batch.next_depth, &batch.next_state, &next_action);
             td_target(&batch.reward, &batch.terminated, &q1, &q2, c.gamma)
         });
-        let q1 = self
-            .critic1
-            .forward(&batch.depth, &batch.state, &batch.action);
-        let q2 = self
-            .critic2
-            .forward(&batch.depth, &batch.state, &batch.action);
-        let critic_loss =
-            (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
+        let q1 = self.critic1.forward(&batch.depth, &batch.state, &batch.action);
+        let q2 = self.critic2.forward(&batch.depth, &batch.state, &batch.action);
+        let critic_loss = (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
         self.critic_opt.backward_step(&critic_loss);
         self.updates += 1;
-        Losses {
-            critic: critic_loss.double_value(&[]),
-            mean_q: q1.mean(Kind::Float).double_value(&[]),
-            ..Default::default()
-        }
+        Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), ..Default::default() }
     }
 
     /// Whether the update just counted is one that also moves the actor (policy delay).
@@ -303,15 +261,8 @@ impl Agent {
         // pass, autograd also skips the critic encoder's backward (its input is data).
         self.critic_vs.freeze();
         let pi = self.actor.forward(&batch.depth, &batch.state);
-        let q = self
-            .critic1
-            .forward(&batch.depth, &batch.state, &pi)
-            .mean(Kind::Float);
-        let mask = if c.bc_on_all_transitions {
-            batch.is_demo.ones_like()
-        } else {
-            batch.is_demo.shallow_clone()
-        };
+        let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
+        let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         let bc = bc_loss(&pi, &batch.action, &mask);
         let actor_loss = -q + &bc * (lambda * c.bc_weight);
         self.actor_opt.backward_step(&actor_loss);
@@ -323,11 +274,7 @@ impl Agent {
     /// Pure behaviour cloning on `batch` (the `bc` baseline): one actor step on L_BC.
     pub fn bc_update(&mut self, batch: &Batch) -> f64 {
         let pi = self.actor.forward(&batch.depth, &batch.state);
-        let mask = if self.config.bc_on_all_transitions {
-            batch.is_demo.ones_like()
-        } else {
-            batch.is_demo.shallow_clone()
-        };
+        let mask = if self.config.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         let loss = bc_loss(&pi, &batch.action, &mask);
         self.actor_opt.backward_step(&loss);
         self.updates += 1;
@@ -343,21 +290,9 @@ impl Agent {
     /// `critic1.*`, `critic2.*`), the targets (`target.…`), both optimisers' moments and steps
     /// (`adam.actor.…`, `adam.critic.…`) and the update counter (`updates`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = vec![(
-            "updates".to_string(),
-            Tensor::from_slice(&[self.updates as i64]),
-        )];
-        for (prefix, vs) in [
-            ("", &self.actor_vs),
-            ("", &self.critic_vs),
-            ("target.", &self.actor_target_vs),
-            ("target.", &self.critic_target_vs),
-        ] {
-            out.extend(
-                vs.variables()
-                    .into_iter()
-                    .map(|(name, t)| (format!("{prefix}{name}"), t)),
-            );
+        let mut out = vec![("updates".to_string(), Tensor::from_slice(&[self.updates as i64]))];
+        for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
+            out.extend(vs.variables().into_iter().map(|(name, t)| (format!("{prefix}{name}"), t)));
         }
         out.extend(self.actor_opt.state("adam.actor"));
         out.extend(self.critic_opt.state("adam.critic"));
@@ -365,29 +300,15 @@ impl Agent {
     }
 
     /// Restores what [`Agent::state`] wrote; `get` looks a tensor up by name.
-    pub fn load_state(
-        &mut self,
-        get: &dyn Fn(&str) -> anyhow::Result<Tensor>,
-    ) -> anyhow::Result<()> {
+    pub fn load_state(&mut self, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
         let updates = get("updates")?.to_kind(Kind::Int64).int64_value(&[0]);
-        self.updates =
-            u64::try_from(updates).map_err(|_| anyhow::anyhow!("updates is negative"))?;
+        self.updates = u64::try_from(updates).map_err(|_| anyhow::anyhow!("updates is negative"))?;
         tch::no_grad(|| {
-            for (prefix, vs) in [
-                ("", &self.actor_vs),
-                ("", &self.critic_vs),
-                ("target.", &self.actor_target_vs),
-                ("target.", &self.critic_target_vs),
-            ] {
+            for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
                 for (name, mut var) in vs.variables() {
                     let full = format!("{prefix}{name}");
                     let value = get(&full)?;
-                    anyhow::ensure!(
-                        value.size() == var.size(),
-                        "{full} has shape {:?}, expected {:?}",
-                        value.size(),
-                        var.size()
-                    );
+                    anyhow::ensure!(value.size() == var.size(), "{full} has shape {:?}, expected {:?}", value.size(), var.size());
                     var.copy_(&value.to_device(var.device()));
                 }
             }
@@ -401,10 +322,7 @@ impl Agent {
     pub fn soft_update(&mut self) {
         let tau = self.config.tau;
         tch::no_grad(|| {
-            for (source, target) in [
-                (&self.actor_vs, &self.actor_target_vs),
-                (&self.critic_vs, &self.critic_target_vs),
-            ] {
+            for (source, target) in [(&self.actor_vs, &self.actor_target_vs), (&self.critic_vs, &self.critic_target_vs)] {
                 let src = source.variables();
                 for (name, mut t) in target.variables() {
                     let s = &src[&name];
@@ -423,22 +341,12 @@ pub fn export_safetensors(vs: &nn::VarStore) -> anyhow::Result<Vec<u8>> {
 
 /// Loads safetensors bytes into `vs`: every variable of `vs` must be present with its shape.
 pub fn load_safetensors(vs: &nn::VarStore, bytes: &[u8]) -> anyhow::Result<()> {
-    let st = safetensors::SafeTensors::deserialize(bytes)
-        .map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
     tch::no_grad(|| {
         for (name, mut var) in vs.variables() {
             let value = crate::checkpoint::tensor_from(&st, &name)?;
-            anyhow::ensure!(
-                value.kind() == Kind::Float,
-                "tensor {name} is {:?}, expected F32",
-                value.kind()
-            );
-            anyhow::ensure!(
-                value.size() == var.size(),
-                "tensor {name} has shape {:?}, expected {:?}",
-                value.size(),
-                var.size()
-            );
+            anyhow::ensure!(value.kind() == Kind::Float, "tensor {name} is {:?}, expected F32", value.kind());
+            anyhow::ensure!(value.size() == var.size(), "tensor {name} has shape {:?}, expected {:?}", value.size(), var.size());
             var.copy_(&value.to_device(var.device()));
         }
         Ok(())
@@ -464,10 +372,7 @@ mod tests {
         let pi = t(&[0.9, -0.2, 0.0], 1);
         let noise = t(&[0.8, -0.1, -3.0], 1);
         // 0.9 + clip(0.8) = 1.4 → 1; −0.2 − 0.1; 0 + clip(−3) = −0.5.
-        assert_eq!(
-            values(&smoothed_target_action(&pi, &noise, 0.5)),
-            vec![1.0, -0.3, -0.5]
-        );
+        assert_eq!(values(&smoothed_target_action(&pi, &noise, 0.5)), vec![1.0, -0.3, -0.5]);
     }
 
     #[test]
@@ -502,13 +407,7 @@ mod tests {
 
     fn batch(n: i64) -> Batch {
         let opts = (Kind::Float, Device::Cpu);
-        let depth = || {
-            Tensor::randint(
-                256,
-                [n, 1, sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64],
-                (Kind::Uint8, Device::Cpu),
-            )
-        };
+        let depth = || Tensor::randint(256, [n, 1, sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64], (Kind::Uint8, Device::Cpu));
         Batch {
             depth: depth(),
             state: Tensor::rand([n, 6], opts),
@@ -522,11 +421,7 @@ mod tests {
     }
 
     fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
-        let mut v: Vec<_> = vs
-            .variables()
-            .into_iter()
-            .map(|(k, t)| (k, t.copy()))
-            .collect();
+        let mut v: Vec<_> = vs.variables().into_iter().map(|(k, t)| (k, t.copy())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
@@ -549,14 +444,9 @@ mod tests {
         let bytes = crate::checkpoint::to_safetensors(&original.state(), None).unwrap();
         tch::manual_seed(99);
         let mut restored = Agent::new(config, Device::Cpu).unwrap();
-        assert!(!same(
-            &snapshot(&restored.actor_vs),
-            &snapshot(&original.actor_vs)
-        ));
+        assert!(!same(&snapshot(&restored.actor_vs), &snapshot(&original.actor_vs)));
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        restored
-            .load_state(&|name| crate::checkpoint::tensor_from(&st, name))
-            .unwrap();
+        restored.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap();
         assert_eq!(restored.updates(), 5);
         for _ in 0..2 {
             tch::manual_seed(7);
@@ -564,16 +454,8 @@ mod tests {
             tch::manual_seed(7);
             restored.update(&b, 0.5);
         }
-        for (a, r) in [
-            (&original.actor_vs, &restored.actor_vs),
-            (&original.critic_vs, &restored.critic_vs),
-            (&original.actor_target_vs, &restored.actor_target_vs),
-            (&original.critic_target_vs, &restored.critic_target_vs),
-        ] {
-            assert!(
-                same(&snapshot(a), &snapshot(r)),
-                "parameters diverged after the restore"
-            );
+        for (a, r) in [(&original.actor_vs, &restored.actor_vs), (&original.critic_vs, &restored.critic_vs), (&original.actor_target_vs, &restored.actor_target_vs), (&original.critic_target_vs, &restored.critic_target_vs)] {
+            assert!(same(&snapshot(a), &snapshot(r)), "parameters diverged after the restore");
         }
         // A checkpoint without the optimiser moments is refused, naming what is missing.
         tch::manual_seed(99);
@@ -582,22 +464,13 @@ mod tests {
         state.retain(|(name, _)| !name.starts_with("adam."));
         let partial = crate::checkpoint::to_safetensors(&state, None).unwrap();
         let st = safetensors::SafeTensors::deserialize(&partial).unwrap();
-        assert!(
-            fresh_moments
-                .load_state(&|name| crate::checkpoint::tensor_from(&st, name))
-                .unwrap_err()
-                .to_string()
-                .contains("adam.")
-        );
+        assert!(fresh_moments.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap_err().to_string().contains("adam."));
     }
 
     #[test]
     fn policy_delay_and_polyak_step() {
         tch::manual_seed(1);
-        let config = Td3fdConfig {
-            tau: 0.25,
-            ..Default::default()
-        };
+        let config = Td3fdConfig { tau: 0.25, ..Default::default() };
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
         let actor0 = snapshot(&agent.actor_vs);
@@ -607,18 +480,9 @@ mod tests {
 
         let first = agent.update(&b, 1.0);
         assert!(first.actor.is_none());
-        assert!(
-            same(&snapshot(&agent.actor_vs), &actor0),
-            "actor waits for the policy delay"
-        );
-        assert!(
-            same(&snapshot(&agent.actor_target_vs), &target0),
-            "targets wait too"
-        );
-        assert!(
-            !same(&snapshot(&agent.critic_vs), &critic0),
-            "critics learn every update"
-        );
+        assert!(same(&snapshot(&agent.actor_vs), &actor0), "actor waits for the policy delay");
+        assert!(same(&snapshot(&agent.actor_target_vs), &target0), "targets wait too");
+        assert!(!same(&snapshot(&agent.critic_vs), &critic0), "critics learn every update");
 
         let critic_before_actor_step = snapshot(&agent.critic_vs);
         let actor_before = snapshot(&agent.actor_vs);
@@ -626,23 +490,15 @@ mod tests {
         let second = agent.update(&b, 1.0);
         assert!(second.actor.is_some() && second.bc.is_some());
         let actor_after = snapshot(&agent.actor_vs);
-        assert!(
-            !same(&actor_after, &actor_before),
-            "actor updated at step 2"
-        );
+        assert!(!same(&actor_after, &actor_before), "actor updated at step 2");
         // θ_targ ← τ θ + (1 − τ) θ_targ, with θ the actor after its step.
-        for ((name, targ_old), ((_, src), (_, targ_new))) in target_before.iter().zip(
-            actor_after
-                .iter()
-                .zip(snapshot(&agent.actor_target_vs).iter()),
-        ) {
+        for ((name, targ_old), ((_, src), (_, targ_new))) in
+            target_before.iter().zip(actor_after.iter().zip(snapshot(&agent.actor_target_vs).iter()))
+        {
             let expected = src * 0.25 + targ_old * 0.75;
             assert!(targ_new.allclose(&expected, 1e-6, 1e-6, false), "{name}");
         }
-        assert!(
-            !same(&snapshot(&agent.critic_vs), &critic_before_actor_step),
-            "critic step of update 2"
-        );
+        assert!(!same(&snapshot(&agent.critic_vs), &critic_before_actor_step), "critic step of update 2");
     }
 
     #[test]
@@ -667,52 +523,30 @@ mod tests {
         let actor = Actor::new(&(other.root() / "actor"));
         load_safetensors(&other, &bytes).unwrap();
         let b = batch(4);
-        assert!(
-            actor
-                .forward(&b.depth, &b.state)
-                .equal(&agent.actor().forward(&b.depth, &b.state))
-        );
+        assert!(actor.forward(&b.depth, &b.state).equal(&agent.actor().forward(&b.depth, &b.state)));
         let wrong = nn::VarStore::new(Device::Cpu);
         let _critic = Critic::new(&(wrong.root() / "critic1"));
-        assert!(
-            load_safetensors(&wrong, &bytes)
-                .unwrap_err()
-                .to_string()
-                .contains("missing")
-        );
+        assert!(load_safetensors(&wrong, &bytes).unwrap_err().to_string().contains("missing"));
     }
 
     #[test]
     fn batch_tensors_from_a_sample() {
         let t = sim::Transition {
-            observation: sim::Observation {
-                depth: vec![3; sim::DEPTH_FRAME_BYTES],
-                state: [0.5; 6],
-            },
+            observation: sim::Observation { depth: vec![3; sim::DEPTH_FRAME_BYTES], state: [0.5; 6] },
             action: [1.0, 0.0, -1.0],
             reward: 2.0,
-            next_observation: sim::Observation {
-                depth: vec![4; sim::DEPTH_FRAME_BYTES],
-                state: [0.25; 6],
-            },
+            next_observation: sim::Observation { depth: vec![4; sim::DEPTH_FRAME_BYTES], state: [0.25; 6] },
             terminated: true,
             truncated: false,
             is_demo: true,
         };
         let mut s = sim::SampleBatch::default();
         s.push(&t);
-        s.push(&sim::Transition {
-            terminated: false,
-            is_demo: false,
-            ..t.clone()
-        });
+        s.push(&sim::Transition { terminated: false, is_demo: false, ..t.clone() });
         let b = Batch::from_sample(&s, Device::Cpu);
         assert_eq!(b.depth.size(), [2, 1, 80, 100]);
         assert_eq!(b.depth.kind(), Kind::Float);
-        assert!(
-            (b.depth.max().double_value(&[]) - 3.0 / 255.0).abs() < 1e-7,
-            "u8 / 255"
-        );
+        assert!((b.depth.max().double_value(&[]) - 3.0 / 255.0).abs() < 1e-7, "u8 / 255");
         assert_eq!(values(&b.terminated), vec![1.0, 0.0]);
         assert_eq!(values(&b.is_demo), vec![1.0, 0.0]);
         assert_eq!(values(&b.action.get(0)), vec![1.0, 0.0, -1.0]);

@@ -80,10 +80,7 @@ pub fn device(device: &str) -> Result<Device> {
     }
     let index = match device.strip_prefix("cuda") {
         Some("") => 0,
-        Some(n) => n
-            .strip_prefix(':')
-            .and_then(|n| n.parse().ok())
-            .with_context(|| format!("device {device:?} is not cpu, cuda or cuda:N"))?,
+        Some(n) => n.strip_prefix(':').and_then(|n| n.parse().ok()).with_context(|| format!("device {device:?} is not cpu, cuda or cuda:N"))?,
         None => bail!("device {device:?} is not cpu, cuda or cuda:N"),
     };
     if !tch::Cuda::is_available() {
@@ -121,11 +118,8 @@ pub async fn run(
     options: LearnerOptions,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
-    let paths = RunPaths {
-        dir: options.run_dir.clone(),
-    };
-    std::fs::create_dir_all(&paths.dir)
-        .with_context(|| format!("creating run directory {}", paths.dir.display()))?;
+    let paths = RunPaths { dir: options.run_dir.clone() };
+    std::fs::create_dir_all(&paths.dir).with_context(|| format!("creating run directory {}", paths.dir.display()))?;
     checkpoint::write_atomic(&paths.config(), options.config.to_toml().as_bytes())?;
     let device = device(&options.config.device)?;
     if options.config.threads > 0 {
@@ -139,15 +133,7 @@ pub async fn run(
 
     // The trainer is built (and a checkpoint resumed) before anything is served, so that the
     // first status already shows the resumed counters.
-    let mut trainer = Trainer::new(
-        &options,
-        paths,
-        device,
-        shared.clone(),
-        view.clone(),
-        mode_tx,
-        batch_rx,
-    )?;
+    let mut trainer = Trainer::new(&options, paths, device, shared.clone(), view.clone(), mode_tx, batch_rx)?;
 
     let addr = listener.local_addr()?;
     let (closing_tx, closing) = watch::channel(false);
@@ -157,50 +143,27 @@ pub async fn run(
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let s = shared.clone();
         let mut c = closing.clone();
-        tokio::spawn(proto::serve::serve_metrics(
-            metrics,
-            Arc::new(move || s.metrics()),
-            async move {
-                let _ = c.wait_for(|v| *v).await;
-            },
-        ));
+        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || s.metrics()), async move {
+            let _ = c.wait_for(|v| *v).await;
+        }));
     }
-    let service = v1::learner_service_server::LearnerServiceServer::new(
-        crate::service::LearnerGrpc::new(shared.clone(), closing.clone()),
-    )
-    .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
-    .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+    let service = v1::learner_service_server::LearnerServiceServer::new(crate::service::LearnerGrpc::new(shared.clone(), closing.clone()))
+        .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
     let mut server_closing = closing.clone();
     let server = tokio::spawn(
         proto::serve::server_builder()
             .add_service(health)
             .add_service(proto::serve::reflection_service())
-            .add_service(tonic::service::interceptor::InterceptedService::new(
-                service,
-                proto::auth::RequireBearer::new(options.token.clone()),
-            ))
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                async move {
-                    let _ = server_closing.wait_for(|v| *v).await;
-                },
-            ),
+            .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.token.clone())))
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+                let _ = server_closing.wait_for(|v| *v).await;
+            }),
     );
     info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), "learner listening");
 
-    tokio::spawn(sample_loop(
-        options.replay_url.clone(),
-        options.token.clone(),
-        options.config.batch_size,
-        mode_rx,
-        batch_tx,
-    ));
-    tokio::spawn(stats_loop(
-        options.replay_url.clone(),
-        options.token.clone(),
-        view,
-        closing.clone(),
-    ));
+    tokio::spawn(sample_loop(options.replay_url.clone(), options.token.clone(), options.config.batch_size, mode_rx, batch_tx));
+    tokio::spawn(stats_loop(options.replay_url.clone(), options.token.clone(), view, closing.clone()));
 
     let handle = tokio::runtime::Handle::current();
     let stop_trainer = stop.clone();
@@ -215,10 +178,7 @@ pub async fn run(
     };
     let _ = closing_tx.send(true);
     // Graceful shutdown waits for clients to hang up; a stuck client does not hold the exit.
-    if tokio::time::timeout(Duration::from_secs(5), server)
-        .await
-        .is_err()
-    {
+    if tokio::time::timeout(Duration::from_secs(5), server).await.is_err() {
         warn!("clients still connected after 5 s; stopping anyway");
     }
     let outcome = result.context("the training thread panicked")?;
@@ -227,13 +187,7 @@ pub async fn run(
 }
 
 /// Keeps one sample stream open in the mode the trainer asks for.
-async fn sample_loop(
-    url: String,
-    token: Option<String>,
-    batch_size: usize,
-    mut mode: watch::Receiver<Option<bool>>,
-    out: mpsc::Sender<Sampled>,
-) {
+async fn sample_loop(url: String, token: Option<String>, batch_size: usize, mut mode: watch::Receiver<Option<bool>>, out: mpsc::Sender<Sampled>) {
     let mut backoff = Duration::from_millis(100);
     loop {
         let Some(imitation) = *mode.borrow_and_update() else {
@@ -244,18 +198,8 @@ async fn sample_loop(
         };
         let opened = async {
             let mut client = proto::clients::replay(&url, token.as_deref()).await?;
-            let spec = SampleStreamSpec {
-                batch_size,
-                prefetch: 4,
-                max_batches: None,
-                imitation,
-            };
-            anyhow::Ok(
-                client
-                    .sample_stream(v1::SampleStreamRequest::from(spec))
-                    .await?
-                    .into_inner(),
-            )
+            let spec = SampleStreamSpec { batch_size, prefetch: 4, max_batches: None, imitation };
+            anyhow::Ok(client.sample_stream(v1::SampleStreamRequest::from(spec)).await?.into_inner())
         };
         let mut stream = match opened.await {
             Ok(s) => s,
@@ -284,12 +228,7 @@ async fn sample_loop(
 }
 
 /// Polls the replay server's stats twice a second.
-async fn stats_loop(
-    url: String,
-    token: Option<String>,
-    view: Arc<ReplayView>,
-    mut closing: watch::Receiver<bool>,
-) {
+async fn stats_loop(url: String, token: Option<String>, view: Arc<ReplayView>, mut closing: watch::Receiver<bool>) {
     let mut client = None;
     let mut tick = tokio::time::interval(Duration::from_millis(500));
     loop {
@@ -304,17 +243,10 @@ async fn stats_loop(
         match c.stats(v1::StatsRequest {}).await {
             Ok(s) => {
                 let s = s.into_inner();
-                view.env_steps
-                    .fetch_max(s.actor_inserts_total, Ordering::Relaxed);
-                view.insert_rate
-                    .store(s.insert_rate.to_bits(), Ordering::Relaxed);
+                view.env_steps.fetch_max(s.actor_inserts_total, Ordering::Relaxed);
+                view.insert_rate.store(s.insert_rate.to_bits(), Ordering::Relaxed);
                 if !view.reached.swap(true, Ordering::Relaxed) {
-                    info!(
-                        size = s.size,
-                        demos = s.demos_held,
-                        env_steps = s.actor_inserts_total,
-                        "replay server reached"
-                    );
+                    info!(size = s.size, demos = s.demos_held, env_steps = s.actor_inserts_total, "replay server reached");
                 }
             }
             Err(status) => {
@@ -346,15 +278,7 @@ struct Trainer {
 }
 
 impl Trainer {
-    fn new(
-        options: &LearnerOptions,
-        paths: RunPaths,
-        device: Device,
-        shared: Arc<Shared>,
-        view: Arc<ReplayView>,
-        mode: watch::Sender<Option<bool>>,
-        batches: mpsc::Receiver<Sampled>,
-    ) -> Result<Trainer> {
+    fn new(options: &LearnerOptions, paths: RunPaths, device: Device, shared: Arc<Shared>, view: Arc<ReplayView>, mode: watch::Sender<Option<bool>>, batches: mpsc::Receiver<Sampled>) -> Result<Trainer> {
         let config = options.config.clone();
         tch::manual_seed(config.seed as i64);
         let mut agent = Agent::new(config.update_config(), device)?;
@@ -365,16 +289,9 @@ impl Trainer {
             let ckpt = Checkpoint::read(&path)?;
             let m = &ckpt.meta;
             if m.algorithm != config.algorithm.name() {
-                bail!(
-                    "{} is a {} checkpoint but the configuration says {}; use another run directory",
-                    path.display(),
-                    m.algorithm,
-                    config.algorithm.name()
-                );
+                bail!("{} is a {} checkpoint but the configuration says {}; use another run directory", path.display(), m.algorithm, config.algorithm.name());
             }
-            agent
-                .load_state(&|name| ckpt.tensor(name))
-                .with_context(|| format!("restoring {}", path.display()))?;
+            agent.load_state(&|name| ckpt.tensor(name)).with_context(|| format!("restoring {}", path.display()))?;
             reinforcement_updates = m.reinforcement_updates;
             policy_version = m.policy_version;
             view.env_steps.store(m.env_steps, Ordering::Relaxed);
@@ -383,10 +300,7 @@ impl Trainer {
             info!(update_step = m.update_step, phase = %m.phase, bc_lambda = m.bc_lambda, env_steps = m.env_steps, policy_version, "resumed from checkpoint {}", path.display());
         }
         let scalars = ScalarLog::create(&paths.tensorboard())?;
-        let lambda = config.lambda(
-            config.phase(agent.updates(), view.env_steps.load(Ordering::Relaxed)),
-            reinforcement_updates,
-        );
+        let lambda = config.lambda(config.phase(agent.updates(), view.env_steps.load(Ordering::Relaxed)), reinforcement_updates);
         let trainer = Trainer {
             rate_mark: (Instant::now(), agent.updates()),
             config,
@@ -440,12 +354,7 @@ impl Trainer {
                     std::thread::sleep(Duration::from_millis(100));
                 }
                 Phase::Imitation | Phase::Reinforcement => {
-                    let Some(sampled) = rt.block_on(async {
-                        tokio::time::timeout(Duration::from_millis(200), self.batches.recv())
-                            .await
-                            .ok()
-                            .flatten()
-                    }) else {
+                    let Some(sampled) = rt.block_on(async { tokio::time::timeout(Duration::from_millis(200), self.batches.recv()).await.ok().flatten() }) else {
                         self.publish_progress(phase.name());
                         continue;
                     };
@@ -461,13 +370,7 @@ impl Trainer {
 
     fn enter(&mut self, phase: Phase) -> Result<()> {
         let from = self.phase.map_or("start", Phase::name);
-        info!(
-            from,
-            to = phase.name(),
-            update_step = self.agent.updates(),
-            env_steps = self.env_steps(),
-            "phase"
-        );
+        info!(from, to = phase.name(), update_step = self.agent.updates(), env_steps = self.env_steps(), "phase");
         let resumed_or_moved = self.phase.is_some() || self.agent.updates() > 0;
         self.phase = Some(phase);
         match phase {
@@ -485,11 +388,7 @@ impl Trainer {
             Phase::Finished => {
                 let _ = self.mode.send(None);
                 self.publish_policy(false)?;
-                info!(
-                    update_step = self.agent.updates(),
-                    env_steps = self.env_steps(),
-                    "training finished; serving the final policy until stopped"
-                );
+                info!(update_step = self.agent.updates(), env_steps = self.env_steps(), "training finished; serving the final policy until stopped");
             }
         }
         if resumed_or_moved {
@@ -504,19 +403,10 @@ impl Trainer {
         self.lambda = self.config.lambda(phase, self.reinforcement_updates);
         if self.config.algorithm == Algorithm::Bc {
             let bc = self.agent.bc_update(&batch);
-            self.last = Losses {
-                bc: Some(bc),
-                actor: Some(bc),
-                ..self.last
-            };
+            self.last = Losses { bc: Some(bc), actor: Some(bc), ..self.last };
         } else {
             let l = self.agent.update(&batch, self.lambda);
-            self.last = Losses {
-                critic: l.critic,
-                mean_q: l.mean_q,
-                actor: l.actor.or(self.last.actor),
-                bc: l.bc.or(self.last.bc),
-            };
+            self.last = Losses { critic: l.critic, mean_q: l.mean_q, actor: l.actor.or(self.last.actor), bc: l.bc.or(self.last.bc) };
         }
         if phase == Phase::Reinforcement {
             self.reinforcement_updates += 1;
@@ -530,9 +420,7 @@ impl Trainer {
         if interacting && step.is_multiple_of(self.config.policy_broadcast_interval) {
             self.publish_policy(false)?;
         }
-        if self.config.checkpoint_interval > 0
-            && step.is_multiple_of(self.config.checkpoint_interval)
-        {
+        if self.config.checkpoint_interval > 0 && step.is_multiple_of(self.config.checkpoint_interval) {
             self.save_checkpoint()?;
         }
         self.publish_progress(phase.name());
@@ -557,9 +445,7 @@ impl Trainer {
             Some(self.lambda),
             Some(self.updates_per_second),
             Some(self.env_steps() as f64),
-            Some(f64::from_bits(
-                self.view.insert_rate.load(Ordering::Relaxed),
-            )),
+            Some(f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed))),
             Some(self.policy_version as f64),
             Some(episodes.success_rate).filter(|_| has_episodes),
             Some(episodes.crash_rate).filter(|_| has_episodes),
@@ -601,11 +487,7 @@ impl Trainer {
     /// Broadcasts a new version: the current weights, or (TD3's warm-up) "explore at random".
     fn publish_policy(&mut self, explore_randomly: bool) -> Result<()> {
         self.policy_version += 1;
-        let safetensors = if explore_randomly {
-            Bytes::new()
-        } else {
-            Bytes::from(self.agent.policy_safetensors()?)
-        };
+        let safetensors = if explore_randomly { Bytes::new() } else { Bytes::from(self.agent.policy_safetensors()?) };
         if !explore_randomly {
             checkpoint::write_atomic(&self.paths.policy(), &safetensors)?;
         }
@@ -633,21 +515,11 @@ impl Trainer {
             bc_lambda: self.lambda,
             policy_version: self.policy_version,
             config: self.config.to_toml(),
-            written_unix_ms: SystemTime::now()
-                .duration_since(UNIX_EPOCH)
-                .map(|d| d.as_millis() as u64)
-                .unwrap_or(0),
+            written_unix_ms: SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0),
         };
         let path = self.paths.checkpoint();
         let bytes = checkpoint::save(&path, &self.agent.state(), &meta)?;
-        info!(
-            update_step = meta.update_step,
-            phase,
-            bytes,
-            ms = started.elapsed().as_millis() as u64,
-            "checkpoint written to {}",
-            path.display()
-        );
+        info!(update_step = meta.update_step, phase, bytes, ms = started.elapsed().as_millis() as u64, "checkpoint written to {}", path.display());
         Ok(())
     }
 }

@@ -21,16 +21,10 @@ fn transitions(n: usize, is_demo: bool, tag: u8) -> Vec<Transition> {
         .map(|k| {
             let frame = |j: usize| vec![tag.wrapping_add((j % 200) as u8); DEPTH_FRAME_BYTES];
             Transition {
-                observation: Observation {
-                    depth: frame(k),
-                    state: [0.1 * (k % 7) as f32; STATE_DIM],
-                },
+                observation: Observation { depth: frame(k), state: [0.1 * (k % 7) as f32; STATE_DIM] },
                 action: [0.5, 0.0, -0.25],
                 reward: -0.1,
-                next_observation: Observation {
-                    depth: frame(k + 1),
-                    state: [0.1 * ((k + 1) % 7) as f32; STATE_DIM],
-                },
+                next_observation: Observation { depth: frame(k + 1), state: [0.1 * ((k + 1) % 7) as f32; STATE_DIM] },
                 terminated: k % 50 == 49,
                 truncated: false,
                 is_demo,
@@ -46,10 +40,7 @@ struct Learner {
 }
 
 fn free_addr() -> std::net::SocketAddr {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap()
 }
 
 impl Learner {
@@ -57,15 +48,7 @@ impl Learner {
         let addr = free_addr();
         let mut command = Command::new(env!("CARGO_BIN_EXE_learner"));
         command
-            .args([
-                "--addr",
-                &addr.to_string(),
-                "--metrics-addr",
-                "",
-                "--replay",
-                &format!("http://{replay}"),
-                "--run-dir",
-            ])
+            .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--replay", &format!("http://{replay}"), "--run-dir"])
             .arg(run_dir)
             .env("TD3FD_TOKEN", TOKEN)
             .env("RUST_LOG", "info")
@@ -89,45 +72,27 @@ impl Learner {
     async fn client(&self) -> proto::clients::LearnerClient {
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
-            if let Ok(c) =
-                proto::clients::learner(&format!("http://{}", self.addr), Some(TOKEN)).await
-            {
+            if let Ok(c) = proto::clients::learner(&format!("http://{}", self.addr), Some(TOKEN)).await {
                 return c;
             }
-            assert!(
-                Instant::now() < deadline,
-                "learner did not start on {}",
-                self.addr
-            );
+            assert!(Instant::now() < deadline, "learner did not start on {}", self.addr);
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
 
     async fn status(&self) -> v1::LearnerStatus {
-        self.client()
-            .await
-            .status(v1::StatusRequest {})
-            .await
-            .unwrap()
-            .into_inner()
+        self.client().await.status(v1::StatusRequest {}).await.unwrap().into_inner()
     }
 
     /// Polls status until `done` holds (bounded).
-    async fn wait_for(
-        &self,
-        what: &str,
-        done: impl Fn(&v1::LearnerStatus) -> bool,
-    ) -> v1::LearnerStatus {
+    async fn wait_for(&self, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
         let deadline = Instant::now() + Duration::from_secs(240);
         loop {
             let s = self.status().await;
             if done(&s) {
                 return s;
             }
-            assert!(
-                Instant::now() < deadline,
-                "timed out waiting for {what}; last status {s:?}"
-            );
+            assert!(Instant::now() < deadline, "timed out waiting for {what}; last status {s:?}");
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
@@ -144,34 +109,20 @@ impl Drop for Learner {
     }
 }
 
-async fn start_replay() -> (
-    std::net::SocketAddr,
-    Arc<Replay>,
-    tokio::sync::oneshot::Sender<()>,
-) {
+async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::oneshot::Sender<()>) {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let config = ReplayConfig {
-        rate_limiter: RateLimiterConfig {
-            min_size_to_sample: 16,
-            samples_per_insert: 1.0,
-            error_buffer: 64.0,
-        },
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 16, samples_per_insert: 1.0, error_buffer: 64.0 },
         snapshot_interval: None,
         ..ReplayConfig::default()
     };
     let replay = Arc::new(Replay::open(config).unwrap());
     replay.preload("demo", &transitions(400, true, 0)).unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(replay_server::serve(
-        listener,
-        None,
-        replay.clone(),
-        Some(TOKEN.into()),
-        async {
-            stopped.await.ok();
-        },
-    ));
+    tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+        stopped.await.ok();
+    }));
     (addr, replay, stop)
 }
 
@@ -179,17 +130,8 @@ async fn start_replay() -> (
 fn feed(replay: Arc<Replay>) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         for sequence in 1u64.. {
-            let batch = InsertBatch {
-                actor_id: "fake-actor".into(),
-                sequence,
-                policy_version: 1,
-                transitions: transitions(1, false, sequence as u8),
-            };
-            if replay
-                .insert(&batch, Some(Duration::from_secs(5)))
-                .await
-                .is_err()
-            {
+            let batch = InsertBatch { actor_id: "fake-actor".into(), sequence, policy_version: 1, transitions: transitions(1, false, sequence as u8) };
+            if replay.insert(&batch, Some(Duration::from_secs(5))).await.is_err() {
                 return;
             }
             tokio::time::sleep(Duration::from_millis(4)).await;
@@ -206,45 +148,20 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     let (replay_addr, replay, _stop_replay) = start_replay().await;
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
-    let overrides = [
-        "imitation_updates=200",
-        "bc_decay_steps=400",
-        "batch_size=16",
-        "checkpoint_interval=20",
-        "log_interval=10",
-        "policy_broadcast_interval=10",
-        "total_timesteps=100000",
-        "threads=1",
-    ];
+    let overrides = ["imitation_updates=200", "bc_decay_steps=400", "batch_size=16", "checkpoint_interval=20", "log_interval=10", "policy_broadcast_interval=10", "total_timesteps=100000", "threads=1"];
 
     // Imitation runs with no actor connected; the first policy comes when it ends.
     let first = Learner::spawn(replay_addr, &run_dir, &overrides);
-    let s = first
-        .wait_for("the imitation phase", |s| {
-            s.phase == "imitation" && s.update_step >= 5
-        })
-        .await;
-    assert_eq!(
-        (s.algorithm.as_str(), s.bc_lambda, s.connected_actors),
-        ("td3fd", 1.0, 0)
-    );
-    assert_eq!(
-        s.policy_version, 0,
-        "no policy is broadcast during imitation"
-    );
-    let s = first
-        .wait_for("the reinforcement phase", |s| s.phase == "reinforcement")
-        .await;
+    let s = first.wait_for("the imitation phase", |s| s.phase == "imitation" && s.update_step >= 5).await;
+    assert_eq!((s.algorithm.as_str(), s.bc_lambda, s.connected_actors), ("td3fd", 1.0, 0));
+    assert_eq!(s.policy_version, 0, "no policy is broadcast during imitation");
+    let s = first.wait_for("the reinforcement phase", |s| s.phase == "reinforcement").await;
     assert!(s.policy_version >= 1 && s.update_step >= 200, "{s:?}");
     assert_eq!(s.env_steps, 0, "no actor has inserted yet");
 
     // Reinforcement updates are paced by actor inserts (samples-per-insert 1).
     let actor = feed(replay.clone());
-    first
-        .wait_for("reinforcement updates", |s| {
-            s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0
-        })
-        .await;
+    first.wait_for("reinforcement updates", |s| s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0).await;
 
     // kill -9: what is on disk is the last checkpoint.
     let mut first = first;
@@ -252,70 +169,28 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     first.child.wait().unwrap();
     let meta = Checkpoint::read(&checkpoint_path(&run_dir)).unwrap().meta;
     assert_eq!(meta.phase, "reinforcement");
-    assert!(
-        meta.update_step >= 220 && meta.update_step % 20 == 0,
-        "{meta:?}"
-    );
+    assert!(meta.update_step >= 220 && meta.update_step % 20 == 0, "{meta:?}");
     assert_eq!(meta.reinforcement_updates, meta.update_step - 200);
     let expected_lambda = 1.0 - (meta.reinforcement_updates as f64 - 1.0) / 400.0;
-    assert!(
-        (meta.bc_lambda - expected_lambda).abs() < 1e-9,
-        "λ of the last update before the checkpoint: {meta:?}"
-    );
+    assert!((meta.bc_lambda - expected_lambda).abs() < 1e-9, "λ of the last update before the checkpoint: {meta:?}");
 
     // The restarted learner continues at that step, phase and λ.
     let second = Learner::spawn(replay_addr, &run_dir, &overrides);
-    let s = second
-        .wait_for("the resumed learner", |s| s.phase != "starting")
-        .await;
-    assert!(
-        s.update_step >= meta.update_step,
-        "resumed at {} < checkpoint {}",
-        s.update_step,
-        meta.update_step
-    );
-    let resumed = second
-        .log_lines()
-        .into_iter()
-        .find(|l| l.contains("resumed from checkpoint"))
-        .expect("a resume line in the log");
-    assert!(
-        resumed.contains(&format!("update_step={}", meta.update_step))
-            && resumed.contains("phase=reinforcement"),
-        "{resumed}"
-    );
-    assert!(
-        resumed.contains(&format!("bc_lambda={}", meta.bc_lambda)),
-        "{resumed}"
-    );
-    let s = second
-        .wait_for("updates after the resume", |s| {
-            s.update_step >= meta.update_step + 10
-        })
-        .await;
+    let s = second.wait_for("the resumed learner", |s| s.phase != "starting").await;
+    assert!(s.update_step >= meta.update_step, "resumed at {} < checkpoint {}", s.update_step, meta.update_step);
+    let resumed = second.log_lines().into_iter().find(|l| l.contains("resumed from checkpoint")).expect("a resume line in the log");
+    assert!(resumed.contains(&format!("update_step={}", meta.update_step)) && resumed.contains("phase=reinforcement"), "{resumed}");
+    assert!(resumed.contains(&format!("bc_lambda={}", meta.bc_lambda)), "{resumed}");
+    let s = second.wait_for("updates after the resume", |s| s.update_step >= meta.update_step + 10).await;
     assert_eq!(s.phase, "reinforcement");
-    assert!(
-        s.bc_lambda < meta.bc_lambda,
-        "λ keeps decaying from where it was: {} vs {}",
-        s.bc_lambda,
-        meta.bc_lambda
-    );
-    assert!(
-        s.policy_version > meta.policy_version,
-        "versions continue from the checkpoint's"
-    );
+    assert!(s.bc_lambda < meta.bc_lambda, "λ keeps decaying from where it was: {} vs {}", s.bc_lambda, meta.bc_lambda);
+    assert!(s.policy_version > meta.policy_version, "versions continue from the checkpoint's");
     actor.abort();
 
     // SIGTERM writes a final checkpoint at the step it stopped.
     let mut second = second;
     let pid = second.child.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
     let status = second.child.wait().unwrap();
     assert!(status.success(), "learner exit status {status}");
     let last = Checkpoint::read(&checkpoint_path(&run_dir)).unwrap().meta;
@@ -337,45 +212,19 @@ for run in m.Runs():
 print(json.dumps(out))
 "#;
     let tb_dir = run_dir.join("tensorboard");
-    let out = Command::new(&python)
-        .arg("-c")
-        .arg(code)
-        .arg(&tb_dir)
-        .output()
-        .expect("the venv's python (scripts/setup.sh)");
-    assert!(
-        out.status.success(),
-        "tensorboard reader failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = Command::new(&python).arg("-c").arg(code).arg(&tb_dir).output().expect("the venv's python (scripts/setup.sh)");
+    assert!(out.status.success(), "tensorboard reader failed: {}", String::from_utf8_lossy(&out.stderr));
     let scalars: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let critic = scalars["train/critic_loss"]
-        .as_array()
-        .expect("train/critic_loss in the event files");
+    let critic = scalars["train/critic_loss"].as_array().expect("train/critic_loss in the event files");
     let csv = std::fs::read_to_string(tb_dir.join("scalars.csv")).unwrap();
-    let rows: Vec<Vec<&str>> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect())
-        .collect();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
     assert_eq!(critic.len(), rows.len(), "one event per CSV row");
     for (event, row) in critic.iter().zip(&rows) {
         assert_eq!(event[0].as_u64().unwrap(), row[0].parse::<u64>().unwrap());
         let csv_value: f64 = row[3].parse().unwrap();
-        assert!(
-            (event[1].as_f64().unwrap() - csv_value).abs() <= 1e-5 * csv_value.abs().max(1.0),
-            "{event} vs {row:?}"
-        );
+        assert!((event[1].as_f64().unwrap() - csv_value).abs() <= 1e-5 * csv_value.abs().max(1.0), "{event} vs {row:?}");
     }
-    for tag in [
-        "train/bc_lambda",
-        "train/mean_q",
-        "train/updates_per_second",
-        "train/actor_loss",
-    ] {
-        assert!(
-            scalars[tag].as_array().is_some_and(|v| !v.is_empty()),
-            "{tag} missing from {scalars}"
-        );
+    for tag in ["train/bc_lambda", "train/mean_q", "train/updates_per_second", "train/actor_loss"] {
+        assert!(scalars[tag].as_array().is_some_and(|v| !v.is_empty()), "{tag} missing from {scalars}");
     }
 }

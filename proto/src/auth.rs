@@ -29,27 +29,22 @@ pub struct RequireBearer {
 impl RequireBearer {
     /// Requires `token` when it is `Some`; lets everything through otherwise.
     pub fn new(token: Option<String>) -> Self {
-        RequireBearer {
-            expected: token.map(Into::into),
-        }
+        RequireBearer { expected: token.map(Into::into) }
     }
 }
 
 impl Interceptor for RequireBearer {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let Some(expected) = &self.expected else {
-            return Ok(request);
-        };
-        let header = request.metadata().get("authorization").ok_or_else(|| {
-            Status::unauthenticated("missing authorization header (expected \"Bearer <token>\")")
-        })?;
+        let Some(expected) = &self.expected else { return Ok(request) };
+        let header = request
+            .metadata()
+            .get("authorization")
+            .ok_or_else(|| Status::unauthenticated("missing authorization header (expected \"Bearer <token>\")"))?;
         let presented = header
             .to_str()
             .ok()
             .and_then(|v| v.strip_prefix("Bearer "))
-            .ok_or_else(|| {
-                Status::unauthenticated("authorization header is not \"Bearer <token>\"")
-            })?;
+            .ok_or_else(|| Status::unauthenticated("authorization header is not \"Bearer <token>\""))?;
         if constant_time_eq(presented.as_bytes(), expected.as_bytes()) {
             Ok(request)
         } else {
@@ -69,9 +64,7 @@ impl AttachBearer {
     pub fn new(token: Option<&str>) -> Result<Self, Status> {
         let header = token
             .map(|t| {
-                format!("Bearer {t}").parse().map_err(|_| {
-                    Status::invalid_argument("token has characters a header cannot carry")
-                })
+                format!("Bearer {t}").parse().map_err(|_| Status::invalid_argument("token has characters a header cannot carry"))
             })
             .transpose()?;
         Ok(AttachBearer { header })
@@ -116,13 +109,7 @@ mod tests {
     #[test]
     fn missing_or_wrong_token_is_unauthenticated() {
         let mut auth = RequireBearer::new(Some("s3cret".into()));
-        for header in [
-            None,
-            Some("s3cret"),
-            Some("Bearer s3cre"),
-            Some("Bearer s3cret2"),
-            Some("Basic s3cret"),
-        ] {
+        for header in [None, Some("s3cret"), Some("Bearer s3cre"), Some("Bearer s3cret2"), Some("Basic s3cret")] {
             let err = auth.call(with_header(header)).unwrap_err();
             assert_eq!(err.code(), Code::Unauthenticated, "header {header:?}");
         }
@@ -135,12 +122,6 @@ mod tests {
         let mut server = RequireBearer::new(Some("tok-1".into()));
         server.call(client.call(Request::new(())).unwrap()).unwrap();
         let mut other = AttachBearer::new(Some("tok-2")).unwrap();
-        assert_eq!(
-            server
-                .call(other.call(Request::new(())).unwrap())
-                .unwrap_err()
-                .code(),
-            Code::Unauthenticated
-        );
+        assert_eq!(server.call(other.call(Request::new(())).unwrap()).unwrap_err().code(), Code::Unauthenticated);
     }
 }

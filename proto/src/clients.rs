@@ -17,19 +17,15 @@ pub type LearnerClient = LearnerServiceClient<InterceptedService<Channel, Attach
 /// Connects to the replay server at `url`.
 pub async fn replay(url: &str, token: Option<&str>) -> anyhow::Result<ReplayClient> {
     let channel = endpoint(url)?.connect().await?;
-    Ok(
-        ReplayServiceClient::with_interceptor(channel, AttachBearer::new(token)?)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES),
-    )
+    Ok(ReplayServiceClient::with_interceptor(channel, AttachBearer::new(token)?)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES))
 }
 
 /// Connects to the learner at `url`.
 pub async fn learner(url: &str, token: Option<&str>) -> anyhow::Result<LearnerClient> {
     let channel = endpoint(url)?.connect().await?;
-    Ok(
-        LearnerServiceClient::with_interceptor(channel, AttachBearer::new(token)?)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES),
-    )
+    Ok(LearnerServiceClient::with_interceptor(channel, AttachBearer::new(token)?)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES))
 }

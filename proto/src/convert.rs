@@ -9,8 +9,8 @@ use std::time::Duration;
 
 use bytes::Bytes;
 use sim::{
-    ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField,
-    Observation, STATE_DIM, SampleBatch, Transition,
+    ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM,
+    SampleBatch, Transition,
 };
 
 use crate::domain::{
@@ -38,34 +38,22 @@ impl From<&Observation> for v1::Observation {
 }
 
 /// Decodes an observation that sits at `field` inside its message.
-fn observation_from_wire(
-    o: Option<v1::Observation>,
-    field: &str,
-) -> Result<Observation, InvalidField> {
+fn observation_from_wire(o: Option<v1::Observation>, field: &str) -> Result<Observation, InvalidField> {
     let o = o.ok_or_else(|| InvalidField::new(field, "missing"))?;
     if o.width as usize != DEPTH_WIDTH || o.height as usize != DEPTH_HEIGHT {
         return Err(InvalidField::new(
             format!("{field}.width"),
-            format!(
-                "camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}",
-                o.width, o.height
-            ),
+            format!("camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}", o.width, o.height),
         ));
     }
     if o.depth.len() != DEPTH_FRAME_BYTES {
         return Err(InvalidField::new(
             format!("{field}.depth"),
-            format!(
-                "expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}",
-                o.depth.len()
-            ),
+            format!("expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}", o.depth.len()),
         ));
     }
     let state = fixed::<STATE_DIM>(o.state, &format!("{field}.state"))?;
-    Ok(Observation {
-        depth: o.depth.into(),
-        state,
-    })
+    Ok(Observation { depth: o.depth.into(), state })
 }
 
 impl From<&Transition> for v1::Transition {
@@ -97,10 +85,7 @@ impl TryFrom<v1::Transition> for Transition {
 }
 
 /// Decodes a transition; `observation` (s, already decoded) replaces the wire's when given.
-fn transition_from_wire(
-    t: v1::Transition,
-    observation: Option<Observation>,
-) -> Result<Transition, InvalidField> {
+fn transition_from_wire(t: v1::Transition, observation: Option<Observation>) -> Result<Transition, InvalidField> {
     let observation = match observation {
         Some(o) => o,
         None => observation_from_wire(t.observation, "observation")?,
@@ -136,12 +121,7 @@ impl From<&InsertBatch> for v1::InsertRequest {
                 transition_to_wire(t, chained)
             })
             .collect();
-        v1::InsertRequest {
-            actor_id: b.actor_id.clone(),
-            sequence: b.sequence,
-            transitions,
-            policy_version: b.policy_version,
-        }
+        v1::InsertRequest { actor_id: b.actor_id.clone(), sequence: b.sequence, transitions, policy_version: b.policy_version }
     }
 }
 
@@ -156,10 +136,7 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
         if r.transitions.len() > MAX_TRANSITIONS_PER_INSERT {
             return Err(InvalidField::new(
                 "transitions",
-                format!(
-                    "{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request",
-                    r.transitions.len()
-                ),
+                format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len()),
             ));
         }
         let mut transitions: Vec<Transition> = Vec::with_capacity(r.transitions.len());
@@ -167,16 +144,10 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
             let within = |e: InvalidField| e.within(&format!("transitions[{i}]"));
             if t.observation_is_previous_next {
                 if t.observation.is_some() {
-                    return Err(within(InvalidField::new(
-                        "observation",
-                        "must be left out when observation_is_previous_next is set",
-                    )));
+                    return Err(within(InvalidField::new("observation", "must be left out when observation_is_previous_next is set")));
                 }
                 let previous = transitions.last().ok_or_else(|| {
-                    within(InvalidField::new(
-                        "observation_is_previous_next",
-                        "the first transition of a request has no previous one",
-                    ))
+                    within(InvalidField::new("observation_is_previous_next", "the first transition of a request has no previous one"))
                 })?;
                 let observation = previous.next_observation.clone();
                 transitions.push(transition_from_wire(t, Some(observation)).map_err(within)?);
@@ -184,12 +155,7 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
             }
             transitions.push(Transition::try_from(t).map_err(within)?);
         }
-        Ok(InsertBatch {
-            actor_id: r.actor_id,
-            sequence: r.sequence,
-            policy_version: r.policy_version,
-            transitions,
-        })
+        Ok(InsertBatch { actor_id: r.actor_id, sequence: r.sequence, policy_version: r.policy_version, transitions })
     }
 }
 
@@ -205,11 +171,7 @@ pub fn insert_ack_to_wire(actor_id: &str, ack: InsertAck) -> v1::InsertAck {
 
 impl From<v1::InsertAck> for InsertAck {
     fn from(a: v1::InsertAck) -> Self {
-        InsertAck {
-            acked_sequence: a.acked_sequence,
-            stored: a.stored,
-            duplicate: a.duplicate,
-        }
+        InsertAck { acked_sequence: a.acked_sequence, stored: a.stored, duplicate: a.duplicate }
     }
 }
 
@@ -219,19 +181,10 @@ pub fn validate_actor_id(id: &str) -> Result<(), InvalidField> {
         return Err(InvalidField::new("actor_id", "empty"));
     }
     if id.len() > MAX_ACTOR_ID_LEN {
-        return Err(InvalidField::new(
-            "actor_id",
-            format!("{} bytes, at most {MAX_ACTOR_ID_LEN}", id.len()),
-        ));
+        return Err(InvalidField::new("actor_id", format!("{} bytes, at most {MAX_ACTOR_ID_LEN}", id.len())));
     }
-    if let Some(c) = id
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | ':' | '-')))
-    {
-        return Err(InvalidField::new(
-            "actor_id",
-            format!("character {c:?} not allowed (use [A-Za-z0-9._:-])"),
-        ));
+    if let Some(c) = id.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | ':' | '-'))) {
+        return Err(InvalidField::new("actor_id", format!("character {c:?} not allowed (use [A-Za-z0-9._:-])")));
     }
     Ok(())
 }
@@ -244,9 +197,7 @@ impl From<SampleSpec> for v1::SampleRequest {
     fn from(s: SampleSpec) -> Self {
         v1::SampleRequest {
             batch_size: s.batch_size as u32,
-            timeout_ms: s
-                .timeout
-                .map_or(0, |t| t.as_millis().clamp(1, u32::MAX as u128) as u32),
+            timeout_ms: s.timeout.map_or(0, |t| t.as_millis().clamp(1, u32::MAX as u128) as u32),
             imitation: s.imitation,
         }
     }
@@ -281,10 +232,7 @@ impl TryFrom<v1::SampleStreamRequest> for SampleStreamSpec {
     fn try_from(r: v1::SampleStreamRequest) -> Result<Self, InvalidField> {
         let prefetch = r.prefetch.max(1) as usize;
         if prefetch > MAX_PREFETCH {
-            return Err(InvalidField::new(
-                "prefetch",
-                format!("{prefetch}, at most {MAX_PREFETCH}"),
-            ));
+            return Err(InvalidField::new("prefetch", format!("{prefetch}, at most {MAX_PREFETCH}")));
         }
         Ok(SampleStreamSpec {
             batch_size: validate_batch_size(r.batch_size)?,
@@ -298,10 +246,7 @@ impl TryFrom<v1::SampleStreamRequest> for SampleStreamSpec {
 fn validate_batch_size(n: u32) -> Result<usize, InvalidField> {
     match n as usize {
         0 => Err(InvalidField::new("batch_size", "must be at least 1")),
-        n if n > MAX_SAMPLE_BATCH => Err(InvalidField::new(
-            "batch_size",
-            format!("{n}, at most {MAX_SAMPLE_BATCH}"),
-        )),
+        n if n > MAX_SAMPLE_BATCH => Err(InvalidField::new("batch_size", format!("{n}, at most {MAX_SAMPLE_BATCH}"))),
         n => Ok(n),
     }
 }
@@ -333,18 +278,12 @@ impl TryFrom<v1::SampleBatch> for SampleBatch {
         if b.depth_width as usize != DEPTH_WIDTH || b.depth_height as usize != DEPTH_HEIGHT {
             return Err(InvalidField::new(
                 "depth_width",
-                format!(
-                    "camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}",
-                    b.depth_width, b.depth_height
-                ),
+                format!("camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}", b.depth_width, b.depth_height),
             ));
         }
         let n = b.batch_size as usize;
         if b.reward.len() != n {
-            return Err(InvalidField::new(
-                "reward",
-                format!("{} entries for batch_size {n}", b.reward.len()),
-            ));
+            return Err(InvalidField::new("reward", format!("{} entries for batch_size {n}", b.reward.len())));
         }
         let batch = SampleBatch {
             depth: b.depth.into(),
@@ -369,10 +308,7 @@ fn flags_from_wire(bytes: &[u8], field: &str) -> Result<Vec<bool>, InvalidField>
         .map(|(i, &b)| match b {
             0 => Ok(false),
             1 => Ok(true),
-            other => Err(InvalidField::new(
-                field,
-                format!("entry {i} is {other}, expected 0 or 1"),
-            )),
+            other => Err(InvalidField::new(field, format!("entry {i} is {other}, expected 0 or 1"))),
         })
         .collect()
 }
@@ -403,25 +339,15 @@ impl TryFrom<v1::PolicyUpdate> for PolicyWeights {
         if !ALGORITHMS.contains(&p.algorithm.as_str()) {
             return Err(InvalidField::new(
                 "algorithm",
-                format!(
-                    "unknown algorithm {:?} (expected one of {})",
-                    p.algorithm,
-                    ALGORITHMS.join(", ")
-                ),
+                format!("unknown algorithm {:?} (expected one of {})", p.algorithm, ALGORITHMS.join(", ")),
             ));
         }
         if p.explore_randomly {
             if !p.safetensors.is_empty() {
-                return Err(InvalidField::new(
-                    "safetensors",
-                    "must be empty when explore_randomly is set",
-                ));
+                return Err(InvalidField::new("safetensors", "must be empty when explore_randomly is set"));
             }
         } else if let Err(e) = safetensors::SafeTensors::deserialize(&p.safetensors) {
-            return Err(InvalidField::new(
-                "safetensors",
-                format!("not a safetensors payload: {e:?}"),
-            ));
+            return Err(InvalidField::new("safetensors", format!("not a safetensors payload: {e:?}")));
         }
         Ok(PolicyWeights {
             version: p.version,
@@ -471,23 +397,14 @@ impl TryFrom<v1::EpisodeReport> for EpisodeReport {
             Ok(v1::EpisodeOutcome::Crash) => EpisodeOutcome::Crash,
             Ok(v1::EpisodeOutcome::Timeout) => EpisodeOutcome::Timeout,
             Ok(v1::EpisodeOutcome::Unspecified) | Err(_) => {
-                return Err(InvalidField::new(
-                    "outcome",
-                    format!("unknown outcome {} (expected 1, 2 or 3)", e.outcome),
-                ));
+                return Err(InvalidField::new("outcome", format!("unknown outcome {} (expected 1, 2 or 3)", e.outcome)));
             }
         };
         if !e.total_reward.is_finite() {
-            return Err(InvalidField::new(
-                "total_reward",
-                format!("{} is not a finite number", e.total_reward),
-            ));
+            return Err(InvalidField::new("total_reward", format!("{} is not a finite number", e.total_reward)));
         }
         if !(e.path_length.is_finite() && e.path_length >= 0.0) {
-            return Err(InvalidField::new(
-                "path_length",
-                format!("{} is not a finite length", e.path_length),
-            ));
+            return Err(InvalidField::new("path_length", format!("{} is not a finite length", e.path_length)));
         }
         Ok(EpisodeReport {
             actor_id: e.actor_id,
@@ -502,22 +419,17 @@ impl TryFrom<v1::EpisodeReport> for EpisodeReport {
 }
 
 /// Decodes a list of episode reports; errors name the entry (`episodes[2].outcome`).
-pub fn episode_reports_from_wire(
-    r: v1::ReportEpisodesRequest,
-) -> Result<Vec<EpisodeReport>, InvalidField> {
+pub fn episode_reports_from_wire(r: v1::ReportEpisodesRequest) -> Result<Vec<EpisodeReport>, InvalidField> {
     r.episodes
         .into_iter()
         .enumerate()
-        .map(|(i, e)| {
-            EpisodeReport::try_from(e).map_err(|err| err.within(&format!("episodes[{i}]")))
-        })
+        .map(|(i, e)| EpisodeReport::try_from(e).map_err(|err| err.within(&format!("episodes[{i}]"))))
         .collect()
 }
 
 fn fixed<const N: usize>(v: Vec<f32>, field: &str) -> Result<[f32; N], InvalidField> {
     let len = v.len();
-    v.try_into()
-        .map_err(|_| InvalidField::new(field, format!("expected {N} floats, got {len}")))
+    v.try_into().map_err(|_| InvalidField::new(field, format!("expected {N} floats, got {len}")))
 }
 
 #[cfg(test)]
@@ -527,12 +439,7 @@ mod tests {
     use super::*;
 
     fn obs(fill: u8, s: f32) -> Observation {
-        Observation {
-            depth: (0..DEPTH_FRAME_BYTES)
-                .map(|i| (i as u8).wrapping_add(fill))
-                .collect(),
-            state: [s; STATE_DIM],
-        }
+        Observation { depth: (0..DEPTH_FRAME_BYTES).map(|i| (i as u8).wrapping_add(fill)).collect(), state: [s; STATE_DIM] }
     }
 
     fn transition(k: u8) -> Transition {
@@ -548,12 +455,7 @@ mod tests {
     }
 
     fn insert_batch() -> InsertBatch {
-        InsertBatch {
-            actor_id: "actor-7".into(),
-            sequence: 42,
-            policy_version: 3,
-            transitions: (0..5).map(transition).collect(),
-        }
+        InsertBatch { actor_id: "actor-7".into(), sequence: 42, policy_version: 3, transitions: (0..5).map(transition).collect() }
     }
 
     /// Encodes to bytes and decodes again, as the network would.
@@ -569,12 +471,8 @@ mod tests {
     }
 
     fn safetensors_payload() -> Bytes {
-        let data: Vec<u8> = [1.0f32, 2.0, 3.0]
-            .iter()
-            .flat_map(|f| f.to_le_bytes())
-            .collect();
-        let view =
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![3], &data).unwrap();
+        let data: Vec<u8> = [1.0f32, 2.0, 3.0].iter().flat_map(|f| f.to_le_bytes()).collect();
+        let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![3], &data).unwrap();
         Bytes::from(safetensors::serialize([("actor.head.weight", view)], &None).unwrap())
     }
 
@@ -584,20 +482,14 @@ mod tests {
     fn transition_round_trip() {
         for k in 0..6 {
             let t = transition(k);
-            assert_eq!(
-                Transition::try_from(through_wire(v1::Transition::from(&t))).unwrap(),
-                t
-            );
+            assert_eq!(Transition::try_from(through_wire(v1::Transition::from(&t))).unwrap(), t);
         }
     }
 
     #[test]
     fn insert_batch_round_trip() {
         let b = insert_batch();
-        assert_eq!(
-            InsertBatch::try_from(through_wire(v1::InsertRequest::from(&b))).unwrap(),
-            b
-        );
+        assert_eq!(InsertBatch::try_from(through_wire(v1::InsertRequest::from(&b))).unwrap(), b);
     }
 
     #[test]
@@ -605,28 +497,16 @@ mod tests {
         let first = transition(0);
         let mut second = transition(1);
         second.observation = first.next_observation.clone();
-        let b = InsertBatch {
-            actor_id: "a".into(),
-            sequence: 1,
-            policy_version: 0,
-            transitions: vec![first, second],
-        };
+        let b = InsertBatch { actor_id: "a".into(), sequence: 1, policy_version: 0, transitions: vec![first, second] };
         let wire = v1::InsertRequest::from(&b);
-        assert!(
-            wire.transitions[1].observation.is_none()
-                && wire.transitions[1].observation_is_previous_next
-        );
+        assert!(wire.transitions[1].observation.is_none() && wire.transitions[1].observation_is_previous_next);
         assert!(wire.transitions[0].observation.is_some());
         assert_eq!(InsertBatch::try_from(through_wire(wire)).unwrap(), b);
     }
 
     #[test]
     fn insert_ack_round_trip() {
-        let ack = InsertAck {
-            acked_sequence: 9,
-            stored: 128,
-            duplicate: false,
-        };
+        let ack = InsertAck { acked_sequence: 9, stored: 128, duplicate: false };
         let wire = through_wire(insert_ack_to_wire("actor-1", ack));
         assert_eq!(wire.actor_id, "actor-1");
         assert_eq!(InsertAck::from(wire), ack);
@@ -634,78 +514,32 @@ mod tests {
 
     #[test]
     fn sample_requests_round_trip() {
-        let s = SampleSpec {
-            batch_size: 128,
-            timeout: Some(Duration::from_millis(250)),
-            imitation: true,
-        };
-        assert_eq!(
-            SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(),
-            s
-        );
-        let s = SampleSpec {
-            batch_size: 1,
-            timeout: None,
-            imitation: false,
-        };
-        assert_eq!(
-            SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(),
-            s
-        );
-        let s = SampleStreamSpec {
-            batch_size: 256,
-            prefetch: 4,
-            max_batches: Some(10),
-            imitation: true,
-        };
-        assert_eq!(
-            SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(),
-            s
-        );
-        let s = SampleStreamSpec {
-            batch_size: 256,
-            prefetch: 1,
-            max_batches: None,
-            imitation: false,
-        };
-        assert_eq!(
-            SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(),
-            s
-        );
+        let s = SampleSpec { batch_size: 128, timeout: Some(Duration::from_millis(250)), imitation: true };
+        assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
+        let s = SampleSpec { batch_size: 1, timeout: None, imitation: false };
+        assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 4, max_batches: Some(10), imitation: true };
+        assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 1, max_batches: None, imitation: false };
+        assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
     }
 
     #[test]
     fn sample_batch_round_trip() {
         let mut b = SampleBatch::with_capacity(4);
         (0..4).for_each(|k| b.push(&transition(k)));
-        assert_eq!(
-            SampleBatch::try_from(through_wire(v1::SampleBatch::from(&b))).unwrap(),
-            b
-        );
+        assert_eq!(SampleBatch::try_from(through_wire(v1::SampleBatch::from(&b))).unwrap(), b);
     }
 
     #[test]
     fn policy_update_round_trip() {
-        let p = PolicyWeights {
-            version: 5,
-            update_step: 1000,
-            algorithm: "td3fd".into(),
-            safetensors: safetensors_payload(),
-            explore_randomly: false,
-        };
-        assert_eq!(
-            PolicyWeights::try_from(through_wire(v1::PolicyUpdate::from(&p))).unwrap(),
-            p
-        );
+        let p = PolicyWeights { version: 5, update_step: 1000, algorithm: "td3fd".into(), safetensors: safetensors_payload(), explore_randomly: false };
+        assert_eq!(PolicyWeights::try_from(through_wire(v1::PolicyUpdate::from(&p))).unwrap(), p);
     }
 
     #[test]
     fn episode_report_round_trip() {
-        for outcome in [
-            EpisodeOutcome::Success,
-            EpisodeOutcome::Crash,
-            EpisodeOutcome::Timeout,
-        ] {
+        for outcome in [EpisodeOutcome::Success, EpisodeOutcome::Crash, EpisodeOutcome::Timeout] {
             let e = EpisodeReport {
                 actor_id: "actor-0".into(),
                 policy_version: 2,
@@ -715,13 +549,8 @@ mod tests {
                 steps: 120,
                 path_length: 44.0,
             };
-            let request = v1::ReportEpisodesRequest {
-                episodes: vec![(&e).into()],
-            };
-            assert_eq!(
-                episode_reports_from_wire(through_wire(request)).unwrap(),
-                vec![e]
-            );
+            let request = v1::ReportEpisodesRequest { episodes: vec![(&e).into()] };
+            assert_eq!(episode_reports_from_wire(through_wire(request)).unwrap(), vec![e]);
         }
     }
 
@@ -734,42 +563,20 @@ mod tests {
             update_step: 6000,
             env_steps: 1000,
             bc_lambda: 0.8,
-            episodes: Some(v1::EpisodeStats {
-                window: 100,
-                episodes: 10,
-                success_rate: 0.5,
-                ..Default::default()
-            }),
-            actors: vec![v1::ActorInfo {
-                actor_id: "actor-0".into(),
-                policy_version: 3,
-                episodes: 4,
-                last_seen_unix_ms: 1,
-            }],
+            episodes: Some(v1::EpisodeStats { window: 100, episodes: 10, success_rate: 0.5, ..Default::default() }),
+            actors: vec![v1::ActorInfo { actor_id: "actor-0".into(), policy_version: 3, episodes: 4, last_seen_unix_ms: 1 }],
             ..Default::default()
         };
         assert_eq!(through_wire(status.clone()), status);
         let stats = v1::ReplayStats {
             size: 10,
             capacity: 50_000,
-            rejects: vec![v1::RejectCount {
-                reason: "transitions.action".into(),
-                count: 2,
-            }],
-            rate_limiter: Some(v1::RateLimiterState {
-                min_size_to_sample: 128,
-                samples_per_insert: 1.0,
-                ..Default::default()
-            }),
+            rejects: vec![v1::RejectCount { reason: "transitions.action".into(), count: 2 }],
+            rate_limiter: Some(v1::RateLimiterState { min_size_to_sample: 128, samples_per_insert: 1.0, ..Default::default() }),
             ..Default::default()
         };
         assert_eq!(through_wire(stats.clone()), stats);
-        let snap = v1::SnapshotResponse {
-            path: "/data/replay.snap".into(),
-            transitions: 5,
-            bytes: 100,
-            duration_ms: 3,
-        };
+        let snap = v1::SnapshotResponse { path: "/data/replay.snap".into(), transitions: 5, bytes: 100, duration_ms: 3 };
         assert_eq!(through_wire(snap.clone()), snap);
     }
 
@@ -786,97 +593,37 @@ mod tests {
     fn malformed_inserts_name_the_field() {
         let cases: Vec<(&str, Breaker<v1::InsertRequest>)> = vec![
             ("actor_id", Box::new(|r| r.actor_id.clear())),
-            (
-                "actor_id",
-                Box::new(|r| r.actor_id = "x".repeat(MAX_ACTOR_ID_LEN + 1)),
-            ),
+            ("actor_id", Box::new(|r| r.actor_id = "x".repeat(MAX_ACTOR_ID_LEN + 1))),
             ("actor_id", Box::new(|r| r.actor_id = "actor 1".into())),
             ("transitions", Box::new(|r| r.transitions.clear())),
-            (
-                "transitions",
-                Box::new(|r| {
-                    let t = r.transitions[0].clone();
-                    r.transitions = vec![t; MAX_TRANSITIONS_PER_INSERT + 1];
-                }),
-            ),
-            (
-                "transitions[2].observation",
-                Box::new(|r| r.transitions[2].observation = None),
-            ),
-            (
-                "transitions[0].observation_is_previous_next",
-                Box::new(|r| {
-                    r.transitions[0].observation = None;
-                    r.transitions[0].observation_is_previous_next = true;
-                }),
-            ),
-            (
-                "transitions[1].observation",
-                Box::new(|r| r.transitions[1].observation_is_previous_next = true),
-            ),
-            (
-                "transitions[1].observation.depth",
-                Box::new(|r| {
-                    r.transitions[1].observation.as_mut().unwrap().depth =
-                        Bytes::from(vec![0u8; 10]);
-                }),
-            ),
-            (
-                "transitions[0].observation.width",
-                Box::new(|r| r.transitions[0].observation.as_mut().unwrap().width = 64),
-            ),
-            (
-                "transitions[3].next_observation.depth",
-                Box::new(|r| {
-                    r.transitions[3].next_observation.as_mut().unwrap().depth = Bytes::new();
-                }),
-            ),
-            (
-                "transitions[0].observation.state",
-                Box::new(|r| {
-                    r.transitions[0]
-                        .observation
-                        .as_mut()
-                        .unwrap()
-                        .state
-                        .pop()
-                        .map(drop)
-                        .unwrap()
-                }),
-            ),
-            (
-                "transitions[4].observation.state",
-                Box::new(|r| r.transitions[4].observation.as_mut().unwrap().state[0] = f32::NAN),
-            ),
-            (
-                "transitions[1].next_observation.state",
-                Box::new(|r| {
-                    r.transitions[1].next_observation.as_mut().unwrap().state[5] = f32::INFINITY
-                }),
-            ),
-            (
-                "transitions[0].action",
-                Box::new(|r| r.transitions[0].action.push(0.0)),
-            ),
-            (
-                "transitions[2].action",
-                Box::new(|r| r.transitions[2].action[1] = -1.01),
-            ),
-            (
-                "transitions[2].action",
-                Box::new(|r| r.transitions[2].action[0] = f32::NAN),
-            ),
-            (
-                "transitions[3].reward",
-                Box::new(|r| r.transitions[3].reward = f32::NAN),
-            ),
-            (
-                "transitions[0].truncated",
-                Box::new(|r| {
-                    r.transitions[0].terminated = true;
-                    r.transitions[0].truncated = true;
-                }),
-            ),
+            ("transitions", Box::new(|r| {
+                let t = r.transitions[0].clone();
+                r.transitions = vec![t; MAX_TRANSITIONS_PER_INSERT + 1];
+            })),
+            ("transitions[2].observation", Box::new(|r| r.transitions[2].observation = None)),
+            ("transitions[0].observation_is_previous_next", Box::new(|r| {
+                r.transitions[0].observation = None;
+                r.transitions[0].observation_is_previous_next = true;
+            })),
+            ("transitions[1].observation", Box::new(|r| r.transitions[1].observation_is_previous_next = true)),
+            ("transitions[1].observation.depth", Box::new(|r| {
+                r.transitions[1].observation.as_mut().unwrap().depth = Bytes::from(vec![0u8; 10]);
+            })),
+            ("transitions[0].observation.width", Box::new(|r| r.transitions[0].observation.as_mut().unwrap().width = 64)),
+            ("transitions[3].next_observation.depth", Box::new(|r| {
+                r.transitions[3].next_observation.as_mut().unwrap().depth = Bytes::new();
+            })),
+            ("transitions[0].observation.state", Box::new(|r| r.transitions[0].observation.as_mut().unwrap().state.pop().map(drop).unwrap())),
+            ("transitions[4].observation.state", Box::new(|r| r.transitions[4].observation.as_mut().unwrap().state[0] = f32::NAN)),
+            ("transitions[1].next_observation.state", Box::new(|r| r.transitions[1].next_observation.as_mut().unwrap().state[5] = f32::INFINITY)),
+            ("transitions[0].action", Box::new(|r| r.transitions[0].action.push(0.0))),
+            ("transitions[2].action", Box::new(|r| r.transitions[2].action[1] = -1.01)),
+            ("transitions[2].action", Box::new(|r| r.transitions[2].action[0] = f32::NAN)),
+            ("transitions[3].reward", Box::new(|r| r.transitions[3].reward = f32::NAN)),
+            ("transitions[0].truncated", Box::new(|r| {
+                r.transitions[0].terminated = true;
+                r.transitions[0].truncated = true;
+            })),
         ];
         for (field, break_it) in cases {
             let mut r = wire_insert();
@@ -887,32 +634,12 @@ mod tests {
 
     #[test]
     fn malformed_sample_requests_name_the_field() {
-        assert_eq!(
-            rejected_field::<SampleSpec, _>(v1::SampleRequest {
-                batch_size: 0,
-                ..Default::default()
-            }),
-            "batch_size"
-        );
+        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: 0, ..Default::default() }), "batch_size");
         let too_big = MAX_SAMPLE_BATCH as u32 + 1;
-        assert_eq!(
-            rejected_field::<SampleSpec, _>(v1::SampleRequest {
-                batch_size: too_big,
-                ..Default::default()
-            }),
-            "batch_size"
-        );
-        let r = v1::SampleStreamRequest {
-            batch_size: 128,
-            prefetch: MAX_PREFETCH as u32 + 1,
-            ..Default::default()
-        };
+        assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: too_big, ..Default::default() }), "batch_size");
+        let r = v1::SampleStreamRequest { batch_size: 128, prefetch: MAX_PREFETCH as u32 + 1, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "prefetch");
-        let r = v1::SampleStreamRequest {
-            batch_size: 0,
-            prefetch: 2,
-            ..Default::default()
-        };
+        let r = v1::SampleStreamRequest { batch_size: 0, prefetch: 2, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "batch_size");
     }
 
@@ -925,21 +652,12 @@ mod tests {
             ("depth_width", Box::new(|w| w.depth_height = 60)),
             ("reward", Box::new(|w| w.batch_size = 4)),
             ("depth", Box::new(|w| w.depth = w.depth.slice(1..))),
-            (
-                "next_state",
-                Box::new(|w| {
-                    w.next_state.pop();
-                }),
-            ),
+            ("next_state", Box::new(|w| {
+                w.next_state.pop();
+            })),
             ("action", Box::new(|w| w.action[4] = 2.0)),
-            (
-                "terminated",
-                Box::new(|w| w.terminated = Bytes::from_static(&[0, 2, 0])),
-            ),
-            (
-                "is_demo",
-                Box::new(|w| w.is_demo = Bytes::from_static(&[0, 1])),
-            ),
+            ("terminated", Box::new(|w| w.terminated = Bytes::from_static(&[0, 2, 0]))),
+            ("is_demo", Box::new(|w| w.is_demo = Bytes::from_static(&[0, 1]))),
             ("reward", Box::new(|w| w.reward[0] = f32::INFINITY)),
         ];
         for (field, break_it) in cases {
@@ -951,46 +669,14 @@ mod tests {
 
     #[test]
     fn malformed_policy_updates_name_the_field() {
-        let good = v1::PolicyUpdate {
-            version: 1,
-            update_step: 0,
-            algorithm: "bc".into(),
-            safetensors: safetensors_payload(),
-            explore_randomly: false,
-        };
-        assert_eq!(
-            rejected_field::<PolicyWeights, _>(v1::PolicyUpdate {
-                version: 0,
-                ..good.clone()
-            }),
-            "version"
-        );
-        assert_eq!(
-            rejected_field::<PolicyWeights, _>(v1::PolicyUpdate {
-                algorithm: "ppo".into(),
-                ..good.clone()
-            }),
-            "algorithm"
-        );
-        let garbage = v1::PolicyUpdate {
-            safetensors: Bytes::from_static(b"\x10\0\0\0\0\0\0\0not json"),
-            ..good.clone()
-        };
+        let good = v1::PolicyUpdate { version: 1, update_step: 0, algorithm: "bc".into(), safetensors: safetensors_payload(), explore_randomly: false };
+        assert_eq!(rejected_field::<PolicyWeights, _>(v1::PolicyUpdate { version: 0, ..good.clone() }), "version");
+        assert_eq!(rejected_field::<PolicyWeights, _>(v1::PolicyUpdate { algorithm: "ppo".into(), ..good.clone() }), "algorithm");
+        let garbage = v1::PolicyUpdate { safetensors: Bytes::from_static(b"\x10\0\0\0\0\0\0\0not json"), ..good.clone() };
         assert_eq!(rejected_field::<PolicyWeights, _>(garbage), "safetensors");
-        let random_with_weights = v1::PolicyUpdate {
-            explore_randomly: true,
-            ..good.clone()
-        };
-        assert_eq!(
-            rejected_field::<PolicyWeights, _>(random_with_weights),
-            "safetensors"
-        );
-        PolicyWeights::try_from(v1::PolicyUpdate {
-            explore_randomly: true,
-            safetensors: Bytes::new(),
-            ..good.clone()
-        })
-        .unwrap();
+        let random_with_weights = v1::PolicyUpdate { explore_randomly: true, ..good.clone() };
+        assert_eq!(rejected_field::<PolicyWeights, _>(random_with_weights), "safetensors");
+        PolicyWeights::try_from(v1::PolicyUpdate { explore_randomly: true, safetensors: Bytes::new(), ..good.clone() }).unwrap();
         PolicyWeights::try_from(good).unwrap();
     }
 
@@ -1004,46 +690,14 @@ mod tests {
             ..Default::default()
         };
         let cases: Vec<(&str, v1::EpisodeReport)> = vec![
-            (
-                "episodes[1].outcome",
-                v1::EpisodeReport {
-                    outcome: 0,
-                    ..good.clone()
-                },
-            ),
-            (
-                "episodes[1].outcome",
-                v1::EpisodeReport {
-                    outcome: 9,
-                    ..good.clone()
-                },
-            ),
-            (
-                "episodes[1].total_reward",
-                v1::EpisodeReport {
-                    total_reward: f32::NAN,
-                    ..good.clone()
-                },
-            ),
-            (
-                "episodes[1].path_length",
-                v1::EpisodeReport {
-                    path_length: -1.0,
-                    ..good.clone()
-                },
-            ),
-            (
-                "episodes[1].actor_id",
-                v1::EpisodeReport {
-                    actor_id: String::new(),
-                    ..good.clone()
-                },
-            ),
+            ("episodes[1].outcome", v1::EpisodeReport { outcome: 0, ..good.clone() }),
+            ("episodes[1].outcome", v1::EpisodeReport { outcome: 9, ..good.clone() }),
+            ("episodes[1].total_reward", v1::EpisodeReport { total_reward: f32::NAN, ..good.clone() }),
+            ("episodes[1].path_length", v1::EpisodeReport { path_length: -1.0, ..good.clone() }),
+            ("episodes[1].actor_id", v1::EpisodeReport { actor_id: String::new(), ..good.clone() }),
         ];
         for (field, bad) in cases {
-            let r = v1::ReportEpisodesRequest {
-                episodes: vec![good.clone(), bad],
-            };
+            let r = v1::ReportEpisodesRequest { episodes: vec![good.clone(), bad] };
             assert_eq!(episode_reports_from_wire(r).unwrap_err().field, field);
         }
     }
@@ -1053,9 +707,6 @@ mod tests {
         let mut r = wire_insert();
         r.transitions[2].action[1] = 1.5;
         let e = InsertBatch::try_from(r).unwrap_err();
-        assert_eq!(
-            e.to_string(),
-            "transitions[2].action: entry 1 is 1.5, outside [-1, 1]"
-        );
+        assert_eq!(e.to_string(), "transitions[2].action: entry 1 is 1.5, outside [-1, 1]");
     }
 }

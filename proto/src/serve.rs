@@ -39,9 +39,8 @@ pub fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transpor
 }
 
 /// The reflection service for everything a td3fd server exposes.
-pub fn reflection_service() -> tonic_reflection::server::v1::ServerReflectionServer<
-    impl tonic_reflection::server::v1::ServerReflection,
-> {
+pub fn reflection_service()
+-> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
     tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -69,12 +68,7 @@ pub async fn serve_metrics(
         let render = render.clone();
         tokio::spawn(async move {
             let mut request = [0u8; 2048];
-            let n = match tokio::time::timeout(
-                std::time::Duration::from_secs(5),
-                socket.read(&mut request),
-            )
-            .await
-            {
+            let n = match tokio::time::timeout(std::time::Duration::from_secs(5), socket.read(&mut request)).await {
                 Ok(Ok(n)) => n,
                 _ => return,
             };
@@ -82,18 +76,11 @@ pub async fn serve_metrics(
             let (status, kind, body) = if line.starts_with("GET /metrics") {
                 ("200 OK", "text/plain; version=0.0.4", render())
             } else if line.starts_with("GET / ") {
-                (
-                    "200 OK",
-                    "text/plain",
-                    "td3fd metrics: GET /metrics\n".to_string(),
-                )
+                ("200 OK", "text/plain", "td3fd metrics: GET /metrics\n".to_string())
             } else {
                 ("404 Not Found", "text/plain", "not found\n".to_string())
             };
-            let response = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
+            let response = format!("HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
             let _ = socket.write_all(response.as_bytes()).await;
         });
     }
@@ -102,10 +89,7 @@ pub async fn serve_metrics(
 /// Appends one Prometheus metric (HELP, TYPE and a sample) to `out`.
 pub fn prometheus_metric(out: &mut String, name: &str, kind: &str, help: &str, value: f64) {
     use std::fmt::Write;
-    let _ = writeln!(
-        out,
-        "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}"
-    );
+    let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
 }
 
 /// `INVALID_ARGUMENT` whose message starts with the offending field's path.
@@ -118,13 +102,13 @@ mod tests {
     use tokio_stream::StreamExt;
     use tokio_stream::wrappers::TcpListenerStream;
     use tonic::transport::{Channel, Server};
-    use tonic_health::pb::HealthCheckRequest;
     use tonic_health::pb::health_check_response::ServingStatus;
     use tonic_health::pb::health_client::HealthClient;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    use tonic_health::pb::HealthCheckRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
 
     use super::*;
 
@@ -133,31 +117,18 @@ mod tests {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (reporter, health) = health_reporter();
-        reporter
-            .set_service_status(
-                "td3fd.v1.ReplayService",
-                tonic_health::ServingStatus::Serving,
-            )
-            .await;
+        reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(
             Server::builder()
                 .add_service(health)
                 .add_service(reflection_service())
-                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
-                    stopped.await.ok();
-                }),
+                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async { stopped.await.ok(); }),
         );
 
-        let channel = Channel::from_shared(format!("http://{addr}"))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
         let status = HealthClient::new(channel.clone())
-            .check(HealthCheckRequest {
-                service: "td3fd.v1.ReplayService".into(),
-            })
+            .check(HealthCheckRequest { service: "td3fd.v1.ReplayService".into() })
             .await
             .unwrap()
             .into_inner()
@@ -173,21 +144,13 @@ mod tests {
             .await
             .unwrap()
             .into_inner();
-        let Some(MessageResponse::ListServicesResponse(list)) =
-            responses.next().await.unwrap().unwrap().message_response
+        let Some(MessageResponse::ListServicesResponse(list)) = responses.next().await.unwrap().unwrap().message_response
         else {
             panic!("expected a service list")
         };
         let names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();
-        for expected in [
-            "td3fd.v1.ReplayService",
-            "td3fd.v1.LearnerService",
-            "grpc.health.v1.Health",
-        ] {
-            assert!(
-                names.iter().any(|n| n == expected),
-                "{expected} missing from {names:?}"
-            );
+        for expected in ["td3fd.v1.ReplayService", "td3fd.v1.LearnerService", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == expected), "{expected} missing from {names:?}");
         }
         stop.send(()).unwrap();
         server.await.unwrap().unwrap();
@@ -195,10 +158,7 @@ mod tests {
 
     #[test]
     fn invalid_argument_carries_the_field() {
-        let status = invalid_argument(&InvalidField::new(
-            "transitions[0].action",
-            "entry 0 is NaN, not a finite number",
-        ));
+        let status = invalid_argument(&InvalidField::new("transitions[0].action", "entry 0 is NaN, not a finite number"));
         assert_eq!(status.code(), tonic::Code::InvalidArgument);
         assert!(status.message().starts_with("transitions[0].action:"));
     }
@@ -206,8 +166,7 @@ mod tests {
 
 /// Resolves on SIGTERM or Ctrl-C (every td3fd process shuts down on either).
 pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("install SIGTERM handler");
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("install SIGTERM handler");
     tokio::select! {
         _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
         _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: shutting down"),
@@ -217,16 +176,8 @@ pub async fn shutdown_signal() {
 /// Installs the `tracing` subscriber every td3fd process uses: `RUST_LOG` filter (default
 /// `info`), human-readable or JSON lines.
 pub fn init_logging(json: bool) {
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let logs = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(ansi);
-    if json {
-        logs.json().init()
-    } else {
-        logs.init()
-    }
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    if json { logs.json().init() } else { logs.init() }
 }

@@ -16,20 +16,13 @@ use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 const SECONDS: f64 = 5.0;
 
 fn transitions(tag: u64, n: usize) -> Vec<Transition> {
-    let frame =
-        |k: u64| vec![(tag.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES];
+    let frame = |k: u64| vec![(tag.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES];
     (0..n as u64)
         .map(|k| Transition {
-            observation: Observation {
-                depth: frame(k),
-                state: [k as f32 * 0.01; STATE_DIM],
-            },
+            observation: Observation { depth: frame(k), state: [k as f32 * 0.01; STATE_DIM] },
             action: [0.5, 0.0, -0.5],
             reward: -0.1,
-            next_observation: Observation {
-                depth: frame(k + 1),
-                state: [(k + 1) as f32 * 0.01; STATE_DIM],
-            },
+            next_observation: Observation { depth: frame(k + 1), state: [(k + 1) as f32 * 0.01; STATE_DIM] },
             terminated: false,
             truncated: false,
             is_demo: false,
@@ -40,18 +33,11 @@ fn transitions(tag: u64, n: usize) -> Vec<Transition> {
 /// Client role: insert for SECONDS, print the number of acknowledged transitions. `url` is a
 /// gRPC URL or `iceoryx2:<service name>`.
 fn client(url: &str, id: &str) {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let mut writer = match url.strip_prefix("iceoryx2:") {
-            Some(name) => replay_server::client::Writer::Iceoryx2(
-                replay_server::shm::ShmWriter::new(name, id).unwrap(),
-            ),
-            None => replay_server::client::Writer::Grpc(
-                replay_server::client::ReplayWriter::new(url, None, id).unwrap(),
-            ),
+            Some(name) => replay_server::client::Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, id).unwrap()),
+            None => replay_server::client::Writer::Grpc(replay_server::client::ReplayWriter::new(url, None, id).unwrap()),
         };
         let batch = transitions(7, 64);
         let start = Instant::now();
@@ -59,11 +45,7 @@ fn client(url: &str, id: &str) {
             writer.send(batch.clone(), 0).await;
         }
         writer.flush().await;
-        println!(
-            "{} {}",
-            writer.acked_transitions(),
-            start.elapsed().as_secs_f64()
-        );
+        println!("{} {}", writer.acked_transitions(), start.elapsed().as_secs_f64());
     });
 }
 
@@ -72,10 +54,7 @@ fn insert_rate(url: &str, processes: usize) -> f64 {
     let children: Vec<_> = (0..processes)
         .map(|k| {
             Command::new(&me)
-                .env(
-                    "REPLAY_BENCH_CLIENT",
-                    format!("{url} bench-{processes}-{k}"),
-                )
+                .env("REPLAY_BENCH_CLIENT", format!("{url} bench-{processes}-{k}"))
                 .stdout(Stdio::piped())
                 .spawn()
                 .unwrap()
@@ -103,27 +82,12 @@ fn main() {
     drop(listener);
     let shm = format!("td3fd-bench/{}/intake", std::process::id());
     let mut server = Command::new(env!("CARGO_BIN_EXE_replay-server"))
-        .args([
-            "--addr",
-            &addr.to_string(),
-            "--metrics-addr",
-            "",
-            "--samples-per-insert",
-            "0",
-            "--snapshot-interval-s",
-            "0",
-            "--iceoryx2",
-            &shm,
-        ])
+        .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0", "--snapshot-interval-s", "0", "--iceoryx2", &shm])
         .env("RUST_LOG", "warn")
         .spawn()
         .unwrap();
     let url = format!("http://{addr}");
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
         for _ in 0..100 {
             if tokio::net::TcpStream::connect(addr).await.is_ok() {
@@ -143,20 +107,10 @@ fn main() {
     let sample_rate = rt.block_on(async {
         use proto::v1;
         use tokio_stream::StreamExt;
-        let channel = proto::serve::endpoint(&url)
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let mut c = v1::replay_service_client::ReplayServiceClient::new(channel)
-            .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+        let channel = proto::serve::endpoint(&url).unwrap().connect().await.unwrap();
+        let mut c = v1::replay_service_client::ReplayServiceClient::new(channel).max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
         let mut stream = c
-            .sample_stream(v1::SampleStreamRequest {
-                batch_size: 128,
-                prefetch: 8,
-                max_batches: 0,
-                imitation: true,
-            })
+            .sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true })
             .await
             .unwrap()
             .into_inner();
@@ -179,11 +133,7 @@ fn main() {
     let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv-peers/bin/python");
     let reverb: Option<serde_json::Value> = if python.exists() {
-        let out = Command::new(&python)
-            .arg(root.join("bench/peers/reverb_replay.py"))
-            .stderr(Stdio::null())
-            .output()
-            .unwrap();
+        let out = Command::new(&python).arg(root.join("bench/peers/reverb_replay.py")).stderr(Stdio::null()).output().unwrap();
         assert!(out.status.success(), "reverb peer failed");
         let text = String::from_utf8(out.stdout).unwrap();
         Some(serde_json::from_str(text.trim().lines().last().unwrap()).unwrap())
@@ -192,10 +142,7 @@ fn main() {
         None
     };
     let ratio = |ours: f64, key: &str| {
-        reverb
-            .as_ref()
-            .and_then(|r| r[key].as_f64())
-            .map(|theirs| (ours / theirs * 100.0).round() / 100.0)
+        reverb.as_ref().and_then(|r| r[key].as_f64()).map(|theirs| (ours / theirs * 100.0).round() / 100.0)
     };
     println!(
         "{}",

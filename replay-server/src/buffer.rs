@@ -30,10 +30,7 @@ pub(crate) struct Frame {
 impl Frame {
     fn new(bytes: &[u8], counter: &Arc<AtomicUsize>) -> Arc<Frame> {
         counter.fetch_add(1, Ordering::Relaxed);
-        Arc::new(Frame {
-            bytes: bytes.into(),
-            counter: counter.clone(),
-        })
+        Arc::new(Frame { bytes: bytes.into(), counter: counter.clone() })
     }
 }
 
@@ -61,16 +58,10 @@ impl Stored {
     #[cfg(test)]
     pub(crate) fn to_transition(&self) -> Transition {
         Transition {
-            observation: sim::Observation {
-                depth: self.depth.bytes.to_vec(),
-                state: self.state,
-            },
+            observation: sim::Observation { depth: self.depth.bytes.to_vec(), state: self.state },
             action: self.action,
             reward: self.reward,
-            next_observation: sim::Observation {
-                depth: self.next_depth.bytes.to_vec(),
-                state: self.next_state,
-            },
+            next_observation: sim::Observation { depth: self.next_depth.bytes.to_vec(), state: self.next_state },
             terminated: self.terminated,
             truncated: self.truncated,
             is_demo: self.is_demo,
@@ -189,20 +180,11 @@ impl ReplayBuffer {
 
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
     /// stored. Transitions must be validated by the caller (the intake does it).
-    pub fn insert_batch(
-        &mut self,
-        writer: &str,
-        sequence: u64,
-        transitions: &[Transition],
-    ) -> Inserted {
+    pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
         let (last_frame, acked) = self.writers.entry(writer.to_owned()).or_insert((None, 0));
         if sequence <= *acked {
             self.duplicates_total += 1;
-            return Inserted {
-                acked_sequence: *acked,
-                stored: 0,
-                duplicate: true,
-            };
+            return Inserted { acked_sequence: *acked, stored: 0, duplicate: true };
         }
         let mut previous = last_frame.take();
         let mut stored = Vec::with_capacity(transitions.len());
@@ -231,11 +213,7 @@ impl ReplayBuffer {
             self.push(s);
         }
         self.inserts_total += transitions.len() as u64;
-        Inserted {
-            acked_sequence: sequence,
-            stored: transitions.len() as u32,
-            duplicate: false,
-        }
+        Inserted { acked_sequence: sequence, stored: transitions.len() as u32, duplicate: false }
     }
 
     fn push(&mut self, s: Stored) {
@@ -267,22 +245,8 @@ impl ReplayBuffer {
         let mut batch = SampleBatch::with_capacity(batch_size);
         for _ in 0..batch_size {
             let k = rng.gen_range(0..n);
-            let s = if k < self.pinned.len() {
-                &self.pinned[k]
-            } else {
-                &self.ring[k - self.pinned.len()]
-            };
-            batch.push_parts(
-                &s.depth.bytes,
-                &s.state,
-                &s.action,
-                s.reward,
-                &s.next_depth.bytes,
-                &s.next_state,
-                s.terminated,
-                s.truncated,
-                s.is_demo,
-            );
+            let s = if k < self.pinned.len() { &self.pinned[k] } else { &self.ring[k - self.pinned.len()] };
+            batch.push_parts(&s.depth.bytes, &s.state, &s.action, s.reward, &s.next_depth.bytes, &s.next_state, s.terminated, s.truncated, s.is_demo);
         }
         debug_assert_eq!(batch.action.len(), batch_size * ACTION_DIM);
         batch
@@ -310,11 +274,7 @@ impl ReplayBuffer {
 
     /// Per-writer acknowledged sequences (for snapshots).
     pub(crate) fn writer_sequences(&self) -> Vec<(String, u64)> {
-        let mut v: Vec<_> = self
-            .writers
-            .iter()
-            .map(|(k, (_, s))| (k.clone(), *s))
-            .collect();
+        let mut v: Vec<_> = self.writers.iter().map(|(k, (_, s))| (k.clone(), *s)).collect();
         v.sort();
         v
     }
@@ -330,10 +290,7 @@ impl ReplayBuffer {
         duplicates_total: u64,
     ) -> Self {
         let mut buffer = ReplayBuffer::new(capacity, pin_demos);
-        let frames: Vec<Arc<Frame>> = frames
-            .iter()
-            .map(|f| Frame::new(f, &buffer.frames_alive))
-            .collect();
+        let frames: Vec<Arc<Frame>> = frames.iter().map(|f| Frame::new(f, &buffer.frames_alive)).collect();
         for (d, n, f) in transitions {
             buffer.push(Stored {
                 depth: frames[d as usize].clone(),
@@ -380,16 +337,10 @@ pub(crate) mod tests {
         let frame = |k: usize| vec![tag.wrapping_mul(31).wrapping_add(k as u8); DEPTH_FRAME_BYTES];
         (0..len)
             .map(|k| Transition {
-                observation: Observation {
-                    depth: frame(k),
-                    state: [k as f32 * 0.01; STATE_DIM],
-                },
+                observation: Observation { depth: frame(k), state: [k as f32 * 0.01; STATE_DIM] },
                 action: [0.1, 0.2, -0.3],
                 reward: k as f32,
-                next_observation: Observation {
-                    depth: frame(k + 1),
-                    state: [(k + 1) as f32 * 0.01; STATE_DIM],
-                },
+                next_observation: Observation { depth: frame(k + 1), state: [(k + 1) as f32 * 0.01; STATE_DIM] },
                 terminated: k + 1 == len,
                 truncated: false,
                 is_demo,
@@ -401,22 +352,8 @@ pub(crate) mod tests {
     fn retried_batches_are_stored_once() {
         let mut b = ReplayBuffer::new(100, false);
         let e = episode(1, 5, false);
-        assert_eq!(
-            b.insert_batch("actor-1", 1, &e),
-            Inserted {
-                acked_sequence: 1,
-                stored: 5,
-                duplicate: false
-            }
-        );
-        assert_eq!(
-            b.insert_batch("actor-1", 1, &e),
-            Inserted {
-                acked_sequence: 1,
-                stored: 0,
-                duplicate: true
-            }
-        );
+        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 5, duplicate: false });
+        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 0, duplicate: true });
         assert_eq!(b.len(), 5);
         // Another actor's sequence 1 is its own.
         assert!(!b.insert_batch("actor-2", 1, &e).duplicate);
@@ -437,10 +374,7 @@ pub(crate) mod tests {
         let (_, held) = b.export();
         // The first 6 of episode 1 went; 2 of it and all 8 of episode 2 remain, in order.
         let rewards: Vec<f32> = held.iter().map(|(_, _, s)| s.reward).collect();
-        assert_eq!(
-            rewards,
-            vec![6.0, 7.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
-        );
+        assert_eq!(rewards, vec![6.0, 7.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]);
         assert_eq!(b.demos_held(), 2, "demos are evicted like any transition");
     }
 
@@ -465,23 +399,14 @@ pub(crate) mod tests {
         let e = episode(3, 100, false);
         b.insert_batch("a", 1, &e[..50]);
         b.insert_batch("a", 2, &e[50..]);
-        assert_eq!(
-            b.frames_alive(),
-            101,
-            "100 transitions of one episode need 101 frames"
-        );
+        assert_eq!(b.frames_alive(), 101, "100 transitions of one episode need 101 frames");
         let per = b.bytes_per_transition();
-        let limit =
-            1.2 * DEPTH_FRAME_BYTES as f64 + (2 * STATE_DIM + ACTION_DIM + 1) as f64 * 4.0 + 3.0;
+        let limit = 1.2 * DEPTH_FRAME_BYTES as f64 + (2 * STATE_DIM + ACTION_DIM + 1) as f64 * 4.0 + 3.0;
         assert!(per <= limit, "{per} bytes per transition, limit {limit}");
         // Eviction frees frames.
         let mut small = ReplayBuffer::new(10, false);
         small.insert_batch("a", 1, &e);
-        assert_eq!(
-            small.frames_alive(),
-            11,
-            "10 held in a chain (the writer's last s' is the newest one's)"
-        );
+        assert_eq!(small.frames_alive(), 11, "10 held in a chain (the writer's last s' is the newest one's)");
     }
 
     #[test]

@@ -22,6 +22,7 @@ use tokio::sync::mpsc;
 use tonic::Streaming;
 use tracing::{error, info, warn};
 
+
 /// An open insert stream.
 struct Link {
     requests: mpsc::Sender<v1::InsertRequest>,
@@ -44,10 +45,7 @@ pub struct ReplayWriter {
 
 impl std::fmt::Debug for ReplayWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ReplayWriter")
-            .field("actor_id", &self.actor_id)
-            .field("unacked", &self.unacked.len())
-            .finish()
+        f.debug_struct("ReplayWriter").field("actor_id", &self.actor_id).field("unacked", &self.unacked.len()).finish()
     }
 }
 
@@ -57,9 +55,7 @@ impl ReplayWriter {
     pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
         proto::convert::validate_actor_id(actor_id)?;
         proto::serve::endpoint(url)?; // a malformed URL is refused here, not at first send
-        let start = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(1, |d| d.as_micros() as u64);
+        let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
         Ok(ReplayWriter {
             url: url.to_owned(),
             token,
@@ -88,12 +84,7 @@ impl ReplayWriter {
         if transitions.is_empty() {
             return;
         }
-        let batch = InsertBatch {
-            actor_id: self.actor_id.clone(),
-            sequence: self.next_sequence,
-            policy_version,
-            transitions,
-        };
+        let batch = InsertBatch { actor_id: self.actor_id.clone(), sequence: self.next_sequence, policy_version, transitions };
         self.next_sequence += 1;
         self.unacked.push_back(batch);
         self.pump(self.max_in_flight).await;
@@ -124,24 +115,14 @@ impl ReplayWriter {
         if self.link.is_none() {
             let mut client = proto::clients::replay(&self.url, self.token.as_deref()).await?;
             let (tx, rx) = mpsc::channel(64);
-            let acks = client
-                .insert(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await?
-                .into_inner();
+            let acks = client.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
             info!(actor = %self.actor_id, resending = self.unacked.len(), "connected to the replay server");
-            self.link = Some(Link {
-                requests: tx,
-                acks,
-                sent: 0,
-            });
+            self.link = Some(Link { requests: tx, acks, sent: 0 });
         }
         let link = self.link.as_mut().expect("connected above");
         while link.sent < self.unacked.len() {
             let request = v1::InsertRequest::from(&self.unacked[link.sent]);
-            link.requests
-                .send(request)
-                .await
-                .map_err(|_| anyhow::anyhow!("insert stream closed"))?;
+            link.requests.send(request).await.map_err(|_| anyhow::anyhow!("insert stream closed"))?;
             link.sent += 1;
         }
         while self.unacked.len() > in_flight {
@@ -156,11 +137,7 @@ impl ReplayWriter {
                 }
                 Err(status) => return Err(status.into()),
             };
-            while self
-                .unacked
-                .front()
-                .is_some_and(|b| b.sequence <= ack.acked_sequence)
-            {
+            while self.unacked.front().is_some_and(|b| b.sequence <= ack.acked_sequence) {
                 let done = self.unacked.pop_front().expect("front exists");
                 self.acked_transitions += done.transitions.len() as u64;
                 link.sent -= 1;

@@ -93,11 +93,7 @@ impl RateMeter {
     }
 
     fn trim(&mut self, now: Instant) {
-        while self
-            .events
-            .front()
-            .is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW)
-        {
+        while self.events.front().is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW) {
             self.events.pop_front();
         }
     }
@@ -135,18 +131,12 @@ impl Replay {
     /// Builds the core: restores the snapshot if one exists, otherwise preloads the demonstrations.
     pub fn open(config: ReplayConfig) -> Result<Replay, ReplayError> {
         let restored = match &config.snapshot_path {
-            Some(path) if path.exists() => {
-                Some(snapshot::read(path, config.buffer_size, config.pin_demos)?)
-            }
+            Some(path) if path.exists() => Some(snapshot::read(path, config.buffer_size, config.pin_demos)?),
             _ => None,
         };
         let (buffer, counters) = match restored {
             Some((buffer, counters)) => {
-                info!(
-                    transitions = buffer.len(),
-                    demos = buffer.demos_held(),
-                    "restored replay snapshot"
-                );
+                info!(transitions = buffer.len(), demos = buffer.demos_held(), "restored replay snapshot");
                 (buffer, counters)
             }
             None => {
@@ -161,11 +151,7 @@ impl Replay {
         };
         let state = State {
             buffer,
-            limiter: RateLimiter::with_counts(
-                config.rate_limiter,
-                counters.limiter_inserts,
-                counters.limiter_samples,
-            ),
+            limiter: RateLimiter::with_counts(config.rate_limiter, counters.limiter_inserts, counters.limiter_samples),
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             samples_total: counters.samples_total,
             rejects: BTreeMap::new(),
@@ -174,12 +160,7 @@ impl Replay {
             last_snapshot_unix_ms: 0,
             connected_writers: 0,
         };
-        Ok(Replay {
-            config,
-            state: Mutex::new(state),
-            changed: Notify::new(),
-            snapshotting: tokio::sync::Mutex::new(()),
-        })
+        Ok(Replay { config, state: Mutex::new(state), changed: Notify::new(), snapshotting: tokio::sync::Mutex::new(()) })
     }
 
     /// The configuration.
@@ -188,9 +169,7 @@ impl Replay {
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
-        self.state
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Counts a rejected request under `reason` (its field path without indices).
@@ -222,11 +201,7 @@ impl Replay {
     }
 
     /// Stores a validated batch once the rate limiter admits it (a retry is acknowledged at once).
-    pub async fn insert(
-        &self,
-        batch: &InsertBatch,
-        timeout: Option<Duration>,
-    ) -> Result<InsertAck, ReplayError> {
+    pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
         let deadline = tokio::time::Instant::now() + timeout.unwrap_or(self.config.default_timeout);
         loop {
             let notified = self.changed.notified();
@@ -236,28 +211,16 @@ impl Replay {
                 let mut s = self.lock();
                 let acked = s.buffer.acked_sequence(&batch.actor_id);
                 if batch.sequence <= acked {
-                    let r =
-                        s.buffer
-                            .insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
-                    return Ok(InsertAck {
-                        acked_sequence: r.acked_sequence,
-                        stored: r.stored,
-                        duplicate: r.duplicate,
-                    });
+                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
                 }
                 if s.limiter.can_insert() {
-                    let r =
-                        s.buffer
-                            .insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
                     s.limiter.record_inserts(u64::from(r.stored));
                     s.insert_rate.record(u64::from(r.stored));
                     drop(s);
                     self.changed.notify_waiters();
-                    return Ok(InsertAck {
-                        acked_sequence: r.acked_sequence,
-                        stored: r.stored,
-                        duplicate: r.duplicate,
-                    });
+                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
                 }
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
@@ -271,8 +234,7 @@ impl Replay {
     /// Preloads transitions from a writer without rate limiting (demonstrations, tests).
     pub fn preload(&self, writer: &str, transitions: &[Transition]) -> Result<(), ReplayError> {
         for (i, t) in transitions.iter().enumerate() {
-            t.validate()
-                .map_err(|e| e.within(&format!("transitions[{i}]")))?;
+            t.validate().map_err(|e| e.within(&format!("transitions[{i}]")))?;
         }
         let mut s = self.lock();
         let next = s.buffer.acked_sequence(writer) + 1;
@@ -284,8 +246,7 @@ impl Replay {
 
     /// Draws one uniformly sampled batch once the rate limiter allows it.
     pub async fn sample(&self, spec: SampleSpec) -> Result<SampleBatch, ReplayError> {
-        let deadline =
-            tokio::time::Instant::now() + spec.timeout.unwrap_or(self.config.default_timeout);
+        let deadline = tokio::time::Instant::now() + spec.timeout.unwrap_or(self.config.default_timeout);
         loop {
             let notified = self.changed.notified();
             tokio::pin!(notified);
@@ -328,14 +289,7 @@ impl Replay {
             inserts_total: s.buffer.inserts_total(),
             samples_total: s.samples_total,
             duplicates_total: s.buffer.duplicates_total(),
-            rejects: s
-                .rejects
-                .iter()
-                .map(|(reason, count)| v1::RejectCount {
-                    reason: reason.clone(),
-                    count: *count,
-                })
-                .collect(),
+            rejects: s.rejects.iter().map(|(reason, count)| v1::RejectCount { reason: reason.clone(), count: *count }).collect(),
             insert_rate: s.insert_rate.rate(),
             sample_rate: s.sample_rate.rate(),
             rate_limiter: Some(v1::RateLimiterState {
@@ -357,9 +311,11 @@ impl Replay {
 
     /// Writes a snapshot to the configured path (atomically, off the async threads).
     pub async fn snapshot(&self) -> Result<v1::SnapshotResponse, ReplayError> {
-        let path = self.config.snapshot_path.clone().ok_or_else(|| {
-            ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into())
-        })?;
+        let path = self
+            .config
+            .snapshot_path
+            .clone()
+            .ok_or_else(|| ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into()))?;
         let _one_at_a_time = self.snapshotting.lock().await;
         let started = Instant::now();
         let exported = {
@@ -376,18 +332,11 @@ impl Replay {
         let bytes = tokio::task::spawn_blocking(move || snapshot::write(&target, &exported))
             .await
             .map_err(|e| ReplayError::FailedPrecondition(format!("snapshot task failed: {e}")))??;
-        let now_ms = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as u64);
+        let now_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
         self.lock().last_snapshot_unix_ms = now_ms;
         let duration_ms = started.elapsed().as_millis() as u64;
         info!(path = %path.display(), transitions, bytes, duration_ms, "snapshot written");
-        Ok(v1::SnapshotResponse {
-            path: path.display().to_string(),
-            transitions,
-            bytes,
-            duration_ms,
-        })
+        Ok(v1::SnapshotResponse { path: path.display().to_string(), transitions, bytes, duration_ms })
     }
 
     /// Prometheus text for `/metrics`.
@@ -395,98 +344,20 @@ impl Replay {
         use proto::serve::prometheus_metric as m;
         let st = self.stats();
         let mut out = String::new();
-        m(
-            &mut out,
-            "td3fd_replay_size",
-            "gauge",
-            "Transitions held.",
-            st.size as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_capacity",
-            "gauge",
-            "Maximum transitions held.",
-            st.capacity as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_demos_held",
-            "gauge",
-            "Demonstration transitions held.",
-            st.demos_held as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_inserts_total",
-            "counter",
-            "Transitions stored.",
-            st.inserts_total as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_actor_inserts_total",
-            "counter",
-            "Transitions inserted by actors (env steps).",
-            st.actor_inserts_total as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_samples_total",
-            "counter",
-            "Mini-batches sampled.",
-            st.samples_total as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_duplicates_total",
-            "counter",
-            "Retried batches acknowledged without storing.",
-            st.duplicates_total as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_rejects_total",
-            "counter",
-            "Rejected requests.",
-            st.rejects.iter().map(|r| r.count).sum::<u64>() as f64,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_insert_rate",
-            "gauge",
-            "Transitions stored per second (10 s window).",
-            st.insert_rate,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_sample_rate",
-            "gauge",
-            "Batches sampled per second (10 s window).",
-            st.sample_rate,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_bytes_per_transition",
-            "gauge",
-            "Memory per held transition.",
-            st.bytes_per_transition,
-        );
-        m(
-            &mut out,
-            "td3fd_replay_connected_writers",
-            "gauge",
-            "Open insert streams.",
-            f64::from(st.connected_writers),
-        );
+        m(&mut out, "td3fd_replay_size", "gauge", "Transitions held.", st.size as f64);
+        m(&mut out, "td3fd_replay_capacity", "gauge", "Maximum transitions held.", st.capacity as f64);
+        m(&mut out, "td3fd_replay_demos_held", "gauge", "Demonstration transitions held.", st.demos_held as f64);
+        m(&mut out, "td3fd_replay_inserts_total", "counter", "Transitions stored.", st.inserts_total as f64);
+        m(&mut out, "td3fd_replay_actor_inserts_total", "counter", "Transitions inserted by actors (env steps).", st.actor_inserts_total as f64);
+        m(&mut out, "td3fd_replay_samples_total", "counter", "Mini-batches sampled.", st.samples_total as f64);
+        m(&mut out, "td3fd_replay_duplicates_total", "counter", "Retried batches acknowledged without storing.", st.duplicates_total as f64);
+        m(&mut out, "td3fd_replay_rejects_total", "counter", "Rejected requests.", st.rejects.iter().map(|r| r.count).sum::<u64>() as f64);
+        m(&mut out, "td3fd_replay_insert_rate", "gauge", "Transitions stored per second (10 s window).", st.insert_rate);
+        m(&mut out, "td3fd_replay_sample_rate", "gauge", "Batches sampled per second (10 s window).", st.sample_rate);
+        m(&mut out, "td3fd_replay_bytes_per_transition", "gauge", "Memory per held transition.", st.bytes_per_transition);
+        m(&mut out, "td3fd_replay_connected_writers", "gauge", "Open insert streams.", f64::from(st.connected_writers));
         if let Some(l) = st.rate_limiter {
-            m(
-                &mut out,
-                "td3fd_replay_rate_limiter_diff",
-                "gauge",
-                "samples_per_insert * inserts - samples.",
-                l.diff,
-            );
+            m(&mut out, "td3fd_replay_rate_limiter_diff", "gauge", "samples_per_insert * inserts - samples.", l.diff);
         }
         out
     }
@@ -501,11 +372,7 @@ mod tests {
 
     fn replay(min: usize, spi: f64, err: f64) -> Arc<Replay> {
         let config = ReplayConfig {
-            rate_limiter: RateLimiterConfig {
-                min_size_to_sample: min,
-                samples_per_insert: spi,
-                error_buffer: err,
-            },
+            rate_limiter: RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err },
             default_timeout: Duration::from_secs(5),
             ..ReplayConfig::default()
         };
@@ -513,20 +380,11 @@ mod tests {
     }
 
     fn batch(actor: &str, sequence: u64, tag: u8, len: usize) -> InsertBatch {
-        InsertBatch {
-            actor_id: actor.into(),
-            sequence,
-            policy_version: 0,
-            transitions: episode(tag, len, false),
-        }
+        InsertBatch { actor_id: actor.into(), sequence, policy_version: 0, transitions: episode(tag, len, false) }
     }
 
     fn spec(imitation: bool, timeout_ms: u64) -> SampleSpec {
-        SampleSpec {
-            batch_size: 8,
-            timeout: Some(Duration::from_millis(timeout_ms)),
-            imitation,
-        }
+        SampleSpec { batch_size: 8, timeout: Some(Duration::from_millis(timeout_ms)), imitation }
     }
 
     /// A sampler blocks (without spinning) until inserts reach the minimum size, then proceeds.
@@ -567,10 +425,7 @@ mod tests {
         for _ in 0..4 {
             r.sample(spec(false, 10)).await.unwrap();
         }
-        assert!(matches!(
-            r.sample(spec(false, 100)).await,
-            Err(ReplayError::DeadlineExceeded(_))
-        ));
+        assert!(matches!(r.sample(spec(false, 100)).await, Err(ReplayError::DeadlineExceeded(_))));
         // Imitation batches are not limited.
         for _ in 0..50 {
             r.sample(spec(true, 10)).await.unwrap();
@@ -585,26 +440,17 @@ mod tests {
         r.insert(&batch("a", 2, 2, 9), None).await.unwrap();
         let blocked = tokio::spawn({
             let r = r.clone();
-            async move {
-                r.insert(&batch("a", 3, 3, 1), Some(Duration::from_secs(60)))
-                    .await
-            }
+            async move { r.insert(&batch("a", 3, 3, 1), Some(Duration::from_secs(60))).await }
         });
         tokio::time::sleep(Duration::from_secs(10)).await;
-        assert!(
-            !blocked.is_finished(),
-            "insert admitted at diff 5, above the error buffer of 4"
-        );
+        assert!(!blocked.is_finished(), "insert admitted at diff 5, above the error buffer of 4");
         for _ in 0..4 {
             r.sample(spec(false, 10)).await.unwrap();
         }
         let ack = blocked.await.unwrap().unwrap();
         assert_eq!(ack.acked_sequence, 3);
         // A retry is acknowledged at once even when the limiter is closed.
-        let retry = r
-            .insert(&batch("a", 2, 2, 9), Some(Duration::from_millis(1)))
-            .await
-            .unwrap();
+        let retry = r.insert(&batch("a", 2, 2, 9), Some(Duration::from_millis(1))).await.unwrap();
         assert!(retry.duplicate);
     }
 
@@ -612,10 +458,7 @@ mod tests {
     async fn insert_deadline_expires() {
         let r = replay(1, 1.0, 0.0);
         r.insert(&batch("a", 1, 1, 2), None).await.unwrap();
-        let e = r
-            .insert(&batch("a", 2, 2, 2), Some(Duration::from_millis(300)))
-            .await
-            .unwrap_err();
+        let e = r.insert(&batch("a", 2, 2, 2), Some(Duration::from_millis(300))).await.unwrap_err();
         assert!(matches!(e, ReplayError::DeadlineExceeded(_)), "{e}");
         assert_eq!(r.stats().size, 2, "the refused batch is not stored");
     }
@@ -626,12 +469,6 @@ mod tests {
         r.record_reject("transitions[3].action");
         r.record_reject("transitions[7].action");
         let stats = r.stats();
-        assert_eq!(
-            stats.rejects,
-            vec![v1::RejectCount {
-                reason: "transitions.action".into(),
-                count: 2
-            }]
-        );
+        assert_eq!(stats.rejects, vec![v1::RejectCount { reason: "transitions.action".into(), count: 2 }]);
     }
 }

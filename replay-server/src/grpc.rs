@@ -20,9 +20,7 @@ impl From<ReplayError> for Status {
             ReplayError::Invalid(field) => proto::serve::invalid_argument(&field),
             ReplayError::DeadlineExceeded(m) => Status::deadline_exceeded(m),
             ReplayError::FailedPrecondition(m) => Status::failed_precondition(m),
-            e @ (ReplayError::Snapshot(_) | ReplayError::Demos(_)) => {
-                Status::internal(e.to_string())
-            }
+            e @ (ReplayError::Snapshot(_) | ReplayError::Demos(_)) => Status::internal(e.to_string()),
         }
     }
 }
@@ -64,10 +62,7 @@ impl ReplayService for ReplayGrpc {
     type InsertStream = BoxStream<v1::InsertAck>;
     type SampleStreamStream = BoxStream<v1::SampleBatch>;
 
-    async fn insert(
-        &self,
-        request: Request<Streaming<v1::InsertRequest>>,
-    ) -> Result<Response<Self::InsertStream>, Status> {
+    async fn insert(&self, request: Request<Streaming<v1::InsertRequest>>) -> Result<Response<Self::InsertStream>, Status> {
         let mut incoming = request.into_inner();
         let replay = self.replay.clone();
         let this = self.clone();
@@ -104,19 +99,13 @@ impl ReplayService for ReplayGrpc {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn sample(
-        &self,
-        request: Request<v1::SampleRequest>,
-    ) -> Result<Response<v1::SampleBatch>, Status> {
+    async fn sample(&self, request: Request<v1::SampleRequest>) -> Result<Response<v1::SampleBatch>, Status> {
         let spec = SampleSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
         let batch = self.replay.sample(spec).await?;
         Ok(Response::new(v1::SampleBatch::from(&batch)))
     }
 
-    async fn sample_stream(
-        &self,
-        request: Request<v1::SampleStreamRequest>,
-    ) -> Result<Response<Self::SampleStreamStream>, Status> {
+    async fn sample_stream(&self, request: Request<v1::SampleStreamRequest>) -> Result<Response<Self::SampleStreamStream>, Status> {
         let spec = SampleStreamSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
         let (tx, rx) = tokio::sync::mpsc::channel(spec.prefetch);
         let replay = self.replay.clone();
@@ -124,11 +113,7 @@ impl ReplayService for ReplayGrpc {
         tokio::spawn(async move {
             let mut sent = 0u64;
             while spec.max_batches.is_none_or(|m| sent < m) {
-                let one = SampleSpec {
-                    batch_size: spec.batch_size,
-                    timeout: None,
-                    imitation: spec.imitation,
-                };
+                let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };
                 let sampled = tokio::select! {
                     r = replay.sample(one) => r,
                     _ = closing.wait_for(|c| *c) => break,
@@ -149,17 +134,11 @@ impl ReplayService for ReplayGrpc {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn stats(
-        &self,
-        _request: Request<v1::StatsRequest>,
-    ) -> Result<Response<v1::ReplayStats>, Status> {
+    async fn stats(&self, _request: Request<v1::StatsRequest>) -> Result<Response<v1::ReplayStats>, Status> {
         Ok(Response::new(self.replay.stats()))
     }
 
-    async fn snapshot(
-        &self,
-        _request: Request<v1::SnapshotRequest>,
-    ) -> Result<Response<v1::SnapshotResponse>, Status> {
+    async fn snapshot(&self, _request: Request<v1::SnapshotRequest>) -> Result<Response<v1::SnapshotResponse>, Status> {
         match self.replay.snapshot().await {
             Ok(r) => Ok(Response::new(r)),
             Err(e) => {

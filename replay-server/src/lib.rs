@@ -61,27 +61,17 @@ pub async fn serve(
     let addr = listener.local_addr()?;
     let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
     let (reporter, health) = health_reporter();
-    reporter
-        .set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>()
-        .await;
+    reporter.set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
 
     if let Some(metrics) = metrics {
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let r = replay.clone();
         let mut stop = stop_tx.subscribe();
-        tokio::spawn(proto::serve::serve_metrics(
-            metrics,
-            Arc::new(move || r.metrics()),
-            async move {
-                let _ = stop.recv().await;
-            },
-        ));
+        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || r.metrics()), async move {
+            let _ = stop.recv().await;
+        }));
     }
-    if let Some(period) = replay
-        .config()
-        .snapshot_interval
-        .filter(|_| replay.config().snapshot_path.is_some())
-    {
+    if let Some(period) = replay.config().snapshot_interval.filter(|_| replay.config().snapshot_path.is_some()) {
         let r = replay.clone();
         let mut stop = stop_tx.subscribe();
         tokio::spawn(async move {
@@ -99,16 +89,8 @@ pub async fn serve(
     let shm_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let shm = match replay.config().iceoryx2_service.clone() {
         Some(name) => {
-            let (r, stop, handle) = (
-                replay.clone(),
-                shm_stop.clone(),
-                tokio::runtime::Handle::current(),
-            );
-            Some(
-                std::thread::Builder::new()
-                    .name("iceoryx2-intake".into())
-                    .spawn(move || shm::serve(r, &name, handle, stop))?,
-            )
+            let (r, stop, handle) = (replay.clone(), shm_stop.clone(), tokio::runtime::Handle::current());
+            Some(std::thread::Builder::new().name("iceoryx2-intake".into()).spawn(move || shm::serve(r, &name, handle, stop))?)
         }
         None => None,
     };

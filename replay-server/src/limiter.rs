@@ -27,11 +27,7 @@ pub struct RateLimiterConfig {
 
 impl Default for RateLimiterConfig {
     fn default() -> Self {
-        RateLimiterConfig {
-            min_size_to_sample: 128,
-            samples_per_insert: 1.0,
-            error_buffer: 256.0,
-        }
+        RateLimiterConfig { min_size_to_sample: 128, samples_per_insert: 1.0, error_buffer: 256.0 }
     }
 }
 
@@ -46,20 +42,12 @@ pub struct RateLimiter {
 impl RateLimiter {
     /// A limiter with no history.
     pub fn new(config: RateLimiterConfig) -> Self {
-        RateLimiter {
-            config,
-            inserts: 0,
-            samples: 0,
-        }
+        RateLimiter { config, inserts: 0, samples: 0 }
     }
 
     /// A limiter resumed with counted history (from a snapshot).
     pub fn with_counts(config: RateLimiterConfig, inserts: u64, samples: u64) -> Self {
-        RateLimiter {
-            config,
-            inserts,
-            samples,
-        }
+        RateLimiter { config, inserts, samples }
     }
 
     /// The parameters.
@@ -116,26 +104,16 @@ mod tests {
     use super::*;
 
     fn limiter(min: usize, spi: f64, err: f64) -> RateLimiter {
-        RateLimiter::new(RateLimiterConfig {
-            min_size_to_sample: min,
-            samples_per_insert: spi,
-            error_buffer: err,
-        })
+        RateLimiter::new(RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err })
     }
 
     #[test]
     fn minimum_size_gates_every_sample() {
         let l = limiter(100, 0.0, 0.0);
         assert!(!l.can_sample(99, false));
-        assert!(
-            !l.can_sample(99, true),
-            "imitation batches also need the minimum size"
-        );
+        assert!(!l.can_sample(99, true), "imitation batches also need the minimum size");
         assert!(l.can_sample(100, false));
-        assert!(
-            !limiter(0, 0.0, 0.0).can_sample(0, true),
-            "never from an empty buffer"
-        );
+        assert!(!limiter(0, 0.0, 0.0).can_sample(0, true), "never from an empty buffer");
     }
 
     #[test]

@@ -92,19 +92,9 @@ pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
     let mut previous: Option<&Observation> = None;
     for t in &batch.transitions {
         let chained = previous == Some(&t.observation);
-        let flags = u8::from(t.terminated)
-            | u8::from(t.truncated) << 1
-            | u8::from(t.is_demo) << 2
-            | u8::from(chained) << 3;
+        let flags = u8::from(t.terminated) | u8::from(t.truncated) << 1 | u8::from(t.is_demo) << 2 | u8::from(chained) << 3;
         w.put(&[flags, 0, 0, 0]);
-        for v in t
-            .observation
-            .state
-            .iter()
-            .chain(&t.action)
-            .chain(std::iter::once(&t.reward))
-            .chain(&t.next_observation.state)
-        {
+        for v in t.observation.state.iter().chain(&t.action).chain(std::iter::once(&t.reward)).chain(&t.next_observation.state) {
             w.put(&v.to_le_bytes());
         }
         w.put(&t.next_observation.depth);
@@ -138,10 +128,7 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
     let short = || InvalidField::new("batch", format!("truncated at {} bytes", bytes.len()));
     let take = |at: usize, n: usize| bytes.get(at..at + n).ok_or_else(short);
     if take(0, 4)? != MAGIC {
-        return Err(InvalidField::new(
-            "batch",
-            "not a td3fd shared-memory batch (bad magic)",
-        ));
+        return Err(InvalidField::new("batch", "not a td3fd shared-memory batch (bad magic)"));
     }
     let u16_at = |at| take(at, 2).map(|b| u16::from_le_bytes([b[0], b[1]]));
     let u32_at = |at| take(at, 4).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")));
@@ -149,27 +136,16 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
     let f32_at = |at| take(at, 4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")));
     let version = u16_at(4)?;
     if version != VERSION {
-        return Err(InvalidField::new(
-            "version",
-            format!("layout version {version} is not {VERSION}"),
-        ));
+        return Err(InvalidField::new("version", format!("layout version {version} is not {VERSION}")));
     }
     let id_len = u16_at(6)? as usize;
     let count = u32_at(8)? as usize;
     if count > proto::domain::MAX_TRANSITIONS_PER_INSERT {
-        return Err(InvalidField::new(
-            "transitions",
-            format!(
-                "{count} transitions, at most {}",
-                proto::domain::MAX_TRANSITIONS_PER_INSERT
-            ),
-        ));
+        return Err(InvalidField::new("transitions", format!("{count} transitions, at most {}", proto::domain::MAX_TRANSITIONS_PER_INSERT)));
     }
     let sequence = u64_at(16)?;
     let policy_version = u64_at(24)?;
-    let actor_id = std::str::from_utf8(take(HEADER, id_len)?)
-        .map_err(|_| InvalidField::new("actor_id", "not UTF-8"))?
-        .to_string();
+    let actor_id = std::str::from_utf8(take(HEADER, id_len)?).map_err(|_| InvalidField::new("actor_id", "not UTF-8"))?.to_string();
     proto::convert::validate_actor_id(&actor_id)?;
     let mut at = HEADER + padded(id_len);
     let mut transitions: Vec<Transition> = Vec::with_capacity(count);
@@ -184,36 +160,21 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
         let next_depth = take(at, DEPTH_FRAME_BYTES).map_err(field)?.to_vec();
         at += DEPTH_FRAME_BYTES;
         let depth = if flags & 8 != 0 {
-            transitions
-                .last()
-                .map(|p| p.next_observation.depth.clone())
-                .ok_or_else(|| {
-                    field(InvalidField::new(
-                        "flags",
-                        "chained to a previous transition, but this is the first",
-                    ))
-                })?
+            transitions.last().map(|p| p.next_observation.depth.clone()).ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
         } else {
             let d = take(at, DEPTH_FRAME_BYTES).map_err(field)?.to_vec();
             at += DEPTH_FRAME_BYTES;
             d
         };
         let state: [f32; STATE_DIM] = floats[..STATE_DIM].try_into().expect("state");
-        let action: [f32; ACTION_DIM] = floats[STATE_DIM..STATE_DIM + ACTION_DIM]
-            .try_into()
-            .expect("action");
+        let action: [f32; ACTION_DIM] = floats[STATE_DIM..STATE_DIM + ACTION_DIM].try_into().expect("action");
         let reward = floats[STATE_DIM + ACTION_DIM];
-        let next_state: [f32; STATE_DIM] = floats[STATE_DIM + ACTION_DIM + 1..]
-            .try_into()
-            .expect("next state");
+        let next_state: [f32; STATE_DIM] = floats[STATE_DIM + ACTION_DIM + 1..].try_into().expect("next state");
         let t = Transition {
             observation: Observation { depth, state },
             action,
             reward,
-            next_observation: Observation {
-                depth: next_depth,
-                state: next_state,
-            },
+            next_observation: Observation { depth: next_depth, state: next_state },
             terminated: flags & 1 != 0,
             truncated: flags & 2 != 0,
             is_demo: flags & 4 != 0,
@@ -222,31 +183,15 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
         transitions.push(t);
     }
     if at != bytes.len() {
-        return Err(InvalidField::new(
-            "batch",
-            format!("{} trailing bytes", bytes.len() - at),
-        ));
+        return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));
     }
-    Ok(InsertBatch {
-        actor_id,
-        sequence,
-        policy_version,
-        transitions,
-    })
+    Ok(InsertBatch { actor_id, sequence, policy_version, transitions })
 }
 
-type IntakeService = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    [u8],
-    (),
-    ShmAck,
-    (),
->;
+type IntakeService = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), ShmAck, ()>;
 
 fn open_service(node: &Node<ipc::Service>, name: &str) -> Result<IntakeService> {
-    let service_name: ServiceName = name
-        .try_into()
-        .map_err(|e| anyhow::anyhow!("iceoryx2 service name {name:?}: {e:?}"))?;
+    let service_name: ServiceName = name.try_into().map_err(|e| anyhow::anyhow!("iceoryx2 service name {name:?}: {e:?}"))?;
     node.service_builder(&service_name)
         .request_response::<[u8], ShmAck>()
         .max_clients(MAX_CLIENTS)
@@ -262,21 +207,10 @@ fn open_service(node: &Node<ipc::Service>, name: &str) -> Result<IntakeService> 
 /// Serves the iceoryx2 intake on the calling thread until `stop` is set. Idle, it sleeps between
 /// polls (50 µs doubling to 2 ms), so an idle intake costs next to nothing and a busy one
 /// answers within microseconds.
-pub fn serve(
-    replay: Arc<Replay>,
-    name: &str,
-    runtime: tokio::runtime::Handle,
-    stop: Arc<std::sync::atomic::AtomicBool>,
-) -> Result<()> {
-    let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
+pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, stop: Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
+    let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
     let service = open_service(&node, name)?;
-    let server = service
-        .server_builder()
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .create()
-        .map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
+    let server = service.server_builder().backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
     info!(service = name, "iceoryx2 intake listening");
     let mut idle = Duration::from_micros(50);
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -298,35 +232,17 @@ pub fn serve(
             Err(field) => {
                 replay.record_reject(&field.field);
                 warn!(%field, "iceoryx2 batch refused");
-                ShmAck {
-                    error: 1,
-                    ..Default::default()
-                }
+                ShmAck { error: 1, ..Default::default() }
             }
             Ok(batch) => match runtime.block_on(replay.insert(&batch, None)) {
-                Ok(InsertAck {
-                    acked_sequence,
-                    stored,
-                    duplicate,
-                }) => ShmAck {
-                    acked_sequence,
-                    stored: stored as u32,
-                    duplicate: u32::from(duplicate),
-                    ..Default::default()
-                },
+                Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored: stored as u32, duplicate: u32::from(duplicate), ..Default::default() },
                 Err(ReplayError::Invalid(field)) => {
                     warn!(%field, "iceoryx2 batch refused");
-                    ShmAck {
-                        error: 1,
-                        ..Default::default()
-                    }
+                    ShmAck { error: 1, ..Default::default() }
                 }
                 Err(e) => {
                     warn!(error = %e, "iceoryx2 batch not stored; the actor retries");
-                    ShmAck {
-                        error: 2,
-                        ..Default::default()
-                    }
+                    ShmAck { error: 2, ..Default::default() }
                 }
             },
         };
@@ -345,8 +261,7 @@ pub fn serve(
 
 struct InFlight {
     batch: InsertBatch,
-    pending:
-        Option<iceoryx2::pending_response::PendingResponse<ipc::Service, [u8], (), ShmAck, ()>>,
+    pending: Option<iceoryx2::pending_response::PendingResponse<ipc::Service, [u8], (), ShmAck, ()>>,
 }
 
 /// The actors' side of the iceoryx2 intake: the same contract as the gRPC
@@ -365,11 +280,7 @@ pub struct ShmWriter {
 
 impl std::fmt::Debug for ShmWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ShmWriter")
-            .field("actor_id", &self.actor_id)
-            .field("service", &self.name)
-            .field("unacked", &self.in_flight.len())
-            .finish()
+        f.debug_struct("ShmWriter").field("actor_id", &self.actor_id).field("service", &self.name).field("unacked", &self.in_flight.len()).finish()
     }
 }
 
@@ -377,23 +288,9 @@ impl ShmWriter {
     /// A writer for `actor_id` to the intake service `name` on this host.
     pub fn new(name: &str, actor_id: &str) -> Result<ShmWriter> {
         proto::convert::validate_actor_id(actor_id)?;
-        let node = NodeBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
-        let start = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(1, |d| d.as_micros() as u64);
-        Ok(ShmWriter {
-            node,
-            name: name.to_string(),
-            client: None,
-            service: None,
-            actor_id: actor_id.to_string(),
-            next_sequence: start,
-            in_flight: Default::default(),
-            acked_transitions: 0,
-            scratch: Vec::new(),
-        })
+        let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
+        let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
+        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0, scratch: Vec::new() })
     }
 
     /// Transitions the server has acknowledged.
@@ -411,17 +308,9 @@ impl ShmWriter {
         if transitions.is_empty() {
             return;
         }
-        let batch = InsertBatch {
-            actor_id: self.actor_id.clone(),
-            sequence: self.next_sequence,
-            policy_version,
-            transitions,
-        };
+        let batch = InsertBatch { actor_id: self.actor_id.clone(), sequence: self.next_sequence, policy_version, transitions };
         self.next_sequence += 1;
-        self.in_flight.push_back(InFlight {
-            batch,
-            pending: None,
-        });
+        self.in_flight.push_back(InFlight { batch, pending: None });
         self.pump(MAX_IN_FLIGHT - 1).await;
     }
 
@@ -439,9 +328,7 @@ impl ShmWriter {
                 .allocation_strategy(AllocationStrategy::PowerOfTwo)
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
                 .create()
-                .map_err(|e| {
-                    anyhow::anyhow!("creating iceoryx2 client on {:?}: {e:?}", self.name)
-                })?;
+                .map_err(|e| anyhow::anyhow!("creating iceoryx2 client on {:?}: {e:?}", self.name))?;
             self.client = Some(client);
             self.service = Some(service);
         }
@@ -453,15 +340,11 @@ impl ShmWriter {
         let client = self.client.as_ref().expect("connected");
         let batch = &self.in_flight[index].batch;
         let len = encoded_len(batch);
-        let request = client
-            .loan_slice_uninit(len)
-            .map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
+        let request = client.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
         self.scratch.resize(len, 0);
         encode(batch, &mut self.scratch);
         let request = request.write_from_slice(&self.scratch);
-        let pending = request
-            .send()
-            .map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
+        let pending = request.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
         if pending.number_of_server_connections() == 0 {
             bail!("no replay server is serving {:?}", self.name);
         }
@@ -502,25 +385,17 @@ impl ShmWriter {
         }
         while let Some(front) = self.in_flight.front_mut() {
             let pending = front.pending.as_ref().expect("sent above");
-            match pending
-                .receive()
-                .map_err(|e| anyhow::anyhow!("receiving an ack: {e:?}"))?
-            {
+            match pending.receive().map_err(|e| anyhow::anyhow!("receiving an ack: {e:?}"))? {
                 Some(response) => {
                     let ack = *response.payload();
                     drop(response);
                     let done = self.in_flight.pop_front().expect("front exists");
                     match ack.error {
                         0 => self.acked_transitions += done.batch.transitions.len() as u64,
-                        1 => {
-                            tracing::error!(actor = %self.actor_id, sequence = done.batch.sequence, "replay server refused a batch; dropped it")
-                        }
+                        1 => tracing::error!(actor = %self.actor_id, sequence = done.batch.sequence, "replay server refused a batch; dropped it"),
                         _ => {
                             // Not stored (e.g. the server is shutting down): resend it first.
-                            self.in_flight.push_front(InFlight {
-                                batch: done.batch,
-                                pending: None,
-                            });
+                            self.in_flight.push_front(InFlight { batch: done.batch, pending: None });
                             bail!("the replay server did not store a batch");
                         }
                     }
@@ -538,36 +413,16 @@ mod tests {
     use super::*;
 
     fn batch() -> InsertBatch {
-        let obs = |v: u8| Observation {
-            depth: vec![v; DEPTH_FRAME_BYTES],
-            state: [0.25; STATE_DIM],
-        };
-        let t = |k: u8| Transition {
-            observation: obs(k),
-            action: [0.5, -0.5, 0.0],
-            reward: -0.1,
-            next_observation: obs(k + 1),
-            terminated: k == 2,
-            truncated: false,
-            is_demo: false,
-        };
-        InsertBatch {
-            actor_id: "shm-actor".into(),
-            sequence: 42,
-            policy_version: 7,
-            transitions: vec![t(0), t(1), t(2)],
-        }
+        let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
+        let t = |k: u8| Transition { observation: obs(k), action: [0.5, -0.5, 0.0], reward: -0.1, next_observation: obs(k + 1), terminated: k == 2, truncated: false, is_demo: false };
+        InsertBatch { actor_id: "shm-actor".into(), sequence: 42, policy_version: 7, transitions: vec![t(0), t(1), t(2)] }
     }
 
     #[test]
     fn layout_round_trip_chains_frames() {
         let b = batch();
         let len = encoded_len(&b);
-        assert_eq!(
-            len,
-            HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES,
-            "s of steps 2 and 3 ride on the previous s'"
-        );
+        assert_eq!(len, HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES, "s of steps 2 and 3 ride on the previous s'");
         let mut buf = vec![0u8; len];
         encode(&b, &mut buf);
         assert_eq!(decode(&buf).unwrap(), b);
@@ -578,21 +433,13 @@ mod tests {
         let b = batch();
         let mut buf = vec![0u8; encoded_len(&b)];
         encode(&b, &mut buf);
-        assert_eq!(
-            decode(&buf[..buf.len() - 1]).unwrap_err().field,
-            "transitions[2].batch"
-        );
+        assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].batch");
         let mut bad = buf.clone();
         bad[0] = b'X';
         assert_eq!(decode(&bad).unwrap_err().field, "batch");
         let mut nan = buf.clone();
         let action_at = HEADER + 16 + 4 + 4 * STATE_DIM;
         nan[action_at..action_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-        assert!(
-            decode(&nan)
-                .unwrap_err()
-                .field
-                .starts_with("transitions[0].action")
-        );
+        assert!(decode(&nan).unwrap_err().field.starts_with("transitions[0].action"));
     }
 }

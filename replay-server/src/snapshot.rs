@@ -100,18 +100,8 @@ impl Exported {
 
 /// Serialises an export.
 pub fn encode(e: &Exported) -> Vec<u8> {
-    let Exported {
-        capacity,
-        pin_demos,
-        inserts_total,
-        duplicates_total,
-        writers,
-        frames,
-        transitions,
-        counters,
-    } = e;
-    let mut p =
-        Vec::with_capacity(frames.len() * DEPTH_FRAME_BYTES + transitions.len() * 80 + 1024);
+    let Exported { capacity, pin_demos, inserts_total, duplicates_total, writers, frames, transitions, counters } = e;
+    let mut p = Vec::with_capacity(frames.len() * DEPTH_FRAME_BYTES + transitions.len() * 80 + 1024);
     put_u64(&mut p, *capacity);
     p.push(u8::from(*pin_demos));
     put_u64(&mut p, *inserts_total);
@@ -133,12 +123,7 @@ pub fn encode(e: &Exported) -> Vec<u8> {
     for (d, n, s) in transitions {
         put_u32(&mut p, *d);
         put_u32(&mut p, *n);
-        s.state
-            .iter()
-            .chain(&s.action)
-            .chain(std::iter::once(&s.reward))
-            .chain(&s.next_state)
-            .for_each(|x| put_f32(&mut p, *x));
+        s.state.iter().chain(&s.action).chain(std::iter::once(&s.reward)).chain(&s.next_state).for_each(|x| put_f32(&mut p, *x));
         p.push(u8::from(s.terminated) | (u8::from(s.truncated) << 1) | (u8::from(s.is_demo) << 2));
     }
     let mut out = Vec::with_capacity(p.len() + 24);
@@ -153,10 +138,7 @@ pub fn encode(e: &Exported) -> Vec<u8> {
 
 /// Writes a snapshot atomically; returns its size in bytes.
 pub fn write(path: &Path, exported: &Exported) -> Result<u64, SnapshotError> {
-    sim::files::write_atomic(path, &encode(exported)).map_err(|source| SnapshotError::Io {
-        path: path.to_owned(),
-        source,
-    })
+    sim::files::write_atomic(path, &encode(exported)).map_err(|source| SnapshotError::Io { path: path.to_owned(), source })
 }
 
 /// Where a snapshot is staged before its rename.
@@ -166,83 +148,50 @@ pub fn tmp_path(path: &Path) -> PathBuf {
 
 /// Reads a snapshot into a new buffer with the given capacity and pinning (the snapshot's own are
 /// reported but the running configuration wins; at a smaller capacity the oldest go first).
-pub fn read(
-    path: &Path,
-    capacity: usize,
-    pin_demos: bool,
-) -> Result<(ReplayBuffer, Counters), SnapshotError> {
-    let bytes = std::fs::read(path).map_err(|source| SnapshotError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
-    decode(&bytes, capacity, pin_demos).map_err(|message| SnapshotError::Invalid {
-        path: path.to_owned(),
-        message,
-    })
+pub fn read(path: &Path, capacity: usize, pin_demos: bool) -> Result<(ReplayBuffer, Counters), SnapshotError> {
+    let bytes = std::fs::read(path).map_err(|source| SnapshotError::Io { path: path.to_owned(), source })?;
+    decode(&bytes, capacity, pin_demos).map_err(|message| SnapshotError::Invalid { path: path.to_owned(), message })
 }
 
 /// Parses and validates a snapshot.
-pub fn decode(
-    bytes: &[u8],
-    capacity: usize,
-    pin_demos: bool,
-) -> Result<(ReplayBuffer, Counters), String> {
+pub fn decode(bytes: &[u8], capacity: usize, pin_demos: bool) -> Result<(ReplayBuffer, Counters), String> {
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
         return Err("not a td3fd replay snapshot (bad magic)".into());
     }
     let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
     if version != VERSION {
-        return Err(format!(
-            "snapshot version {version} is not supported (this build reads {VERSION})"
-        ));
+        return Err(format!("snapshot version {version} is not supported (this build reads {VERSION})"));
     }
     let len = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes")) as usize;
     if bytes.len() != 20 + len + 4 {
-        return Err(format!(
-            "truncated or padded: header says {} bytes, file has {}",
-            24 + len,
-            bytes.len()
-        ));
+        return Err(format!("truncated or padded: header says {} bytes, file has {}", 24 + len, bytes.len()));
     }
     let stored_crc = u32::from_le_bytes(bytes[20 + len..].try_into().expect("4 bytes"));
     if crc32fast::hash(&bytes[..20 + len]) != stored_crc {
         return Err("checksum mismatch: the file is corrupt".into());
     }
-    let mut r = Reader {
-        bytes: &bytes[20..20 + len],
-        at: 0,
-    };
+    let mut r = Reader { bytes: &bytes[20..20 + len], at: 0 };
     let _capacity = r.u64()?;
     let _pinned = r.u8()?;
     let inserts_total = r.u64()?;
     let duplicates_total = r.u64()?;
-    let counters = Counters {
-        limiter_inserts: r.u64()?,
-        limiter_samples: r.u64()?,
-        samples_total: r.u64()?,
-    };
+    let counters = Counters { limiter_inserts: r.u64()?, limiter_samples: r.u64()?, samples_total: r.u64()? };
     let n_writers = r.u32()? as usize;
     let mut writers = Vec::with_capacity(n_writers.min(1 << 16));
     for _ in 0..n_writers {
         let n = r.u32()? as usize;
-        let name = String::from_utf8(r.take(n)?.to_vec())
-            .map_err(|_| "writer name is not UTF-8".to_string())?;
+        let name = String::from_utf8(r.take(n)?.to_vec()).map_err(|_| "writer name is not UTF-8".to_string())?;
         writers.push((name, r.u64()?));
     }
     let n_frames = r.u32()? as usize;
-    let frames: Vec<Vec<u8>> = (0..n_frames)
-        .map(|_| r.take(DEPTH_FRAME_BYTES).map(<[u8]>::to_vec))
-        .collect::<Result<_, _>>()?;
+    let frames: Vec<Vec<u8>> = (0..n_frames).map(|_| r.take(DEPTH_FRAME_BYTES).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
     let n = r.u32()? as usize;
     let mut transitions = Vec::with_capacity(n.min(1 << 22));
     for k in 0..n {
         let d = r.u32()?;
         let nx = r.u32()?;
         if d as usize >= n_frames || nx as usize >= n_frames {
-            return Err(format!(
-                "transition {k} names frame {} of {n_frames}",
-                d.max(nx)
-            ));
+            return Err(format!("transition {k} names frame {} of {n_frames}", d.max(nx)));
         }
         let mut floats = [0f32; 2 * STATE_DIM + ACTION_DIM + 1];
         for f in &mut floats {
@@ -251,40 +200,22 @@ pub fn decode(
         let flags = r.u8()?;
         let fields = StoredFields {
             state: floats[..STATE_DIM].try_into().expect("sized"),
-            action: floats[STATE_DIM..STATE_DIM + ACTION_DIM]
-                .try_into()
-                .expect("sized"),
+            action: floats[STATE_DIM..STATE_DIM + ACTION_DIM].try_into().expect("sized"),
             reward: floats[STATE_DIM + ACTION_DIM],
-            next_state: floats[STATE_DIM + ACTION_DIM + 1..]
-                .try_into()
-                .expect("sized"),
+            next_state: floats[STATE_DIM + ACTION_DIM + 1..].try_into().expect("sized"),
             terminated: flags & 1 != 0,
             truncated: flags & 2 != 0,
             is_demo: flags & 4 != 0,
         };
-        if !floats.iter().all(|f| f.is_finite())
-            || fields.action.iter().any(|a| a.abs() > 1.0)
-            || flags > 7
-        {
+        if !floats.iter().all(|f| f.is_finite()) || fields.action.iter().any(|a| a.abs() > 1.0) || flags > 7 {
             return Err(format!("transition {k} has invalid values"));
         }
         transitions.push((d, nx, fields));
     }
     if r.at != r.bytes.len() {
-        return Err(format!(
-            "{} trailing bytes after the last transition",
-            r.bytes.len() - r.at
-        ));
+        return Err(format!("{} trailing bytes after the last transition", r.bytes.len() - r.at));
     }
-    let buffer = ReplayBuffer::restore(
-        capacity,
-        pin_demos,
-        frames,
-        transitions,
-        writers,
-        inserts_total,
-        duplicates_total,
-    );
+    let buffer = ReplayBuffer::restore(capacity, pin_demos, frames, transitions, writers, inserts_total, duplicates_total);
     Ok((buffer, counters))
 }
 
@@ -295,11 +226,7 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
-        let end = self
-            .at
-            .checked_add(n)
-            .filter(|&e| e <= self.bytes.len())
-            .ok_or("payload ends early")?;
+        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or("payload ends early")?;
         let s = &self.bytes[self.at..end];
         self.at = end;
         Ok(s)
@@ -308,19 +235,13 @@ impl<'a> Reader<'a> {
         Ok(self.take(1)?[0])
     }
     fn u32(&mut self) -> Result<u32, String> {
-        Ok(u32::from_le_bytes(
-            self.take(4)?.try_into().expect("4 bytes"),
-        ))
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
     }
     fn u64(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(
-            self.take(8)?.try_into().expect("8 bytes"),
-        ))
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
     }
     fn f32(&mut self) -> Result<f32, String> {
-        Ok(f32::from_le_bytes(
-            self.take(4)?.try_into().expect("4 bytes"),
-        ))
+        Ok(f32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
     }
 }
 
@@ -349,11 +270,7 @@ mod tests {
     }
 
     fn contents(b: &ReplayBuffer) -> Vec<sim::Transition> {
-        b.export()
-            .1
-            .iter()
-            .map(|(_, _, s)| s.to_transition())
-            .collect()
+        b.export().1.iter().map(|(_, _, s)| s.to_transition()).collect()
     }
 
     #[test]
@@ -361,11 +278,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.snap");
         let b = filled();
-        let counters = Counters {
-            limiter_inserts: 30,
-            limiter_samples: 7,
-            samples_total: 12,
-        };
+        let counters = Counters { limiter_inserts: 30, limiter_samples: 7, samples_total: 12 };
         write(&path, &Exported::of(&b, counters)).unwrap();
         let (back, c) = read(&path, 100, false).unwrap();
         assert_eq!(c, counters);
@@ -373,11 +286,7 @@ mod tests {
         assert_eq!(back.acked_sequence("actor-1"), 2);
         assert_eq!(back.inserts_total(), b.inserts_total());
         assert_eq!(back.duplicates_total(), 1);
-        assert_eq!(
-            back.frames_alive(),
-            b.export().0.len(),
-            "shared frames stay shared"
-        );
+        assert_eq!(back.frames_alive(), b.export().0.len(), "shared frames stay shared");
         assert!(!tmp_path(&path).exists());
     }
 

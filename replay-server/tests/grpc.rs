@@ -23,16 +23,10 @@ fn episode(tag: u8, len: usize) -> Vec<Transition> {
     let frame = |k: usize| vec![tag.wrapping_mul(17).wrapping_add(k as u8); DEPTH_FRAME_BYTES];
     (0..len)
         .map(|k| Transition {
-            observation: Observation {
-                depth: frame(k),
-                state: [0.1; STATE_DIM],
-            },
+            observation: Observation { depth: frame(k), state: [0.1; STATE_DIM] },
             action: [0.5, 0.0, -0.5],
             reward: -0.1,
-            next_observation: Observation {
-                depth: frame(k + 1),
-                state: [0.2; STATE_DIM],
-            },
+            next_observation: Observation { depth: frame(k + 1), state: [0.2; STATE_DIM] },
             terminated: k + 1 == len,
             truncated: false,
             is_demo: false,
@@ -41,12 +35,7 @@ fn episode(tag: u8, len: usize) -> Vec<Transition> {
 }
 
 fn request(actor: &str, sequence: u64, tag: u8, len: usize) -> v1::InsertRequest {
-    v1::InsertRequest::from(&InsertBatch {
-        actor_id: actor.into(),
-        sequence,
-        policy_version: 1,
-        transitions: episode(tag, len),
-    })
+    v1::InsertRequest::from(&InsertBatch { actor_id: actor.into(), sequence, policy_version: 1, transitions: episode(tag, len) })
 }
 
 struct Server {
@@ -66,29 +55,14 @@ impl Server {
         let addr = listener.local_addr().unwrap();
         let replay = Arc::new(Replay::open(config).unwrap());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let task = tokio::spawn(replay_server::serve(
-            listener,
-            None,
-            replay.clone(),
-            Some(TOKEN.into()),
-            async {
-                stopped.await.ok();
-            },
-        ));
-        Server {
-            addr,
-            replay,
-            stop: Some(stop),
-            task,
-        }
+        let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+            stopped.await.ok();
+        }));
+        Server { addr, replay, stop: Some(stop), task }
     }
 
     async fn client(&self, token: Option<&str>) -> Client {
-        let channel = Channel::from_shared(format!("http://{}", self.addr))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let channel = Channel::from_shared(format!("http://{}", self.addr)).unwrap().connect().await.unwrap();
         ReplayServiceClient::with_interceptor(channel, AttachBearer::new(token).unwrap())
             .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
             .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
@@ -102,19 +76,10 @@ impl Server {
 
 /// Starts the `replay-server` binary on a free loopback port with `args` (metrics off) and waits
 /// until it accepts connections.
-async fn spawn_replay_server(
-    args: &[&str],
-    token: Option<&str>,
-) -> (std::process::Child, std::net::SocketAddr) {
-    let addr = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap();
+async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::process::Child, std::net::SocketAddr) {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
-    command
-        .args(["--addr", &addr.to_string(), "--metrics-addr", ""])
-        .args(args)
-        .env("RUST_LOG", "warn");
+    command.args(["--addr", &addr.to_string(), "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
     if let Some(token) = token {
         command.env("TD3FD_TOKEN", token);
     }
@@ -132,24 +97,14 @@ async fn spawn_replay_server(
 
 fn open_config() -> ReplayConfig {
     ReplayConfig {
-        rate_limiter: RateLimiterConfig {
-            min_size_to_sample: 1,
-            samples_per_insert: 0.0,
-            error_buffer: 0.0,
-        },
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 0.0, error_buffer: 0.0 },
         default_timeout: Duration::from_secs(5),
         ..ReplayConfig::default()
     }
 }
 
-async fn insert_all(
-    client: &mut Client,
-    requests: Vec<v1::InsertRequest>,
-) -> Result<Vec<v1::InsertAck>, tonic::Status> {
-    let mut acks = client
-        .insert(tokio_stream::iter(requests))
-        .await?
-        .into_inner();
+async fn insert_all(client: &mut Client, requests: Vec<v1::InsertRequest>) -> Result<Vec<v1::InsertAck>, tonic::Status> {
+    let mut acks = client.insert(tokio_stream::iter(requests)).await?.into_inner();
     let mut out = Vec::new();
     while let Some(ack) = acks.next().await {
         out.push(ack?);
@@ -161,43 +116,19 @@ async fn insert_all(
 async fn acks_in_order_and_retries_are_stored_once() {
     let server = Server::start(open_config()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    let acks = insert_all(
-        &mut c,
-        vec![
-            request("actor-1", 1, 1, 10),
-            request("actor-1", 2, 2, 5),
-            request("actor-1", 2, 2, 5),
-        ],
-    )
-    .await
-    .unwrap();
-    assert_eq!(
-        acks.iter()
-            .map(|a| (a.acked_sequence, a.stored, a.duplicate))
-            .collect::<Vec<_>>(),
-        vec![(1, 10, false), (2, 5, false), (2, 0, true)]
-    );
+    let acks = insert_all(&mut c, vec![request("actor-1", 1, 1, 10), request("actor-1", 2, 2, 5), request("actor-1", 2, 2, 5)])
+        .await
+        .unwrap();
+    assert_eq!(acks.iter().map(|a| (a.acked_sequence, a.stored, a.duplicate)).collect::<Vec<_>>(), vec![(1, 10, false), (2, 5, false), (2, 0, true)]);
     // A reconnecting actor resends its unacknowledged tail, overlapping what was stored.
-    let acks = insert_all(
-        &mut c,
-        vec![request("actor-1", 2, 2, 5), request("actor-1", 3, 3, 4)],
-    )
-    .await
-    .unwrap();
-    assert_eq!(
-        acks.iter().map(|a| a.duplicate).collect::<Vec<_>>(),
-        vec![true, false]
-    );
+    let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, 5), request("actor-1", 3, 3, 4)]).await.unwrap();
+    assert_eq!(acks.iter().map(|a| a.duplicate).collect::<Vec<_>>(), vec![true, false]);
     let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
     assert_eq!(stats.size, 19);
     assert_eq!(stats.inserts_total, 19);
     assert_eq!(stats.duplicates_total, 2);
     let frame = DEPTH_FRAME_BYTES as f64;
-    assert!(
-        stats.bytes_per_transition <= 1.2 * frame + 100.0,
-        "{} bytes per transition",
-        stats.bytes_per_transition
-    );
+    assert!(stats.bytes_per_transition <= 1.2 * frame + 100.0, "{} bytes per transition", stats.bytes_per_transition);
     server.stop().await;
 }
 
@@ -205,9 +136,7 @@ async fn acks_in_order_and_retries_are_stored_once() {
 async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     let server = Server::start(open_config()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    insert_all(&mut c, vec![request("actor-1", 1, 1, 6)])
-        .await
-        .unwrap();
+    insert_all(&mut c, vec![request("actor-1", 1, 1, 6)]).await.unwrap();
     let before = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
 
     let mut nan = request("actor-1", 2, 2, 3);
@@ -215,11 +144,7 @@ async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     let mut wide = request("actor-1", 2, 2, 3);
     wide.transitions[2].action[0] = 1.5;
     let mut shape = request("actor-1", 2, 2, 3);
-    shape.transitions[0]
-        .next_observation
-        .as_mut()
-        .unwrap()
-        .depth = bytes::Bytes::from(vec![0u8; 100]);
+    shape.transitions[0].next_observation.as_mut().unwrap().depth = bytes::Bytes::from(vec![0u8; 100]);
     let mut nobody = request("actor-1", 2, 2, 3);
     nobody.actor_id.clear();
     for (bad, field) in [
@@ -230,19 +155,9 @@ async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     ] {
         let status = insert_all(&mut c, vec![bad]).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument);
-        assert!(
-            status.message().starts_with(field),
-            "{:?} should name {field}",
-            status.message()
-        );
+        assert!(status.message().starts_with(field), "{:?} should name {field}", status.message());
     }
-    let status = c
-        .sample(v1::SampleRequest {
-            batch_size: 0,
-            ..Default::default()
-        })
-        .await
-        .unwrap_err();
+    let status = c.sample(v1::SampleRequest { batch_size: 0, ..Default::default() }).await.unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
     assert!(status.message().starts_with("batch_size"));
 
@@ -251,12 +166,7 @@ async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     assert_eq!(after.inserts_total, before.inserts_total);
     let rejects: u64 = after.rejects.iter().map(|r| r.count).sum();
     assert_eq!(rejects, 5);
-    assert!(
-        after
-            .rejects
-            .iter()
-            .any(|r| r.reason == "transitions.action")
-    );
+    assert!(after.rejects.iter().any(|r| r.reason == "transitions.action"));
     server.stop().await;
 }
 
@@ -265,17 +175,8 @@ async fn missing_or_wrong_token_is_unauthenticated() {
     let server = Server::start(open_config()).await;
     for token in [None, Some("wrong")] {
         let mut c = server.client(token).await;
-        assert_eq!(
-            c.stats(v1::StatsRequest {}).await.unwrap_err().code(),
-            Code::Unauthenticated
-        );
-        assert_eq!(
-            insert_all(&mut c, vec![request("a", 1, 1, 2)])
-                .await
-                .unwrap_err()
-                .code(),
-            Code::Unauthenticated
-        );
+        assert_eq!(c.stats(v1::StatsRequest {}).await.unwrap_err().code(), Code::Unauthenticated);
+        assert_eq!(insert_all(&mut c, vec![request("a", 1, 1, 2)]).await.unwrap_err().code(), Code::Unauthenticated);
     }
     assert_eq!(server.replay.stats().size, 0);
     server.stop().await;
@@ -285,26 +186,12 @@ async fn missing_or_wrong_token_is_unauthenticated() {
 async fn unary_and_streaming_sampling() {
     let server = Server::start(open_config()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    insert_all(&mut c, vec![request("a", 1, 1, 50)])
-        .await
-        .unwrap();
-    let batch = c
-        .sample(v1::SampleRequest {
-            batch_size: 128,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    insert_all(&mut c, vec![request("a", 1, 1, 50)]).await.unwrap();
+    let batch = c.sample(v1::SampleRequest { batch_size: 128, ..Default::default() }).await.unwrap().into_inner();
     let batch = sim::SampleBatch::try_from(batch).unwrap();
     assert_eq!(batch.len(), 128);
     let mut stream = c
-        .sample_stream(v1::SampleStreamRequest {
-            batch_size: 64,
-            prefetch: 4,
-            max_batches: 10,
-            imitation: true,
-        })
+        .sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true })
         .await
         .unwrap()
         .into_inner();
@@ -322,25 +209,13 @@ async fn unary_and_streaming_sampling() {
 async fn snapshot_on_request_and_at_shutdown_restores_everything() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("replay.snap");
-    let config = ReplayConfig {
-        snapshot_path: Some(path.clone()),
-        snapshot_interval: None,
-        ..open_config()
-    };
+    let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
     let server = Server::start(config.clone()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    insert_all(&mut c, vec![request("a", 1, 1, 30), request("b", 1, 2, 20)])
-        .await
-        .unwrap();
-    let reply = c
-        .snapshot(v1::SnapshotRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    insert_all(&mut c, vec![request("a", 1, 1, 30), request("b", 1, 2, 20)]).await.unwrap();
+    let reply = c.snapshot(v1::SnapshotRequest {}).await.unwrap().into_inner();
     assert_eq!(reply.transitions, 50);
-    insert_all(&mut c, vec![request("a", 2, 3, 5)])
-        .await
-        .unwrap();
+    insert_all(&mut c, vec![request("a", 2, 3, 5)]).await.unwrap();
     server.stop().await; // writes the final snapshot
 
     let server = Server::start(config).await;
@@ -348,9 +223,7 @@ async fn snapshot_on_request_and_at_shutdown_restores_everything() {
     let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
     assert_eq!(stats.size, 55);
     // Dedupe state survived: a resent batch is still a duplicate.
-    let acks = insert_all(&mut c, vec![request("a", 2, 3, 5)])
-        .await
-        .unwrap();
+    let acks = insert_all(&mut c, vec![request("a", 2, 3, 5)]).await.unwrap();
     assert!(acks[0].duplicate);
     server.stop().await;
 }
@@ -359,10 +232,7 @@ async fn snapshot_on_request_and_at_shutdown_restores_everything() {
 async fn snapshot_without_a_path_is_a_failed_precondition() {
     let server = Server::start(open_config()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    assert_eq!(
-        c.snapshot(v1::SnapshotRequest {}).await.unwrap_err().code(),
-        Code::FailedPrecondition
-    );
+    assert_eq!(c.snapshot(v1::SnapshotRequest {}).await.unwrap_err().code(), Code::FailedPrecondition);
     server.stop().await;
 }
 
@@ -373,47 +243,16 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     let snap = dir.path().join("replay.snap");
     // A large demonstration preload makes each snapshot take a while to write.
     let demos_path = dir.path().join("demos.safetensors");
-    let transitions: Vec<Transition> = (0..40u8)
-        .flat_map(|e| episode(e, 100))
-        .map(|t| Transition { is_demo: true, ..t })
-        .collect();
-    sim::Demonstrations {
-        episode: vec![0; transitions.len()],
-        transitions,
-        metadata: Default::default(),
-    }
-    .save(&demos_path)
-    .unwrap();
+    let transitions: Vec<Transition> = (0..40u8).flat_map(|e| episode(e, 100)).map(|t| Transition { is_demo: true, ..t }).collect();
+    sim::Demonstrations { episode: vec![0; transitions.len()], transitions, metadata: Default::default() }.save(&demos_path).unwrap();
 
     let demos_arg = demos_path.to_str().unwrap();
-    let (mut child, addr) = spawn_replay_server(
-        &[
-            "--snapshot-interval-s",
-            "0",
-            "--demos",
-            demos_arg,
-            "--snapshot",
-            snap.to_str().unwrap(),
-        ],
-        Some(TOKEN),
-    )
-    .await;
-    let channel = Channel::from_shared(format!("http://{addr}"))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut c =
-        ReplayServiceClient::with_interceptor(channel, AttachBearer::new(Some(TOKEN)).unwrap());
-    let first = c
-        .snapshot(v1::SnapshotRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let (mut child, addr) = spawn_replay_server(&["--snapshot-interval-s", "0", "--demos", demos_arg, "--snapshot", snap.to_str().unwrap()], Some(TOKEN)).await;
+    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+    let mut c = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(Some(TOKEN)).unwrap());
+    let first = c.snapshot(v1::SnapshotRequest {}).await.unwrap().into_inner();
     assert_eq!(first.transitions, 4000);
-    insert_all(&mut c, vec![request("a", 1, 200, 10)])
-        .await
-        .unwrap();
+    insert_all(&mut c, vec![request("a", 1, 200, 10)]).await.unwrap();
 
     // Ask for another snapshot and kill the process as soon as its staging file appears; if a
     // write finishes before the poll sees it, ask again.
@@ -435,18 +274,10 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    assert!(
-        killed_mid_write,
-        "never caught the server while it wrote a snapshot"
-    );
+    assert!(killed_mid_write, "never caught the server while it wrote a snapshot");
 
-    let (buffer, _) =
-        replay_server::snapshot::read(&snap, 50_000, false).expect("the snapshot on disk is whole");
-    assert!(
-        buffer.len() == 4000 || buffer.len() == 4010,
-        "{} transitions",
-        buffer.len()
-    );
+    let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).expect("the snapshot on disk is whole");
+    assert!(buffer.len() == 4000 || buffer.len() == 4010, "{} transitions", buffer.len());
 }
 
 /// The writer keeps unacknowledged batches across a server restart and resends them; every
@@ -455,19 +286,10 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
 async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("replay.snap");
-    let config = ReplayConfig {
-        snapshot_path: Some(path.clone()),
-        snapshot_interval: None,
-        ..open_config()
-    };
+    let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
     let server = Server::start(config.clone()).await;
     let addr = server.addr;
-    let mut writer = replay_server::client::ReplayWriter::new(
-        &format!("http://{addr}"),
-        Some(TOKEN.into()),
-        "actor-7",
-    )
-    .unwrap();
+    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), Some(TOKEN.into()), "actor-7").unwrap();
     for k in 0..20u8 {
         writer.send(episode(k, 5), 1).await;
     }
@@ -485,10 +307,7 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
     });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let server = Server::start_on(addr, config).await;
-    let writer = tokio::time::timeout(Duration::from_secs(30), resend)
-        .await
-        .unwrap()
-        .unwrap();
+    let writer = tokio::time::timeout(Duration::from_secs(30), resend).await.unwrap().unwrap();
     assert_eq!(writer.acked_transitions(), 150);
     assert_eq!(writer.unacked(), 0);
     let stats = server.replay.stats();
@@ -503,32 +322,15 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
 async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let snap = dir.path().join("replay.snap");
-    let (mut child, addr) = spawn_replay_server(
-        &[
-            "--samples-per-insert",
-            "0",
-            "--snapshot",
-            snap.to_str().unwrap(),
-        ],
-        None,
-    )
-    .await;
-    let mut writer =
-        replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1")
-            .unwrap();
+    let (mut child, addr) = spawn_replay_server(&["--samples-per-insert", "0", "--snapshot", snap.to_str().unwrap()], None).await;
+    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
     for k in 0..5u8 {
         writer.send(episode(k, 4), 0).await;
     }
     writer.flush().await;
-    let status = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
+    let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(status.success());
-    let exited = tokio::task::spawn_blocking(move || child.wait())
-        .await
-        .unwrap()
-        .unwrap();
+    let exited = tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap();
     assert!(exited.success(), "{exited:?}");
     let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).unwrap();
     assert_eq!(buffer.len(), 20);
@@ -539,17 +341,8 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn iceoryx2_and_grpc_feed_one_buffer() {
     let name = format!("td3fd-test/{}/grpc-and-shm", std::process::id());
-    let server = Server::start(ReplayConfig {
-        iceoryx2_service: Some(name.clone()),
-        ..open_config()
-    })
-    .await;
-    let mut grpc = replay_server::client::ReplayWriter::new(
-        &format!("http://{}", server.addr),
-        Some(TOKEN.into()),
-        "grpc-actor",
-    )
-    .unwrap();
+    let server = Server::start(ReplayConfig { iceoryx2_service: Some(name.clone()), ..open_config() }).await;
+    let mut grpc = replay_server::client::ReplayWriter::new(&format!("http://{}", server.addr), Some(TOKEN.into()), "grpc-actor").unwrap();
     let mut shm = replay_server::shm::ShmWriter::new(&name, "shm-actor").unwrap();
     for k in 0..5u8 {
         grpc.send(episode(k, 20), 1).await;
@@ -557,24 +350,10 @@ async fn iceoryx2_and_grpc_feed_one_buffer() {
     }
     grpc.flush().await;
     shm.flush().await;
-    assert_eq!(
-        (grpc.acked_transitions(), shm.acked_transitions()),
-        (100, 150)
-    );
+    assert_eq!((grpc.acked_transitions(), shm.acked_transitions()), (100, 150));
     let stats = server.replay.stats();
-    assert_eq!(
-        (
-            stats.size,
-            stats.actor_inserts_total,
-            stats.duplicates_total
-        ),
-        (250, 250, 0)
-    );
+    assert_eq!((stats.size, stats.actor_inserts_total, stats.duplicates_total), (250, 250, 0));
     // Frames are still stored once per step over shared memory: ≈ one frame per transition.
-    assert!(
-        stats.bytes_per_transition < 1.2 * DEPTH_FRAME_BYTES as f64 + 200.0,
-        "{}",
-        stats.bytes_per_transition
-    );
+    assert!(stats.bytes_per_transition < 1.2 * DEPTH_FRAME_BYTES as f64 + 200.0, "{}", stats.bytes_per_transition);
     server.stop().await;
 }

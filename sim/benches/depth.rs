@@ -59,22 +59,12 @@ fn main() {
     let mut camera = DepthCamera::new(cam_config);
     let pixels = cam_config.width * cam_config.height;
     let mut ours = vec![0.0f32; pixels * poses.len()];
-    camera.render(
-        world.obstacles(),
-        &poses[0].0,
-        poses[0].1,
-        &mut ours[..pixels],
-    );
+    camera.render(world.obstacles(), &poses[0].0, poses[0].1, &mut ours[..pixels]);
     let rounds = 5;
     let start = Instant::now();
     for _ in 0..rounds {
         for (k, (p, yaw)) in poses.iter().enumerate() {
-            camera.render(
-                world.obstacles(),
-                p,
-                *yaw,
-                &mut ours[k * pixels..(k + 1) * pixels],
-            );
+            camera.render(world.obstacles(), p, *yaw, &mut ours[k * pixels..(k + 1) * pixels]);
         }
     }
     let seconds = start.elapsed().as_secs_f64();
@@ -87,30 +77,15 @@ fn main() {
         .arg(root.join("bench/peers/embree_depth.py"))
         .args([&obj, &poses_path, &embree_depth])
         .output()
-        .unwrap_or_else(|e| {
-            panic!(
-                "running {} (run scripts/setup.sh first): {e}",
-                python.display()
-            )
-        });
-    assert!(
-        peer.status.success(),
-        "embree peer failed:\n{}",
-        String::from_utf8_lossy(&peer.stderr)
-    );
+        .unwrap_or_else(|e| panic!("running {} (run scripts/setup.sh first): {e}", python.display()));
+    assert!(peer.status.success(), "embree peer failed:\n{}", String::from_utf8_lossy(&peer.stderr));
     let peer_json: serde_json::Value =
         serde_json::from_slice(peer.stdout.trim_ascii()).expect("peer prints one JSON line");
-    let embree_fps = peer_json["frames_per_second"]
-        .as_f64()
-        .expect("frames_per_second");
+    let embree_fps = peer_json["frames_per_second"].as_f64().expect("frames_per_second");
 
     let theirs = read_npy_f32(&embree_depth);
     assert_eq!(theirs.len(), ours.len(), "both rendered every pose");
-    let agree = ours
-        .iter()
-        .zip(&theirs)
-        .filter(|(a, b)| (*a - *b).abs() <= 0.02 * a.max(**b).max(0.5))
-        .count();
+    let agree = ours.iter().zip(&theirs).filter(|(a, b)| (*a - *b).abs() <= 0.02 * a.max(**b).max(0.5)).count();
     let agreement = agree as f64 / ours.len() as f64;
 
     println!(
@@ -136,18 +111,9 @@ fn read_npy_f32(path: &Path) -> Vec<f32> {
     assert_eq!(&bytes[..6], b"\x93NUMPY", "not an npy file");
     let (header_len, start) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        _ => (
-            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-            12,
-        ),
+        _ => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
     };
     let header = std::str::from_utf8(&bytes[start..start + header_len]).expect("ascii header");
-    assert!(
-        header.contains("'<f4'") && header.contains("'fortran_order': False"),
-        "unexpected npy header {header}"
-    );
-    bytes[start + header_len..]
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
+    assert!(header.contains("'<f4'") && header.contains("'fortran_order': False"), "unexpected npy header {header}");
+    bytes[start + header_len..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }

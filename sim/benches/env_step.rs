@@ -10,18 +10,11 @@ use sim::{Env, EnvConfig, World, WorldKind};
 fn main() {
     let world = Arc::new(World::generate(WorldKind::World1, 0));
     let mut env = Env::new(world, EnvConfig::default());
-    let steps: u64 = std::env::var("BENCH_STEPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(30_000);
+    let steps: u64 = std::env::var("BENCH_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(30_000);
     // A fixed, smooth action sequence: wander at mixed speeds, climbing and turning.
     let action = |k: u64| {
         let t = k as f32 * 0.05;
-        [
-            0.6 + 0.4 * (t * 0.7).sin(),
-            0.3 * (t * 0.3).sin(),
-            0.5 * (t * 1.3).sin(),
-        ]
+        [0.6 + 0.4 * (t * 0.7).sin(), 0.3 * (t * 0.3).sin(), 0.5 * (t * 1.3).sin()]
     };
     let mut episodes = 1;
     env.reset(0);

@@ -30,12 +30,7 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig {
-            width: crate::DEPTH_WIDTH,
-            height: crate::DEPTH_HEIGHT,
-            hfov_deg: 90.0,
-            max_range: 20.0,
-        }
+        CameraConfig { width: crate::DEPTH_WIDTH, height: crate::DEPTH_HEIGHT, hfov_deg: 90.0, max_range: 20.0 }
     }
 }
 
@@ -70,12 +65,8 @@ impl DepthCamera {
         let cx = config.width as Real / 2.0;
         let cy = config.height as Real / 2.0;
         DepthCamera {
-            xs: (0..config.width)
-                .map(|u| (u as Real + 0.5 - cx) / focal)
-                .collect(),
-            ys: (0..config.height)
-                .map(|v| (cy - (v as Real + 0.5)) / focal)
-                .collect(),
+            xs: (0..config.width).map(|u| (u as Real + 0.5 - cx) / focal).collect(),
+            ys: (0..config.height).map(|v| (cy - (v as Real + 0.5)) / focal).collect(),
             focal,
             config,
             visible: Vec::new(),
@@ -99,12 +90,7 @@ impl DepthCamera {
     /// Renders planar depth in metres into `out` (row-major, `width * height`); pixels that see
     /// nothing within range read `max_range`.
     pub fn render(&mut self, obstacles: &[Obstacle], eye: &Vec3, yaw: Real, out: &mut [Real]) {
-        let CameraConfig {
-            width,
-            height,
-            max_range,
-            ..
-        } = self.config;
+        let CameraConfig { width, height, max_range, .. } = self.config;
         assert_eq!(out.len(), width * height, "depth buffer has the wrong size");
         let (sin, cos) = yaw.sin_cos();
         let forward = (cos, sin);
@@ -173,24 +159,14 @@ impl DepthCamera {
                 if first_row > last {
                     continue;
                 }
-                self.candidates.push(Candidate {
-                    t_enter: t0,
-                    index: i,
-                    first_row: first_row as u16,
-                    last_row: last as u16,
-                });
+                self.candidates.push(Candidate { t_enter: t0, index: i, first_row: first_row as u16, last_row: last as u16 });
             }
-            self.candidates
-                .sort_unstable_by(|p, q| p.t_enter.total_cmp(&q.t_enter));
+            self.candidates.sort_unstable_by(|p, q| p.t_enter.total_cmp(&q.t_enter));
 
             for v in 0..height {
                 let y = self.ys[v];
                 let dir = Vec3::new(h.0, h.1, y);
-                let mut best = if y < 0.0 {
-                    (eye.z / -y).min(max_range)
-                } else {
-                    max_range
-                };
+                let mut best = if y < 0.0 { (eye.z / -y).min(max_range) } else { max_range };
                 for cand in &self.candidates {
                     if cand.t_enter >= best {
                         break;
@@ -211,11 +187,7 @@ impl DepthCamera {
     pub fn encode(&self, depth_m: &[Real], out: &mut [u8]) {
         let max = self.config.max_range;
         for (o, &d) in out.iter_mut().zip(depth_m) {
-            *o = if d >= max {
-                0
-            } else {
-                ((1.0 - d / max) * 255.0).round().clamp(1.0, 255.0) as u8
-            };
+            *o = if d >= max { 0 } else { ((1.0 - d / max) * 255.0).round().clamp(1.0, 255.0) as u8 };
         }
     }
 
@@ -260,10 +232,7 @@ mod tests {
                     assert_relative_eq!(m, expected, max_relative = 1e-4);
                     if expected > 5.0 {
                         let decoded = cam.decode(encoded[v * cam.config().width + u]).unwrap();
-                        assert!(
-                            (decoded - expected).abs() / expected < 0.01,
-                            "u8 depth {decoded} vs {expected}"
-                        );
+                        assert!((decoded - expected).abs() / expected < 0.01, "u8 depth {decoded} vs {expected}");
                     }
                 }
             }
@@ -274,26 +243,13 @@ mod tests {
     #[test]
     fn yaw_rotates_the_view() {
         let mut cam = DepthCamera::new(CameraConfig::default());
-        let left_wall = Obstacle::new(ObstacleSpec::Box {
-            center: [0.0, 6.1, 5.0],
-            half_extents: [60.0, 0.1, 10.0],
-            yaw_deg: 0.0,
-        })
-        .unwrap();
+        let left_wall =
+            Obstacle::new(ObstacleSpec::Box { center: [0.0, 6.1, 5.0], half_extents: [60.0, 0.1, 10.0], yaw_deg: 0.0 })
+                .unwrap();
         let mut depth = vec![0.0; 8000];
-        cam.render(
-            std::slice::from_ref(&left_wall),
-            &Vec3::new(0.0, 0.0, 5.0),
-            std::f32::consts::FRAC_PI_2,
-            &mut depth,
-        );
+        cam.render(std::slice::from_ref(&left_wall), &Vec3::new(0.0, 0.0, 5.0), std::f32::consts::FRAC_PI_2, &mut depth);
         assert_relative_eq!(depth[40 * 100 + 50], 6.0, max_relative = 1e-4);
-        cam.render(
-            std::slice::from_ref(&left_wall),
-            &Vec3::new(0.0, 0.0, 5.0),
-            -std::f32::consts::FRAC_PI_2,
-            &mut depth,
-        );
+        cam.render(std::slice::from_ref(&left_wall), &Vec3::new(0.0, 0.0, 5.0), -std::f32::consts::FRAC_PI_2, &mut depth);
         assert_eq!(depth[10 * 100 + 50], 20.0, "looking away sees sky");
     }
 
@@ -303,21 +259,13 @@ mod tests {
         let world = crate::world::World::generate(crate::world::WorldKind::World1, 3);
         let mut cam = DepthCamera::new(CameraConfig::default());
         for (i, yaw) in [0.0, 1.0, 2.5, -2.0].into_iter().enumerate() {
-            let eye = Vec3::new(
-                i as Real * 7.0 - 10.0,
-                3.0 - i as Real * 4.0,
-                2.0 + i as Real * 2.0,
-            );
+            let eye = Vec3::new(i as Real * 7.0 - 10.0, 3.0 - i as Real * 4.0, 2.0 + i as Real * 2.0);
             let mut fast = vec![0.0; 8000];
             cam.render(world.obstacles(), &eye, yaw, &mut fast);
             for v in 0..80 {
                 for u in 0..100 {
                     let dir = cam.pixel_direction(yaw, u, v);
-                    let mut best = if dir.z < 0.0 {
-                        (eye.z / -dir.z).min(20.0)
-                    } else {
-                        20.0
-                    };
+                    let mut best = if dir.z < 0.0 { (eye.z / -dir.z).min(20.0) } else { 20.0 };
                     for o in world.obstacles() {
                         if let Some(t) = o.ray_entry(&eye, &dir, best) {
                             best = t;

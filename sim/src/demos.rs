@@ -28,10 +28,7 @@ use safetensors::tensor::{Dtype, TensorView};
 
 use crate::env::Env;
 use crate::policy::{EpisodeRecord, Policy, run_episode};
-use crate::transition::{
-    ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, Observation,
-    STATE_DIM, Transition,
-};
+use crate::transition::{ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, Observation, STATE_DIM, Transition};
 
 /// Value of the `format` metadata key.
 pub const FORMAT: &str = "td3fd-demonstrations";
@@ -98,26 +95,15 @@ impl Demonstrations {
             successes += usize::from(record.outcome == EpisodeOutcome::Success);
             on_episode(&record);
         }
-        let seed_list = seeds
-            .iter()
-            .map(u64::to_string)
-            .collect::<Vec<_>>()
-            .join(",");
+        let seed_list = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(",");
         let metadata = HashMap::from([
             ("world".to_string(), env.world().name().to_string()),
             ("episodes".to_string(), seeds.len().to_string()),
             ("seeds".to_string(), seed_list),
             ("policy".to_string(), policy.name().to_string()),
-            (
-                "success_rate".to_string(),
-                format!("{:.3}", successes as f64 / seeds.len().max(1) as f64),
-            ),
+            ("success_rate".to_string(), format!("{:.3}", successes as f64 / seeds.len().max(1) as f64)),
         ]);
-        Demonstrations {
-            transitions,
-            episode,
-            metadata,
-        }
+        Demonstrations { transitions, episode, metadata }
     }
 
     /// Writes the file atomically (a temporary file renamed into place).
@@ -126,125 +112,47 @@ impl Demonstrations {
         let n = self.transitions.len();
         let t = &self.transitions;
         let mut columns: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-        let floats = |f: &dyn Fn(&Transition) -> Vec<f32>| -> Vec<u8> {
-            t.iter().flat_map(f).flat_map(f32::to_le_bytes).collect()
-        };
-        columns.push((
-            "depth",
-            Dtype::U8,
-            vec![n, DEPTH_HEIGHT, DEPTH_WIDTH],
-            t.iter()
-                .flat_map(|x| x.observation.depth.iter().copied())
-                .collect(),
-        ));
-        columns.push((
-            "state",
-            Dtype::F32,
-            vec![n, STATE_DIM],
-            floats(&|x| x.observation.state.to_vec()),
-        ));
-        columns.push((
-            "action",
-            Dtype::F32,
-            vec![n, ACTION_DIM],
-            floats(&|x| x.action.to_vec()),
-        ));
+        let floats = |f: &dyn Fn(&Transition) -> Vec<f32>| -> Vec<u8> { t.iter().flat_map(f).flat_map(f32::to_le_bytes).collect() };
+        columns.push(("depth", Dtype::U8, vec![n, DEPTH_HEIGHT, DEPTH_WIDTH], t.iter().flat_map(|x| x.observation.depth.iter().copied()).collect()));
+        columns.push(("state", Dtype::F32, vec![n, STATE_DIM], floats(&|x| x.observation.state.to_vec())));
+        columns.push(("action", Dtype::F32, vec![n, ACTION_DIM], floats(&|x| x.action.to_vec())));
         columns.push(("reward", Dtype::F32, vec![n], floats(&|x| vec![x.reward])));
-        columns.push((
-            "next_depth",
-            Dtype::U8,
-            vec![n, DEPTH_HEIGHT, DEPTH_WIDTH],
-            t.iter()
-                .flat_map(|x| x.next_observation.depth.iter().copied())
-                .collect(),
-        ));
-        columns.push((
-            "next_state",
-            Dtype::F32,
-            vec![n, STATE_DIM],
-            floats(&|x| x.next_observation.state.to_vec()),
-        ));
-        columns.push((
-            "terminated",
-            Dtype::U8,
-            vec![n],
-            t.iter().map(|x| u8::from(x.terminated)).collect(),
-        ));
-        columns.push((
-            "truncated",
-            Dtype::U8,
-            vec![n],
-            t.iter().map(|x| u8::from(x.truncated)).collect(),
-        ));
-        columns.push((
-            "episode",
-            Dtype::I32,
-            vec![n],
-            self.episode
-                .iter()
-                .flat_map(|e| (*e as i32).to_le_bytes())
-                .collect(),
-        ));
+        columns.push(("next_depth", Dtype::U8, vec![n, DEPTH_HEIGHT, DEPTH_WIDTH], t.iter().flat_map(|x| x.next_observation.depth.iter().copied()).collect()));
+        columns.push(("next_state", Dtype::F32, vec![n, STATE_DIM], floats(&|x| x.next_observation.state.to_vec())));
+        columns.push(("terminated", Dtype::U8, vec![n], t.iter().map(|x| u8::from(x.terminated)).collect()));
+        columns.push(("truncated", Dtype::U8, vec![n], t.iter().map(|x| u8::from(x.truncated)).collect()));
+        columns.push(("episode", Dtype::I32, vec![n], self.episode.iter().flat_map(|e| (*e as i32).to_le_bytes()).collect()));
         let views: Vec<(&str, TensorView<'_>)> = columns
             .iter()
-            .map(|(name, dtype, shape, data)| {
-                (
-                    *name,
-                    TensorView::new(*dtype, shape.clone(), data)
-                        .expect("column sizes match their shapes"),
-                )
-            })
+            .map(|(name, dtype, shape, data)| (*name, TensorView::new(*dtype, shape.clone(), data).expect("column sizes match their shapes")))
             .collect();
         let mut metadata = self.metadata.clone();
         metadata.insert("format".into(), FORMAT.into());
         metadata.insert("format_version".into(), FORMAT_VERSION.to_string());
         metadata.insert("transitions".into(), n.to_string());
-        let bytes =
-            safetensors::serialize(views, &Some(metadata)).map_err(|e| DemoError::Invalid {
-                path: shown.clone(),
-                message: format!("cannot serialise: {e:?}"),
-            })?;
-        crate::files::write_atomic(path, &bytes)
-            .map(|_| ())
-            .map_err(|source| DemoError::Io {
-                path: shown.clone(),
-                source,
-            })
+        let bytes = safetensors::serialize(views, &Some(metadata))
+            .map_err(|e| DemoError::Invalid { path: shown.clone(), message: format!("cannot serialise: {e:?}") })?;
+        crate::files::write_atomic(path, &bytes).map(|_| ()).map_err(|source| DemoError::Io { path: shown.clone(), source })
     }
 
     /// Reads and validates a file written by [`Demonstrations::save`] (or by anyone following the
     /// documented layout). Nothing is returned unless every transition is valid.
     pub fn load(path: &Path) -> Result<Self, DemoError> {
         let shown = path.display().to_string();
-        let invalid = |message: String| DemoError::Invalid {
-            path: shown.clone(),
-            message,
-        };
-        let bytes = std::fs::read(path).map_err(|source| DemoError::Io {
-            path: shown.clone(),
-            source,
-        })?;
+        let invalid = |message: String| DemoError::Invalid { path: shown.clone(), message };
+        let bytes = std::fs::read(path).map_err(|source| DemoError::Io { path: shown.clone(), source })?;
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
         let metadata = header.metadata().clone().unwrap_or_default();
         match metadata.get("format") {
             Some(f) if f == FORMAT => {}
-            other => {
-                return Err(invalid(format!(
-                    "metadata format is {other:?}, expected {FORMAT:?}"
-                )));
-            }
+            other => return Err(invalid(format!("metadata format is {other:?}, expected {FORMAT:?}"))),
         }
         match metadata.get("format_version").map(|v| v.parse::<u32>()) {
             Some(Ok(FORMAT_VERSION)) => {}
-            other => {
-                return Err(invalid(format!(
-                    "format_version {other:?} is not supported (this build reads {FORMAT_VERSION})"
-                )));
-            }
+            other => return Err(invalid(format!("format_version {other:?} is not supported (this build reads {FORMAT_VERSION})"))),
         }
-        let st = safetensors::SafeTensors::deserialize(&bytes)
-            .map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
         let n = st
             .tensor("reward")
             .map_err(|_| invalid("tensor reward is missing".into()))?
@@ -253,9 +161,7 @@ impl Demonstrations {
             .copied()
             .unwrap_or(0);
         let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, DemoError> {
-            let t = st
-                .tensor(name)
-                .map_err(|_| invalid(format!("tensor {name} is missing")))?;
+            let t = st.tensor(name).map_err(|_| invalid(format!("tensor {name} is missing")))?;
             if t.dtype() != dtype || t.shape() != shape {
                 return Err(invalid(format!(
                     "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
@@ -265,11 +171,7 @@ impl Demonstrations {
             }
             Ok(t.data().to_vec())
         };
-        let f32s = |b: Vec<u8>| -> Vec<f32> {
-            b.chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
-        };
+        let f32s = |b: Vec<u8>| -> Vec<f32> { b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect() };
         let depth = tensor("depth", Dtype::U8, &[n, DEPTH_HEIGHT, DEPTH_WIDTH])?;
         let next_depth = tensor("next_depth", Dtype::U8, &[n, DEPTH_HEIGHT, DEPTH_WIDTH])?;
         let state = f32s(tensor("state", Dtype::F32, &[n, STATE_DIM])?);
@@ -292,31 +194,18 @@ impl Demonstrations {
             let frame = k * DEPTH_FRAME_BYTES..(k + 1) * DEPTH_FRAME_BYTES;
             let s = k * STATE_DIM..(k + 1) * STATE_DIM;
             let t = Transition {
-                observation: Observation {
-                    depth: depth[frame.clone()].to_vec(),
-                    state: state[s.clone()].try_into().expect("sized"),
-                },
-                action: action[k * ACTION_DIM..(k + 1) * ACTION_DIM]
-                    .try_into()
-                    .expect("sized"),
+                observation: Observation { depth: depth[frame.clone()].to_vec(), state: state[s.clone()].try_into().expect("sized") },
+                action: action[k * ACTION_DIM..(k + 1) * ACTION_DIM].try_into().expect("sized"),
                 reward: reward[k],
-                next_observation: Observation {
-                    depth: next_depth[frame].to_vec(),
-                    state: next_state[s].try_into().expect("sized"),
-                },
+                next_observation: Observation { depth: next_depth[frame].to_vec(), state: next_state[s].try_into().expect("sized") },
                 terminated: flag(terminated[k], "terminated", k)?,
                 truncated: flag(truncated[k], "truncated", k)?,
                 is_demo: true,
             };
-            t.validate()
-                .map_err(|e| invalid(format!("transition {k}: {e}")))?;
+            t.validate().map_err(|e| invalid(format!("transition {k}: {e}")))?;
             transitions.push(t);
         }
-        Ok(Demonstrations {
-            transitions,
-            episode,
-            metadata,
-        })
+        Ok(Demonstrations { transitions, episode, metadata })
     }
 }
 
@@ -326,16 +215,10 @@ mod tests {
 
     fn sample() -> Demonstrations {
         let t = |k: u8| Transition {
-            observation: Observation {
-                depth: vec![k; DEPTH_FRAME_BYTES],
-                state: [0.1 * f32::from(k); STATE_DIM],
-            },
+            observation: Observation { depth: vec![k; DEPTH_FRAME_BYTES], state: [0.1 * f32::from(k); STATE_DIM] },
             action: [0.5, -0.25, 1.0],
             reward: -0.05 * f32::from(k),
-            next_observation: Observation {
-                depth: vec![k + 1; DEPTH_FRAME_BYTES],
-                state: [0.2; STATE_DIM],
-            },
+            next_observation: Observation { depth: vec![k + 1; DEPTH_FRAME_BYTES], state: [0.2; STATE_DIM] },
             terminated: k == 2,
             truncated: false,
             is_demo: true,
@@ -367,27 +250,13 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let garbage = dir.join("garbage.safetensors");
         std::fs::write(&garbage, b"hello").unwrap();
-        assert!(
-            Demonstrations::load(&garbage)
-                .unwrap_err()
-                .to_string()
-                .contains("not a safetensors file")
-        );
+        assert!(Demonstrations::load(&garbage).unwrap_err().to_string().contains("not a safetensors file"));
 
         let foreign = dir.join("foreign.safetensors");
         let data = [0u8; 4];
         let view = TensorView::new(Dtype::U8, vec![4], &data).unwrap();
-        std::fs::write(
-            &foreign,
-            safetensors::serialize([("x", view)], &None).unwrap(),
-        )
-        .unwrap();
-        assert!(
-            Demonstrations::load(&foreign)
-                .unwrap_err()
-                .to_string()
-                .contains("metadata format")
-        );
+        std::fs::write(&foreign, safetensors::serialize([("x", view)], &None).unwrap()).unwrap();
+        assert!(Demonstrations::load(&foreign).unwrap_err().to_string().contains("metadata format"));
 
         let mut bad = sample();
         bad.transitions[1].action[0] = 3.0;

@@ -162,12 +162,7 @@ impl Env {
             config,
             camera,
             depth_m: vec![0.0; pixels],
-            vehicle: VehicleState {
-                position: start,
-                velocity: Vec3::zeros(),
-                yaw: 0.0,
-                yaw_rate: 0.0,
-            },
+            vehicle: VehicleState { position: start, velocity: Vec3::zeros(), yaw: 0.0, yaw_rate: 0.0 },
             goal: start,
             goal_distance: 1.0,
             previous_distance: 0.0,
@@ -220,11 +215,7 @@ impl Env {
         };
         let to_goal = self.goal - start;
         let spread = self.config.initial_heading_spread_deg.to_radians();
-        let heading_offset = if spread > 0.0 {
-            rng.gen_range(-spread..=spread)
-        } else {
-            0.0
-        };
+        let heading_offset = if spread > 0.0 { rng.gen_range(-spread..=spread) } else { 0.0 };
         self.vehicle = VehicleState {
             position: start,
             velocity: Vec3::zeros(),
@@ -274,14 +265,8 @@ impl Env {
     /// # Panics
     /// If the episode is over (call [`Env::reset`]) or the action is not finite.
     pub fn step(&mut self, action: &Action) -> StepResult {
-        assert!(
-            !self.done,
-            "step called on a finished episode: call reset first"
-        );
-        assert!(
-            action.iter().all(|a| a.is_finite()),
-            "action must be finite, got {action:?}"
-        );
+        assert!(!self.done, "step called on a finished episode: call reset first");
+        assert!(action.iter().all(|a| a.is_finite()), "action must be finite, got {action:?}");
         let a = action.map(|x| x.clamp(-1.0, 1.0));
         let c = &self.config;
         let forward = (a[0] + 1.0) / 2.0 * c.max_forward_speed;
@@ -339,17 +324,9 @@ impl Env {
         StepResult {
             observation: self.observe(),
             reward,
-            terminated: matches!(
-                outcome,
-                Some(EpisodeOutcome::Success | EpisodeOutcome::Crash)
-            ),
+            terminated: matches!(outcome, Some(EpisodeOutcome::Success | EpisodeOutcome::Crash)),
             truncated: outcome == Some(EpisodeOutcome::Timeout),
-            info: StepInfo {
-                outcome,
-                distance_to_goal: distance,
-                path_length: self.path_length,
-                steps: self.steps,
-            },
+            info: StepInfo { outcome, distance_to_goal: distance, path_length: self.path_length, steps: self.steps },
         }
     }
 
@@ -363,11 +340,7 @@ impl Env {
         // Ground: the sphere's bottom reaches z = 0.
         let end_z = p.z + motion.z;
         if end_z - r <= 0.0 {
-            let t = if motion.z < 0.0 {
-                ((p.z - r) / -motion.z).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
+            let t = if motion.z < 0.0 { ((p.z - r) / -motion.z).clamp(0.0, 1.0) } else { 0.0 };
             first = t;
             hit = true;
         }
@@ -375,11 +348,7 @@ impl Env {
         let pose = Isometry3::translation(p.x, p.y, p.z);
         let reach = motion.norm() + r;
         let velocity: Vector3<Real> = *motion;
-        let options = ShapeCastOptions {
-            max_time_of_impact: first,
-            stop_at_penetration: true,
-            ..Default::default()
-        };
+        let options = ShapeCastOptions { max_time_of_impact: first, stop_at_penetration: true, ..Default::default() };
         for o in self.world.obstacles() {
             let (x, y, fr) = o.footprint();
             let (lo, hi) = o.z_range();
@@ -387,19 +356,9 @@ impl Env {
                 continue;
             }
             let (obstacle_pose, shape) = o.collider();
-            let options = ShapeCastOptions {
-                max_time_of_impact: first,
-                ..options
-            };
-            if let Ok(Some(cast)) = cast_shapes(
-                &pose,
-                &velocity,
-                &ball,
-                obstacle_pose,
-                &Vector3::zeros(),
-                shape.as_ref(),
-                options,
-            ) && cast.time_of_impact <= first
+            let options = ShapeCastOptions { max_time_of_impact: first, ..options };
+            if let Ok(Some(cast)) = cast_shapes(&pose, &velocity, &ball, obstacle_pose, &Vector3::zeros(), shape.as_ref(), options)
+                && cast.time_of_impact <= first
             {
                 first = cast.time_of_impact;
                 hit = true;
@@ -411,18 +370,10 @@ impl Env {
     /// Renders the camera and builds the observation for the current state.
     fn observe(&mut self) -> Observation {
         let v = self.vehicle;
-        self.camera.render(
-            self.world.obstacles(),
-            &v.position,
-            v.yaw,
-            &mut self.depth_m,
-        );
+        self.camera.render(self.world.obstacles(), &v.position, v.yaw, &mut self.depth_m);
         let mut depth = vec![0u8; self.depth_m.len()];
         self.camera.encode(&self.depth_m, &mut depth);
-        Observation {
-            depth,
-            state: self.state_vector(),
-        }
+        Observation { depth, state: self.state_vector() }
     }
 
     /// The normalised state vector of SPEC §1.
@@ -472,9 +423,7 @@ mod tests {
             World::from_scene(SceneFile {
                 format_version: SCENE_FORMAT_VERSION,
                 name: "test".into(),
-                goals: GoalSpec::Fixed {
-                    points: vec![[30.0, 0.0, 5.0]],
-                },
+                goals: GoalSpec::Fixed { points: vec![[30.0, 0.0, 5.0]] },
                 obstacles,
             })
             .unwrap(),
@@ -482,10 +431,7 @@ mod tests {
     }
 
     fn straight_env(obstacles: Vec<ObstacleSpec>) -> Env {
-        let config = EnvConfig {
-            initial_heading_spread_deg: 0.0,
-            ..Default::default()
-        };
+        let config = EnvConfig { initial_heading_spread_deg: 0.0, ..Default::default() };
         Env::new(open_world(obstacles), config)
     }
 
@@ -496,11 +442,7 @@ mod tests {
             let mut env = Env::new(world.clone(), EnvConfig::default());
             let mut frames = vec![env.reset(seed)];
             for k in 0..60 {
-                let a = [
-                    ((k * 7) % 11) as f32 / 5.0 - 1.0,
-                    0.1,
-                    ((k * 3) % 5) as f32 / 2.0 - 1.0,
-                ];
+                let a = [((k * 7) % 11) as f32 / 5.0 - 1.0, 0.1, ((k * 3) % 5) as f32 / 2.0 - 1.0];
                 let r = env.step(&a);
                 frames.push(r.observation.clone());
                 if r.terminated || r.truncated {
@@ -553,18 +495,11 @@ mod tests {
     #[test]
     fn crashes_terminate() {
         // Into a wall.
-        let wall = ObstacleSpec::Box {
-            center: [10.0, 0.0, 5.0],
-            half_extents: [0.5, 20.0, 10.0],
-            yaw_deg: 0.0,
-        };
+        let wall = ObstacleSpec::Box { center: [10.0, 0.0, 5.0], half_extents: [0.5, 20.0, 10.0], yaw_deg: 0.0 };
         let mut env = straight_env(vec![wall]);
         env.reset(0);
         let full = env.action_for(3.0, 0.0, 0.0);
-        let last = (0..100)
-            .map(|_| env.step(&full))
-            .find(|r| r.terminated)
-            .unwrap();
+        let last = (0..100).map(|_| env.step(&full)).find(|r| r.terminated).unwrap();
         assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash));
         assert!(!last.truncated);
         assert_relative_eq!(env.vehicle().position.x, 9.5 - 0.4, epsilon = 5e-3);
@@ -572,20 +507,14 @@ mod tests {
         let mut env = straight_env(vec![]);
         env.reset(0);
         let down = env.action_for(0.0, -1.0, 0.0);
-        let last = (0..100)
-            .map(|_| env.step(&down))
-            .find(|r| r.terminated)
-            .unwrap();
+        let last = (0..100).map(|_| env.step(&down)).find(|r| r.terminated).unwrap();
         assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash));
         assert_relative_eq!(env.vehicle().position.z, 0.4, epsilon = 1e-3);
         // Through the ceiling.
         let mut env = straight_env(vec![]);
         env.reset(0);
         let up = env.action_for(0.0, 1.0, 0.0);
-        let last = (0..100)
-            .map(|_| env.step(&up))
-            .find(|r| r.terminated)
-            .unwrap();
+        let last = (0..100).map(|_| env.step(&up)).find(|r| r.terminated).unwrap();
         assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash));
         assert!(env.vehicle().position.z > 15.0);
     }
@@ -595,34 +524,14 @@ mod tests {
     #[test]
     fn no_tunnelling_through_a_thin_wall() {
         for substeps in [1, 10] {
-            let wall = ObstacleSpec::Box {
-                center: [8.0, 0.0, 5.0],
-                half_extents: [0.1, 10.0, 10.0],
-                yaw_deg: 0.0,
-            };
-            let config = EnvConfig {
-                substeps,
-                initial_heading_spread_deg: 0.0,
-                max_acceleration: 100.0,
-                ..Default::default()
-            };
+            let wall = ObstacleSpec::Box { center: [8.0, 0.0, 5.0], half_extents: [0.1, 10.0, 10.0], yaw_deg: 0.0 };
+            let config = EnvConfig { substeps, initial_heading_spread_deg: 0.0, max_acceleration: 100.0, ..Default::default() };
             let mut env = Env::new(open_world(vec![wall]), config);
             env.reset(0);
             let full = env.action_for(3.0, 0.0, 0.0);
-            let last = (0..100)
-                .map(|_| env.step(&full))
-                .find(|r| r.terminated)
-                .expect("episode ends");
-            assert_eq!(
-                last.info.outcome,
-                Some(EpisodeOutcome::Crash),
-                "substeps {substeps}"
-            );
-            assert!(
-                env.vehicle().position.x < 7.9 - 0.4 + 1e-3,
-                "passed the wall: {:?}",
-                env.vehicle().position
-            );
+            let last = (0..100).map(|_| env.step(&full)).find(|r| r.terminated).expect("episode ends");
+            assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash), "substeps {substeps}");
+            assert!(env.vehicle().position.x < 7.9 - 0.4 + 1e-3, "passed the wall: {:?}", env.vehicle().position);
         }
     }
 
@@ -633,10 +542,7 @@ mod tests {
         // Turn around and fly away from the goal: beyond 30 + 15 m from take-off.
         let away = env.action_for(3.0, 0.0, 0.0);
         env.vehicle.yaw = std::f32::consts::PI;
-        let last = (0..400)
-            .map(|_| env.step(&away))
-            .find(|r| r.terminated || r.truncated)
-            .unwrap();
+        let last = (0..400).map(|_| env.step(&away)).find(|r| r.terminated || r.truncated).unwrap();
         assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash));
         assert!(env.vehicle().position.xy().norm() > 45.0);
     }
@@ -649,16 +555,8 @@ mod tests {
         assert_relative_eq!(obs.state[1], 0.0);
         assert_relative_eq!(obs.state[2], 0.0);
         let r = env.step(&env.action_for(3.0, 1.0, 1.0));
-        assert!(
-            r.observation.state.iter().all(|x| x.abs() <= 1.0),
-            "{:?}",
-            r.observation.state
-        );
-        assert!(
-            r.observation.state[3] > 0.0
-                && r.observation.state[4] > 0.0
-                && r.observation.state[5] > 0.0
-        );
+        assert!(r.observation.state.iter().all(|x| x.abs() <= 1.0), "{:?}", r.observation.state);
+        assert!(r.observation.state[3] > 0.0 && r.observation.state[4] > 0.0 && r.observation.state[5] > 0.0);
     }
 
     #[test]
@@ -672,11 +570,7 @@ mod tests {
             bearings.push(g.y.atan2(g.x));
             assert_relative_eq!(g.xy().norm(), 40.0, epsilon = 1e-3);
             for o in world.obstacles() {
-                assert!(
-                    o.distance_to_point(&g) >= 1.4 - 1e-4,
-                    "seed {seed}: goal {g:?} near {:?}",
-                    o.spec()
-                );
+                assert!(o.distance_to_point(&g) >= 1.4 - 1e-4, "seed {seed}: goal {g:?} near {:?}", o.spec());
             }
         }
         // Bearings spread over the circle: every 30° sector gets goals, none an outsized share
@@ -684,10 +578,7 @@ mod tests {
         let counts: Vec<usize> = (0..12)
             .map(|sector| {
                 let lo = -std::f32::consts::PI + sector as Real * std::f32::consts::PI / 6.0;
-                bearings
-                    .iter()
-                    .filter(|b| (lo..lo + std::f32::consts::PI / 6.0).contains(*b))
-                    .count()
+                bearings.iter().filter(|b| (lo..lo + std::f32::consts::PI / 6.0).contains(*b)).count()
             })
             .collect();
         assert!(counts.iter().all(|&n| n >= 5), "{counts:?}");

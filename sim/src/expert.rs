@@ -147,14 +147,7 @@ impl Expert {
                 let (i, j) = (index % azimuth_cells, index / azimuth_cells);
                 let az = -std::f32::consts::PI + (i as Real + 0.5) * cell;
                 let el = -std::f32::consts::FRAC_PI_2 + (j as Real + 0.5) * cell;
-                (el.abs() <= max_elevation).then(|| {
-                    (
-                        index,
-                        az,
-                        el,
-                        Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()),
-                    )
-                })
+                (el.abs() <= max_elevation).then(|| (index, az, el, Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())))
             })
             .collect();
         Expert {
@@ -184,37 +177,22 @@ impl Expert {
         let stride = self.config.pixel_stride.max(1);
         for row in (0..h).step_by(stride) {
             for col in (0..w).step_by(stride) {
-                let Some(depth) = camera.decode(observation.depth[row * w + col]) else {
-                    continue;
-                };
+                let Some(depth) = camera.decode(observation.depth[row * w + col]) else { continue };
                 let p = v.position + camera.pixel_direction(v.yaw, col, row) * depth;
                 // The ground is handled by the altitude band, not as an obstacle.
                 if p.z < 0.3 {
                     continue;
                 }
-                let key = (
-                    (p.x / self.config.voxel).floor() as i32,
-                    (p.y / self.config.voxel).floor() as i32,
-                    (p.z / self.config.voxel).floor() as i32,
-                );
+                let key = ((p.x / self.config.voxel).floor() as i32, (p.y / self.config.voxel).floor() as i32, (p.z / self.config.voxel).floor() as i32);
                 self.memory.insert(key, (p, self.step));
             }
         }
-        let (now, max_age, radius) = (
-            self.step,
-            self.config.memory_steps,
-            self.config.memory_radius,
-        );
-        self.memory
-            .retain(|_, (p, seen)| now - *seen <= max_age && (*p - v.position).norm() <= radius);
+        let (now, max_age, radius) = (self.step, self.config.memory_steps, self.config.memory_radius);
+        self.memory.retain(|_, (p, seen)| now - *seen <= max_age && (*p - v.position).norm() <= radius);
         self.points.clear();
         self.points.extend(self.memory.values().map(|(p, _)| *p));
         // HashMap order is random per process: sort so that the plan is deterministic.
-        self.points.sort_unstable_by(|a, b| {
-            a.x.total_cmp(&b.x)
-                .then(a.y.total_cmp(&b.y))
-                .then(a.z.total_cmp(&b.z))
-        });
+        self.points.sort_unstable_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)).then(a.z.total_cmp(&b.z)));
     }
 
     fn cell_of(&self, d: &Vec3, dist: Real) -> usize {
@@ -222,8 +200,7 @@ impl Expert {
         let el = (d.z / dist).clamp(-1.0, 1.0).asin();
         let cell = self.config.cell_deg.to_radians();
         let i = (((az + std::f32::consts::PI) / cell) as usize).min(self.azimuth_cells - 1);
-        let j =
-            (((el + std::f32::consts::FRAC_PI_2) / cell) as usize).min(self.elevation_cells - 1);
+        let j = (((el + std::f32::consts::FRAC_PI_2) / cell) as usize).min(self.elevation_cells - 1);
         j * self.azimuth_cells + i
     }
 
@@ -243,11 +220,7 @@ impl Expert {
             self.counts[c] += 1;
         }
         for c in 0..self.sums.len() {
-            self.closeness[c] = if self.counts[c] > 0 {
-                1.0 - self.sums[c] / self.counts[c] as Real / range
-            } else {
-                0.0
-            };
+            self.closeness[c] = if self.counts[c] > 0 { 1.0 - self.sums[c] / self.counts[c] as Real / range } else { 0.0 };
         }
         // Max filter over ±2 cells, fading by a quarter per cell of offset; only the rows that hold
         // candidate directions are read, so only those are filtered.
@@ -295,11 +268,8 @@ impl Expert {
         let c = self.config;
         let heading = Vec3::new(v.yaw.cos(), v.yaw.sin(), 0.0);
         let start_direction = self.last_direction.unwrap_or(heading);
-        let (smoothness, heuristic_weight) = if self.detour {
-            (c.velocity_cost / 1000.0 * 8.0, c.heuristic_weight * 0.3)
-        } else {
-            (c.velocity_cost / 1000.0, c.heuristic_weight)
-        };
+        let (smoothness, heuristic_weight) =
+            if self.detour { (c.velocity_cost / 1000.0 * 8.0, c.heuristic_weight * 0.3) } else { (c.velocity_cost / 1000.0, c.heuristic_weight) };
         let heuristic = |p: &Vec3| heuristic_weight * (goal - p).norm() / c.node_distance;
         self.nodes.clear();
         self.nodes.push(Node {
@@ -327,12 +297,7 @@ impl Expert {
             self.histogram(&node.position);
             near.clear();
             let reach = c.node_distance + c.safety_distance;
-            near.extend(
-                self.points
-                    .iter()
-                    .filter(|p| (*p - node.position).norm() <= reach)
-                    .copied(),
-            );
+            near.extend(self.points.iter().filter(|p| (*p - node.position).norm() <= reach).copied());
             let to_goal = goal - node.position;
             let goal_az = to_goal.y.atan2(to_goal.x);
             let goal_el = to_goal.z.atan2(to_goal.xy().norm());
@@ -371,8 +336,7 @@ impl Expert {
             }
         }
         // The best node is the one with the lowest priority; walk back to the root's child.
-        let best = (1..self.nodes.len())
-            .min_by(|&a, &b| self.nodes[a].priority.total_cmp(&self.nodes[b].priority))?;
+        let best = (1..self.nodes.len()).min_by(|&a, &b| self.nodes[a].priority.total_cmp(&self.nodes[b].priority))?;
         let mut k = best;
         while self.nodes[k].parent != 0 {
             k = self.nodes[k].parent;
@@ -437,14 +401,9 @@ impl Policy for Expert {
         let a = env.config().max_acceleration;
         let free = nearest_ahead - corridor - 0.3;
         let brake = (2.0 * a * free.max(0.0)).sqrt();
-        let align = if error.abs() < 1.0 {
-            error.cos().powi(4)
-        } else {
-            0.0
-        };
+        let align = if error.abs() < 1.0 { error.cos().powi(4) } else { 0.0 };
         let forward = self.config.cruise_speed.min(brake) * align;
-        let climb =
-            (to.z / self.config.node_distance * self.config.cruise_speed.max(1.0)).clamp(-1.0, 1.0);
+        let climb = (to.z / self.config.node_distance * self.config.cruise_speed.max(1.0)).clamp(-1.0, 1.0);
         env.action_for(forward, climb, yaw_rate)
     }
 }
@@ -465,19 +424,8 @@ mod tests {
         for kind in WorldKind::ALL {
             let mut env = Env::new(Arc::new(World::generate(kind, 0)), EnvConfig::default());
             let report = evaluate(&mut env, &mut Expert::default(), 10_000, 12);
-            assert!(
-                report.success_rate >= 11.0 / 12.0,
-                "{}: {}",
-                kind.name(),
-                report.markdown_row()
-            );
-            assert_eq!(
-                report.crash_rate,
-                0.0,
-                "{}: {}",
-                kind.name(),
-                report.markdown_row()
-            );
+            assert!(report.success_rate >= 11.0 / 12.0, "{}: {}", kind.name(), report.markdown_row());
+            assert_eq!(report.crash_rate, 0.0, "{}: {}", kind.name(), report.markdown_row());
         }
     }
 
@@ -487,10 +435,7 @@ mod tests {
         let fly = || {
             let mut env = Env::new(world.clone(), EnvConfig::default());
             let r = crate::policy::run_episode(&mut env, &mut Expert::default(), 3, |_, _, _| {});
-            r.trajectory
-                .iter()
-                .map(|p| p.map(f32::to_bits))
-                .collect::<Vec<_>>()
+            r.trajectory.iter().map(|p| p.map(f32::to_bits)).collect::<Vec<_>>()
         };
         assert_eq!(fly(), fly());
     }

@@ -8,10 +8,7 @@ use std::path::{Path, PathBuf};
 /// then the directory is synced. A crash (or `kill -9`) at any point leaves the previous file
 /// whole. Creates missing parent directories. Returns the bytes written.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<u64> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
     let tmp = staging_path(path);
     {
@@ -28,10 +25,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<u64> {
 
 /// Where [`write_atomic`] stages `path` before the rename (`<path>.tmp`).
 pub fn staging_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
     name.push(".tmp");
     path.with_file_name(name)
 }

@@ -45,9 +45,7 @@ pub struct UniformRandom {
 impl UniformRandom {
     /// A random policy whose action sequence is fixed by `seed`.
     pub fn new(seed: u64) -> Self {
-        UniformRandom {
-            rng: rand::SeedableRng::seed_from_u64(seed),
-        }
+        UniformRandom { rng: rand::SeedableRng::seed_from_u64(seed) }
     }
 }
 
@@ -58,11 +56,7 @@ impl Policy for UniformRandom {
 
     fn act(&mut self, _env: &Env, _observation: &Observation) -> Action {
         use rand::Rng;
-        [
-            self.rng.gen_range(-1.0..=1.0),
-            self.rng.gen_range(-1.0..=1.0),
-            self.rng.gen_range(-1.0..=1.0),
-        ]
+        [self.rng.gen_range(-1.0..=1.0), self.rng.gen_range(-1.0..=1.0), self.rng.gen_range(-1.0..=1.0)]
     }
 }
 
@@ -93,15 +87,7 @@ impl Policy for ClimbThenStraight {
         }
         let cruise = Vec3::new(goal.x, goal.y, self.altitude);
         let climbing = p.z < self.altitude - 0.5;
-        head_for(
-            env,
-            cruise,
-            if climbing {
-                0.0
-            } else {
-                env.config().max_forward_speed
-            },
-        )
+        head_for(env, cruise, if climbing { 0.0 } else { env.config().max_forward_speed })
     }
 }
 
@@ -111,11 +97,7 @@ pub(crate) fn head_for(env: &Env, target: Vec3, speed: Real) -> Action {
     let to = target - v.position;
     let error = wrap_angle(to.y.atan2(to.x) - v.yaw);
     let yaw_rate = 2.0 * error;
-    let forward = if error.abs() < 0.5 {
-        speed * error.cos()
-    } else {
-        0.0
-    };
+    let forward = if error.abs() < 0.5 { speed * error.cos() } else { 0.0 };
     let climb = to.z.clamp(-1.0, 1.0);
     env.action_for(forward, climb, yaw_rate)
 }
@@ -199,8 +181,7 @@ impl EvalReport {
     /// Summarises `records`.
     pub fn new(world: &str, policy: &str, records: Vec<EpisodeRecord>) -> Self {
         let n = records.len().max(1) as Real;
-        let rate =
-            |o: EpisodeOutcome| records.iter().filter(|r| r.outcome == o).count() as Real / n;
+        let rate = |o: EpisodeOutcome| records.iter().filter(|r| r.outcome == o).count() as Real / n;
         EvalReport {
             world: world.into(),
             policy: policy.into(),
@@ -234,15 +215,8 @@ impl EvalReport {
 }
 
 /// Flies `episodes` episodes with seeds `first_seed..first_seed + episodes`.
-pub fn evaluate(
-    env: &mut Env,
-    policy: &mut dyn Policy,
-    first_seed: u64,
-    episodes: usize,
-) -> EvalReport {
-    let records = (0..episodes as u64)
-        .map(|k| run_episode(env, policy, first_seed + k, |_, _, _| {}))
-        .collect();
+pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, first_seed: u64, episodes: usize) -> EvalReport {
+    let records = (0..episodes as u64).map(|k| run_episode(env, policy, first_seed + k, |_, _, _| {})).collect();
     EvalReport::new(env.world().name(), policy.name(), records)
 }
 
@@ -287,11 +261,7 @@ mod tests {
         let report = evaluate(&mut env, &mut StraightLine, 0, 10);
         assert_eq!(report.success_rate, 1.0, "{report:?}");
         // ≈ 38 m of progress + 10 − 0.1 per step.
-        assert!(
-            report.average_reward > 40.0 && report.average_reward < 48.0,
-            "{}",
-            report.average_reward
-        );
+        assert!(report.average_reward > 40.0 && report.average_reward < 48.0, "{}", report.average_reward);
         let report = evaluate(&mut env, &mut ClimbThenStraight::default(), 0, 5);
         assert_eq!(report.success_rate, 1.0, "{report:?}");
     }

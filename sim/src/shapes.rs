@@ -67,26 +67,10 @@ struct Plane {
 /// The camera-side form of an obstacle, with everything a ray cast needs precomputed.
 #[derive(Debug, Clone, PartialEq)]
 enum Geometry {
-    Box {
-        center: Vec3,
-        half: Vec3,
-        cos: Real,
-        sin: Real,
-    },
-    Cylinder {
-        cx: Real,
-        cy: Real,
-        radius: Real,
-        z_min: Real,
-        z_max: Real,
-    },
-    Ball {
-        center: Vec3,
-        radius: Real,
-    },
-    Convex {
-        planes: Vec<Plane>,
-    },
+    Box { center: Vec3, half: Vec3, cos: Real, sin: Real },
+    Cylinder { cx: Real, cy: Real, radius: Real, z_min: Real, z_max: Real },
+    Ball { center: Vec3, radius: Real },
+    Convex { planes: Vec<Plane> },
 }
 
 /// A built obstacle: ray casts, bounds and a parry shape for collisions.
@@ -106,9 +90,7 @@ pub struct Obstacle {
 
 impl std::fmt::Debug for Obstacle {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Obstacle")
-            .field("spec", &self.spec)
-            .finish()
+        f.debug_struct("Obstacle").field("spec", &self.spec).finish()
     }
 }
 
@@ -123,18 +105,12 @@ impl Obstacle {
     pub fn new(spec: ObstacleSpec) -> Result<Self, ShapeError> {
         let finite = |v: &[Real]| v.iter().all(|x| x.is_finite());
         match &spec {
-            ObstacleSpec::Box {
-                center,
-                half_extents,
-                yaw_deg,
-            } => {
+            ObstacleSpec::Box { center, half_extents, yaw_deg } => {
                 if !finite(center) || !finite(half_extents) || !yaw_deg.is_finite() {
                     return Err(ShapeError("box: every number must be finite".into()));
                 }
                 if half_extents.iter().any(|h| *h <= 0.0) {
-                    return Err(ShapeError(format!(
-                        "box: half_extents must be positive, got {half_extents:?}"
-                    )));
+                    return Err(ShapeError(format!("box: half_extents must be positive, got {half_extents:?}")));
                 }
                 let c = Vec3::from(*center);
                 let h = Vec3::from(*half_extents);
@@ -154,12 +130,7 @@ impl Obstacle {
                     .collect();
                 let radius = (h.x * h.x + h.y * h.y).sqrt();
                 Ok(Obstacle {
-                    geometry: Geometry::Box {
-                        center: c,
-                        half: h,
-                        cos,
-                        sin,
-                    },
+                    geometry: Geometry::Box { center: c, half: h, cos, sin },
                     footprint: (c.x, c.y, radius),
                     z_range: (c.z - h.z, c.z + h.z),
                     collider: (pose, SharedShape::cuboid(h.x, h.y, h.z)),
@@ -167,17 +138,8 @@ impl Obstacle {
                     spec,
                 })
             }
-            ObstacleSpec::Cylinder {
-                center,
-                radius,
-                z_min,
-                z_max,
-            } => {
-                if !finite(center)
-                    || !radius.is_finite()
-                    || !z_min.is_finite()
-                    || !z_max.is_finite()
-                {
+            ObstacleSpec::Cylinder { center, radius, z_min, z_max } => {
+                if !finite(center) || !radius.is_finite() || !z_min.is_finite() || !z_max.is_finite() {
                     return Err(ShapeError("cylinder: every number must be finite".into()));
                 }
                 if *radius <= 0.0 || z_max <= z_min {
@@ -187,14 +149,8 @@ impl Obstacle {
                 }
                 let half_height = (z_max - z_min) / 2.0;
                 // parry's cylinder stands on its local y axis: turn y onto z.
-                let rotation = UnitQuaternion::from_axis_angle(
-                    &Vector3::x_axis(),
-                    std::f32::consts::FRAC_PI_2,
-                );
-                let pose = Isometry3::from_parts(
-                    Translation3::new(center[0], center[1], z_min + half_height),
-                    rotation,
-                );
+                let rotation = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f32::consts::FRAC_PI_2);
+                let pose = Isometry3::from_parts(Translation3::new(center[0], center[1], z_min + half_height), rotation);
                 let ring: Vec<Point3<Real>> = (0..24)
                     .flat_map(|i| {
                         let a = i as Real / 24.0 * std::f32::consts::TAU;
@@ -203,13 +159,7 @@ impl Obstacle {
                     })
                     .collect();
                 Ok(Obstacle {
-                    geometry: Geometry::Cylinder {
-                        cx: center[0],
-                        cy: center[1],
-                        radius: *radius,
-                        z_min: *z_min,
-                        z_max: *z_max,
-                    },
+                    geometry: Geometry::Cylinder { cx: center[0], cy: center[1], radius: *radius, z_min: *z_min, z_max: *z_max },
                     footprint: (center[0], center[1], *radius),
                     z_range: (*z_min, *z_max),
                     collider: (pose, SharedShape::cylinder(half_height, *radius)),
@@ -219,9 +169,7 @@ impl Obstacle {
             }
             ObstacleSpec::Ball { center, radius } => {
                 if !finite(center) || !radius.is_finite() || *radius <= 0.0 {
-                    return Err(ShapeError(format!(
-                        "ball: needs a finite centre and radius > 0, got radius {radius}"
-                    )));
+                    return Err(ShapeError(format!("ball: needs a finite centre and radius > 0, got radius {radius}")));
                 }
                 let c = Vec3::from(*center);
                 let sphere: Vec<Point3<Real>> = (0..12)
@@ -229,34 +177,22 @@ impl Obstacle {
                         (0..7).map(move |j| {
                             let az = i as Real / 12.0 * std::f32::consts::TAU;
                             let el = (j as Real / 6.0 - 0.5) * std::f32::consts::PI;
-                            Point3::from(
-                                c + Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())
-                                    * *radius,
-                            )
+                            Point3::from(c + Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * *radius)
                         })
                     })
                     .collect();
                 Ok(Obstacle {
-                    geometry: Geometry::Ball {
-                        center: c,
-                        radius: *radius,
-                    },
+                    geometry: Geometry::Ball { center: c, radius: *radius },
                     footprint: (c.x, c.y, *radius),
                     z_range: (c.z - radius, c.z + radius),
-                    collider: (
-                        Isometry3::translation(c.x, c.y, c.z),
-                        SharedShape::ball(*radius),
-                    ),
+                    collider: (Isometry3::translation(c.x, c.y, c.z), SharedShape::ball(*radius)),
                     mesh: hull_mesh(&sphere)?,
                     spec,
                 })
             }
             ObstacleSpec::Convex { points } => {
                 if points.len() < 4 {
-                    return Err(ShapeError(format!(
-                        "convex: needs at least 4 points, got {}",
-                        points.len()
-                    )));
+                    return Err(ShapeError(format!("convex: needs at least 4 points, got {}", points.len())));
                 }
                 if !points.iter().all(|p| finite(p)) {
                     return Err(ShapeError("convex: every coordinate must be finite".into()));
@@ -264,9 +200,8 @@ impl Obstacle {
                 let pts: Vec<Point3<Real>> = points.iter().map(|p| Point3::from(*p)).collect();
                 let (vertices, triangles) = hull_mesh(&pts)?;
                 let planes = hull_planes(&vertices, &triangles);
-                let shape = SharedShape::convex_hull(&pts).ok_or_else(|| {
-                    ShapeError("convex: the points span no volume (all in one plane?)".into())
-                })?;
+                let shape = SharedShape::convex_hull(&pts)
+                    .ok_or_else(|| ShapeError("convex: the points span no volume (all in one plane?)".into()))?;
                 let (mut cx, mut cy) = (0.0, 0.0);
                 for v in &vertices {
                     cx += v.x;
@@ -274,15 +209,9 @@ impl Obstacle {
                 }
                 cx /= vertices.len() as Real;
                 cy /= vertices.len() as Real;
-                let radius = vertices
-                    .iter()
-                    .map(|v| ((v.x - cx).powi(2) + (v.y - cy).powi(2)).sqrt())
-                    .fold(0.0, Real::max);
+                let radius = vertices.iter().map(|v| ((v.x - cx).powi(2) + (v.y - cy).powi(2)).sqrt()).fold(0.0, Real::max);
                 let z_min = vertices.iter().map(|v| v.z).fold(Real::INFINITY, Real::min);
-                let z_max = vertices
-                    .iter()
-                    .map(|v| v.z)
-                    .fold(Real::NEG_INFINITY, Real::max);
+                let z_max = vertices.iter().map(|v| v.z).fold(Real::NEG_INFINITY, Real::max);
                 Ok(Obstacle {
                     geometry: Geometry::Convex { planes },
                     footprint: (cx, cy, radius),
@@ -317,9 +246,7 @@ impl Obstacle {
 
     /// Exact distance from `point` to the obstacle's surface (0 inside).
     pub fn distance_to_point(&self, point: &Vec3) -> Real {
-        self.collider
-            .1
-            .distance_to_point(&self.collider.0, &Point3::from(*point), true)
+        self.collider.1.distance_to_point(&self.collider.0, &Point3::from(*point), true)
     }
 
     /// Triangle mesh (vertices, counter-clockwise triangles seen from outside).
@@ -332,25 +259,14 @@ impl Obstacle {
     #[inline]
     pub fn ray_entry(&self, origin: &Vec3, dir: &Vec3, t_max: Real) -> Option<Real> {
         let (t_in, t_out) = match &self.geometry {
-            Geometry::Box {
-                center,
-                half,
-                cos,
-                sin,
-            } => {
+            Geometry::Box { center, half, cos, sin } => {
                 // Into the box frame: rotate by -yaw about z.
                 let rel = origin - center;
                 let o = Vec3::new(cos * rel.x + sin * rel.y, -sin * rel.x + cos * rel.y, rel.z);
                 let d = Vec3::new(cos * dir.x + sin * dir.y, -sin * dir.x + cos * dir.y, dir.z);
                 slab(&o, &d, half)?
             }
-            Geometry::Cylinder {
-                cx,
-                cy,
-                radius,
-                z_min,
-                z_max,
-            } => {
+            Geometry::Cylinder { cx, cy, radius, z_min, z_max } => {
                 let (ox, oy) = (origin.x - cx, origin.y - cy);
                 let a = dir.x * dir.x + dir.y * dir.y;
                 let (r0, r1) = if a <= Real::EPSILON {
@@ -431,9 +347,7 @@ fn slab(o: &Vec3, d: &Vec3, half: &Vec3) -> Option<(Real, Real)> {
 #[inline]
 fn interval_1d(o: Real, d: Real, lo: Real, hi: Real) -> Option<(Real, Real)> {
     if d.abs() <= Real::EPSILON {
-        return (lo..=hi)
-            .contains(&o)
-            .then_some((Real::NEG_INFINITY, Real::INFINITY));
+        return (lo..=hi).contains(&o).then_some((Real::NEG_INFINITY, Real::INFINITY));
     }
     let inv = 1.0 / d;
     let (a, b) = ((lo - o) * inv, (hi - o) * inv);
@@ -455,9 +369,7 @@ fn hull_mesh(points: &[Point3<Real>]) -> Result<Mesh, ShapeError> {
         })
         .sum();
     if triangles.len() < 4 || volume.abs() < 1e-6 {
-        return Err(ShapeError(
-            "the points span no volume (all in one plane?)".into(),
-        ));
+        return Err(ShapeError("the points span no volume (all in one plane?)".into()));
     }
     Ok((vertices, triangles))
 }
@@ -474,10 +386,7 @@ fn hull_planes(vertices: &[Point3<Real>], triangles: &[[u32; 3]]) -> Vec<Plane> 
         }
         let normal = n / len;
         let offset = normal.dot(&a.coords);
-        if !planes
-            .iter()
-            .any(|p| p.normal.dot(&normal) > 0.9999 && (p.offset - offset).abs() < 1e-4)
-        {
+        if !planes.iter().any(|p| p.normal.dot(&normal) > 0.9999 && (p.offset - offset).abs() < 1e-4) {
             planes.push(Plane { normal, offset });
         }
     }
@@ -493,29 +402,11 @@ mod tests {
 
     fn shapes() -> Vec<Obstacle> {
         [
-            ObstacleSpec::Box {
-                center: [5.0, 1.0, 2.0],
-                half_extents: [1.0, 2.0, 2.0],
-                yaw_deg: 30.0,
-            },
-            ObstacleSpec::Cylinder {
-                center: [6.0, -2.0],
-                radius: 0.8,
-                z_min: 0.0,
-                z_max: 4.0,
-            },
-            ObstacleSpec::Ball {
-                center: [7.0, 0.0, 3.0],
-                radius: 1.5,
-            },
+            ObstacleSpec::Box { center: [5.0, 1.0, 2.0], half_extents: [1.0, 2.0, 2.0], yaw_deg: 30.0 },
+            ObstacleSpec::Cylinder { center: [6.0, -2.0], radius: 0.8, z_min: 0.0, z_max: 4.0 },
+            ObstacleSpec::Ball { center: [7.0, 0.0, 3.0], radius: 1.5 },
             ObstacleSpec::Convex {
-                points: vec![
-                    [6.0, 0.0, 0.0],
-                    [8.0, 0.0, 0.0],
-                    [7.0, 2.0, 0.0],
-                    [7.0, 0.7, 3.0],
-                    [6.5, 0.5, 1.5],
-                ],
+                points: vec![[6.0, 0.0, 0.0], [8.0, 0.0, 0.0], [7.0, 2.0, 0.0], [7.0, 0.7, 3.0], [6.5, 0.5, 1.5]],
             },
         ]
         .into_iter()
@@ -536,8 +427,7 @@ mod tests {
                     let el = (j as Real / 29.0 - 0.5) * 1.2;
                     let dir = Vec3::new(az.cos(), az.sin(), el.tan());
                     let ours = shape.ray_entry(&origin, &dir, 100.0);
-                    let theirs =
-                        collider.cast_ray(pose, &Ray::new(Point3::from(origin), dir), 100.0, true);
+                    let theirs = collider.cast_ray(pose, &Ray::new(Point3::from(origin), dir), 100.0, true);
                     match (ours, theirs) {
                         (Some(a), Some(b)) => {
                             hits += 1;
@@ -555,43 +445,19 @@ mod tests {
 
     #[test]
     fn origin_inside_gives_zero() {
-        let ball = Obstacle::new(ObstacleSpec::Ball {
-            center: [0.0, 0.0, 0.0],
-            radius: 1.0,
-        })
-        .unwrap();
+        let ball = Obstacle::new(ObstacleSpec::Ball { center: [0.0, 0.0, 0.0], radius: 1.0 }).unwrap();
         assert_eq!(ball.ray_entry(&Vec3::zeros(), &Vec3::x(), 10.0), Some(0.0));
-        assert_eq!(
-            ball.ray_entry(&Vec3::new(5.0, 0.0, 0.0), &Vec3::x(), 10.0),
-            None,
-            "behind the ray"
-        );
+        assert_eq!(ball.ray_entry(&Vec3::new(5.0, 0.0, 0.0), &Vec3::x(), 10.0), None, "behind the ray");
     }
 
     #[test]
     fn bad_dimensions_are_named() {
-        let err = Obstacle::new(ObstacleSpec::Cylinder {
-            center: [0.0, 0.0],
-            radius: -1.0,
-            z_min: 0.0,
-            z_max: 1.0,
-        })
-        .unwrap_err();
+        let err = Obstacle::new(ObstacleSpec::Cylinder { center: [0.0, 0.0], radius: -1.0, z_min: 0.0, z_max: 1.0 })
+            .unwrap_err();
         assert!(err.0.contains("radius"), "{err}");
-        let flat = ObstacleSpec::Convex {
-            points: vec![
-                [0.0, 0.0, 0.0],
-                [1.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0],
-                [1.0, 1.0, 0.0],
-            ],
-        };
+        let flat = ObstacleSpec::Convex { points: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]] };
         assert!(Obstacle::new(flat).unwrap_err().0.contains("volume"));
-        let nan = ObstacleSpec::Box {
-            center: [0.0, Real::NAN, 0.0],
-            half_extents: [1.0; 3],
-            yaw_deg: 0.0,
-        };
+        let nan = ObstacleSpec::Box { center: [0.0, Real::NAN, 0.0], half_extents: [1.0; 3], yaw_deg: 0.0 };
         assert!(Obstacle::new(nan).unwrap_err().0.contains("finite"));
     }
 }

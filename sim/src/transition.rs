@@ -37,10 +37,7 @@ impl Observation {
         if self.depth.len() != DEPTH_FRAME_BYTES {
             return Err(InvalidField::new(
                 format!("{field}.depth"),
-                format!(
-                    "expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}",
-                    self.depth.len()
-                ),
+                format!("expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}", self.depth.len()),
             ));
         }
         check_finite(&format!("{field}.state"), &self.state)
@@ -71,24 +68,13 @@ impl Transition {
     pub fn validate(&self) -> Result<(), InvalidField> {
         self.observation.validate("observation")?;
         check_finite("action", &self.action)?;
-        if let Some((i, a)) = self
-            .action
-            .iter()
-            .enumerate()
-            .find(|(_, a)| !(-1.0..=1.0).contains(*a))
-        {
-            return Err(InvalidField::new(
-                "action",
-                format!("entry {i} is {a}, outside [-1, 1]"),
-            ));
+        if let Some((i, a)) = self.action.iter().enumerate().find(|(_, a)| !(-1.0..=1.0).contains(*a)) {
+            return Err(InvalidField::new("action", format!("entry {i} is {a}, outside [-1, 1]")));
         }
         check_finite("reward", &[self.reward])?;
         self.next_observation.validate("next_observation")?;
         if self.terminated && self.truncated {
-            return Err(InvalidField::new(
-                "truncated",
-                "a step cannot be both terminated and truncated",
-            ));
+            return Err(InvalidField::new("truncated", "a step cannot be both terminated and truncated"));
         }
         Ok(())
     }
@@ -230,19 +216,13 @@ impl SampleBatch {
         Transition {
             observation: Observation {
                 depth: self.depth[frame.clone()].to_vec(),
-                state: self.state[state.clone()]
-                    .try_into()
-                    .expect("state slice has STATE_DIM entries"),
+                state: self.state[state.clone()].try_into().expect("state slice has STATE_DIM entries"),
             },
-            action: self.action[action]
-                .try_into()
-                .expect("action slice has ACTION_DIM entries"),
+            action: self.action[action].try_into().expect("action slice has ACTION_DIM entries"),
             reward: self.reward[k],
             next_observation: Observation {
                 depth: self.next_depth[frame].to_vec(),
-                state: self.next_state[state]
-                    .try_into()
-                    .expect("state slice has STATE_DIM entries"),
+                state: self.next_state[state].try_into().expect("state slice has STATE_DIM entries"),
             },
             terminated: self.terminated[k],
             truncated: self.truncated[k],
@@ -257,13 +237,7 @@ impl SampleBatch {
             if got == n * per_item {
                 Ok(())
             } else {
-                Err(InvalidField::new(
-                    field,
-                    format!(
-                        "expected {} entries for {n} transitions, got {got}",
-                        n * per_item
-                    ),
-                ))
+                Err(InvalidField::new(field, format!("expected {} entries for {n} transitions, got {got}", n * per_item)))
             }
         };
         expect("depth", self.depth.len(), DEPTH_FRAME_BYTES)?;
@@ -278,16 +252,8 @@ impl SampleBatch {
         check_finite("next_state", &self.next_state)?;
         check_finite("action", &self.action)?;
         check_finite("reward", &self.reward)?;
-        if let Some((i, a)) = self
-            .action
-            .iter()
-            .enumerate()
-            .find(|(_, a)| !(-1.0..=1.0).contains(*a))
-        {
-            return Err(InvalidField::new(
-                "action",
-                format!("entry {i} is {a}, outside [-1, 1]"),
-            ));
+        if let Some((i, a)) = self.action.iter().enumerate().find(|(_, a)| !(-1.0..=1.0).contains(*a)) {
+            return Err(InvalidField::new("action", format!("entry {i} is {a}, outside [-1, 1]")));
         }
         Ok(())
     }
@@ -306,10 +272,7 @@ pub struct InvalidField {
 impl InvalidField {
     /// A new error for `field`.
     pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        InvalidField {
-            field: field.into(),
-            reason: reason.into(),
-        }
+        InvalidField { field: field.into(), reason: reason.into() }
     }
 
     /// The same error with `prefix.` put in front of the field path.
@@ -321,10 +284,7 @@ impl InvalidField {
 
 fn check_finite(field: &str, values: &[f32]) -> Result<(), InvalidField> {
     match values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        Some((i, v)) => Err(InvalidField::new(
-            field,
-            format!("entry {i} is {v}, not a finite number"),
-        )),
+        Some((i, v)) => Err(InvalidField::new(field, format!("entry {i} is {v}, not a finite number"))),
         None => Ok(()),
     }
 }
@@ -335,16 +295,10 @@ mod tests {
 
     fn sample_transition() -> Transition {
         Transition {
-            observation: Observation {
-                depth: vec![7; DEPTH_FRAME_BYTES],
-                state: [0.1; STATE_DIM],
-            },
+            observation: Observation { depth: vec![7; DEPTH_FRAME_BYTES], state: [0.1; STATE_DIM] },
             action: [0.5, -0.5, 1.0],
             reward: -0.3,
-            next_observation: Observation {
-                depth: vec![9; DEPTH_FRAME_BYTES],
-                state: [0.2; STATE_DIM],
-            },
+            next_observation: Observation { depth: vec![9; DEPTH_FRAME_BYTES], state: [0.2; STATE_DIM] },
             terminated: false,
             truncated: true,
             is_demo: true,
@@ -352,9 +306,7 @@ mod tests {
     }
 
     fn field_of(t: Transition) -> String {
-        t.validate()
-            .expect_err("transition should be rejected")
-            .field
+        t.validate().expect_err("transition should be rejected").field
     }
 
     #[test]

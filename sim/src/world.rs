@@ -40,12 +40,7 @@ pub enum WorldKind {
 
 impl WorldKind {
     /// All built-in worlds, in the paper's order.
-    pub const ALL: [WorldKind; 4] = [
-        WorldKind::World1,
-        WorldKind::World2,
-        WorldKind::Rocks,
-        WorldKind::Neighborhood,
-    ];
+    pub const ALL: [WorldKind; 4] = [WorldKind::World1, WorldKind::World2, WorldKind::Rocks, WorldKind::Neighborhood];
 
     /// The name used on the command line and in files.
     pub fn name(self) -> &'static str {
@@ -65,11 +60,7 @@ impl std::str::FromStr for WorldKind {
         WorldKind::ALL
             .into_iter()
             .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                WorldError::Invalid(format!(
-                    "unknown world {s:?} (expected world1, world2, rocks or neighborhood)"
-                ))
-            })
+            .ok_or_else(|| WorldError::Invalid(format!("unknown world {s:?} (expected world1, world2, rocks or neighborhood)")))
     }
 }
 
@@ -149,22 +140,14 @@ impl World {
         }
         match &scene.goals {
             GoalSpec::Circle { radius } if !(radius.is_finite() && *radius > 2.0) => {
-                return Err(WorldError::Invalid(format!(
-                    "goals.radius must be a finite number above 2 m, got {radius}"
-                )));
+                return Err(WorldError::Invalid(format!("goals.radius must be a finite number above 2 m, got {radius}")));
             }
             GoalSpec::Fixed { points } if points.is_empty() => {
                 return Err(WorldError::Invalid("goals.points is empty".into()));
             }
             GoalSpec::Fixed { points } => {
-                if let Some((i, p)) = points
-                    .iter()
-                    .enumerate()
-                    .find(|(_, p)| !p.iter().all(|x| x.is_finite()) || p[2] <= 0.5)
-                {
-                    return Err(WorldError::Invalid(format!(
-                        "goals.points[{i}] = {p:?} must be finite and above the ground"
-                    )));
+                if let Some((i, p)) = points.iter().enumerate().find(|(_, p)| !p.iter().all(|x| x.is_finite()) || p[2] <= 0.5) {
+                    return Err(WorldError::Invalid(format!("goals.points[{i}] = {p:?} must be finite and above the ground")));
                 }
             }
             GoalSpec::Circle { .. } => {}
@@ -173,15 +156,9 @@ impl World {
             .obstacles
             .into_iter()
             .enumerate()
-            .map(|(i, spec)| {
-                Obstacle::new(spec).map_err(|e| WorldError::Invalid(format!("obstacles[{i}]: {e}")))
-            })
+            .map(|(i, spec)| Obstacle::new(spec).map_err(|e| WorldError::Invalid(format!("obstacles[{i}]: {e}"))))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(World {
-            name: scene.name,
-            goals: scene.goals,
-            obstacles,
-        })
+        Ok(World { name: scene.name, goals: scene.goals, obstacles })
     }
 
     /// The scene-file form of this world.
@@ -197,20 +174,11 @@ impl World {
     /// Loads a scene file; `.json` is JSON, anything else TOML.
     pub fn load(path: &Path) -> Result<Self, WorldError> {
         let shown = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| WorldError::Io {
-            path: shown.clone(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|source| WorldError::Io { path: shown.clone(), source })?;
         let scene: SceneFile = if path.extension().is_some_and(|e| e == "json") {
-            serde_json::from_str(&text).map_err(|e| WorldError::Parse {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?
+            serde_json::from_str(&text).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
         } else {
-            toml::from_str(&text).map_err(|e| WorldError::Parse {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?
+            toml::from_str(&text).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
         };
         World::from_scene(scene).map_err(|e| match e {
             WorldError::Invalid(m) => WorldError::Invalid(format!("{shown}: {m}")),
@@ -223,26 +191,16 @@ impl World {
         let shown = path.display().to_string();
         let scene = self.to_scene();
         let text = if path.extension().is_some_and(|e| e == "json") {
-            serde_json::to_string_pretty(&scene).map_err(|e| WorldError::Parse {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?
+            serde_json::to_string_pretty(&scene).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
         } else {
-            toml::to_string(&scene).map_err(|e| WorldError::Parse {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?
+            toml::to_string(&scene).map_err(|e| WorldError::Parse { path: shown.clone(), message: e.to_string() })?
         };
-        std::fs::write(path, text).map_err(|source| WorldError::Io {
-            path: shown,
-            source,
-        })
+        std::fs::write(path, text).map_err(|source| WorldError::Io { path: shown, source })
     }
 
     /// The built-in world `kind`, generated deterministically from `seed`.
     pub fn generate(kind: WorldKind, seed: u64) -> Self {
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(seed ^ (kind as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (kind as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let (goals, obstacles) = match kind {
             WorldKind::World1 => (GoalSpec::Circle { radius: 40.0 }, field_of_blocks(&mut rng)),
             WorldKind::World2 => {
@@ -281,20 +239,10 @@ impl World {
 
     /// Writes the world as a Wavefront OBJ triangle mesh (obstacles and a ground square).
     pub fn write_obj(&self, out: &mut impl std::io::Write) -> std::io::Result<()> {
-        writeln!(
-            out,
-            "# td3fd world {:?}: {} obstacles, z up, metres",
-            self.name,
-            self.obstacles.len()
-        )?;
+        writeln!(out, "# td3fd world {:?}: {} obstacles, z up, metres", self.name, self.obstacles.len())?;
         let extent = self.extent() + 10.0;
         writeln!(out, "o ground")?;
-        for (x, y) in [
-            (-extent, -extent),
-            (extent, -extent),
-            (extent, extent),
-            (-extent, extent),
-        ] {
+        for (x, y) in [(-extent, -extent), (extent, -extent), (extent, extent), (-extent, extent)] {
             writeln!(out, "v {x} {y} 0")?;
         }
         writeln!(out, "f 1 2 3\nf 1 3 4")?;
@@ -317,17 +265,13 @@ impl World {
     pub fn extent(&self) -> Real {
         let goals = match &self.goals {
             GoalSpec::Circle { radius } => *radius,
-            GoalSpec::Fixed { points } => {
-                points.iter().map(|p| p[0].hypot(p[1])).fold(0.0, Real::max)
-            }
+            GoalSpec::Fixed { points } => points.iter().map(|p| p[0].hypot(p[1])).fold(0.0, Real::max),
         };
-        self.obstacles
-            .iter()
-            .map(|o| {
-                let (x, y, r) = o.footprint();
-                x.hypot(y) + r
-            })
-            .fold(goals, Real::max)
+        self.obstacles.iter().map(|o| {
+            let (x, y, r) = o.footprint();
+            x.hypot(y) + r
+        })
+        .fold(goals, Real::max)
     }
 }
 
@@ -371,28 +315,15 @@ fn scatter(
 fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
     scatter(rng, 170, 2.5, |rng| {
         let (x, y) = point_in_annulus(rng, CLEAR_RADIUS, 52.0);
-        let height = if rng.gen_bool(0.3) {
-            rng.gen_range(1.5..3.5)
-        } else {
-            rng.gen_range(7.0..12.0)
-        };
+        let height = if rng.gen_bool(0.3) { rng.gen_range(1.5..3.5) } else { rng.gen_range(7.0..12.0) };
         let spec = if rng.gen_bool(0.5) {
             ObstacleSpec::Box {
                 center: [x, y, height / 2.0],
-                half_extents: [
-                    rng.gen_range(0.5..2.2),
-                    rng.gen_range(0.5..2.2),
-                    height / 2.0,
-                ],
+                half_extents: [rng.gen_range(0.5..2.2), rng.gen_range(0.5..2.2), height / 2.0],
                 yaw_deg: rng.gen_range(0.0..180.0),
             }
         } else {
-            ObstacleSpec::Cylinder {
-                center: [x, y],
-                radius: rng.gen_range(0.4..1.6),
-                z_min: 0.0,
-                z_max: height,
-            }
+            ObstacleSpec::Cylinder { center: [x, y], radius: rng.gen_range(0.4..1.6), z_min: 0.0, z_max: height }
         };
         Obstacle::new(spec).expect("generated dimensions are valid")
     })
@@ -416,33 +347,17 @@ fn rock_field(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
         let (x, y) = point_in_annulus(rng, CLEAR_RADIUS + 1.0, 72.0);
         let rx = rng.gen_range(1.0..3.5);
         let ry = rng.gen_range(1.0..3.5);
-        let height = if rng.gen_bool(0.35) {
-            rng.gen_range(1.0..3.5)
-        } else {
-            rng.gen_range(6.0..12.0)
-        };
+        let height = if rng.gen_bool(0.35) { rng.gen_range(1.0..3.5) } else { rng.gen_range(6.0..12.0) };
         let mut points: Vec<[Real; 3]> = (0..14)
             .map(|i| {
                 let a = i as Real / 14.0 * std::f32::consts::TAU + rng.gen_range(-0.2..0.2);
-                let lift = if i % 2 == 0 {
-                    0.0
-                } else {
-                    rng.gen_range(0.3..1.0) * height
-                };
+                let lift = if i % 2 == 0 { 0.0 } else { rng.gen_range(0.3..1.0) * height };
                 let shrink = 1.0 - 0.6 * lift / height;
                 let jitter = rng.gen_range(0.75..1.0);
-                [
-                    x + rx * shrink * jitter * a.cos(),
-                    y + ry * shrink * jitter * a.sin(),
-                    lift,
-                ]
+                [x + rx * shrink * jitter * a.cos(), y + ry * shrink * jitter * a.sin(), lift]
             })
             .collect();
-        points.push([
-            x + rng.gen_range(-0.3..0.3) * rx,
-            y + rng.gen_range(-0.3..0.3) * ry,
-            height,
-        ]);
+        points.push([x + rng.gen_range(-0.3..0.3) * rx, y + rng.gen_range(-0.3..0.3) * ry, height]);
         Obstacle::new(ObstacleSpec::Convex { points }).expect("rock hull spans a volume")
     })
 }
@@ -456,8 +371,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
     let push = |obstacles: &mut Vec<Obstacle>, spec: ObstacleSpec| -> bool {
         let o = Obstacle::new(spec).expect("generated dimensions are valid");
         let (x, y, r) = o.footprint();
-        let fits =
-            x.hypot(y) - r >= CLEAR_RADIUS && !obstacles.iter().any(|p| overlaps(p, &o, 0.8));
+        let fits = x.hypot(y) - r >= CLEAR_RADIUS && !obstacles.iter().any(|p| overlaps(p, &o, 0.8));
         if fits {
             obstacles.push(o);
         }
@@ -477,48 +391,28 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
                         let (w, d) = (rng.gen_range(3.0..4.5), rng.gen_range(3.0..4.5));
                         let wall = rng.gen_range(5.5..7.5);
                         let ridge = wall + rng.gen_range(2.0..3.5);
-                        let body = ObstacleSpec::Box {
-                            center: [hx, hy, wall / 2.0],
-                            half_extents: [w, d, wall / 2.0],
-                            yaw_deg: 0.0,
-                        };
+                        let body = ObstacleSpec::Box { center: [hx, hy, wall / 2.0], half_extents: [w, d, wall / 2.0], yaw_deg: 0.0 };
                         if !push(&mut obstacles, body) {
                             continue;
                         }
                         let roof = vec![
-                            [hx - w, hy - d, wall],
-                            [hx + w, hy - d, wall],
-                            [hx - w, hy + d, wall],
-                            [hx + w, hy + d, wall],
-                            [hx - w, hy, ridge],
-                            [hx + w, hy, ridge],
+                            [hx - w, hy - d, wall], [hx + w, hy - d, wall], [hx - w, hy + d, wall], [hx + w, hy + d, wall],
+                            [hx - w, hy, ridge], [hx + w, hy, ridge],
                         ];
-                        // The roof sits on its house: add it without the overlap check.
-                        obstacles.push(
-                            Obstacle::new(ObstacleSpec::Convex { points: roof })
-                                .expect("roof spans a volume"),
-                        );
+                                // The roof sits on its house: add it without the overlap check.
+                        obstacles.push(Obstacle::new(ObstacleSpec::Convex { points: roof }).expect("roof spans a volume"));
                     }
                     7..=8 => {
                         let trunk = rng.gen_range(2.5..4.0);
                         let crown = rng.gen_range(1.6..2.6);
-                        let (tx, ty) =
-                            (hx + rng.gen_range(-2.0..2.0), hy + rng.gen_range(-2.0..2.0));
-                        let trunk_spec = ObstacleSpec::Cylinder {
-                            center: [tx, ty],
-                            radius: 0.3,
-                            z_min: 0.0,
-                            z_max: trunk + crown,
-                        };
+                        let (tx, ty) = (hx + rng.gen_range(-2.0..2.0), hy + rng.gen_range(-2.0..2.0));
+                        let trunk_spec = ObstacleSpec::Cylinder { center: [tx, ty], radius: 0.3, z_min: 0.0, z_max: trunk + crown };
                         if !push(&mut obstacles, trunk_spec) {
                             continue;
                         }
                         obstacles.push(
-                            Obstacle::new(ObstacleSpec::Ball {
-                                center: [tx, ty, trunk + crown * 0.8],
-                                radius: crown,
-                            })
-                            .expect("crown is valid"),
+                            Obstacle::new(ObstacleSpec::Ball { center: [tx, ty, trunk + crown * 0.8], radius: crown })
+                                .expect("crown is valid"),
                         );
                     }
                     _ => {}
@@ -528,19 +422,9 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
             if rng.gen_bool(0.6) {
                 let along_x = rng.gen_bool(0.5);
                 let offset = if rng.gen_bool(0.5) { 0.45 } else { -0.45 } * BLOCK;
-                let (cx, cy, hx, hy) = if along_x {
-                    (lx, ly + offset, BLOCK * 0.4, 0.08)
-                } else {
-                    (lx + offset, ly, 0.08, BLOCK * 0.4)
-                };
-                push(
-                    &mut obstacles,
-                    ObstacleSpec::Box {
-                        center: [cx, cy, 0.75],
-                        half_extents: [hx, hy, 0.75],
-                        yaw_deg: 0.0,
-                    },
-                );
+                let (cx, cy, hx, hy) =
+                    if along_x { (lx, ly + offset, BLOCK * 0.4, 0.08) } else { (lx + offset, ly, 0.08, BLOCK * 0.4) };
+                push(&mut obstacles, ObstacleSpec::Box { center: [cx, cy, 0.75], half_extents: [hx, hy, 0.75], yaw_deg: 0.0 });
             }
         }
     }
@@ -551,9 +435,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
             let (x, y) = (i as Real * BLOCK, j as Real * BLOCK / 2.0);
             for (gx, gy) in [(x, y), (y, x)] {
                 let r = gx.hypot(gy);
-                if (30.0..=45.0).contains(&r)
-                    && !candidates.iter().any(|c| c[0] == gx && c[1] == gy)
-                {
+                if (30.0..=45.0).contains(&r) && !candidates.iter().any(|c| c[0] == gx && c[1] == gy) {
                     candidates.push([gx, gy, 5.0]);
                 }
             }
@@ -564,22 +446,13 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
     let origin = crate::math::Vec3::new(0.0, 0.0, 5.0);
     let blocked = |g: &[Real; 3]| {
         let dir = crate::math::Vec3::from(*g) - origin;
-        obstacles
-            .iter()
-            .any(|o| o.ray_entry(&origin, &dir, 1.0).is_some())
+        obstacles.iter().any(|o| o.ray_entry(&origin, &dir, 1.0).is_some())
     };
-    let sector = |g: &[Real; 3]| {
-        (((g[1].atan2(g[0]) + std::f32::consts::PI) / (std::f32::consts::TAU / 10.0)) as usize)
-            .min(9)
-    };
+    let sector = |g: &[Real; 3]| (((g[1].atan2(g[0]) + std::f32::consts::PI) / (std::f32::consts::TAU / 10.0)) as usize).min(9);
     let points: Vec<[Real; 3]> = (0..10)
         .filter_map(|k| {
             let in_sector: Vec<&[Real; 3]> = candidates.iter().filter(|g| sector(g) == k).collect();
-            in_sector
-                .iter()
-                .find(|g| blocked(g))
-                .or(in_sector.first())
-                .map(|g| **g)
+            in_sector.iter().find(|g| blocked(g)).or(in_sector.first()).map(|g| **g)
         })
         .collect();
     (GoalSpec::Fixed { points }, obstacles)
@@ -601,31 +474,13 @@ mod tests {
     fn worlds_keep_take_off_clear_and_have_obstacles() {
         for kind in WorldKind::ALL {
             let w = World::generate(kind, 1);
-            assert!(
-                w.obstacles().len() > 60,
-                "{} has {} obstacles",
-                kind.name(),
-                w.obstacles().len()
-            );
+            assert!(w.obstacles().len() > 60, "{} has {} obstacles", kind.name(), w.obstacles().len());
             // The vertical line through take-off keeps CLEAR_RADIUS from every obstacle.
-            let mast = parry3d::shape::Segment::new(
-                nalgebra::Point3::new(0.0, 0.0, 0.0),
-                nalgebra::Point3::new(0.0, 0.0, 30.0),
-            );
+            let mast = parry3d::shape::Segment::new(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.0, 0.0, 30.0));
             for o in w.obstacles() {
                 let (pose, shape) = o.collider();
-                let d = parry3d::query::distance(
-                    &nalgebra::Isometry3::identity(),
-                    &mast,
-                    pose,
-                    shape.as_ref(),
-                )
-                .unwrap();
-                assert!(
-                    d >= CLEAR_RADIUS - 1e-3,
-                    "{kind:?}: {:?} is {d} m from take-off",
-                    o.spec()
-                );
+                let d = parry3d::query::distance(&nalgebra::Isometry3::identity(), &mast, pose, shape.as_ref()).unwrap();
+                assert!(d >= CLEAR_RADIUS - 1e-3, "{kind:?}: {:?} is {d} m from take-off", o.spec());
             }
         }
     }
@@ -634,12 +489,7 @@ mod tests {
     fn world2_has_a_building_above_the_ceiling() {
         let w = World::generate(WorldKind::World2, 1);
         assert!(w.obstacles().iter().any(|o| o.z_range().1 > 15.0));
-        assert!(
-            World::generate(WorldKind::World1, 1)
-                .obstacles()
-                .iter()
-                .all(|o| o.z_range().1 < 13.0)
-        );
+        assert!(World::generate(WorldKind::World1, 1).obstacles().iter().all(|o| o.z_range().1 < 13.0));
     }
 
     #[test]
@@ -662,50 +512,20 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("td3fd-bad-scene-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let cases = [
-            (
-                "unknown.toml",
-                "format_version = 1\nname = \"x\"\ncolour = 3\ngoals = { type = \"circle\", radius = 40.0 }\nobstacles = []\n",
-                "colour",
-            ),
-            (
-                "typo.toml",
-                "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"cylinder\"\ncenter = [1.0, 2.0]\nradius = 1.0\nz_min = 0.0\n",
-                "z_max",
-            ),
-            (
-                "shape.toml",
-                "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"pyramid\"\n",
-                "pyramid",
-            ),
-            (
-                "negative.json",
-                r#"{"format_version":1,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[{"type":"ball","center":[0,0,0],"radius":1.0},{"type":"cylinder","center":[9,0],"radius":-2.0,"z_min":0,"z_max":3}]}"#,
-                "obstacles[1]: cylinder: needs radius > 0",
-            ),
-            (
-                "version.json",
-                r#"{"format_version":7,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[]}"#,
-                "format_version 7",
-            ),
-            (
-                "goals.json",
-                r#"{"format_version":1,"name":"x","goals":{"type":"fixed","points":[]},"obstacles":[]}"#,
-                "goals.points is empty",
-            ),
+            ("unknown.toml", "format_version = 1\nname = \"x\"\ncolour = 3\ngoals = { type = \"circle\", radius = 40.0 }\nobstacles = []\n", "colour"),
+            ("typo.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"cylinder\"\ncenter = [1.0, 2.0]\nradius = 1.0\nz_min = 0.0\n", "z_max"),
+            ("shape.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"pyramid\"\n", "pyramid"),
+            ("negative.json", r#"{"format_version":1,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[{"type":"ball","center":[0,0,0],"radius":1.0},{"type":"cylinder","center":[9,0],"radius":-2.0,"z_min":0,"z_max":3}]}"#, "obstacles[1]: cylinder: needs radius > 0"),
+            ("version.json", r#"{"format_version":7,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[]}"#, "format_version 7"),
+            ("goals.json", r#"{"format_version":1,"name":"x","goals":{"type":"fixed","points":[]},"obstacles":[]}"#, "goals.points is empty"),
             ("syntax.json", r#"{"format_version":1,"name":"x""#, "line 1"),
         ];
         for (file, text, needle) in cases {
             let path = dir.join(file);
             std::fs::write(&path, text).unwrap();
             let message = World::load(&path).unwrap_err().to_string();
-            assert!(
-                message.contains(needle),
-                "{file}: {message:?} should mention {needle:?}"
-            );
-            assert!(
-                message.contains(file),
-                "{file}: {message:?} should name the file"
-            );
+            assert!(message.contains(needle), "{file}: {message:?} should mention {needle:?}");
+            assert!(message.contains(file), "{file}: {message:?} should name the file");
         }
         let missing = World::load(&dir.join("nope.toml")).unwrap_err().to_string();
         assert!(missing.contains("nope.toml"), "{missing}");
@@ -718,12 +538,7 @@ mod tests {
         let mut obj = Vec::new();
         w.write_obj(&mut obj).unwrap();
         let text = String::from_utf8(obj).unwrap();
-        assert_eq!(
-            text.lines()
-                .filter(|l| l.starts_with("o obstacle_"))
-                .count(),
-            w.obstacles().len()
-        );
+        assert_eq!(text.lines().filter(|l| l.starts_with("o obstacle_")).count(), w.obstacles().len());
         let vertices = text.lines().filter(|l| l.starts_with("v ")).count();
         for f in text.lines().filter(|l| l.starts_with("f ")) {
             for idx in f[2..].split(' ') {

@@ -25,62 +25,40 @@ fn register_font() {
 /// Horizontal outline of an obstacle, as a closed polygon.
 fn footprint_polygon(spec: &ObstacleSpec) -> Vec<(f64, f64)> {
     match spec {
-        ObstacleSpec::Box {
-            center,
-            half_extents,
-            yaw_deg,
-        } => {
+        ObstacleSpec::Box { center, half_extents, yaw_deg } => {
             let (s, c) = (yaw_deg.to_radians() as f64).sin_cos();
             [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
                 .iter()
                 .map(|(sx, sy)| {
                     let (x, y) = (sx * half_extents[0] as f64, sy * half_extents[1] as f64);
-                    (
-                        center[0] as f64 + c * x - s * y,
-                        center[1] as f64 + s * x + c * y,
-                    )
+                    (center[0] as f64 + c * x - s * y, center[1] as f64 + s * x + c * y)
                 })
                 .collect()
         }
-        ObstacleSpec::Cylinder { center, radius, .. } => {
-            circle(center[0] as f64, center[1] as f64, *radius as f64)
-        }
-        ObstacleSpec::Ball { center, radius } => {
-            circle(center[0] as f64, center[1] as f64, *radius as f64)
-        }
-        ObstacleSpec::Convex { points } => {
-            hull_2d(points.iter().map(|p| (p[0] as f64, p[1] as f64)).collect())
-        }
+        ObstacleSpec::Cylinder { center, radius, .. } => circle(center[0] as f64, center[1] as f64, *radius as f64),
+        ObstacleSpec::Ball { center, radius } => circle(center[0] as f64, center[1] as f64, *radius as f64),
+        ObstacleSpec::Convex { points } => hull_2d(points.iter().map(|p| (p[0] as f64, p[1] as f64)).collect()),
     }
 }
 
 fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
-    (0..24)
-        .map(|i| {
-            let a = i as f64 / 24.0 * std::f64::consts::TAU;
-            (x + r * a.cos(), y + r * a.sin())
-        })
-        .collect()
+    (0..24).map(|i| {
+        let a = i as f64 / 24.0 * std::f64::consts::TAU;
+        (x + r * a.cos(), y + r * a.sin())
+    })
+    .collect()
 }
 
 /// Andrew's monotone chain.
 fn hull_2d(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
     pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| {
-        (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
-    };
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
     let mut hull: Vec<(f64, f64)> = Vec::new();
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 {
-            Box::new(pts.iter())
-        } else {
-            Box::new(pts.iter().rev())
-        };
+        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
         for &p in iter {
-            while hull.len() >= start + 2
-                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
-            {
+            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
                 hull.pop();
             }
             hull.push(p);
@@ -93,12 +71,7 @@ fn hull_2d(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
 /// Draws `episodes` over `world` seen from above and writes a PNG to `path`.
 /// Obstacles are shaded by height (darker = taller); trajectories are green (success),
 /// red (crash) or orange (timeout); goals are blue crosses.
-pub(crate) fn trajectories(
-    world: &World,
-    episodes: &[EpisodeRecord],
-    title: &str,
-    path: &Path,
-) -> Result<()> {
+pub(crate) fn trajectories(world: &World, episodes: &[EpisodeRecord], title: &str, path: &Path) -> Result<()> {
     register_font();
     let extent = world.extent() as f64 + 5.0;
     let root = BitMapBackend::new(path, (900, 900)).into_drawing_area();
@@ -109,12 +82,7 @@ pub(crate) fn trajectories(
         .x_label_area_size(36)
         .y_label_area_size(44)
         .build_cartesian_2d(-extent..extent, -extent..extent)?;
-    chart
-        .configure_mesh()
-        .x_desc("x (m)")
-        .y_desc("y (m)")
-        .disable_mesh()
-        .draw()?;
+    chart.configure_mesh().x_desc("x (m)").y_desc("y (m)").disable_mesh().draw()?;
 
     let mut obstacles: Vec<_> = world.obstacles().iter().collect();
     // Low ones first so tall ones (and roofs over houses) are drawn on top.
@@ -122,10 +90,7 @@ pub(crate) fn trajectories(
     for o in obstacles {
         let top = o.z_range().1 as f64;
         let shade = (230.0 - (top / 15.0).min(1.5) * 110.0).clamp(40.0, 230.0) as u8;
-        chart.draw_series(std::iter::once(Polygon::new(
-            footprint_polygon(o.spec()),
-            RGBColor(shade, shade, shade).filled(),
-        )))?;
+        chart.draw_series(std::iter::once(Polygon::new(footprint_polygon(o.spec()), RGBColor(shade, shade, shade).filled())))?;
     }
     let goals: Vec<(f64, f64)> = match world.goals() {
         GoalSpec::Circle { radius } => {
@@ -137,24 +102,13 @@ pub(crate) fn trajectories(
                 }),
                 BLUE.mix(0.25).stroke_width(1),
             ))?;
-            episodes
-                .iter()
-                .map(|e| (e.goal[0] as f64, e.goal[1] as f64))
-                .collect()
+            episodes.iter().map(|e| (e.goal[0] as f64, e.goal[1] as f64)).collect()
         }
         GoalSpec::Fixed { points } => points.iter().map(|p| (p[0] as f64, p[1] as f64)).collect(),
     };
-    chart.draw_series(
-        goals
-            .iter()
-            .map(|&(x, y)| Cross::new((x, y), 6, BLUE.stroke_width(2))),
-    )?;
+    chart.draw_series(goals.iter().map(|&(x, y)| Cross::new((x, y), 6, BLUE.stroke_width(2))))?;
 
-    for outcome in [
-        EpisodeOutcome::Success,
-        EpisodeOutcome::Timeout,
-        EpisodeOutcome::Crash,
-    ] {
+    for outcome in [EpisodeOutcome::Success, EpisodeOutcome::Timeout, EpisodeOutcome::Crash] {
         let color = match outcome {
             EpisodeOutcome::Success => RGBColor(20, 150, 40),
             EpisodeOutcome::Crash => RGBColor(210, 30, 30),
@@ -168,27 +122,15 @@ pub(crate) fn trajectories(
             ))?;
             if !labelled {
                 let n = episodes.iter().filter(|x| x.outcome == outcome).count();
-                series
-                    .label(format!("{outcome} ({n})"))
-                    .legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 18, y)], color.stroke_width(3))
-                    });
+                series.label(format!("{outcome} ({n})")).legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(3)));
                 labelled = true;
             }
             if let Some(end) = e.trajectory.last() {
-                chart.draw_series(std::iter::once(Circle::new(
-                    (end.x as f64, end.y as f64),
-                    3,
-                    color.filled(),
-                )))?;
+                chart.draw_series(std::iter::once(Circle::new((end.x as f64, end.y as f64), 3, color.filled())))?;
             }
         }
     }
-    chart.draw_series(std::iter::once(TriangleMarker::new(
-        (0.0, 0.0),
-        8,
-        BLACK.filled(),
-    )))?;
+    chart.draw_series(std::iter::once(TriangleMarker::new((0.0, 0.0), 8, BLACK.filled())))?;
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperRight)
@@ -196,8 +138,7 @@ pub(crate) fn trajectories(
         .border_style(BLACK)
         .label_font(("sans-serif", 16))
         .draw()?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
+    root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -207,14 +148,7 @@ mod tests {
 
     #[test]
     fn hull_of_a_square_with_inner_points() {
-        let hull = hull_2d(vec![
-            (0.0, 0.0),
-            (1.0, 0.0),
-            (0.5, 0.5),
-            (1.0, 1.0),
-            (0.0, 1.0),
-            (0.2, 0.7),
-        ]);
+        let hull = hull_2d(vec![(0.0, 0.0), (1.0, 0.0), (0.5, 0.5), (1.0, 1.0), (0.0, 1.0), (0.2, 0.7)]);
         assert_eq!(hull.len(), 4);
     }
 }

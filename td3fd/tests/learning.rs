@@ -16,8 +16,7 @@ use proto::v1;
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 
 fn success_rate(json: &std::path::Path) -> f64 {
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
     v["success_rate"].as_f64().unwrap()
 }
 
@@ -25,65 +24,20 @@ fn success_rate(json: &std::path::Path) -> f64 {
 async fn imitation_alone_beats_a_random_policy_by_far() {
     let dir = tempfile::tempdir().unwrap();
     let d = |name: &str| dir.path().join(name).display().to_string();
-    assert!(
-        Command::new(TD3FD)
-            .args([
-                "record-demos",
-                "--episodes",
-                "10",
-                "--out",
-                &d("demos.safetensors")
-            ])
-            .status()
-            .unwrap()
-            .success()
-    );
+    assert!(Command::new(TD3FD).args(["record-demos", "--episodes", "10", "--out", &d("demos.safetensors")]).status().unwrap().success());
 
-    let port = |_: ()| {
-        std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port()
-    };
+    let port = |_: ()| std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let (replay_port, learner_port) = (port(()), port(()));
     let log = |name: &str| std::fs::File::create(dir.path().join(name)).unwrap();
     let mut replay = Command::new(TD3FD)
-        .args([
-            "replay-server",
-            "--addr",
-            &format!("127.0.0.1:{replay_port}"),
-            "--metrics-addr",
-            "",
-            "--demos",
-            &d("demos.safetensors"),
-            "--snapshot-interval-s",
-            "0",
-        ])
+        .args(["replay-server", "--addr", &format!("127.0.0.1:{replay_port}"), "--metrics-addr", "", "--demos", &d("demos.safetensors"), "--snapshot-interval-s", "0"])
         .stderr(log("replay.log"))
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
     let mut learner = Command::new(TD3FD)
-        .args([
-            "learner",
-            "--addr",
-            &format!("127.0.0.1:{learner_port}"),
-            "--metrics-addr",
-            "",
-            "--replay",
-            &format!("http://127.0.0.1:{replay_port}"),
-            "--run-dir",
-            &d("run"),
-        ])
-        .args([
-            "--set",
-            "imitation_updates=1500",
-            "--set",
-            "total_timesteps=0",
-            "--set",
-            "threads=2",
-        ])
+        .args(["learner", "--addr", &format!("127.0.0.1:{learner_port}"), "--metrics-addr", "", "--replay", &format!("http://127.0.0.1:{replay_port}"), "--run-dir", &d("run")])
+        .args(["--set", "imitation_updates=1500", "--set", "total_timesteps=0", "--set", "threads=2"])
         .stderr(log("learner.log"))
         .stdout(Stdio::null())
         .spawn()
@@ -94,56 +48,27 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
     loop {
         let status = async {
             let mut c = proto::clients::learner(&url, None).await.ok()?;
-            c.status(v1::StatusRequest {})
-                .await
-                .ok()
-                .map(|r| r.into_inner())
+            c.status(v1::StatusRequest {}).await.ok().map(|r| r.into_inner())
         }
         .await;
         if status.as_ref().is_some_and(|s| s.phase == "finished") {
             break;
         }
-        assert!(
-            Instant::now() < deadline,
-            "imitation did not finish in time: {status:?}"
-        );
+        assert!(Instant::now() < deadline, "imitation did not finish in time: {status:?}");
         tokio::time::sleep(Duration::from_millis(500)).await;
     }
     for p in [&mut learner, &mut replay] {
-        Command::new("kill")
-            .args(["-TERM", &p.id().to_string()])
-            .status()
-            .unwrap();
+        Command::new("kill").args(["-TERM", &p.id().to_string()]).status().unwrap();
         assert!(p.wait().unwrap().success());
     }
 
     let eval = |extra: &[&str], out: &str| {
-        let status = Command::new(TD3FD)
-            .args([
-                "eval",
-                "--world",
-                "world1",
-                "--episodes",
-                "20",
-                "--json",
-                &d(out),
-            ])
-            .args(extra)
-            .stdout(Stdio::null())
-            .status()
-            .unwrap();
+        let status = Command::new(TD3FD).args(["eval", "--world", "world1", "--episodes", "20", "--json", &d(out)]).args(extra).stdout(Stdio::null()).status().unwrap();
         assert!(status.success());
         success_rate(&dir.path().join(out))
     };
     let learned = eval(&["--weights", &d("run/policy.safetensors")], "learned.json");
     let random = eval(&["--policy", "random"], "random.json");
-    eprintln!(
-        "success in world1 over 20 seeds: learned {:.0} %, random {:.0} %",
-        100.0 * learned,
-        100.0 * random
-    );
-    assert!(
-        learned >= 0.25 && learned >= random + 0.20,
-        "learned {learned}, random {random}"
-    );
+    eprintln!("success in world1 over 20 seeds: learned {:.0} %, random {:.0} %", 100.0 * learned, 100.0 * random);
+    assert!(learned >= 0.25 && learned >= random + 0.20, "learned {learned}, random {random}");
 }

@@ -17,10 +17,7 @@ pub fn repo_root() -> PathBuf {
 pub fn venv_python() -> Result<PathBuf> {
     let python = repo_root().join(".venv/bin/python");
     if !python.exists() {
-        bail!(
-            "{} is missing: run scripts/setup.sh first",
-            python.display()
-        );
+        bail!("{} is missing: run scripts/setup.sh first", python.display());
     }
     Ok(python)
 }
@@ -28,18 +25,9 @@ pub fn venv_python() -> Result<PathBuf> {
 /// Runs `code` with the venv's Python and `args` as `sys.argv[1:]`; fails with its stderr.
 pub fn run_python(code: &str, args: &[&str]) -> Result<String> {
     let python = venv_python()?;
-    let out = Command::new(&python)
-        .arg("-c")
-        .arg(code)
-        .args(args)
-        .output()
-        .with_context(|| format!("running {}", python.display()))?;
+    let out = Command::new(&python).arg("-c").arg(code).args(args).output().with_context(|| format!("running {}", python.display()))?;
     if !out.status.success() {
-        bail!(
-            "python failed ({}):\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr)
-        );
+        bail!("python failed ({}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
     }
     Ok(String::from_utf8(out.stdout)?)
 }

@@ -45,22 +45,10 @@ print(json.dumps({
     assert!((v["reward_sum"].as_f64().unwrap() - reward_sum).abs() < 1e-3);
     let py_first: Vec<f64> = serde_json::from_value(v["first_action"].clone()).unwrap();
     let py_first: Vec<f32> = py_first.into_iter().map(|a| a as f32).collect();
-    assert_eq!(
-        py_first,
-        demos.transitions[0].action.to_vec(),
-        "float32 values survive exactly"
-    );
-    let checksum: i64 = demos
-        .transitions
-        .iter()
-        .flat_map(|t| t.observation.depth.iter())
-        .map(|&b| i64::from(b))
-        .sum();
+    assert_eq!(py_first, demos.transitions[0].action.to_vec(), "float32 values survive exactly");
+    let checksum: i64 = demos.transitions.iter().flat_map(|t| t.observation.depth.iter()).map(|&b| i64::from(b)).sum();
     assert_eq!(v["depth_checksum"].as_i64().unwrap(), checksum);
-    assert_eq!(
-        v["terminated"].as_u64().unwrap() as usize,
-        demos.transitions.iter().filter(|t| t.terminated).count()
-    );
+    assert_eq!(v["terminated"].as_u64().unwrap() as usize, demos.transitions.iter().filter(|t| t.terminated).count());
     assert_eq!(v["episodes"], serde_json::json!([0, 1]));
     assert_eq!(v["meta"]["format"], "td3fd-demonstrations");
     assert_eq!(v["meta"]["format_version"], "1");

@@ -62,21 +62,9 @@ fn pytorch_module_gives_the_rust_policys_actions() {
     let state = Tensor::rand([16, 6], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
     let action = tch::no_grad(|| agent.actor().forward(&depth, &state));
     let inputs = dir.join("inputs.safetensors");
-    Tensor::write_safetensors(
-        &[
-            ("depth", &depth),
-            ("state", &state),
-            ("rust_action", &action),
-        ],
-        &inputs,
-    )
-    .unwrap();
+    Tensor::write_safetensors(&[("depth", &depth), ("state", &state), ("rust_action", &action)], &inputs).unwrap();
 
-    let out = tests::run_python(
-        TORCH_MODULE,
-        &[weights.to_str().unwrap(), inputs.to_str().unwrap()],
-    )
-    .unwrap();
+    let out = tests::run_python(TORCH_MODULE, &[weights.to_str().unwrap(), inputs.to_str().unwrap()]).unwrap();
     let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().unwrap()).unwrap();
     let diff = v["max_abs_diff"].as_f64().unwrap();
     assert!(diff < 1e-5, "PyTorch and Rust actions differ by {diff}");

@@ -34,6 +34,19 @@ impl Frame {
     }
 }
 
+/// Makes frames that count towards one buffer's live frames, so that an intake can copy frames
+/// straight out of its wire buffer, outside the replay lock, and hand the buffer finished
+/// [`Stored`] records ([`ReplayBuffer::insert_prepared`]).
+#[derive(Debug, Clone)]
+pub struct FrameMaker(Arc<AtomicUsize>);
+
+impl FrameMaker {
+    /// A frame holding a copy of `bytes`.
+    pub(crate) fn frame(&self, bytes: &[u8]) -> Arc<Frame> {
+        Frame::new(bytes, &self.0)
+    }
+}
+
 impl Drop for Frame {
     fn drop(&mut self) {
         self.counter.fetch_sub(1, Ordering::Relaxed);
@@ -178,16 +191,19 @@ impl ReplayBuffer {
         (self.frames_alive() * DEPTH_FRAME_BYTES) as f64 / self.len() as f64 + small
     }
 
+    /// The maker of frames that count as this buffer's.
+    pub fn frame_maker(&self) -> FrameMaker {
+        FrameMaker(self.frames_alive.clone())
+    }
+
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
     /// stored. Transitions must be validated by the caller (the intake does it).
     pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
-        let (last_frame, acked) = self.writers.entry(writer.to_owned()).or_insert((None, 0));
-        if sequence <= *acked {
-            self.duplicates_total += 1;
-            return Inserted { acked_sequence: *acked, stored: 0, duplicate: true };
+        if let Some(duplicate) = self.duplicate(writer, sequence) {
+            return duplicate;
         }
-        let mut previous = last_frame.take();
-        let mut stored = Vec::with_capacity(transitions.len());
+        let mut previous = self.writers.get(writer).and_then(|w| w.0.clone());
+        let mut records = Vec::with_capacity(transitions.len());
         for t in transitions {
             let depth = match &previous {
                 Some(f) if *f.bytes == *t.observation.depth => f.clone(),
@@ -195,7 +211,7 @@ impl ReplayBuffer {
             };
             let next_depth = Frame::new(&t.next_observation.depth, &self.frames_alive);
             previous = Some(next_depth.clone());
-            stored.push(Stored {
+            records.push(Stored {
                 depth,
                 state: t.observation.state,
                 action: t.action,
@@ -207,13 +223,46 @@ impl ReplayBuffer {
                 is_demo: t.is_demo,
             });
         }
-        let entry = self.writers.get_mut(writer).expect("inserted above");
-        *entry = (previous, sequence);
-        for s in stored {
+        self.store(writer, sequence, records)
+    }
+
+    /// [`insert_batch`](Self::insert_batch) for records whose frames an intake already made with
+    /// [`frame_maker`](Self::frame_maker) (frames within the batch shared by the intake). The
+    /// first record's s is shared with the writer's last s' when the bytes match. Records must
+    /// be validated by the caller.
+    pub(crate) fn insert_prepared(&mut self, writer: &str, sequence: u64, mut records: Vec<Stored>) -> Inserted {
+        if let Some(duplicate) = self.duplicate(writer, sequence) {
+            return duplicate;
+        }
+        if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0)) {
+            if first.depth.bytes == last.bytes {
+                first.depth = last.clone();
+            }
+        }
+        self.store(writer, sequence, records)
+    }
+
+    /// The acknowledgement of a batch at or below `writer`'s stored sequence (counted), or None.
+    fn duplicate(&mut self, writer: &str, sequence: u64) -> Option<Inserted> {
+        let acked = self.acked_sequence(writer);
+        (sequence <= acked).then(|| {
+            self.duplicates_total += 1;
+            Inserted { acked_sequence: acked, stored: 0, duplicate: true }
+        })
+    }
+
+    fn store(&mut self, writer: &str, sequence: u64, records: Vec<Stored>) -> Inserted {
+        let count = records.len();
+        let entry = self.writers.entry(writer.to_owned()).or_insert((None, 0));
+        if let Some(last) = records.last() {
+            entry.0 = Some(last.next_depth.clone());
+        }
+        entry.1 = sequence;
+        for s in records {
             self.push(s);
         }
-        self.inserts_total += transitions.len() as u64;
-        Inserted { acked_sequence: sequence, stored: transitions.len() as u32, duplicate: false }
+        self.inserts_total += count as u64;
+        Inserted { acked_sequence: sequence, stored: count as u32, duplicate: false }
     }
 
     fn push(&mut self, s: Stored) {

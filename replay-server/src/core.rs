@@ -14,7 +14,7 @@ use sim::{DEPTH_FRAME_BYTES, InvalidField, SampleBatch, Transition};
 use tokio::sync::Notify;
 use tracing::info;
 
-use crate::buffer::{DEMO_WRITER, ReplayBuffer};
+use crate::buffer::{DEMO_WRITER, FrameMaker, Inserted, ReplayBuffer, Stored};
 use crate::limiter::{RateLimiter, RateLimiterConfig};
 use crate::snapshot::{self, Counters, Exported, SnapshotError};
 
@@ -202,6 +202,24 @@ impl Replay {
 
     /// Stores a validated batch once the rate limiter admits it (a retry is acknowledged at once).
     pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
+        self.insert_with(&batch.actor_id, batch.sequence, timeout, |buffer| buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions)).await
+    }
+
+    /// [`insert`](Self::insert) for records an intake decoded in place with
+    /// [`frame_maker`](Self::frame_maker) (the iceoryx2 intake): same dedupe, limiter and acks.
+    pub(crate) async fn insert_prepared(&self, actor_id: &str, sequence: u64, records: Vec<Stored>, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
+        let mut records = Some(records);
+        self.insert_with(actor_id, sequence, timeout, |buffer| buffer.insert_prepared(actor_id, sequence, records.take().expect("a batch is stored at most once"))).await
+    }
+
+    /// The maker of frames that count as the buffer's, for intakes that decode in place.
+    pub fn frame_maker(&self) -> FrameMaker {
+        self.lock().buffer.frame_maker()
+    }
+
+    /// Waits (up to the deadline) until the rate limiter admits the batch, then stores it with
+    /// `store`, which runs at most once; a retried sequence is acknowledged at once.
+    async fn insert_with(&self, actor_id: &str, sequence: u64, timeout: Option<Duration>, mut store: impl FnMut(&mut ReplayBuffer) -> Inserted) -> Result<InsertAck, ReplayError> {
         let deadline = tokio::time::Instant::now() + timeout.unwrap_or(self.config.default_timeout);
         loop {
             let notified = self.changed.notified();
@@ -209,13 +227,13 @@ impl Replay {
             notified.as_mut().enable();
             {
                 let mut s = self.lock();
-                let acked = s.buffer.acked_sequence(&batch.actor_id);
-                if batch.sequence <= acked {
-                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                let acked = s.buffer.acked_sequence(actor_id);
+                if sequence <= acked {
+                    let r = store(&mut s.buffer);
                     return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
                 }
                 if s.limiter.can_insert() {
-                    let r = s.buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions);
+                    let r = store(&mut s.buffer);
                     s.limiter.record_inserts(u64::from(r.stored));
                     s.insert_rate.record(u64::from(r.stored));
                     drop(s);

@@ -15,7 +15,7 @@
 //! ```text
 //! batch   := magic "TDSH" · version u16 (1) · id_len u16 · count u32 · reserved u32 ·
 //!            sequence u64 · policy_version u64 · actor_id (id_len bytes, padded to 8) · record*count
-//! record  := flags u8 (1 terminated, 2 truncated, 4 is_demo, 8 s is the previous s') · pad 3 ·
+//! record  := flags u8 (1 terminated, 2 truncated, 4 is_demo, 8 s's frame is the previous s' one) · pad 3 ·
 //!            state f32×6 · action f32×3 · reward f32 · next_state f32×6 ·
 //!            next_depth u8×8000 · [depth u8×8000 unless flag 8]
 //! ```
@@ -27,9 +27,10 @@ use anyhow::{Context, Result, bail};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
 use proto::domain::{InsertAck, InsertBatch};
-use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, InvalidField, Observation, STATE_DIM, Transition};
+use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
 use tracing::{info, warn};
 
+use crate::buffer::{FrameMaker, Stored};
 use crate::core::{Replay, ReplayError};
 
 /// Default iceoryx2 service name of the intake.
@@ -63,16 +64,16 @@ fn padded(n: usize) -> usize {
     n.div_ceil(8) * 8
 }
 
-/// Bytes [`encode`] writes for `batch` (with frames chained where s is the previous s').
+/// Bytes [`encode`] writes for `batch` (a frame chained where s's frame is the previous s' one).
 pub fn encoded_len(batch: &InsertBatch) -> usize {
     let mut len = HEADER + padded(batch.actor_id.len());
-    let mut previous: Option<&Observation> = None;
+    let mut previous: Option<&[u8]> = None;
     for t in &batch.transitions {
         len += META + DEPTH_FRAME_BYTES;
-        if previous != Some(&t.observation) {
+        if previous != Some(t.observation.depth.as_slice()) {
             len += DEPTH_FRAME_BYTES;
         }
-        previous = Some(&t.next_observation);
+        previous = Some(&t.next_observation.depth);
     }
     len
 }
@@ -89,9 +90,9 @@ pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
     w.put(&batch.policy_version.to_le_bytes());
     w.put(batch.actor_id.as_bytes());
     w.pad_to(8);
-    let mut previous: Option<&Observation> = None;
+    let mut previous: Option<&[u8]> = None;
     for t in &batch.transitions {
-        let chained = previous == Some(&t.observation);
+        let chained = previous == Some(t.observation.depth.as_slice());
         let flags = u8::from(t.terminated) | u8::from(t.truncated) << 1 | u8::from(t.is_demo) << 2 | u8::from(chained) << 3;
         w.put(&[flags, 0, 0, 0]);
         for v in t.observation.state.iter().chain(&t.action).chain(std::iter::once(&t.reward)).chain(&t.next_observation.state) {
@@ -101,7 +102,7 @@ pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
         if !chained {
             w.put(&t.observation.depth);
         }
-        previous = Some(&t.next_observation);
+        previous = Some(&t.next_observation.depth);
     }
     debug_assert_eq!(w.at, w.buf.len());
 }
@@ -123,17 +124,41 @@ impl Cursor<'_> {
     }
 }
 
-/// Reads a batch written by [`encode`]; every field is validated, errors name it.
-pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
-    let short = || InvalidField::new("batch", format!("truncated at {} bytes", bytes.len()));
-    let take = |at: usize, n: usize| bytes.get(at..at + n).ok_or_else(short);
+/// One batch read out of shared memory: its frames already copied into the replay's frame
+/// store (each frame once: a chained s shares the previous s'), validated, ready to be stored.
+#[derive(Debug)]
+pub struct ShmBatch {
+    /// Writer identity.
+    pub actor_id: String,
+    /// Per-actor batch sequence.
+    pub sequence: u64,
+    /// Policy version the batch was collected with.
+    pub policy_version: u64,
+    records: Vec<Stored>,
+}
+
+impl ShmBatch {
+    /// Transitions in the batch.
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    /// True for a batch of no transitions.
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+}
+
+/// Reads and validates a batch in the layout above, copying each distinct frame once, straight
+/// from `bytes` into frames made by `frames`. The error names the first bad field.
+pub fn decode(bytes: &[u8], frames: &FrameMaker) -> Result<ShmBatch, InvalidField> {
+    let take = |at: usize, n: usize| bytes.get(at..at + n).ok_or_else(|| InvalidField::new("batch", format!("truncated at byte {at} of {}", bytes.len())));
     if take(0, 4)? != MAGIC {
         return Err(InvalidField::new("batch", "not a td3fd shared-memory batch (bad magic)"));
     }
     let u16_at = |at| take(at, 2).map(|b| u16::from_le_bytes([b[0], b[1]]));
     let u32_at = |at| take(at, 4).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")));
     let u64_at = |at| take(at, 8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
-    let f32_at = |at| take(at, 4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")));
     let version = u16_at(4)?;
     if version != VERSION {
         return Err(InvalidField::new("version", format!("layout version {version} is not {VERSION}")));
@@ -148,44 +173,37 @@ pub fn decode(bytes: &[u8]) -> Result<InsertBatch, InvalidField> {
     let actor_id = std::str::from_utf8(take(HEADER, id_len)?).map_err(|_| InvalidField::new("actor_id", "not UTF-8"))?.to_string();
     proto::convert::validate_actor_id(&actor_id)?;
     let mut at = HEADER + padded(id_len);
-    let mut transitions: Vec<Transition> = Vec::with_capacity(count);
+    let mut records: Vec<Stored> = Vec::with_capacity(count);
     for i in 0..count {
         let field = |e: InvalidField| e.within(&format!("transitions[{i}]"));
-        let flags = take(at, 1).map_err(field)?[0];
+        let meta = take(at, META).map_err(field)?;
+        let flags = meta[0];
         let mut floats = [0f32; STATE_DIM + ACTION_DIM + 1 + STATE_DIM];
-        for (k, v) in floats.iter_mut().enumerate() {
-            *v = f32_at(at + 4 + 4 * k).map_err(field)?;
+        for (v, b) in floats.iter_mut().zip(meta[4..].chunks_exact(4)) {
+            *v = f32::from_le_bytes(b.try_into().expect("4 bytes"));
         }
-        at += META;
-        let next_depth = take(at, DEPTH_FRAME_BYTES).map_err(field)?.to_vec();
-        at += DEPTH_FRAME_BYTES;
-        let depth = if flags & 8 != 0 {
-            transitions.last().map(|p| p.next_observation.depth.clone()).ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
-        } else {
-            let d = take(at, DEPTH_FRAME_BYTES).map_err(field)?.to_vec();
-            at += DEPTH_FRAME_BYTES;
-            d
-        };
         let state: [f32; STATE_DIM] = floats[..STATE_DIM].try_into().expect("state");
         let action: [f32; ACTION_DIM] = floats[STATE_DIM..STATE_DIM + ACTION_DIM].try_into().expect("action");
         let reward = floats[STATE_DIM + ACTION_DIM];
         let next_state: [f32; STATE_DIM] = floats[STATE_DIM + ACTION_DIM + 1..].try_into().expect("next state");
-        let t = Transition {
-            observation: Observation { depth, state },
-            action,
-            reward,
-            next_observation: Observation { depth: next_depth, state: next_state },
-            terminated: flags & 1 != 0,
-            truncated: flags & 2 != 0,
-            is_demo: flags & 4 != 0,
+        let (terminated, truncated, is_demo) = (flags & 1 != 0, flags & 2 != 0, flags & 4 != 0);
+        sim::validate_fields(&state, &action, reward, &next_state, terminated, truncated).map_err(field)?;
+        at += META;
+        let next_bytes = take(at, DEPTH_FRAME_BYTES).map_err(field)?;
+        at += DEPTH_FRAME_BYTES;
+        let depth = if flags & 8 != 0 {
+            records.last().map(|p| p.next_depth.clone()).ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
+        } else {
+            let d = frames.frame(take(at, DEPTH_FRAME_BYTES).map_err(field)?);
+            at += DEPTH_FRAME_BYTES;
+            d
         };
-        t.validate().map_err(field)?;
-        transitions.push(t);
+        records.push(Stored { depth, state, action, reward, next_depth: frames.frame(next_bytes), next_state, terminated, truncated, is_demo });
     }
     if at != bytes.len() {
         return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));
     }
-    Ok(InsertBatch { actor_id, sequence, policy_version, transitions })
+    Ok(ShmBatch { actor_id, sequence, policy_version, records })
 }
 
 type IntakeService = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), ShmAck, ()>;
@@ -212,6 +230,7 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
     let service = open_service(&node, name)?;
     let server = service.server_builder().backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
     info!(service = name, "iceoryx2 intake listening");
+    let frames = replay.frame_maker();
     let mut idle = Duration::from_micros(50);
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         let request = match server.receive() {
@@ -228,13 +247,13 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
             }
         };
         idle = Duration::from_micros(50);
-        let ack = match decode(request.payload()) {
+        let ack = match decode(request.payload(), &frames) {
             Err(field) => {
                 replay.record_reject(&field.field);
                 warn!(%field, "iceoryx2 batch refused");
                 ShmAck { error: 1, ..Default::default() }
             }
-            Ok(batch) => match runtime.block_on(replay.insert(&batch, None)) {
+            Ok(batch) => match runtime.block_on(replay.insert_prepared(&batch.actor_id, batch.sequence, batch.records, None)) {
                 Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored: stored as u32, duplicate: u32::from(duplicate), ..Default::default() },
                 Err(ReplayError::Invalid(field)) => {
                     warn!(%field, "iceoryx2 batch refused");
@@ -410,7 +429,13 @@ impl ShmWriter {
 
 #[cfg(test)]
 mod tests {
+    use sim::Observation;
+
     use super::*;
+
+    fn frames() -> FrameMaker {
+        crate::buffer::ReplayBuffer::new(8, false).frame_maker()
+    }
 
     fn batch() -> InsertBatch {
         let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
@@ -425,7 +450,11 @@ mod tests {
         assert_eq!(len, HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES, "s of steps 2 and 3 ride on the previous s'");
         let mut buf = vec![0u8; len];
         encode(&b, &mut buf);
-        assert_eq!(decode(&buf).unwrap(), b);
+        let decoded = decode(&buf, &frames()).unwrap();
+        assert_eq!((decoded.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
+        let transitions: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
+        assert_eq!(transitions, b.transitions);
+        assert!(Arc::ptr_eq(&decoded.records[1].depth, &decoded.records[0].next_depth), "a chained s is the previous s' frame, not a copy");
     }
 
     #[test]
@@ -433,6 +462,7 @@ mod tests {
         let b = batch();
         let mut buf = vec![0u8; encoded_len(&b)];
         encode(&b, &mut buf);
+        let decode = |bytes: &[u8]| decode(bytes, &frames());
         assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].batch");
         let mut bad = buf.clone();
         bad[0] = b'X';

@@ -67,17 +67,32 @@ impl Transition {
     /// Checks every invariant a stored transition must hold; the error names the first bad field.
     pub fn validate(&self) -> Result<(), InvalidField> {
         self.observation.validate("observation")?;
-        check_finite("action", &self.action)?;
-        if let Some((i, a)) = self.action.iter().enumerate().find(|(_, a)| !(-1.0..=1.0).contains(*a)) {
-            return Err(InvalidField::new("action", format!("entry {i} is {a}, outside [-1, 1]")));
-        }
-        check_finite("reward", &[self.reward])?;
         self.next_observation.validate("next_observation")?;
-        if self.terminated && self.truncated {
-            return Err(InvalidField::new("truncated", "a step cannot be both terminated and truncated"));
-        }
-        Ok(())
+        validate_fields(&self.observation.state, &self.action, self.reward, &self.next_observation.state, self.terminated, self.truncated)
     }
+}
+
+/// The checks of [`Transition::validate`] on everything but the depth frames, for an intake
+/// whose layout fixes the frames' length and that reads them in place.
+pub fn validate_fields(
+    state: &[f32; STATE_DIM],
+    action: &Action,
+    reward: f32,
+    next_state: &[f32; STATE_DIM],
+    terminated: bool,
+    truncated: bool,
+) -> Result<(), InvalidField> {
+    check_finite("observation.state", state)?;
+    check_finite("action", action)?;
+    if let Some((i, a)) = action.iter().enumerate().find(|(_, a)| !(-1.0..=1.0).contains(*a)) {
+        return Err(InvalidField::new("action", format!("entry {i} is {a}, outside [-1, 1]")));
+    }
+    check_finite("reward", &[reward])?;
+    check_finite("next_observation.state", next_state)?;
+    if terminated && truncated {
+        return Err(InvalidField::new("truncated", "a step cannot be both terminated and truncated"));
+    }
+    Ok(())
 }
 
 /// How an episode ended.

@@ -14,18 +14,10 @@ pub struct Args {
     #[arg(long, env = "TD3FD_LEARNER_ADDR", default_value = "127.0.0.1:50052")]
     pub addr: String,
     /// Prometheus metrics address (`/metrics`); empty = off.
-    #[arg(
-        long,
-        env = "TD3FD_LEARNER_METRICS_ADDR",
-        default_value = "127.0.0.1:9152"
-    )]
+    #[arg(long, env = "TD3FD_LEARNER_METRICS_ADDR", default_value = "127.0.0.1:9152")]
     pub metrics_addr: String,
     /// Replay server URL.
-    #[arg(
-        long,
-        env = "TD3FD_REPLAY_URL",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    #[arg(long, env = "TD3FD_REPLAY_URL", default_value = "http://127.0.0.1:50051")]
     pub replay: String,
     /// Run directory: checkpoints (resumed at start), TensorBoard logs, config, latest policy.
     #[arg(long, env = "TD3FD_RUN_DIR", default_value = "runs/learner")]
@@ -35,12 +27,7 @@ pub struct Args {
     pub config: Option<PathBuf>,
     /// Override one configuration key (`--set batch_size=64`); repeatable.
     /// From the environment: `TD3FD_LEARNER_SET="imitation_updates=500 batch_size=64"`.
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TD3FD_LEARNER_SET",
-        value_delimiter = ' '
-    )]
+    #[arg(long = "set", value_name = "KEY=VALUE", env = "TD3FD_LEARNER_SET", value_delimiter = ' ')]
     pub overrides: Vec<String>,
 }
 
@@ -51,23 +38,12 @@ pub fn main(args: Args) -> Result<()> {
 
 async fn serve_args(args: Args) -> Result<()> {
     let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
-    let listener = tokio::net::TcpListener::bind(&args.addr)
-        .await
-        .with_context(|| format!("binding {}", args.addr))?;
+    let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
     let metrics = if args.metrics_addr.is_empty() {
         None
     } else {
-        Some(
-            tokio::net::TcpListener::bind(&args.metrics_addr)
-                .await
-                .with_context(|| format!("binding {}", args.metrics_addr))?,
-        )
+        Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    let options = LearnerOptions {
-        config,
-        replay_url: args.replay,
-        token: proto::auth::token_from_env(),
-        run_dir: args.run_dir,
-    };
+    let options = LearnerOptions { config, replay_url: args.replay, token: proto::auth::token_from_env(), run_dir: args.run_dir };
     crate::train::run(listener, metrics, options, proto::serve::shutdown_signal()).await
 }

@@ -131,89 +131,39 @@ impl TrainConfig {
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<TrainConfig> {
         let mut table = match path {
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("reading config {}", p.display()))?;
-                text.parse::<toml::Table>()
-                    .with_context(|| format!("{} is not valid TOML", p.display()))?
+                let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+                text.parse::<toml::Table>().with_context(|| format!("{} is not valid TOML", p.display()))?
             }
             None => toml::Table::new(),
         };
         for o in overrides.iter().filter(|o| !o.trim().is_empty()) {
-            let (key, value) = o
-                .split_once('=')
-                .with_context(|| format!("override {o:?} is not key=value"))?;
+            let (key, value) = o.split_once('=').with_context(|| format!("override {o:?} is not key=value"))?;
             let value = value.trim();
-            let parsed = format!("v = {value}")
-                .parse::<toml::Table>()
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            let parsed = format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
             table.insert(key.trim().to_string(), parsed);
         }
         let shown = path.map_or("the configuration".to_string(), |p| p.display().to_string());
-        let config: TrainConfig = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| anyhow::anyhow!("{shown}: {}", e.message()))?;
-        config
-            .validate()
-            .with_context(|| format!("{shown} is not usable"))?;
+        let config: TrainConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{shown}: {}", e.message()))?;
+        config.validate().with_context(|| format!("{shown} is not usable"))?;
         Ok(config)
     }
 
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<()> {
-        let positive = [
-            ("batch_size", self.batch_size as f64),
-            ("buffer_size", self.buffer_size as f64),
-            ("learning_rate", self.learning_rate),
-            ("gradient_steps", self.gradient_steps),
-            (
-                "policy_broadcast_interval",
-                self.policy_broadcast_interval as f64,
-            ),
-            ("log_interval", self.log_interval as f64),
-            ("policy_delay", self.policy_delay as f64),
-        ];
+        let positive = [("batch_size", self.batch_size as f64), ("buffer_size", self.buffer_size as f64), ("learning_rate", self.learning_rate), ("gradient_steps", self.gradient_steps), ("policy_broadcast_interval", self.policy_broadcast_interval as f64), ("log_interval", self.log_interval as f64), ("policy_delay", self.policy_delay as f64)];
         for (key, v) in positive {
             ensure!(v.is_finite() && v > 0.0, "{key} must be positive, got {v}");
         }
-        ensure!(
-            (0.0..=1.0).contains(&self.gamma),
-            "gamma must be in [0, 1], got {}",
-            self.gamma
-        );
-        ensure!(
-            self.tau > 0.0 && self.tau <= 1.0,
-            "tau must be in (0, 1], got {}",
-            self.tau
-        );
-        for (key, v) in [
-            ("target_policy_noise", self.target_policy_noise),
-            ("target_noise_clip", self.target_noise_clip),
-            ("action_noise_sigma", self.action_noise_sigma),
-            ("bc_weight", self.bc_weight),
-        ] {
+        ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
+        ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
+        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
-        ensure!(
-            self.batch_size <= proto::domain::MAX_SAMPLE_BATCH,
-            "batch_size must be ≤ {}, got {}",
-            proto::domain::MAX_SAMPLE_BATCH,
-            self.batch_size
-        );
+        ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);
         if self.algorithm == Algorithm::Bc {
-            ensure!(
-                self.imitation_updates > 0,
-                "imitation_updates must be positive for bc (they are all its updates)"
-            );
+            ensure!(self.imitation_updates > 0, "imitation_updates must be positive for bc (they are all its updates)");
         }
-        if !(self.device == "cpu"
-            || self.device == "cuda"
-            || self
-                .device
-                .strip_prefix("cuda:")
-                .is_some_and(|n| n.parse::<usize>().is_ok()))
-        {
+        if !(self.device == "cpu" || self.device == "cuda" || self.device.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok())) {
             bail!("device must be cpu, cuda or cuda:N, got {:?}", self.device);
         }
         Ok(())
@@ -228,11 +178,7 @@ impl TrainConfig {
             target_policy_noise: self.target_policy_noise,
             target_noise_clip: self.target_noise_clip,
             learning_rate: self.learning_rate,
-            bc_weight: if self.algorithm == Algorithm::Td3 {
-                0.0
-            } else {
-                self.bc_weight
-            },
+            bc_weight: if self.algorithm == Algorithm::Td3 { 0.0 } else { self.bc_weight },
             bc_decay_steps: self.bc_decay_steps,
             bc_on_all_transitions: self.bc_on_all_transitions,
         }
@@ -268,17 +214,10 @@ impl TrainConfig {
 
     /// Updates the schedule plans: imitation updates plus one per reinforcement env step.
     pub fn planned_updates(&self) -> u64 {
-        let imitation = if self.algorithm.uses_demonstrations() {
-            self.imitation_updates
-        } else {
-            0
-        };
+        let imitation = if self.algorithm.uses_demonstrations() { self.imitation_updates } else { 0 };
         let reinforcement = match self.algorithm {
             Algorithm::Bc => 0,
-            Algorithm::Td3 => {
-                ((self.total_timesteps.saturating_sub(self.learning_starts)) as f64
-                    * self.gradient_steps) as u64
-            }
+            Algorithm::Td3 => ((self.total_timesteps.saturating_sub(self.learning_starts)) as f64 * self.gradient_steps) as u64,
             Algorithm::Td3fd => (self.total_timesteps as f64 * self.gradient_steps) as u64,
         };
         imitation + reinforcement
@@ -311,14 +250,7 @@ impl Phase {
 
     /// Parses [`Phase::name`].
     pub fn from_name(name: &str) -> Option<Phase> {
-        [
-            Phase::Imitation,
-            Phase::Warmup,
-            Phase::Reinforcement,
-            Phase::Finished,
-        ]
-        .into_iter()
-        .find(|p| p.name() == name)
+        [Phase::Imitation, Phase::Warmup, Phase::Reinforcement, Phase::Finished].into_iter().find(|p| p.name() == name)
     }
 }
 
@@ -329,35 +261,9 @@ mod tests {
     #[test]
     fn defaults_are_the_papers_table() {
         let c = TrainConfig::default();
-        assert_eq!(
-            (
-                c.batch_size,
-                c.buffer_size,
-                c.imitation_updates,
-                c.bc_decay_steps,
-                c.total_timesteps
-            ),
-            (128, 50_000, 5000, 5000, 50_000)
-        );
-        assert_eq!(
-            (
-                c.gamma,
-                c.learning_rate,
-                c.tau,
-                c.bc_weight,
-                c.action_noise_sigma
-            ),
-            (0.99, 3e-4, 0.005, 20.0, 0.1)
-        );
-        assert_eq!(
-            (
-                c.policy_delay,
-                c.target_policy_noise,
-                c.target_noise_clip,
-                c.learning_starts
-            ),
-            (2, 0.2, 0.5, 1000)
-        );
+        assert_eq!((c.batch_size, c.buffer_size, c.imitation_updates, c.bc_decay_steps, c.total_timesteps), (128, 50_000, 5000, 5000, 50_000));
+        assert_eq!((c.gamma, c.learning_rate, c.tau, c.bc_weight, c.action_noise_sigma), (0.99, 3e-4, 0.005, 20.0, 0.1));
+        assert_eq!((c.policy_delay, c.target_policy_noise, c.target_noise_clip, c.learning_starts), (2, 0.2, 0.5, 1000));
     }
 
     #[test]
@@ -365,19 +271,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("run.toml");
         std::fs::write(&path, "algorithm = \"td3\"\nbatch_size = 64\n").unwrap();
-        let c = TrainConfig::load(
-            Some(&path),
-            &[
-                "batch_size=32".into(),
-                "device=cpu".into(),
-                "bc_on_all_transitions=true".into(),
-            ],
-        )
-        .unwrap();
-        assert_eq!(
-            (c.algorithm, c.batch_size, c.bc_on_all_transitions),
-            (Algorithm::Td3, 32, true)
-        );
+        let c = TrainConfig::load(Some(&path), &["batch_size=32".into(), "device=cpu".into(), "bc_on_all_transitions=true".into()]).unwrap();
+        assert_eq!((c.algorithm, c.batch_size, c.bc_on_all_transitions), (Algorithm::Td3, 32, true));
         assert_eq!(c.update_config().bc_weight, 0.0, "td3 has no BC term");
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(back, c);
@@ -385,57 +280,34 @@ mod tests {
         std::fs::write(&path, "batch_sise = 64\n").unwrap();
         let e = format!("{:#}", TrainConfig::load(Some(&path), &[]).unwrap_err());
         assert!(e.contains("batch_sise") && e.contains("run.toml"), "{e}");
-        let e = format!(
-            "{:#}",
-            TrainConfig::load(None, &["gamma=1.5".into()]).unwrap_err()
-        );
+        let e = format!("{:#}", TrainConfig::load(None, &["gamma=1.5".into()]).unwrap_err());
         assert!(e.contains("gamma"), "{e}");
-        let e = format!(
-            "{:#}",
-            TrainConfig::load(None, &["algorithm=ppo".into()]).unwrap_err()
-        );
+        let e = format!("{:#}", TrainConfig::load(None, &["algorithm=ppo".into()]).unwrap_err());
         assert!(e.contains("ppo") || e.contains("algorithm"), "{e}");
     }
 
     #[test]
     fn phases_follow_algorithm_1() {
-        let c = TrainConfig {
-            imitation_updates: 10,
-            total_timesteps: 100,
-            learning_starts: 5,
-            ..Default::default()
-        };
+        let c = TrainConfig { imitation_updates: 10, total_timesteps: 100, learning_starts: 5, ..Default::default() };
         assert_eq!(c.phase(0, 0), Phase::Imitation);
         assert_eq!(c.phase(9, 0), Phase::Imitation);
         assert_eq!(c.phase(10, 0), Phase::Reinforcement);
         assert_eq!(c.phase(500, 100), Phase::Finished);
-        let td3 = TrainConfig {
-            algorithm: Algorithm::Td3,
-            ..c.clone()
-        };
+        let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c.clone() };
         assert_eq!(td3.phase(0, 4), Phase::Warmup);
         assert_eq!(td3.phase(0, 5), Phase::Reinforcement);
-        let bc = TrainConfig {
-            algorithm: Algorithm::Bc,
-            ..c.clone()
-        };
+        let bc = TrainConfig { algorithm: Algorithm::Bc, ..c.clone() };
         assert_eq!(bc.phase(9, 0), Phase::Imitation);
         assert_eq!(bc.phase(10, 0), Phase::Finished);
     }
 
     #[test]
     fn lambda_schedule_at_0_half_n_and_2n() {
-        let c = TrainConfig {
-            bc_decay_steps: 100,
-            ..Default::default()
-        };
+        let c = TrainConfig { bc_decay_steps: 100, ..Default::default() };
         assert_eq!(c.lambda(Phase::Imitation, 0), 1.0);
         let at = |t| c.lambda(Phase::Reinforcement, t);
         assert_eq!((at(0), at(50), at(100), at(200)), (1.0, 0.5, 0.0, 0.0));
-        let td3 = TrainConfig {
-            algorithm: Algorithm::Td3,
-            ..c
-        };
+        let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c };
         assert_eq!(td3.lambda(Phase::Reinforcement, 0), 0.0);
     }
 }

@@ -14,11 +14,7 @@ pub struct Args {
     #[arg(long, env = "TD3FD_REPLAY_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: String,
     /// Prometheus metrics address (`/metrics`); empty = off.
-    #[arg(
-        long,
-        env = "TD3FD_REPLAY_METRICS_ADDR",
-        default_value = "127.0.0.1:9151"
-    )]
+    #[arg(long, env = "TD3FD_REPLAY_METRICS_ADDR", default_value = "127.0.0.1:9151")]
     pub metrics_addr: String,
     /// FIFO capacity in transitions.
     #[arg(long, env = "TD3FD_REPLAY_BUFFER_SIZE", default_value_t = 50_000)]
@@ -58,6 +54,7 @@ pub fn main(args: Args) -> Result<()> {
 }
 
 async fn serve_args(args: Args) -> Result<()> {
+
     let config = ReplayConfig {
         buffer_size: args.buffer_size,
         pin_demos: args.pin_demos,
@@ -68,30 +65,16 @@ async fn serve_args(args: Args) -> Result<()> {
         },
         demos: args.demos,
         snapshot_path: args.snapshot,
-        snapshot_interval: (args.snapshot_interval_s > 0)
-            .then(|| Duration::from_secs(args.snapshot_interval_s)),
+        snapshot_interval: (args.snapshot_interval_s > 0).then(|| Duration::from_secs(args.snapshot_interval_s)),
         seed: args.seed,
         iceoryx2_service: args.iceoryx2,
         ..ReplayConfig::default()
     };
-    let listener = tokio::net::TcpListener::bind(&args.addr)
-        .await
-        .with_context(|| format!("binding {}", args.addr))?;
+    let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
     let metrics = if args.metrics_addr.is_empty() {
         None
     } else {
-        Some(
-            tokio::net::TcpListener::bind(&args.metrics_addr)
-                .await
-                .with_context(|| format!("binding {}", args.metrics_addr))?,
-        )
+        Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    crate::run(
-        listener,
-        metrics,
-        config,
-        proto::auth::token_from_env(),
-        proto::serve::shutdown_signal(),
-    )
-    .await
+    crate::run(listener, metrics, config, proto::auth::token_from_env(), proto::serve::shutdown_signal()).await
 }

@@ -26,14 +26,7 @@ use tracing::{info, warn};
 
 /// Budgets of `--quick`: every phase in a few minutes on a laptop CPU. λ decays over the whole
 /// short reinforcement phase, so the policy keeps what imitation taught it.
-const QUICK: [&str; 6] = [
-    "imitation_updates=1000",
-    "bc_decay_steps=1500",
-    "total_timesteps=1500",
-    "checkpoint_interval=250",
-    "log_interval=20",
-    "policy_broadcast_interval=25",
-];
+const QUICK: [&str; 6] = ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
 
 #[derive(Debug, Args)]
 pub(crate) struct Train {
@@ -95,14 +88,7 @@ impl Proc {
     fn spawn(name: &str, args: Vec<String>, logs: &Path) -> Result<Proc> {
         let log = logs.join(format!("{name}.log"));
         let child = spawn_child(&args, &log)?;
-        Ok(Proc {
-            name: name.to_string(),
-            args,
-            child,
-            log,
-            restarts: 0,
-            next_restart: Instant::now(),
-        })
+        Ok(Proc { name: name.to_string(), args, child, log, restarts: 0, next_restart: Instant::now() })
     }
 
     fn alive(&mut self) -> bool {
@@ -113,9 +99,7 @@ impl Proc {
         if !self.alive() {
             return;
         }
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
         let deadline = Instant::now() + grace;
         while Instant::now() < deadline {
             if !self.alive() {
@@ -131,20 +115,13 @@ impl Proc {
 
 fn spawn_child(args: &[String], log: &Path) -> Result<Child> {
     let exe = std::env::current_exe().context("locating the td3fd executable")?;
-    let file = std::fs::File::options()
-        .create(true)
-        .append(true)
-        .open(log)
-        .with_context(|| format!("opening {}", log.display()))?;
+    let file = std::fs::File::options().create(true).append(true).open(log).with_context(|| format!("opening {}", log.display()))?;
     Command::new(exe)
         .args(args)
         .stdin(Stdio::null())
         .stdout(file.try_clone()?)
         .stderr(file)
-        .env(
-            "RUST_LOG",
-            std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
-        )
+        .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
         .spawn()
         .with_context(|| format!("starting td3fd {}", args.join(" ")))
 }
@@ -156,76 +133,37 @@ fn wait_for_port(port: u16, proc: &mut Proc) -> Result<()> {
             return Ok(());
         }
         if !proc.alive() {
-            bail!(
-                "{} exited during start-up; see {}",
-                proc.name,
-                proc.log.display()
-            );
+            bail!("{} exited during start-up; see {}", proc.name, proc.log.display());
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    bail!(
-        "{} did not listen on port {port} within 120 s; see {}",
-        proc.name,
-        proc.log.display()
-    )
+    bail!("{} did not listen on port {port} within 120 s; see {}", proc.name, proc.log.display())
 }
 
 fn status_line(s: &v1::LearnerStatus) -> String {
     let e = s.episodes.clone().unwrap_or_default();
-    let success = if e.episodes > 0 {
-        format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes)
-    } else {
-        "–".into()
-    };
+    let success = if e.episodes > 0 { format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes) } else { "–".into() };
     format!(
         "{:<13} update {}/{}  λ {:.2}  env steps {}  success {}  {:.1} upd/s  {:.0} steps/s  policy v{}  actors {}",
-        s.phase,
-        s.update_step,
-        s.total_updates_planned,
-        s.bc_lambda,
-        s.env_steps,
-        success,
-        s.updates_per_second,
-        s.env_steps_per_second,
-        s.policy_version,
-        s.connected_actors
+        s.phase, s.update_step, s.total_updates_planned, s.bc_lambda, s.env_steps, success, s.updates_per_second, s.env_steps_per_second, s.policy_version, s.connected_actors
     )
 }
 
 pub(crate) fn train(args: &Train) -> Result<()> {
-    let mut overrides: Vec<String> = if args.quick {
-        QUICK.iter().map(|s| s.to_string()).collect()
-    } else {
-        Vec::new()
-    };
+    let mut overrides: Vec<String> = if args.quick { QUICK.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
     overrides.extend(args.overrides.iter().cloned());
     let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/{}",
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs())
-        ))
-    });
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, config.to_toml())?;
     let world = Arc::new(World::generate(args.world, 0));
     let demo_episodes = args.demo_episodes.unwrap_or(10);
-    let eval_episodes = args
-        .eval_episodes
-        .unwrap_or(if args.quick { 10 } else { 50 });
+    let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = args.world.name(), actors = args.actors, iceoryx2_actors = args.iceoryx2_actors, "starting the local cluster");
 
-    let demos = args.demos.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/demos/{}-{demo_episodes}.safetensors",
-            args.world.name()
-        ))
-    });
+    let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{}-{demo_episodes}.safetensors", args.world.name())));
     if config.algorithm.uses_demonstrations() && !demos.exists() {
         crate::record_demonstrations(&world, demo_episodes, 0, &demos)?;
     }
@@ -233,9 +171,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
         let stop = stop.clone();
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()?;
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         std::thread::spawn(move || {
             rt.block_on(proto::serve::shutdown_signal());
             stop.store(true, std::sync::atomic::Ordering::SeqCst);
@@ -251,10 +187,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         "--addr".into(),
         format!("127.0.0.1:{}", args.replay_port),
         "--metrics-addr".into(),
-        format!(
-            "127.0.0.1:{}",
-            9151 + args.replay_port.saturating_sub(50051)
-        ),
+        format!("127.0.0.1:{}", 9151 + args.replay_port.saturating_sub(50051)),
         "--buffer-size".into(),
         config.buffer_size.to_string(),
         "--samples-per-insert".into(),
@@ -276,10 +209,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         "--addr".into(),
         format!("127.0.0.1:{}", args.learner_port),
         "--metrics-addr".into(),
-        format!(
-            "127.0.0.1:{}",
-            9152 + args.learner_port.saturating_sub(50052)
-        ),
+        format!("127.0.0.1:{}", 9152 + args.learner_port.saturating_sub(50052)),
         "--replay".into(),
         replay_url.clone(),
         "--run-dir".into(),
@@ -295,11 +225,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let mut actors: Vec<Proc> = (0..args.actors + args.iceoryx2_actors)
         .map(|k| {
             let shm = k >= args.actors;
-            let id = if shm {
-                format!("actor-shm-{}", k - args.actors)
-            } else {
-                format!("actor-{k}")
-            };
+            let id = if shm { format!("actor-shm-{}", k - args.actors) } else { format!("actor-{k}") };
             let actor_args = vec![
                 "actor".into(),
                 "--id".into(),
@@ -309,11 +235,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
                 "--learner".into(),
                 learner_url.clone(),
                 "--transport".into(),
-                if shm {
-                    "iceoryx2".into()
-                } else {
-                    "grpc".into()
-                },
+                if shm { "iceoryx2".into() } else { "grpc".into() },
                 "--iceoryx2-service".into(),
                 shm_service.clone(),
                 "--world".into(),
@@ -328,21 +250,11 @@ pub(crate) fn train(args: &Train) -> Result<()> {
             Proc::spawn(&id, actor_args, &logs)
         })
         .collect::<Result<_>>()?;
-    eprintln!(
-        "td3fd: run directory {}; logs in {}; `td3fd status --learner {learner_url}` answers while it runs",
-        run_dir.display(),
-        logs.display()
-    );
+    eprintln!("td3fd: run directory {}; logs in {}; `td3fd status --learner {learner_url}` answers while it runs", run_dir.display(), logs.display());
 
     let bar = ProgressBar::new(config.planned_updates().max(1));
-    bar.set_style(
-        ProgressStyle::with_template("[{elapsed_precise}] [{bar:25}] {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
+    bar.set_style(ProgressStyle::with_template("[{elapsed_precise}] [{bar:25}] {msg}").expect("template").progress_chars("=> "));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let mut client = None;
     let mut last_line = Instant::now() - Duration::from_secs(60);
     let mut outcome: Result<bool> = Ok(false);
@@ -350,11 +262,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         std::thread::sleep(Duration::from_millis(500));
         if !replay.alive() || !learner.alive() {
             let dead = if replay.alive() { &learner } else { &replay };
-            outcome = Err(anyhow::anyhow!(
-                "{} exited; see {}",
-                dead.name,
-                dead.log.display()
-            ));
+            outcome = Err(anyhow::anyhow!("{} exited; see {}", dead.name, dead.log.display()));
             break;
         }
         for a in &mut actors {
@@ -371,17 +279,10 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         }
         let status = rt.block_on(async {
             if client.is_none() {
-                client =
-                    proto::clients::learner(&learner_url, proto::auth::token_from_env().as_deref())
-                        .await
-                        .ok();
+                client = proto::clients::learner(&learner_url, proto::auth::token_from_env().as_deref()).await.ok();
             }
             match client.as_mut() {
-                Some(c) => c
-                    .status(v1::StatusRequest {})
-                    .await
-                    .map(|r| r.into_inner())
-                    .ok(),
+                Some(c) => c.status(v1::StatusRequest {}).await.map(|r| r.into_inner()).ok(),
                 None => None,
             }
         });
@@ -408,18 +309,12 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     drop(rt);
     let finished = outcome.as_ref().is_ok_and(|f| *f);
     for a in &mut actors {
-        let _ = Command::new("kill")
-            .args(["-TERM", &a.child.id().to_string()])
-            .status();
+        let _ = Command::new("kill").args(["-TERM", &a.child.id().to_string()]).status();
     }
     // Stopped mid-run, actors flush what they stepped (the learner still samples, so the rate
     // limiter lets it in). After the last update nothing samples any more: what they still hold
     // is not needed, so they get a short grace.
-    let grace = if finished {
-        Duration::from_secs(5)
-    } else {
-        Duration::from_secs(40)
-    };
+    let grace = if finished { Duration::from_secs(5) } else { Duration::from_secs(40) };
     let deadline = Instant::now() + grace;
     for a in &mut actors {
         a.terminate(deadline.saturating_duration_since(Instant::now()));
@@ -430,18 +325,13 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     if finished {
         evaluate(&world, &run_dir, eval_episodes)?;
     } else {
-        eprintln!(
-            "td3fd: stopped; the run directory {} resumes with `td3fd train --run-dir {}`",
-            run_dir.display(),
-            run_dir.display()
-        );
+        eprintln!("td3fd: stopped; the run directory {} resumes with `td3fd train --run-dir {}`", run_dir.display(), run_dir.display());
     }
     Ok(())
 }
 
 fn evaluate(world: &Arc<World>, run_dir: &Path, episodes: usize) -> Result<()> {
-    let policy =
-        actor::LoadedPolicy::from_file(&run_dir.join("policy.safetensors"), tch::Device::Cpu)?;
+    let policy = actor::LoadedPolicy::from_file(&run_dir.join("policy.safetensors"), tch::Device::Cpu)?;
     let mut policy = actor::NetworkPolicy::new(policy, "td3fd (learned)");
     let mut env = Env::new(world.clone(), EnvConfig::default());
     let bar = ProgressBar::new(episodes as u64);
@@ -455,51 +345,23 @@ fn evaluate(world: &Arc<World>, run_dir: &Path, episodes: usize) -> Result<()> {
         .collect();
     bar.finish_and_clear();
     let report = sim::EvalReport::new(world.name(), "td3fd (learned)", records);
-    let table = format!(
-        "{}\n{}\n",
-        sim::EvalReport::MARKDOWN_HEADER,
-        report.markdown_row()
-    );
+    let table = format!("{}\n{}\n", sim::EvalReport::MARKDOWN_HEADER, report.markdown_row());
     std::fs::write(run_dir.join("eval.md"), &table)?;
-    std::fs::write(
-        run_dir.join("eval.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
-    let title = format!(
-        "learned policy in {}: {:.0} % success over {} episodes",
-        report.world,
-        report.success_rate * 100.0,
-        report.episodes
-    );
-    crate::plot::trajectories(
-        world,
-        &report.records,
-        &title,
-        &run_dir.join("trajectories.png"),
-    )?;
+    std::fs::write(run_dir.join("eval.json"), serde_json::to_string_pretty(&report)?)?;
+    let title = format!("learned policy in {}: {:.0} % success over {} episodes", report.world, report.success_rate * 100.0, report.episodes);
+    crate::plot::trajectories(world, &report.records, &title, &run_dir.join("trajectories.png"))?;
     println!("{table}");
-    eprintln!(
-        "td3fd: finished; evaluation in {}",
-        run_dir.join("eval.md").display()
-    );
+    eprintln!("td3fd: finished; evaluation in {}", run_dir.join("eval.md").display());
     Ok(())
 }
 
 #[derive(Debug, Args)]
 pub(crate) struct Status {
     /// Learner URL.
-    #[arg(
-        long,
-        env = "TD3FD_LEARNER_URL",
-        default_value = "http://127.0.0.1:50052"
-    )]
+    #[arg(long, env = "TD3FD_LEARNER_URL", default_value = "http://127.0.0.1:50052")]
     learner: String,
     /// Replay server URL: its buffer and intake are shown too (empty = leave them out).
-    #[arg(
-        long,
-        env = "TD3FD_REPLAY_URL",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    #[arg(long, env = "TD3FD_REPLAY_URL", default_value = "http://127.0.0.1:50051")]
     replay: String,
     /// Print the status message as JSON (the gRPC message's fields; the replay server's under
     /// "replay", null when it does not answer).
@@ -508,24 +370,12 @@ pub(crate) struct Status {
 }
 
 pub(crate) fn status(args: &Status) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let token = proto::auth::token_from_env();
     let (s, replay) = rt.block_on(async {
-        let mut c = proto::clients::learner(&args.learner, token.as_deref())
-            .await
-            .with_context(|| format!("no learner answers at {}", args.learner))?;
-        let s = c
-            .status(v1::StatusRequest {})
-            .await
-            .with_context(|| format!("status from {}", args.learner))?
-            .into_inner();
-        let replay = if args.replay.is_empty() {
-            None
-        } else {
-            Some(replay_stats(&args.replay, token.as_deref()).await)
-        };
+        let mut c = proto::clients::learner(&args.learner, token.as_deref()).await.with_context(|| format!("no learner answers at {}", args.learner))?;
+        let s = c.status(v1::StatusRequest {}).await.with_context(|| format!("status from {}", args.learner))?.into_inner();
+        let replay = if args.replay.is_empty() { None } else { Some(replay_stats(&args.replay, token.as_deref()).await) };
         anyhow::Ok((s, replay))
     })?;
     if args.json {
@@ -539,20 +389,11 @@ pub(crate) fn status(args: &Status) -> Result<()> {
     }
     let e = s.episodes.clone().unwrap_or_default();
     println!("phase            {} ({})", s.phase, s.algorithm);
-    println!(
-        "update step      {} of {} planned",
-        s.update_step, s.total_updates_planned
-    );
+    println!("update step      {} of {} planned", s.update_step, s.total_updates_planned);
     println!("env steps        {}", s.env_steps);
     println!("λ (BC weight)    {:.4}", s.bc_lambda);
-    println!(
-        "losses           critic {:.4}  actor {:.4}  bc {:.4}  mean Q {:.3}",
-        s.critic_loss, s.actor_loss, s.bc_loss, s.mean_q
-    );
-    println!(
-        "rates            {:.1} updates/s  {:.1} env steps/s",
-        s.updates_per_second, s.env_steps_per_second
-    );
+    println!("losses           critic {:.4}  actor {:.4}  bc {:.4}  mean Q {:.3}", s.critic_loss, s.actor_loss, s.bc_loss, s.mean_q);
+    println!("rates            {:.1} updates/s  {:.1} env steps/s", s.updates_per_second, s.env_steps_per_second);
     println!("policy version   {}", s.policy_version);
     println!(
         "episodes         {} in window (of {} total): success {:.1} %  crash {:.1} %  timeout {:.1} %  mean reward {:.2}",
@@ -565,55 +406,22 @@ pub(crate) fn status(args: &Status) -> Result<()> {
     );
     println!("actors           {} connected", s.connected_actors);
     for a in &s.actors {
-        println!(
-            "  {:<24} policy v{:<6} episodes {:<6}",
-            a.actor_id, a.policy_version, a.episodes
-        );
+        println!("  {:<24} policy v{:<6} episodes {:<6}", a.actor_id, a.policy_version, a.episodes);
     }
     match replay {
         None => {}
-        Some(Err(e)) => println!(
-            "replay           does not answer at {} ({e:#})",
-            args.replay
-        ),
+        Some(Err(e)) => println!("replay           does not answer at {} ({e:#})", args.replay),
         Some(Ok(r)) => {
-            println!(
-                "replay           {} of {} transitions ({} demonstrations{}), {:.0} bytes each",
-                r.size,
-                r.capacity,
-                r.demos_held,
-                if r.demos_pinned { ", pinned" } else { "" },
-                r.bytes_per_transition
-            );
-            println!(
-                "  intake         {:.1} inserts/s from {} writers, {} from actors in all, {} duplicates dropped",
-                r.insert_rate, r.connected_writers, r.actor_inserts_total, r.duplicates_total
-            );
-            println!(
-                "  sampling       {:.1} batches/s, {} in all",
-                r.sample_rate, r.samples_total
-            );
+            let pinned = if r.demos_pinned { ", pinned" } else { "" };
+            println!("replay           {} of {} transitions ({} demonstrations{pinned}), {:.0} bytes each", r.size, r.capacity, r.demos_held, r.bytes_per_transition);
+            println!("  intake         {:.1} inserts/s from {} writers, {} from actors in all, {} duplicates dropped", r.insert_rate, r.connected_writers, r.actor_inserts_total, r.duplicates_total);
+            println!("  sampling       {:.1} batches/s, {} in all", r.sample_rate, r.samples_total);
             if let Some(l) = &r.rate_limiter {
-                let ratio = if l.samples_per_insert > 0.0 {
-                    format!(
-                        "{} samples per insert ± {}",
-                        l.samples_per_insert, l.error_buffer
-                    )
-                } else {
-                    "ratio off".to_string()
-                };
-                println!(
-                    "  rate limiter   min size {}, {ratio}, can sample {}, can insert {}",
-                    l.min_size_to_sample, l.can_sample, l.can_insert
-                );
+                let ratio = if l.samples_per_insert > 0.0 { format!("{} samples per insert ± {}", l.samples_per_insert, l.error_buffer) } else { "ratio off".to_string() };
+                println!("  rate limiter   min size {}, {ratio}, can sample {}, can insert {}", l.min_size_to_sample, l.can_sample, l.can_insert);
             }
-            let rejected: u64 = r.rejects.iter().map(|x| x.count).sum();
-            if rejected > 0 {
-                let reasons: Vec<String> = r
-                    .rejects
-                    .iter()
-                    .map(|x| format!("{} {}", x.count, x.reason))
-                    .collect();
+            if !r.rejects.is_empty() {
+                let reasons: Vec<String> = r.rejects.iter().map(|x| format!("{} {}", x.count, x.reason)).collect();
                 println!("  rejected       {}", reasons.join(", "));
             }
         }

@@ -19,18 +19,11 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use sim::policy::{EvalReport, run_episode};
-use sim::{
-    ClimbThenStraight, Demonstrations, Env, EnvConfig, Expert, Policy, StraightLine, World,
-    WorldKind,
-};
+use sim::{ClimbThenStraight, Demonstrations, Env, EnvConfig, Expert, Policy, StraightLine, World, WorldKind};
 use tracing::info;
 
 #[derive(Debug, Parser)]
-#[command(
-    name = "td3fd",
-    version,
-    about = "TD3 from demonstrations for depth-camera UAV obstacle avoidance"
-)]
+#[command(name = "td3fd", version, about = "TD3 from demonstrations for depth-camera UAV obstacle avoidance")]
 struct Cli {
     /// Log as JSON lines instead of text.
     #[arg(long, global = true)]
@@ -77,10 +70,7 @@ impl WorldArgs {
     fn load(&self) -> Result<World> {
         match &self.scene {
             Some(path) => Ok(World::load(path)?),
-            None => Ok(World::generate(
-                self.world.parse::<WorldKind>()?,
-                self.world_seed,
-            )),
+            None => Ok(World::generate(self.world.parse::<WorldKind>()?, self.world_seed)),
         }
     }
 }
@@ -173,11 +163,9 @@ fn main() -> Result<()> {
 fn progress(len: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
-        ProgressStyle::with_template(
-            "{msg:>12} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, eta {eta} {prefix}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, eta {eta} {prefix}")
+            .expect("valid template")
+            .progress_chars("=> "),
     );
     bar.set_message(what.to_string());
     bar
@@ -185,12 +173,8 @@ fn progress(len: u64, what: &str) -> ProgressBar {
 
 fn record_demos(args: &RecordDemos) -> Result<()> {
     if args.if_missing && args.out.exists() {
-        let demos = Demonstrations::load(&args.out).with_context(|| {
-            format!(
-                "{} exists but is not a demonstration file (delete it to record a new one)",
-                args.out.display()
-            )
-        })?;
+        let demos = Demonstrations::load(&args.out)
+            .with_context(|| format!("{} exists but is not a demonstration file (delete it to record a new one)", args.out.display()))?;
         info!(path = %args.out.display(), transitions = demos.transitions.len(), "demonstrations already recorded");
         return Ok(());
     }
@@ -200,12 +184,7 @@ fn record_demos(args: &RecordDemos) -> Result<()> {
 
 /// Flies the expert for `episodes` episodes (seeds `first_seed`, `first_seed + 1`, …) with a
 /// progress bar and writes the demonstrations to `path` (atomically, parent folders made).
-pub(crate) fn record_demonstrations(
-    world: &Arc<World>,
-    episodes: u64,
-    first_seed: u64,
-    path: &Path,
-) -> Result<()> {
+pub(crate) fn record_demonstrations(world: &Arc<World>, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
     let mut env = Env::new(world.clone(), EnvConfig::default());
     let mut expert = Expert::default();
     let seeds: Vec<u64> = (first_seed..first_seed + episodes).collect();
@@ -221,14 +200,7 @@ pub(crate) fn record_demonstrations(
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     demos.save(path)?;
-    info!(
-        path = %path.display(),
-        world = world.name(),
-        episodes,
-        transitions = demos.transitions.len(),
-        successes,
-        "demonstrations written"
-    );
+    info!(path = %path.display(), world = world.name(), episodes, transitions = demos.transitions.len(), successes, "demonstrations written");
     Ok(())
 }
 
@@ -236,10 +208,7 @@ fn eval(args: &Eval) -> Result<()> {
     let world = Arc::new(args.world.load()?);
     let mut env = Env::new(world.clone(), EnvConfig::default());
     let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
-        (Some(path), _) => Box::new(actor::NetworkPolicy::new(
-            actor::LoadedPolicy::from_file(path, tch::Device::Cpu)?,
-            format!("learned ({})", path.display()),
-        )),
+        (Some(path), _) => Box::new(actor::NetworkPolicy::new(actor::LoadedPolicy::from_file(path, tch::Device::Cpu)?, format!("learned ({})", path.display()))),
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),
         (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
@@ -255,11 +224,7 @@ fn eval(args: &Eval) -> Result<()> {
         .collect();
     bar.finish_and_clear();
     let report = EvalReport::new(world.name(), policy.name(), records);
-    let table = format!(
-        "{}\n{}\n",
-        EvalReport::MARKDOWN_HEADER,
-        report.markdown_row()
-    );
+    let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
     println!("{table}");
     if let Some(path) = &args.markdown {
         write(path, table.as_bytes())?;
@@ -270,13 +235,7 @@ fn eval(args: &Eval) -> Result<()> {
         write(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
     }
     if let Some(path) = &args.plot {
-        let title = format!(
-            "{} in {}: {:.0} % success over {} episodes",
-            report.policy,
-            report.world,
-            report.success_rate * 100.0,
-            report.episodes
-        );
+        let title = format!("{} in {}: {:.0} % success over {} episodes", report.policy, report.world, report.success_rate * 100.0, report.episodes);
         plot::trajectories(&world, &report.records, &title, path)?;
         info!(path = %path.display(), "trajectory plot written");
     }
@@ -288,12 +247,8 @@ fn export_scene(args: &ExportScene) -> Result<()> {
     world.save(&args.out)?;
     info!(path = %args.out.display(), obstacles = world.obstacles().len(), "scene written");
     if let Some(path) = &args.obj {
-        let mut out = std::io::BufWriter::new(
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        );
-        world
-            .write_obj(&mut out)
-            .with_context(|| format!("writing {}", path.display()))?;
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
+        world.write_obj(&mut out).with_context(|| format!("writing {}", path.display()))?;
         info!(path = %path.display(), "mesh written");
     }
     Ok(())

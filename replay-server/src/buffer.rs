@@ -12,25 +12,45 @@
 //! Everything here is synchronous; the service holds it behind a mutex and never across an await.
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition};
 
-/// A depth frame shared by the transitions that contain it; counts itself in and out of
-/// [`FrameCounter`] so the buffer knows how many frames are alive.
+/// A depth frame shared by the transitions that contain it. It counts itself in and out of its
+/// [`FramePool`] (so the buffer knows how many frames are alive) and, when the last transition
+/// holding it goes, hands its allocation back to the pool for the next frame: at capacity every
+/// insert evicts, and reusing the evicted frame's memory saves an allocation and a free per frame.
 #[derive(Debug)]
 pub(crate) struct Frame {
     pub(crate) bytes: Box<[u8]>,
-    counter: Arc<AtomicUsize>,
+    pool: Arc<FramePool>,
 }
 
+/// Live-frame count and the allocations of dropped frames, shared by one buffer's frames.
+#[derive(Debug, Default)]
+pub(crate) struct FramePool {
+    alive: AtomicUsize,
+    free: Mutex<Vec<Box<[u8]>>>,
+}
+
+/// Dropped frames' allocations kept for reuse (8 MiB of 100 × 80 frames).
+const POOLED_FRAMES: usize = 1024;
+
 impl Frame {
-    fn new(bytes: &[u8], counter: &Arc<AtomicUsize>) -> Arc<Frame> {
-        counter.fetch_add(1, Ordering::Relaxed);
-        Arc::new(Frame { bytes: bytes.into(), counter: counter.clone() })
+    fn new(bytes: &[u8], pool: &Arc<FramePool>) -> Arc<Frame> {
+        pool.alive.fetch_add(1, Ordering::Relaxed);
+        let reused = pool.free.lock().unwrap_or_else(std::sync::PoisonError::into_inner).pop();
+        let storage = match reused {
+            Some(mut b) if b.len() == bytes.len() => {
+                b.copy_from_slice(bytes);
+                b
+            }
+            _ => bytes.into(),
+        };
+        Arc::new(Frame { bytes: storage, pool: pool.clone() })
     }
 }
 
@@ -38,7 +58,7 @@ impl Frame {
 /// straight out of its wire buffer, outside the replay lock, and hand the buffer finished
 /// [`Stored`] records ([`ReplayBuffer::insert_prepared`]).
 #[derive(Debug, Clone)]
-pub struct FrameMaker(Arc<AtomicUsize>);
+pub struct FrameMaker(Arc<FramePool>);
 
 impl FrameMaker {
     /// A frame holding a copy of `bytes`.
@@ -49,7 +69,11 @@ impl FrameMaker {
 
 impl Drop for Frame {
     fn drop(&mut self) {
-        self.counter.fetch_sub(1, Ordering::Relaxed);
+        self.pool.alive.fetch_sub(1, Ordering::Relaxed);
+        let mut free = self.pool.free.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if free.len() < POOLED_FRAMES {
+            free.push(std::mem::take(&mut self.bytes));
+        }
     }
 }
 
@@ -109,7 +133,7 @@ pub struct ReplayBuffer {
     /// Per writer: the s' frame of its last stored transition (frame sharing) and its highest
     /// stored sequence (dedupe).
     writers: HashMap<String, (Option<Arc<Frame>>, u64)>,
-    frames_alive: Arc<AtomicUsize>,
+    frames: Arc<FramePool>,
     /// Demonstrations in `ring` (kept as a count so stats never scan the ring).
     demos_in_ring: usize,
     inserts_total: u64,
@@ -125,7 +149,7 @@ impl ReplayBuffer {
             ring: VecDeque::with_capacity(capacity.min(1 << 20)),
             pinned: Vec::new(),
             writers: HashMap::new(),
-            frames_alive: Arc::new(AtomicUsize::new(0)),
+            frames: Arc::default(),
             demos_in_ring: 0,
             inserts_total: 0,
             duplicates_total: 0,
@@ -179,7 +203,7 @@ impl ReplayBuffer {
 
     /// Depth frames alive (shared ones counted once).
     pub fn frames_alive(&self) -> usize {
-        self.frames_alive.load(Ordering::Relaxed)
+        self.frames.alive.load(Ordering::Relaxed)
     }
 
     /// Memory per held transition: its share of frames plus the fixed-size fields.
@@ -193,7 +217,7 @@ impl ReplayBuffer {
 
     /// The maker of frames that count as this buffer's.
     pub fn frame_maker(&self) -> FrameMaker {
-        FrameMaker(self.frames_alive.clone())
+        FrameMaker(self.frames.clone())
     }
 
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
@@ -207,9 +231,9 @@ impl ReplayBuffer {
         for t in transitions {
             let depth = match &previous {
                 Some(f) if *f.bytes == *t.observation.depth => f.clone(),
-                _ => Frame::new(&t.observation.depth, &self.frames_alive),
+                _ => Frame::new(&t.observation.depth, &self.frames),
             };
-            let next_depth = Frame::new(&t.next_observation.depth, &self.frames_alive);
+            let next_depth = Frame::new(&t.next_observation.depth, &self.frames);
             previous = Some(next_depth.clone());
             records.push(Stored {
                 depth,
@@ -339,7 +363,7 @@ impl ReplayBuffer {
         duplicates_total: u64,
     ) -> Self {
         let mut buffer = ReplayBuffer::new(capacity, pin_demos);
-        let frames: Vec<Arc<Frame>> = frames.iter().map(|f| Frame::new(f, &buffer.frames_alive)).collect();
+        let frames: Vec<Arc<Frame>> = frames.iter().map(|f| Frame::new(f, &buffer.frames)).collect();
         for (d, n, f) in transitions {
             buffer.push(Stored {
                 depth: frames[d as usize].clone(),
@@ -395,6 +419,21 @@ pub(crate) mod tests {
                 is_demo,
             })
             .collect()
+    }
+
+    #[test]
+    fn a_dropped_frames_memory_holds_the_next_frame() {
+        let b = ReplayBuffer::new(4, false);
+        let maker = b.frame_maker();
+        let first = maker.frame(&[1u8; DEPTH_FRAME_BYTES]);
+        let address = first.bytes.as_ptr();
+        assert_eq!(b.frames_alive(), 1);
+        drop(first);
+        assert_eq!(b.frames_alive(), 0);
+        let second = maker.frame(&[2u8; DEPTH_FRAME_BYTES]);
+        assert_eq!(second.bytes.as_ptr(), address, "the allocation is reused");
+        assert!(second.bytes.iter().all(|&x| x == 2), "with the new frame's bytes");
+        assert_eq!(b.frames_alive(), 1);
     }
 
     #[test]

@@ -258,10 +258,10 @@ impl ReplayBuffer {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;
         }
-        if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0)) {
-            if first.depth.bytes == last.bytes {
-                first.depth = last.clone();
-            }
+        if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0))
+            && first.depth.bytes == last.bytes
+        {
+            first.depth = last.clone();
         }
         self.store(writer, sequence, records)
     }

@@ -254,7 +254,7 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
                 ShmAck { error: 1, ..Default::default() }
             }
             Ok(batch) => match runtime.block_on(replay.insert_prepared(&batch.actor_id, batch.sequence, batch.records, None)) {
-                Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored: stored as u32, duplicate: u32::from(duplicate), ..Default::default() },
+                Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored, duplicate: u32::from(duplicate), ..Default::default() },
                 Err(ReplayError::Invalid(field)) => {
                     warn!(%field, "iceoryx2 batch refused");
                     ShmAck { error: 1, ..Default::default() }

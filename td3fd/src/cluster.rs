@@ -141,7 +141,7 @@ fn wait_for_port(port: u16, proc: &mut Proc) -> Result<()> {
 }
 
 fn status_line(s: &v1::LearnerStatus) -> String {
-    let e = s.episodes.clone().unwrap_or_default();
+    let e = s.episodes.unwrap_or_default();
     let success = if e.episodes > 0 { format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes) } else { "–".into() };
     format!(
         "{:<13} update {}/{}  λ {:.2}  env steps {}  success {}  {:.1} upd/s  {:.0} steps/s  policy v{}  actors {}",
@@ -387,7 +387,7 @@ pub(crate) fn status(args: &Status) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&value)?);
         return Ok(());
     }
-    let e = s.episodes.clone().unwrap_or_default();
+    let e = s.episodes.unwrap_or_default();
     println!("phase            {} ({})", s.phase, s.algorithm);
     println!("update step      {} of {} planned", s.update_step, s.total_updates_planned);
     println!("env steps        {}", s.env_steps);
@@ -446,7 +446,7 @@ fn replay_json(r: &v1::ReplayStats) -> serde_json::Value {
 }
 
 fn status_json(s: &v1::LearnerStatus) -> serde_json::Value {
-    let e = s.episodes.clone().unwrap_or_default();
+    let e = s.episodes.unwrap_or_default();
     serde_json::json!({
         "phase": s.phase, "algorithm": s.algorithm, "update_step": s.update_step, "env_steps": s.env_steps,
         "bc_lambda": s.bc_lambda, "critic_loss": s.critic_loss, "actor_loss": s.actor_loss, "bc_loss": s.bc_loss,

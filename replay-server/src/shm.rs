@@ -64,22 +64,30 @@ fn padded(n: usize) -> usize {
     n.div_ceil(8) * 8
 }
 
-/// Bytes [`encode`] writes for `batch` (a frame chained where s's frame is the previous s' one).
-pub fn encoded_len(batch: &InsertBatch) -> usize {
-    let mut len = HEADER + padded(batch.actor_id.len());
+/// Which records of `batch` ride on the previous record's s' frame (their s frame has the same
+/// bytes), decided once for both [`encoded_len`] and [`encode`].
+pub fn chained_frames(batch: &InsertBatch) -> Vec<bool> {
     let mut previous: Option<&[u8]> = None;
-    for t in &batch.transitions {
-        len += META + DEPTH_FRAME_BYTES;
-        if previous != Some(t.observation.depth.as_slice()) {
-            len += DEPTH_FRAME_BYTES;
-        }
-        previous = Some(&t.next_observation.depth);
-    }
-    len
+    batch
+        .transitions
+        .iter()
+        .map(|t| {
+            let chained = previous == Some(t.observation.depth.as_slice());
+            previous = Some(&t.next_observation.depth);
+            chained
+        })
+        .collect()
 }
 
-/// Writes `batch` into `out` (exactly [`encoded_len`] bytes).
-pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
+/// Bytes [`encode`] writes for `batch` with `chained` from [`chained_frames`].
+pub fn encoded_len(batch: &InsertBatch, chained: &[bool]) -> usize {
+    let frames = batch.transitions.len() + chained.iter().filter(|c| !**c).count();
+    HEADER + padded(batch.actor_id.len()) + batch.transitions.len() * META + frames * DEPTH_FRAME_BYTES
+}
+
+/// Writes `batch` into `out` (exactly [`encoded_len`] bytes), straight into the loaned
+/// shared-memory slice.
+pub fn encode(batch: &InsertBatch, chained: &[bool], out: &mut [u8]) {
     let mut w = Cursor { buf: out, at: 0 };
     w.put(MAGIC);
     w.put(&VERSION.to_le_bytes());
@@ -90,9 +98,7 @@ pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
     w.put(&batch.policy_version.to_le_bytes());
     w.put(batch.actor_id.as_bytes());
     w.pad_to(8);
-    let mut previous: Option<&[u8]> = None;
-    for t in &batch.transitions {
-        let chained = previous == Some(t.observation.depth.as_slice());
+    for (t, &chained) in batch.transitions.iter().zip(chained) {
         let flags = u8::from(t.terminated) | u8::from(t.truncated) << 1 | u8::from(t.is_demo) << 2 | u8::from(chained) << 3;
         w.put(&[flags, 0, 0, 0]);
         for v in t.observation.state.iter().chain(&t.action).chain(std::iter::once(&t.reward)).chain(&t.next_observation.state) {
@@ -102,7 +108,6 @@ pub fn encode(batch: &InsertBatch, out: &mut [u8]) {
         if !chained {
             w.put(&t.observation.depth);
         }
-        previous = Some(&t.next_observation.depth);
     }
     debug_assert_eq!(w.at, w.buf.len());
 }
@@ -294,7 +299,6 @@ pub struct ShmWriter {
     next_sequence: u64,
     in_flight: std::collections::VecDeque<InFlight>,
     acked_transitions: u64,
-    scratch: Vec<u8>,
 }
 
 impl std::fmt::Debug for ShmWriter {
@@ -309,7 +313,7 @@ impl ShmWriter {
         proto::convert::validate_actor_id(actor_id)?;
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
         let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
-        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0, scratch: Vec::new() })
+        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0 })
     }
 
     /// Transitions the server has acknowledged.
@@ -358,11 +362,10 @@ impl ShmWriter {
         self.connect()?;
         let client = self.client.as_ref().expect("connected");
         let batch = &self.in_flight[index].batch;
-        let len = encoded_len(batch);
-        let request = client.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
-        self.scratch.resize(len, 0);
-        encode(batch, &mut self.scratch);
-        let request = request.write_from_slice(&self.scratch);
+        let chained = chained_frames(batch);
+        let len = encoded_len(batch, &chained);
+        let mut request = client.loan_slice(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
+        encode(batch, &chained, request.payload_mut());
         let pending = request.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
         if pending.number_of_server_connections() == 0 {
             bail!("no replay server is serving {:?}", self.name);
@@ -446,10 +449,12 @@ mod tests {
     #[test]
     fn layout_round_trip_chains_frames() {
         let b = batch();
-        let len = encoded_len(&b);
-        assert_eq!(len, HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES, "s of steps 2 and 3 ride on the previous s'");
+        let chained = chained_frames(&b);
+        assert_eq!(chained, [false, true, true], "s of steps 2 and 3 ride on the previous s'");
+        let len = encoded_len(&b, &chained);
+        assert_eq!(len, HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES);
         let mut buf = vec![0u8; len];
-        encode(&b, &mut buf);
+        encode(&b, &chained, &mut buf);
         let decoded = decode(&buf, &frames()).unwrap();
         assert_eq!((decoded.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
         let transitions: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
@@ -460,8 +465,9 @@ mod tests {
     #[test]
     fn malformed_batches_name_the_field() {
         let b = batch();
-        let mut buf = vec![0u8; encoded_len(&b)];
-        encode(&b, &mut buf);
+        let chained = chained_frames(&b);
+        let mut buf = vec![0u8; encoded_len(&b, &chained)];
+        encode(&b, &chained, &mut buf);
         let decode = |bytes: &[u8]| decode(bytes, &frames());
         assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].batch");
         let mut bad = buf.clone();

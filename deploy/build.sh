@@ -6,7 +6,8 @@
 #      --binaries DIR names a folder that holds them already (a test build, say);
 #   3. a build context in target/docker-context: the binaries and the libtorch libraries the td3fd
 #      binary loads (found with ldd, nothing else from the venv);
-#   4. the images td3fd-replay-server:$TAG and td3fd:$TAG (TAG: $TD3FD_IMAGE_TAG, default latest);
+#   4. the images td3fd-replay-server:$TAG and td3fd:$TAG (TAG: --tag, or $TD3FD_IMAGE_TAG, or
+#      latest);
 #   5. deploy/.env with a random TD3FD_TOKEN for the compose file, unless it exists.
 # Then: cd deploy && docker compose up -d   (or docker-compose up -d)
 set -euo pipefail
@@ -21,12 +22,12 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --binaries) binaries=${2:?--binaries needs a folder}; shift 2 ;;
     --tag) tag=${2:?--tag needs a tag}; shift 2 ;;
-    -h|--help) sed -n '2,13p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    -h|--help) sed -n '2,12p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) echo "[build] error: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 
-base=${TD3FD_BASE_IMAGE_RESOLVED:-$("$deploy/base-image.sh")}
+base=$("$deploy/base-image.sh")
 
 if [ -z "$binaries" ]; then
   say "cargo build --release (td3fd, replay-server, td3fd-health)"

@@ -43,17 +43,17 @@ spec:
         # Records the expert's demonstrations into the volume on first start only.
         - name: demos
           image: td3fd
-          args: ["record-demos", "--if-missing", "--world=$(TD3FD_WORLD)", "--episodes=$(TD3FD_DEMO_EPISODES)", "--out=/data/demos/demos.safetensors"]
+          args: ["record-demos", "--if-missing", "--world=$(TD3FD_WORLD)", "--episodes=$(TD3FD_DEMO_EPISODES)", "--out=/data/store/demos.safetensors"]
           envFrom:
             - configMapRef: {name: td3fd-config}
           volumeMounts:
-            - {name: data, mountPath: /data/demos, subPath: demos}
+            - {name: data, mountPath: /data/store}
           resources:
             requests: {cpu: "1", memory: 512Mi}
       containers:
         - name: replay-server
           image: td3fd-replay-server
-          args: ["--demos=/data/demos/demos.safetensors", "--snapshot=/data/replay/replay.snapshot"]
+          args: ["--demos=/data/store/demos.safetensors", "--snapshot=/data/store/replay.snapshot"]
           env:
             - name: TD3FD_SAMPLES_PER_INSERT
               valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_SAMPLES_PER_INSERT}}
@@ -71,9 +71,9 @@ spec:
             initialDelaySeconds: 120
             periodSeconds: 10
             failureThreshold: 6
+          # One volume for both files (fsGroup makes it the td3fd user's).
           volumeMounts:
-            - {name: data, mountPath: /data/demos, subPath: demos, readOnly: true}
-            - {name: data, mountPath: /data/replay, subPath: replay}
+            - {name: data, mountPath: /data/store}
           resources:
             # 50 000 transitions of one 100 x 80 frame each, and the snapshot being written.
             requests: {cpu: "1", memory: 2Gi}

@@ -44,31 +44,15 @@ async fn probe_exit_status_follows_the_health_service() {
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
 
-    let (code, out) = probe(vec![
-        url.clone(),
-        "--service".into(),
-        "td3fd.v1.ReplayService".into(),
-    ])
-    .await;
-    assert_eq!(code, 0, "{out}");
-    assert!(out.contains("SERVING"), "{out}");
-
-    let (code, out) = probe(vec![
-        url.clone(),
-        "--service".into(),
-        "td3fd.v1.LearnerService".into(),
-    ])
-    .await;
-    assert_eq!(code, 1, "{out}");
-    assert!(out.contains("NOT_SERVING"), "{out}");
-
-    let (code, out) = probe(vec![
-        url.clone(),
-        "--service".into(),
-        "no.such.Service".into(),
-    ])
-    .await;
-    assert_eq!(code, 1, "{out}");
+    for (service, code, shown) in [
+        ("td3fd.v1.ReplayService", 0, "SERVING"),
+        ("td3fd.v1.LearnerService", 1, "NOT_SERVING"),
+        ("no.such.Service", 1, "health check failed"),
+    ] {
+        let (exit, out) = probe(vec![url.clone(), "--service".into(), service.into()]).await;
+        assert_eq!(exit, code, "{service}: {out}");
+        assert!(out.contains(shown), "{service}: {out}");
+    }
 
     let closed = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()

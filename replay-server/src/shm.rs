@@ -142,18 +142,6 @@ pub struct ShmBatch {
     records: Vec<Stored>,
 }
 
-impl ShmBatch {
-    /// Transitions in the batch.
-    pub fn len(&self) -> usize {
-        self.records.len()
-    }
-
-    /// True for a batch of no transitions.
-    pub fn is_empty(&self) -> bool {
-        self.records.is_empty()
-    }
-}
-
 /// Reads and validates a batch in the layout above, copying each distinct frame once, straight
 /// from `bytes` into frames made by `frames`. The error names the first bad field.
 pub fn decode(bytes: &[u8], frames: &FrameMaker) -> Result<ShmBatch, InvalidField> {

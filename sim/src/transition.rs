@@ -34,13 +34,18 @@ pub struct Observation {
 impl Observation {
     /// Checks the frame size and that every state entry is finite; `field` prefixes the error.
     pub fn validate(&self, field: &str) -> Result<(), InvalidField> {
+        self.validate_depth(field)?;
+        check_finite(&format!("{field}.state"), &self.state)
+    }
+
+    fn validate_depth(&self, field: &str) -> Result<(), InvalidField> {
         if self.depth.len() != DEPTH_FRAME_BYTES {
             return Err(InvalidField::new(
                 format!("{field}.depth"),
                 format!("expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}", self.depth.len()),
             ));
         }
-        check_finite(&format!("{field}.state"), &self.state)
+        Ok(())
     }
 }
 
@@ -66,8 +71,8 @@ pub struct Transition {
 impl Transition {
     /// Checks every invariant a stored transition must hold; the error names the first bad field.
     pub fn validate(&self) -> Result<(), InvalidField> {
-        self.observation.validate("observation")?;
-        self.next_observation.validate("next_observation")?;
+        self.observation.validate_depth("observation")?;
+        self.next_observation.validate_depth("next_observation")?;
         validate_fields(&self.observation.state, &self.action, self.reward, &self.next_observation.state, self.terminated, self.truncated)
     }
 }

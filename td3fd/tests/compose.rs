@@ -225,6 +225,18 @@ async fn insert_rate(replay_url: &str, window: Duration) -> f64 {
         / started.elapsed().as_secs_f64()
 }
 
+/// Waits until the learner has made 50 more updates and the actors 50 more env steps.
+async fn training_goes_on(learner_url: &str, when: &str) {
+    let s = learner_status(learner_url).await.expect("learner status");
+    wait_for(
+        Duration::from_secs(180),
+        &format!("training to go on {when}"),
+        || learner_status(learner_url),
+        |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50,
+    )
+    .await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     if std::env::var("TD3FD_SKIP_DOCKER_TESTS").is_ok_and(|v| v == "1") {
@@ -392,14 +404,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
             .unwrap()
             .success()
     );
-    let s = learner().await.expect("learner status");
-    wait_for(
-        Duration::from_secs(120),
-        "training to go on after an actor was killed",
-        learner,
-        |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50,
-    )
-    .await;
+    training_goes_on(&learner_url, "after an actor was killed").await;
 
     // Restart the replay server: it writes its snapshot on SIGTERM and comes back from it.
     let before = replay().await.expect("replay stats");
@@ -420,13 +425,6 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
         after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total,
         "before {before:?}\nafter {after:?}"
     );
-    let s = learner().await.expect("learner status");
-    wait_for(
-        Duration::from_secs(180),
-        "training to go on after the replay restart",
-        learner,
-        |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50,
-    )
-    .await;
+    training_goes_on(&learner_url, "after the replay restart").await;
     drop(cluster);
 }

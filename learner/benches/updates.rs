@@ -8,6 +8,10 @@
 //! and the actor step with the Polyak update (every `policy_delay` = 2 updates, so its time is
 //! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300) and
 //! `BENCH_THREADS` (default 2); `BENCH_DEVICE=cuda` times ours on a GPU.
+//!
+//! Ours runs with the allocator settings the learner makes at start-up
+//! ([`learner::memory::keep_freed_memory`]); SB3 runs twice, as installed and with the same
+//! settings given through `GLIBC_TUNABLES`, so the table shows what they contribute.
 
 use std::process::Command;
 use std::time::Instant;
@@ -93,11 +97,17 @@ fn ours(updates: usize, threads: i32, device: tch::Device) -> Split {
     Split { sample_ms: 1e3 * sample / n, critic_ms: 1e3 * critic / n, actor_ms: 1e3 * actor / actor_steps.max(1) as f64, updates_per_second: n / total }
 }
 
-fn sb3(updates: usize, threads: i32) -> Option<Split> {
+/// SB3's numbers; `tunables` gives it the allocator settings our learner makes for itself.
+fn sb3(updates: usize, threads: i32, tunables: bool) -> Option<Split> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv/bin/python");
     let script = root.join("bench/peers/sb3_td3.py");
-    let out = Command::new(&python).arg(&script).args(["--updates", &updates.to_string(), "--threads", &threads.to_string(), "--fill", &FILL.to_string()]).output().ok()?;
+    let mut command = Command::new(&python);
+    command.arg(&script).args(["--updates", &updates.to_string(), "--threads", &threads.to_string(), "--fill", &FILL.to_string()]);
+    if tunables {
+        command.env("GLIBC_TUNABLES", learner::memory::GLIBC_TUNABLES);
+    }
+    let out = command.output().ok()?;
     if !out.status.success() {
         eprintln!("SB3 peer failed (run scripts/setup-peers.sh):\n{}", String::from_utf8_lossy(&out.stderr));
         return None;
@@ -121,7 +131,11 @@ fn main() {
         Ok("cuda") => tch::Device::Cuda(0),
         _ => tch::Device::Cpu,
     };
-    let peer = if device == tch::Device::Cpu { sb3(updates, threads) } else { None };
+    // What the learner binary does at start-up (`learner::memory`).
+    learner::memory::keep_freed_memory();
+    let cpu = device == tch::Device::Cpu;
+    let peer = if cpu { sb3(updates, threads, false) } else { None };
+    let peer_tuned = if cpu { sb3(updates, threads, true) } else { None };
     let us = ours(updates, threads, device);
     println!("| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |");
     println!("|---|---|---|---|---|");
@@ -129,7 +143,15 @@ fn main() {
     row("td3fd (tch)", &us);
     if let Some(p) = &peer {
         row("Stable-Baselines3 TD3", p);
+    }
+    if let Some(p) = &peer_tuned {
+        row("Stable-Baselines3 TD3, our allocator settings (GLIBC_TUNABLES)", p);
+    }
+    if let Some(p) = &peer {
         println!("ratio: {:.2}x", us.updates_per_second / p.updates_per_second);
+    }
+    if let Some(p) = &peer_tuned {
+        println!("ratio against SB3 with our allocator settings: {:.2}x", us.updates_per_second / p.updates_per_second);
     }
     println!(
         "{}",
@@ -137,7 +159,9 @@ fn main() {
             "updates": updates, "threads": threads, "device": format!("{device:?}"),
             "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms},
             "sb3": peer.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
+            "sb3_allocator_settings": peer_tuned.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
             "ratio": peer.map(|p| us.updates_per_second / p.updates_per_second),
+            "ratio_allocator_settings": peer_tuned.map(|p| us.updates_per_second / p.updates_per_second),
         })
     );
 }

@@ -12,6 +12,8 @@
 
 use tch::{Kind, Tensor, nn};
 
+use crate::flat::FlatParameters;
+
 /// First-moment decay β₁.
 pub const BETA1: f64 = 0.9;
 /// Second-moment decay β₂.
@@ -19,37 +21,31 @@ pub const BETA2: f64 = 0.999;
 /// ε added to the denominator.
 pub const EPS: f64 = 1e-8;
 
-/// One Adam optimiser over the trainable variables of one var store.
+/// One Adam optimiser over every variable of one var store, packed into one buffer
+/// ([`FlatParameters`]): a step is eight element-wise operations on the whole store.
 pub struct Adam {
     learning_rate: f64,
     step: u64,
-    /// (name, parameter, m, v), sorted by name.
-    slots: Vec<Slot>,
-}
-
-struct Slot {
-    name: String,
-    param: Tensor,
+    parameters: FlatParameters,
+    /// m and v, laid out like the parameter buffer.
     exp_avg: Tensor,
     exp_avg_sq: Tensor,
 }
 
 impl std::fmt::Debug for Adam {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Adam").field("learning_rate", &self.learning_rate).field("step", &self.step).field("parameters", &self.slots.len()).finish()
+        f.debug_struct("Adam").field("learning_rate", &self.learning_rate).field("step", &self.step).field("parameters", &self.parameters).finish()
     }
 }
 
 impl Adam {
-    /// An optimiser for every variable of `vs`, with zero moments.
+    /// An optimiser for every variable of `vs`, with zero moments. Packs the store's variables
+    /// into one buffer ([`FlatParameters::pack`]).
     pub fn new(vs: &nn::VarStore, learning_rate: f64) -> Adam {
-        let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-        variables.sort_by(|a, b| a.0.cmp(&b.0));
-        let slots = variables
-            .into_iter()
-            .map(|(name, param)| Slot { exp_avg: param.zeros_like(), exp_avg_sq: param.zeros_like(), name, param })
-            .collect();
-        Adam { learning_rate, step: 0, slots }
+        let parameters = FlatParameters::pack(vs);
+        let exp_avg = parameters.buffer().zeros_like();
+        let exp_avg_sq = parameters.buffer().zeros_like();
+        Adam { learning_rate, step: 0, parameters, exp_avg, exp_avg_sq }
     }
 
     /// Steps taken.
@@ -57,38 +53,31 @@ impl Adam {
         self.step
     }
 
-    /// Clears every parameter's gradient.
-    pub fn zero_grad(&mut self) {
-        for slot in &mut self.slots {
-            slot.param.zero_grad();
-        }
+    /// The parameters this optimiser moves.
+    pub fn parameters(&self) -> &FlatParameters {
+        &self.parameters
     }
 
-    /// Zeroes the gradients, back-propagates `loss` and takes one step.
+    /// Back-propagates `loss` to the parameters and takes one step. Every loss of this crate
+    /// reaches every parameter of its store; one that did not would get a zero gradient (and
+    /// still move by its momentum), where `torch.optim.Adam` would leave it.
     pub fn backward_step(&mut self, loss: &Tensor) {
-        self.zero_grad();
-        loss.backward();
-        self.step();
+        let gradient = self.parameters.gradient(loss);
+        self.step(&gradient);
     }
 
-    /// One Adam step with the gradients the parameters hold (parameters without one are left).
-    pub fn step(&mut self) {
+    /// One Adam step with `gradient`, laid out like the parameter buffer.
+    pub fn step(&mut self, gradient: &Tensor) {
         self.step += 1;
         let t = self.step as f64;
         let step_size = self.learning_rate / (1.0 - BETA1.powf(t));
         let bias_correction2_sqrt = (1.0 - BETA2.powf(t)).sqrt();
         tch::no_grad(|| {
-            for slot in &mut self.slots {
-                let grad = slot.param.grad();
-                if !grad.defined() {
-                    continue;
-                }
-                let _ = slot.exp_avg.lerp_(&grad, 1.0 - BETA1);
-                let _ = slot.exp_avg_sq.lerp_(&grad.square(), 1.0 - BETA2);
-                let mut denom = slot.exp_avg_sq.sqrt();
-                let _ = denom.g_div_scalar_(bias_correction2_sqrt).g_add_scalar_(EPS);
-                let _ = slot.param.addcdiv_(&(&slot.exp_avg * -step_size), &denom);
-            }
+            let _ = self.exp_avg.lerp_(gradient, 1.0 - BETA1);
+            let _ = self.exp_avg_sq.lerp_(&gradient.square(), 1.0 - BETA2);
+            let mut denom = self.exp_avg_sq.sqrt();
+            let _ = denom.g_div_scalar_(bias_correction2_sqrt).g_add_scalar_(EPS);
+            let _ = self.parameters.buffer().shallow_clone().addcdiv_(&(&self.exp_avg * -step_size), &denom);
         });
     }
 
@@ -96,9 +85,9 @@ impl Adam {
     /// `<prefix>.step` (a 1-element i64 tensor).
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = vec![(format!("{prefix}.step"), Tensor::from_slice(&[self.step as i64]))];
-        for slot in &self.slots {
-            out.push((format!("{prefix}.{}.exp_avg", slot.name), slot.exp_avg.shallow_clone()));
-            out.push((format!("{prefix}.{}.exp_avg_sq", slot.name), slot.exp_avg_sq.shallow_clone()));
+        for ((name, m), (_, v)) in self.parameters.split(&self.exp_avg).zip(self.parameters.split(&self.exp_avg_sq)) {
+            out.push((format!("{prefix}.{name}.exp_avg"), m));
+            out.push((format!("{prefix}.{name}.exp_avg_sq"), v));
         }
         out
     }
@@ -106,18 +95,25 @@ impl Adam {
     /// Restores the state written by [`Adam::state`]; `get` looks a tensor up by name.
     pub fn load_state(&mut self, prefix: &str, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
         let step = get(&format!("{prefix}.step"))?;
-        self.step = u64::try_from(step.to_kind(Kind::Int64).int64_value(&[0])).map_err(|_| anyhow::anyhow!("{prefix}.step is negative"))?;
-        tch::no_grad(|| {
-            for slot in &mut self.slots {
-                for (suffix, target) in [("exp_avg", &mut slot.exp_avg), ("exp_avg_sq", &mut slot.exp_avg_sq)] {
-                    let name = format!("{prefix}.{}.{suffix}", slot.name);
-                    let value = get(&name)?;
-                    anyhow::ensure!(value.size() == target.size(), "{name} has shape {:?}, expected {:?}", value.size(), target.size());
-                    target.copy_(&value.to_device(target.device()));
-                }
+        let step = u64::try_from(step.to_kind(Kind::Int64).int64_value(&[0])).map_err(|_| anyhow::anyhow!("{prefix}.step is negative"))?;
+        // Everything is read and checked before anything is written: a bad checkpoint leaves
+        // the optimiser as it was.
+        let mut values = Vec::new();
+        for (suffix, moments) in [("exp_avg", &self.exp_avg), ("exp_avg_sq", &self.exp_avg_sq)] {
+            for (name, target) in self.parameters.split(moments) {
+                let full = format!("{prefix}.{name}.{suffix}");
+                let value = get(&full)?;
+                anyhow::ensure!(value.size() == target.size(), "{full} has shape {:?}, expected {:?}", value.size(), target.size());
+                values.push((target, value));
             }
-            Ok(())
-        })
+        }
+        tch::no_grad(|| {
+            for (mut target, value) in values {
+                target.copy_(&value.to_device(target.device()));
+            }
+        });
+        self.step = step;
+        Ok(())
     }
 }
 

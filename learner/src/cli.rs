@@ -33,6 +33,10 @@ pub struct Args {
 
 /// Runs the learner until SIGTERM or Ctrl-C (logging is the caller's).
 pub fn main(args: Args) -> Result<()> {
+    // Before any thread starts (see the function).
+    if !crate::memory::keep_freed_memory() {
+        tracing::warn!("the C allocator refused the memory settings; updates will be slower");
+    }
     tokio::runtime::Runtime::new()?.block_on(serve_args(args))
 }
 

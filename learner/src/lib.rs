@@ -4,10 +4,12 @@
 //! - [`td3fd`]: the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
 //!   term, Polyak targets), and the BC baseline's update.
 //! - [`adam`]: Adam with readable state (checkpoints hold the moments).
+//! - [`flat`]: a store's parameters packed into one buffer (Adam and Polyak averaging in a few operations).
 //! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
 //! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
 //! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
 //! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
+//! - [`memory`]: allocator settings that keep freed tensor memory for the next update.
 //! - [`cli`]: the command line (the binary and `td3fd learner`).
 //! - [`train`]: the learner process: sampler, trainer thread, checkpoints, resume.
 
@@ -15,6 +17,8 @@ pub mod adam;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;
+pub mod flat;
+pub mod memory;
 pub mod networks;
 pub mod scalars;
 pub mod service;

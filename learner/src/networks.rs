@@ -60,11 +60,42 @@ impl DepthEncoder {
 
     /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1]; `state`: `[B, STATE_DIM]` float.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
-        let x = if depth.kind() == Kind::Uint8 { depth.to_kind(Kind::Float) / 255.0 } else { depth.shallow_clone() };
-        let x = x.apply(&self.conv1).relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
+        let x = normalised(depth).apply(&self.conv1).relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
         let x = x.flatten(1, -1).apply(&self.fc).relu();
         Tensor::cat(&[x, state.shallow_clone()], 1)
     }
+
+    /// What [`DepthEncoder::forward`] of each encoder gives on the same input, in one pass:
+    /// their first convolutions as one convolution with all their filters, the next two as
+    /// grouped convolutions (group i = encoder i), the fully connected layers as one batched
+    /// matrix product. The same arithmetic as separate passes, in fewer and wider libtorch calls,
+    /// which oneDNN runs faster; gradients reach each encoder's own parameters.
+    pub fn forward_together(encoders: &[&DepthEncoder], depth: &Tensor, state: &Tensor) -> Vec<Tensor> {
+        let k = encoders.len() as i64;
+        let weights = |layer: fn(&DepthEncoder) -> (&Tensor, &Option<Tensor>)| {
+            let (ws, bs): (Vec<&Tensor>, Vec<&Tensor>) =
+                encoders.iter().map(|e| layer(e)).map(|(w, b)| (w, b.as_ref().expect("layers have biases"))).unzip();
+            (ws, bs)
+        };
+        let conv = |x: &Tensor, layer: fn(&DepthEncoder) -> (&Tensor, &Option<Tensor>), stride: i64, groups: i64| {
+            let (ws, bs) = weights(layer);
+            x.conv2d(&Tensor::cat(&ws, 0), Some(Tensor::cat(&bs, 0)), [stride, stride], [0, 0], [1, 1], groups).relu()
+        };
+        let x = conv(&normalised(depth), |e| (&e.conv1.ws, &e.conv1.bs), 4, 1);
+        let x = conv(&x, |e| (&e.conv2.ws, &e.conv2.bs), 2, k);
+        let x = conv(&x, |e| (&e.conv3.ws, &e.conv3.bs), 1, k);
+        // [B, k·16, 6, 9] → [k, B, 864]: encoder i's flattened maps, in `forward`'s order.
+        let batch = x.size()[0];
+        let x = x.reshape([batch, k, CONV_FLAT as i64]).transpose(0, 1);
+        let (ws, bs) = weights(|e| (&e.fc.ws, &e.fc.bs));
+        let features = Tensor::stack(&bs, 0).unsqueeze(1).baddbmm(&x, &Tensor::stack(&ws, 0).transpose(1, 2), 1, 1).relu();
+        features.unbind(0).into_iter().map(|f| Tensor::cat(&[f, state.shallow_clone()], 1)).collect()
+    }
+}
+
+/// Depth as floats in [0, 1]: u8 frames are divided by 255, floats are taken as they are.
+fn normalised(depth: &Tensor) -> Tensor {
+    if depth.kind() == Kind::Uint8 { depth / 255.0 } else { depth.shallow_clone() }
 }
 
 /// Two hidden ReLU layers and a linear head.
@@ -104,7 +135,17 @@ impl Actor {
 
     /// Actions `[B, ACTION_DIM]` for depth `[B, 1, H, W]` and state `[B, STATE_DIM]`.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
-        self.mlp.forward(&self.encoder.forward(depth, state)).tanh()
+        self.action_from_features(&self.encoder.forward(depth, state))
+    }
+
+    /// The depth encoder.
+    pub fn encoder(&self) -> &DepthEncoder {
+        &self.encoder
+    }
+
+    /// The MLP half of [`Actor::forward`], on the encoder's features.
+    pub fn action_from_features(&self, features: &Tensor) -> Tensor {
+        self.mlp.forward(features).tanh()
     }
 }
 
@@ -123,8 +164,17 @@ impl Critic {
 
     /// Q-values `[B, 1]`.
     pub fn forward(&self, depth: &Tensor, state: &Tensor, action: &Tensor) -> Tensor {
-        let features = self.encoder.forward(depth, state);
-        self.mlp.forward(&Tensor::cat(&[features, action.shallow_clone()], 1))
+        self.q_from_features(&self.encoder.forward(depth, state), action)
+    }
+
+    /// The depth encoder (it does not see the action).
+    pub fn encoder(&self) -> &DepthEncoder {
+        &self.encoder
+    }
+
+    /// The MLP half of [`Critic::forward`], on the encoder's features.
+    pub fn q_from_features(&self, features: &Tensor, action: &Tensor) -> Tensor {
+        self.mlp.forward(&Tensor::cat(&[features.shallow_clone(), action.shallow_clone()], 1))
     }
 }
 
@@ -179,6 +229,32 @@ mod tests {
             .collect();
         assert_eq!(names, expected);
         assert_eq!(vs.variables()["actor.encoder.fc.weight"].size(), [DEPTH_FEATURES as i64, CONV_FLAT as i64]);
+    }
+
+    /// One pass through several encoders gives each one's own features and gradients.
+    #[test]
+    fn encoders_together_match_separate_passes() {
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let encoders: Vec<DepthEncoder> = (0..3).map(|i| DepthEncoder::new(&(vs.root() / format!("e{i}")))).collect();
+        let refs: Vec<&DepthEncoder> = encoders.iter().collect();
+        let (depth, state) = random_inputs(6);
+        let together = DepthEncoder::forward_together(&refs, &depth, &state);
+        assert_eq!(together.len(), 3);
+        for (encoder, joint) in encoders.iter().zip(&together) {
+            assert!(joint.allclose(&encoder.forward(&depth, &state), 1e-5, 1e-6, false), "features differ");
+        }
+        // The same loss of all three encoders' features, through the joint and separate passes.
+        let loss_of = |features: Vec<Tensor>| {
+            features.iter().zip([1.0, -2.0, 0.5]).map(|(f, w)| f.square().sum(Kind::Float) * w).fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b)
+        };
+        let params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        let inputs: Vec<&Tensor> = params.iter().map(|(_, p)| p).collect();
+        let joint_grads = Tensor::run_backward(&[loss_of(together)], &inputs, false, false);
+        let separate_grads = Tensor::run_backward(&[loss_of(encoders.iter().map(|e| e.forward(&depth, &state)).collect())], &inputs, false, false);
+        for (((name, _), a), b) in params.iter().zip(&joint_grads).zip(&separate_grads) {
+            assert!(a.allclose(b, 1e-4, 1e-5, false), "gradient of {name} differs");
+        }
     }
 
     /// libtorch works end to end: forward, backward and an Adam step on CPU reduce a loss.

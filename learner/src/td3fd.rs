@@ -15,7 +15,8 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::networks::{Actor, Critic};
+use crate::flat::FlatParameters;
+use crate::networks::{Actor, Critic, DepthEncoder};
 
 /// Hyper-parameters, named as Stable-Baselines3 users know them (paper's values by default).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,11 +109,8 @@ impl Batch {
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
         let (h, w) = (sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64);
-        let normalised = |frames: &[u8]| {
-            let mut x = Tensor::from_slice(frames).reshape([n, 1, h, w]).to(device).to_kind(Kind::Float);
-            let _ = x.g_div_scalar_(255.0);
-            x
-        };
+        // One kernel: dividing the u8 tensor by a float scalar gives floats (type promotion).
+        let normalised = |frames: &[u8]| Tensor::from_slice(frames).reshape([n, 1, h, w]).to(device) / 255.0;
         let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
             depth: normalised(&b.depth),
@@ -159,6 +157,10 @@ pub struct Agent {
     critic2_target: Critic,
     actor_opt: Adam,
     critic_opt: Adam,
+    /// The targets' parameters packed like the optimisers' (same names, same order), so
+    /// Polyak averaging is one operation per store.
+    actor_target_params: FlatParameters,
+    critic_target_params: FlatParameters,
     updates: u64,
 }
 
@@ -187,6 +189,10 @@ impl Agent {
         critic_target_vs.freeze();
         let actor_opt = Adam::new(&actor_vs, config.learning_rate);
         let critic_opt = Adam::new(&critic_vs, config.learning_rate);
+        let actor_target_params = FlatParameters::pack(&actor_target_vs);
+        let critic_target_params = FlatParameters::pack(&critic_target_vs);
+        debug_assert_eq!(actor_target_params.names(), actor_opt.parameters().names());
+        debug_assert_eq!(critic_target_params.names(), critic_opt.parameters().names());
         Ok(Agent {
             config,
             actor_vs,
@@ -201,6 +207,8 @@ impl Agent {
             critic2_target,
             actor_opt,
             critic_opt,
+            actor_target_params,
+            critic_target_params,
             updates: 0,
         })
     }
@@ -232,16 +240,23 @@ impl Agent {
     /// Counts as an update.
     pub fn critic_step(&mut self, batch: &Batch) -> Losses {
         let c = self.config;
+        // The three target networks see the same s', and the two critics the same s: each
+        // group's encoders run as one pass (`DepthEncoder::forward_together`).
         let y = tch::no_grad(|| {
-            let pi = self.actor_target.forward(&batch.next_depth, &batch.next_state);
+            let encoders = [self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
+            let [pi_features, q1_features, q2_features]: [Tensor; 3] =
+                DepthEncoder::forward_together(&encoders, &batch.next_depth, &batch.next_state).try_into().expect("three encoders");
+            let pi = self.actor_target.action_from_features(&pi_features);
             let noise = pi.randn_like() * c.target_policy_noise;
             let next_action = smoothed_target_action(&pi, &noise, c.target_noise_clip);
-            let q1 = self.critic1_target.forward(&batch.next_depth, &batch.next_state, &next_action);
-            let q2 = self.critic2_target.forward(&batch.next_depth, &batch.next_state, &next_action);
+            let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
+            let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
             td_target(&batch.reward, &batch.terminated, &q1, &q2, c.gamma)
         });
-        let q1 = self.critic1.forward(&batch.depth, &batch.state, &batch.action);
-        let q2 = self.critic2.forward(&batch.depth, &batch.state, &batch.action);
+        let [q1_features, q2_features]: [Tensor; 2] =
+            DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &batch.depth, &batch.state).try_into().expect("two encoders");
+        let q1 = self.critic1.q_from_features(&q1_features, &batch.action);
+        let q2 = self.critic2.q_from_features(&q2_features, &batch.action);
         let critic_loss = (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
         self.critic_opt.backward_step(&critic_loss);
         self.updates += 1;
@@ -318,16 +333,13 @@ impl Agent {
         self.critic_opt.load_state("adam.critic", get)
     }
 
-    /// Polyak averaging of both target sets: θ_targ ← τ θ + (1 − τ) θ_targ.
+    /// Polyak averaging of both target sets: θ_targ ← τ θ + (1 − τ) θ_targ, i.e.
+    /// θ_targ + τ (θ − θ_targ), on each packed store at once.
     pub fn soft_update(&mut self) {
         let tau = self.config.tau;
         tch::no_grad(|| {
-            for (source, target) in [(&self.actor_vs, &self.actor_target_vs), (&self.critic_vs, &self.critic_target_vs)] {
-                let src = source.variables();
-                for (name, mut t) in target.variables() {
-                    let s = &src[&name];
-                    t.copy_(&(s * tau + &t * (1.0 - tau)));
-                }
+            for (online, target) in [(self.actor_opt.parameters(), &self.actor_target_params), (self.critic_opt.parameters(), &self.critic_target_params)] {
+                let _ = target.buffer().shallow_clone().lerp_(online.buffer(), tau);
             }
         });
     }

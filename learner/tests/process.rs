@@ -169,7 +169,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     first.child.wait().unwrap();
     let meta = Checkpoint::read(&checkpoint_path(&run_dir)).unwrap().meta;
     assert_eq!(meta.phase, "reinforcement");
-    assert!(meta.update_step >= 220 && meta.update_step % 20 == 0, "{meta:?}");
+    assert!(meta.update_step >= 220 && meta.update_step.is_multiple_of(20), "{meta:?}");
     assert_eq!(meta.reinforcement_updates, meta.update_step - 200);
     let expected_lambda = 1.0 - (meta.reinforcement_updates as f64 - 1.0) / 400.0;
     assert!((meta.bc_lambda - expected_lambda).abs() < 1e-9, "λ of the last update before the checkpoint: {meta:?}");

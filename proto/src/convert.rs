@@ -26,19 +26,22 @@ pub const ALGORITHMS: [&str; 3] = ["td3fd", "td3", "bc"];
 // Observations and transitions
 // ---------------------------------------------------------------------------------------------
 
-impl From<&Observation> for v1::Observation {
-    fn from(o: &Observation) -> Self {
-        v1::Observation {
-            depth: Bytes::copy_from_slice(&o.depth),
-            width: DEPTH_WIDTH as u32,
-            height: DEPTH_HEIGHT as u32,
-            state: o.state.to_vec(),
-        }
+impl From<Observation> for v1::Observation {
+    /// The frame moves into the message (no copy).
+    fn from(o: Observation) -> Self {
+        v1::Observation { depth: Bytes::from(o.depth), width: DEPTH_WIDTH as u32, height: DEPTH_HEIGHT as u32, state: o.state.to_vec() }
     }
 }
 
-/// Decodes an observation that sits at `field` inside its message.
-fn observation_from_wire(o: Option<v1::Observation>, field: &str) -> Result<Observation, InvalidField> {
+impl From<&Observation> for v1::Observation {
+    fn from(o: &Observation) -> Self {
+        o.clone().into()
+    }
+}
+
+/// Checks an observation that sits at `field` inside its message; its frame stays in the
+/// message.
+fn check_observation<'a>(o: Option<&'a v1::Observation>, field: &str) -> Result<(&'a [u8], [f32; STATE_DIM]), InvalidField> {
     let o = o.ok_or_else(|| InvalidField::new(field, "missing"))?;
     if o.width as usize != DEPTH_WIDTH || o.height as usize != DEPTH_HEIGHT {
         return Err(InvalidField::new(
@@ -52,23 +55,105 @@ fn observation_from_wire(o: Option<v1::Observation>, field: &str) -> Result<Obse
             format!("expected {DEPTH_FRAME_BYTES} bytes ({DEPTH_WIDTH}x{DEPTH_HEIGHT}), got {}", o.depth.len()),
         ));
     }
-    let state = fixed::<STATE_DIM>(o.state, &format!("{field}.state"))?;
-    Ok(Observation { depth: o.depth.into(), state })
+    Ok((&o.depth, fixed::<STATE_DIM>(&o.state, &format!("{field}.state"))?))
+}
+
+/// One wire transition, every field checked (SPEC §7), its frames still in the message: what
+/// an intake needs to store it with one copy per frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedTransition<'a> {
+    /// s's frame; `None` when the wire left it out (`observation_is_previous_next`): s is then
+    /// the previous transition's s', frame and state.
+    pub depth: Option<&'a [u8]>,
+    /// s's state.
+    pub state: [f32; STATE_DIM],
+    /// a.
+    pub action: [f32; ACTION_DIM],
+    /// r.
+    pub reward: f32,
+    /// s''s frame.
+    pub next_depth: &'a [u8],
+    /// s''s state.
+    pub next_state: [f32; STATE_DIM],
+    /// Gymnasium's `terminated`.
+    pub terminated: bool,
+    /// Gymnasium's `truncated`.
+    pub truncated: bool,
+    /// A demonstration step.
+    pub is_demo: bool,
+}
+
+/// Checks one wire transition; `previous` is the checked transition before it in its request
+/// (`None` for the first or a lone one), whose s' a chained transition takes as its s.
+fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&CheckedTransition<'a>>) -> Result<CheckedTransition<'a>, InvalidField> {
+    let (depth, state) = if t.observation_is_previous_next {
+        if t.observation.is_some() {
+            return Err(InvalidField::new("observation", "must be left out when observation_is_previous_next is set"));
+        }
+        let previous = previous.ok_or_else(|| InvalidField::new("observation_is_previous_next", "the first transition of a request has no previous one"))?;
+        (None, previous.next_state)
+    } else {
+        let (depth, state) = check_observation(t.observation.as_ref(), "observation")?;
+        (Some(depth), state)
+    };
+    let action = fixed::<ACTION_DIM>(&t.action, "action")?;
+    let (next_depth, next_state) = check_observation(t.next_observation.as_ref(), "next_observation")?;
+    sim::validate_fields(&state, &action, t.reward, &next_state, t.terminated, t.truncated)?;
+    Ok(CheckedTransition { depth, state, action, reward: t.reward, next_depth, next_state, terminated: t.terminated, truncated: t.truncated, is_demo: t.is_demo })
+}
+
+/// Checks an insert request — actor id, batch size, every transition — without copying a frame.
+/// The error names the first bad field (`transitions[3].next_observation.depth`).
+pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<CheckedTransition<'_>>, InvalidField> {
+    validate_actor_id(&r.actor_id)?;
+    if r.transitions.is_empty() {
+        return Err(InvalidField::new("transitions", "empty batch"));
+    }
+    if r.transitions.len() > MAX_TRANSITIONS_PER_INSERT {
+        return Err(InvalidField::new(
+            "transitions",
+            format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len()),
+        ));
+    }
+    let mut checked: Vec<CheckedTransition<'_>> = Vec::with_capacity(r.transitions.len());
+    for (i, t) in r.transitions.iter().enumerate() {
+        let c = check_transition(t, checked.last()).map_err(|e| e.within(&format!("transitions[{i}]")))?;
+        checked.push(c);
+    }
+    Ok(checked)
+}
+
+/// A checked transition as a domain one; `previous` is the transition before it (for a chained s).
+fn transition_from_checked(c: &CheckedTransition<'_>, previous: Option<&Transition>) -> Transition {
+    let observation = match (c.depth, previous) {
+        (Some(depth), _) => Observation { depth: depth.to_vec(), state: c.state },
+        (None, Some(p)) => p.next_observation.clone(),
+        (None, None) => unreachable!("check_transition refuses a chained transition without a previous one"),
+    };
+    Transition {
+        observation,
+        action: c.action,
+        reward: c.reward,
+        next_observation: Observation { depth: c.next_depth.to_vec(), state: c.next_state },
+        terminated: c.terminated,
+        truncated: c.truncated,
+        is_demo: c.is_demo,
+    }
 }
 
 impl From<&Transition> for v1::Transition {
     fn from(t: &Transition) -> Self {
-        transition_to_wire(t, false)
+        transition_to_wire(t.clone(), false)
     }
 }
 
-/// The wire form; `chained` leaves s out (it is the previous transition's s').
-fn transition_to_wire(t: &Transition, chained: bool) -> v1::Transition {
+/// The wire form, frames moved in; `chained` leaves s out (it is the previous transition's s').
+fn transition_to_wire(t: Transition, chained: bool) -> v1::Transition {
     v1::Transition {
-        observation: (!chained).then(|| (&t.observation).into()),
+        observation: (!chained).then(|| t.observation.into()),
         action: t.action.to_vec(),
         reward: t.reward,
-        next_observation: Some((&t.next_observation).into()),
+        next_observation: Some(t.next_observation.into()),
         terminated: t.terminated,
         truncated: t.truncated,
         is_demo: t.is_demo,
@@ -80,80 +165,44 @@ impl TryFrom<v1::Transition> for Transition {
     type Error = InvalidField;
 
     fn try_from(t: v1::Transition) -> Result<Self, InvalidField> {
-        transition_from_wire(t, None)
+        Ok(transition_from_checked(&check_transition(&t, None)?, None))
     }
-}
-
-/// Decodes a transition; `observation` (s, already decoded) replaces the wire's when given.
-fn transition_from_wire(t: v1::Transition, observation: Option<Observation>) -> Result<Transition, InvalidField> {
-    let observation = match observation {
-        Some(o) => o,
-        None => observation_from_wire(t.observation, "observation")?,
-    };
-    let transition = Transition {
-        observation,
-        action: fixed::<ACTION_DIM>(t.action, "action")?,
-        reward: t.reward,
-        next_observation: observation_from_wire(t.next_observation, "next_observation")?,
-        terminated: t.terminated,
-        truncated: t.truncated,
-        is_demo: t.is_demo,
-    };
-    transition.validate()?;
-    Ok(transition)
 }
 
 // ---------------------------------------------------------------------------------------------
 // Insert
 // ---------------------------------------------------------------------------------------------
 
-impl From<&InsertBatch> for v1::InsertRequest {
+impl From<InsertBatch> for v1::InsertRequest {
     /// Consecutive steps of an episode send their shared frame once
-    /// (`observation_is_previous_next`).
+    /// (`observation_is_previous_next`); the frames move into the message (no copy).
+    fn from(b: InsertBatch) -> Self {
+        let mut transitions: Vec<v1::Transition> = Vec::with_capacity(b.transitions.len());
+        for t in b.transitions {
+            let chained = transitions.last().and_then(|p| p.next_observation.as_ref()).is_some_and(|p| *p.depth == *t.observation.depth && p.state == t.observation.state);
+            transitions.push(transition_to_wire(t, chained));
+        }
+        v1::InsertRequest { actor_id: b.actor_id, sequence: b.sequence, transitions, policy_version: b.policy_version }
+    }
+}
+
+impl From<&InsertBatch> for v1::InsertRequest {
     fn from(b: &InsertBatch) -> Self {
-        let mut previous: Option<&Transition> = None;
-        let transitions = b
-            .transitions
-            .iter()
-            .map(|t| {
-                let chained = previous.is_some_and(|p| p.next_observation == t.observation);
-                previous = Some(t);
-                transition_to_wire(t, chained)
-            })
-            .collect();
-        v1::InsertRequest { actor_id: b.actor_id.clone(), sequence: b.sequence, transitions, policy_version: b.policy_version }
+        b.clone().into()
     }
 }
 
 impl TryFrom<v1::InsertRequest> for InsertBatch {
     type Error = InvalidField;
 
+    /// [`check_insert_request`], then copies the frames out (a server stores straight from the
+    /// checked form instead).
     fn try_from(r: v1::InsertRequest) -> Result<Self, InvalidField> {
-        validate_actor_id(&r.actor_id)?;
-        if r.transitions.is_empty() {
-            return Err(InvalidField::new("transitions", "empty batch"));
-        }
-        if r.transitions.len() > MAX_TRANSITIONS_PER_INSERT {
-            return Err(InvalidField::new(
-                "transitions",
-                format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len()),
-            ));
-        }
-        let mut transitions: Vec<Transition> = Vec::with_capacity(r.transitions.len());
-        for (i, t) in r.transitions.into_iter().enumerate() {
-            let within = |e: InvalidField| e.within(&format!("transitions[{i}]"));
-            if t.observation_is_previous_next {
-                if t.observation.is_some() {
-                    return Err(within(InvalidField::new("observation", "must be left out when observation_is_previous_next is set")));
-                }
-                let previous = transitions.last().ok_or_else(|| {
-                    within(InvalidField::new("observation_is_previous_next", "the first transition of a request has no previous one"))
-                })?;
-                let observation = previous.next_observation.clone();
-                transitions.push(transition_from_wire(t, Some(observation)).map_err(within)?);
-                continue;
-            }
-            transitions.push(Transition::try_from(t).map_err(within)?);
+        let checked = check_insert_request(&r)?;
+        let mut transitions: Vec<Transition> = Vec::with_capacity(checked.len());
+        for c in &checked {
+            let t = transition_from_checked(c, transitions.last());
+            transitions.push(t);
         }
         Ok(InsertBatch { actor_id: r.actor_id, sequence: r.sequence, policy_version: r.policy_version, transitions })
     }
@@ -427,9 +476,8 @@ pub fn episode_reports_from_wire(r: v1::ReportEpisodesRequest) -> Result<Vec<Epi
         .collect()
 }
 
-fn fixed<const N: usize>(v: Vec<f32>, field: &str) -> Result<[f32; N], InvalidField> {
-    let len = v.len();
-    v.try_into().map_err(|_| InvalidField::new(field, format!("expected {N} floats, got {len}")))
+fn fixed<const N: usize>(v: &[f32], field: &str) -> Result<[f32; N], InvalidField> {
+    v.try_into().map_err(|_| InvalidField::new(field, format!("expected {N} floats, got {}", v.len())))
 }
 
 #[cfg(test)]

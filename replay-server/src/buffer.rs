@@ -65,6 +65,34 @@ impl FrameMaker {
     pub(crate) fn frame(&self, bytes: &[u8]) -> Arc<Frame> {
         Frame::new(bytes, &self.0)
     }
+
+    /// Records for a checked insert request (the gRPC intake): each frame copied once, straight
+    /// out of the message. An s shares the previous record's s' frame when the wire chained it,
+    /// or when a client that does not chain sent the same bytes again.
+    pub(crate) fn records(&self, checked: &[proto::convert::CheckedTransition<'_>]) -> Vec<Stored> {
+        let mut records: Vec<Stored> = Vec::with_capacity(checked.len());
+        for c in checked {
+            let previous = records.last().map(|p| &p.next_depth);
+            let depth = match (c.depth, previous) {
+                (None, Some(p)) => p.clone(),
+                (Some(bytes), Some(p)) if *p.bytes == *bytes => p.clone(),
+                (Some(bytes), _) => self.frame(bytes),
+                (None, None) => unreachable!("check_insert_request refuses a chained first transition"),
+            };
+            records.push(Stored {
+                depth,
+                state: c.state,
+                action: c.action,
+                reward: c.reward,
+                next_depth: self.frame(c.next_depth),
+                next_state: c.next_state,
+                terminated: c.terminated,
+                truncated: c.truncated,
+                is_demo: c.is_demo,
+            });
+        }
+        records
+    }
 }
 
 impl Drop for Frame {
@@ -399,6 +427,8 @@ pub(crate) struct StoredFields {
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use proto::domain::InsertBatch;
+    use proto::v1;
     use rand::SeedableRng;
     use sim::Observation;
 
@@ -419,6 +449,31 @@ pub(crate) mod tests {
                 is_demo,
             })
             .collect()
+    }
+
+    /// The gRPC intake's records: a frame chained on the wire and one sent again by a client
+    /// that does not chain are both stored once; a different frame gets its own.
+    #[test]
+    fn records_from_the_wire_share_repeated_frames() {
+        let buffer = ReplayBuffer::new(100, false);
+        let frames = buffer.frame_maker();
+        let mut steps = episode(4, 3, false);
+        steps[2].observation.depth[0] ^= 1; // s of step 2 differs from s' of step 1
+        let mut chained = v1::InsertRequest::from(InsertBatch { actor_id: "a".into(), sequence: 1, policy_version: 0, transitions: steps.clone() });
+        assert!(chained.transitions[1].observation_is_previous_next && !chained.transitions[2].observation_is_previous_next);
+        let records = frames.records(&proto::convert::check_insert_request(&chained).unwrap());
+        assert!(Arc::ptr_eq(&records[0].next_depth, &records[1].depth), "chained on the wire");
+        assert!(!Arc::ptr_eq(&records[1].next_depth, &records[2].depth), "different bytes");
+        assert_eq!(records.iter().map(Stored::to_transition).collect::<Vec<_>>(), steps);
+        // The same steps with every s sent in full.
+        for t in &mut chained.transitions[1..] {
+            t.observation_is_previous_next = false;
+        }
+        chained.transitions[1].observation = Some((&steps[1].observation).into());
+        let resent = frames.records(&proto::convert::check_insert_request(&chained).unwrap());
+        assert!(Arc::ptr_eq(&resent[0].next_depth, &resent[1].depth), "same bytes sent again");
+        drop((records, resent));
+        assert_eq!(buffer.frames_alive(), 0, "records made but not stored release their frames");
     }
 
     #[test]

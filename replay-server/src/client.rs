@@ -23,6 +23,14 @@ use tonic::Streaming;
 use tracing::{error, info, warn};
 
 
+/// A batch sent or to be sent, kept in its wire form (its frames moved in once) until an ack
+/// covers it; a resend clones the message, which shares the frames.
+struct Pending {
+    sequence: u64,
+    transitions: u64,
+    request: v1::InsertRequest,
+}
+
 /// An open insert stream.
 struct Link {
     requests: mpsc::Sender<v1::InsertRequest>,
@@ -37,7 +45,7 @@ pub struct ReplayWriter {
     token: Option<String>,
     actor_id: String,
     next_sequence: u64,
-    unacked: VecDeque<InsertBatch>,
+    unacked: VecDeque<Pending>,
     link: Option<Link>,
     acked_transitions: u64,
     max_in_flight: usize,
@@ -84,9 +92,11 @@ impl ReplayWriter {
         if transitions.is_empty() {
             return;
         }
-        let batch = InsertBatch { actor_id: self.actor_id.clone(), sequence: self.next_sequence, policy_version, transitions };
+        let sequence = self.next_sequence;
         self.next_sequence += 1;
-        self.unacked.push_back(batch);
+        let count = transitions.len() as u64;
+        let request = v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), sequence, policy_version, transitions });
+        self.unacked.push_back(Pending { sequence, transitions: count, request });
         self.pump(self.max_in_flight).await;
     }
 
@@ -121,7 +131,7 @@ impl ReplayWriter {
         }
         let link = self.link.as_mut().expect("connected above");
         while link.sent < self.unacked.len() {
-            let request = v1::InsertRequest::from(&self.unacked[link.sent]);
+            let request = self.unacked[link.sent].request.clone();
             link.requests.send(request).await.map_err(|_| anyhow::anyhow!("insert stream closed"))?;
             link.sent += 1;
         }
@@ -139,7 +149,7 @@ impl ReplayWriter {
             };
             while self.unacked.front().is_some_and(|b| b.sequence <= ack.acked_sequence) {
                 let done = self.unacked.pop_front().expect("front exists");
-                self.acked_transitions += done.transitions.len() as u64;
+                self.acked_transitions += done.transitions;
                 link.sent -= 1;
             }
         }

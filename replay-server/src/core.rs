@@ -206,7 +206,8 @@ impl Replay {
     }
 
     /// [`insert`](Self::insert) for records an intake decoded in place with
-    /// [`frame_maker`](Self::frame_maker) (the iceoryx2 intake): same dedupe, limiter and acks.
+    /// [`frame_maker`](Self::frame_maker) (the gRPC and iceoryx2 intakes): same dedupe, limiter
+    /// and acks.
     pub(crate) async fn insert_prepared(&self, actor_id: &str, sequence: u64, records: Vec<Stored>, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
         let mut records = Some(records);
         self.insert_with(actor_id, sequence, timeout, |buffer| buffer.insert_prepared(actor_id, sequence, records.take().expect("a batch is stored at most once"))).await

@@ -3,7 +3,7 @@
 use std::pin::Pin;
 use std::sync::Arc;
 
-use proto::domain::{InsertBatch, SampleSpec, SampleStreamSpec};
+use proto::domain::{SampleSpec, SampleStreamSpec};
 use proto::v1;
 use proto::v1::replay_service_server::ReplayService;
 use tokio_stream::wrappers::ReceiverStream;
@@ -69,6 +69,7 @@ impl ReplayService for ReplayGrpc {
         let (tx, rx) = tokio::sync::mpsc::channel(16);
         replay.writer_connected(true);
         let mut closing = self.closing.clone();
+        let frames = replay.frame_maker();
         tokio::spawn(async move {
             let _guard = WriterGuard(replay.clone());
             loop {
@@ -81,13 +82,18 @@ impl ReplayService for ReplayGrpc {
                         debug!(%status, "insert stream ended by the client");
                         break;
                     }
-                    Ok(wire) => match InsertBatch::try_from(wire) {
+                    // Checked in place; each frame is copied once, from the message into
+                    // the buffer's frame, outside the replay lock.
+                    Ok(wire) => match proto::convert::check_insert_request(&wire) {
                         Err(e) => Err(this.reject(e)),
-                        Ok(batch) => replay
-                            .insert(&batch, None)
-                            .await
-                            .map(|ack| proto::convert::insert_ack_to_wire(&batch.actor_id, ack))
-                            .map_err(Status::from),
+                        Ok(checked) => {
+                            let records = frames.records(&checked);
+                            replay
+                                .insert_prepared(&wire.actor_id, wire.sequence, records, None)
+                                .await
+                                .map(|ack| proto::convert::insert_ack_to_wire(&wire.actor_id, ack))
+                                .map_err(Status::from)
+                        }
                     },
                 };
                 let failed = reply.is_err();

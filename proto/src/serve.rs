@@ -97,6 +97,24 @@ pub fn invalid_argument(e: &InvalidField) -> Status {
     Status::invalid_argument(e.to_string())
 }
 
+/// Resolves on SIGTERM or Ctrl-C (every td3fd process shuts down on either).
+pub async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("install SIGTERM handler");
+    tokio::select! {
+        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+        _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: shutting down"),
+    }
+}
+
+/// Installs the `tracing` subscriber every td3fd process uses: `RUST_LOG` filter (default
+/// `info`), human-readable or JSON lines.
+pub fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    if json { logs.json().init() } else { logs.init() }
+}
+
 #[cfg(test)]
 mod tests {
     use tokio_stream::StreamExt;
@@ -162,22 +180,4 @@ mod tests {
         assert_eq!(status.code(), tonic::Code::InvalidArgument);
         assert!(status.message().starts_with("transitions[0].action:"));
     }
-}
-
-/// Resolves on SIGTERM or Ctrl-C (every td3fd process shuts down on either).
-pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("install SIGTERM handler");
-    tokio::select! {
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-        _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: shutting down"),
-    }
-}
-
-/// Installs the `tracing` subscriber every td3fd process uses: `RUST_LOG` filter (default
-/// `info`), human-readable or JSON lines.
-pub fn init_logging(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
-    if json { logs.json().init() } else { logs.init() }
 }

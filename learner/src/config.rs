@@ -90,7 +90,8 @@ pub struct TrainConfig {
     pub seed: u64,
     /// `cpu`, `cuda` or `cuda:N`.
     pub device: String,
-    /// libtorch intra-op threads (0: libtorch's default).
+    /// libtorch intra-op threads (0: libtorch's default, one per core; `td3fd train`, whose
+    /// replay server and actors share the machine, makes 0 the cores less one).
     pub threads: usize,
 }
 

@@ -140,6 +140,11 @@ fn wait_for_port(port: u16, proc: &mut Proc) -> Result<()> {
     bail!("{} did not listen on port {port} within 120 s; see {}", proc.name, proc.log.display())
 }
 
+/// The local cluster's learner threads on a machine with `cores`: all but one, at least one.
+fn local_learner_threads(cores: usize) -> usize {
+    cores.saturating_sub(1).max(1)
+}
+
 fn status_line(s: &v1::LearnerStatus) -> String {
     let e = s.episodes.unwrap_or_default();
     let success = if e.episodes > 0 { format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes) } else { "–".into() };
@@ -152,7 +157,15 @@ fn status_line(s: &v1::LearnerStatus) -> String {
 pub(crate) fn train(args: &Train) -> Result<()> {
     let mut overrides: Vec<String> = if args.quick { QUICK.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
     overrides.extend(args.overrides.iter().cloned());
-    let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    let mut config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    if config.threads == 0 && config.device == "cpu" {
+        // The replay server and the actors share this machine with the learner: libtorch's
+        // default (every core) leaves its two-thread convolutions waiting at each barrier for a
+        // core another process holds (2-core VM, imitation phase: 27–28 updates/s on 2 threads,
+        // 34–35 on 1). The learner gets the cores less one.
+        config.threads = local_learner_threads(std::thread::available_parallelism().map_or(1, usize::from));
+        info!(threads = config.threads, "learner intra-op threads (set `threads` to choose)");
+    }
     let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -456,4 +469,14 @@ fn status_json(s: &v1::LearnerStatus) -> serde_json::Value {
                      "timeout_rate": e.timeout_rate, "mean_reward": e.mean_reward, "episodes_total": e.episodes_total},
         "actors": s.actors.iter().map(|a| serde_json::json!({"actor_id": a.actor_id, "policy_version": a.policy_version, "episodes": a.episodes, "last_seen_unix_ms": a.last_seen_unix_ms})).collect::<Vec<_>>(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_local_learner_leaves_a_core_to_the_others() {
+        assert_eq!([1, 2, 4, 16].map(local_learner_threads), [1, 1, 3, 15]);
+    }
 }

@@ -15,6 +15,7 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use proto::convert::CheckedTransition;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition};
@@ -66,10 +67,10 @@ impl FrameMaker {
         Frame::new(bytes, &self.0)
     }
 
-    /// Records for a checked insert request (the gRPC intake): each frame copied once, straight
+    /// Records for checked transitions (the gRPC intake, and `insert_batch`): each frame copied once, straight
     /// out of the message. An s shares the previous record's s' frame when the wire chained it,
     /// or when a client that does not chain sent the same bytes again.
-    pub(crate) fn records(&self, checked: &[proto::convert::CheckedTransition<'_>]) -> Vec<Stored> {
+    pub(crate) fn records(&self, checked: &[CheckedTransition<'_>]) -> Vec<Stored> {
         let mut records: Vec<Stored> = Vec::with_capacity(checked.len());
         for c in checked {
             let previous = records.last().map(|p| &p.next_depth);
@@ -249,33 +250,28 @@ impl ReplayBuffer {
     }
 
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
-    /// stored. Transitions must be validated by the caller (the intake does it).
+    /// stored. Transitions must be validated by the caller (the intake does it). Frames are
+    /// shared as in [`FrameMaker::records`] and [`insert_prepared`](Self::insert_prepared).
     pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;
         }
-        let mut previous = self.writers.get(writer).and_then(|w| w.0.clone());
-        let mut records = Vec::with_capacity(transitions.len());
-        for t in transitions {
-            let depth = match &previous {
-                Some(f) if *f.bytes == *t.observation.depth => f.clone(),
-                _ => Frame::new(&t.observation.depth, &self.frames),
-            };
-            let next_depth = Frame::new(&t.next_observation.depth, &self.frames);
-            previous = Some(next_depth.clone());
-            records.push(Stored {
-                depth,
+        let views: Vec<CheckedTransition<'_>> = transitions
+            .iter()
+            .map(|t| CheckedTransition {
+                depth: Some(&t.observation.depth),
                 state: t.observation.state,
                 action: t.action,
                 reward: t.reward,
-                next_depth,
+                next_depth: &t.next_observation.depth,
                 next_state: t.next_observation.state,
                 terminated: t.terminated,
                 truncated: t.truncated,
                 is_demo: t.is_demo,
-            });
-        }
-        self.store(writer, sequence, records)
+            })
+            .collect();
+        let records = self.frame_maker().records(&views);
+        self.insert_prepared(writer, sequence, records)
     }
 
     /// [`insert_batch`](Self::insert_batch) for records whose frames an intake already made with

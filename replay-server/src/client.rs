@@ -22,7 +22,6 @@ use tokio::sync::mpsc;
 use tonic::Streaming;
 use tracing::{error, info, warn};
 
-
 /// A batch sent or to be sent, kept in its wire form (its frames moved in once) until an ack
 /// covers it; a resend clones the message, which shares the frames.
 struct Pending {

@@ -67,9 +67,9 @@ impl FrameMaker {
         Frame::new(bytes, &self.0)
     }
 
-    /// Records for checked transitions (the gRPC intake, and `insert_batch`): each frame copied once, straight
-    /// out of the message. An s shares the previous record's s' frame when the wire chained it,
-    /// or when a client that does not chain sent the same bytes again.
+    /// Records for checked transitions (the gRPC intake; `insert_batch`): each frame copied
+    /// once, straight out of the message. An s shares the previous record's s' frame when the
+    /// wire chained it, or when a client that does not chain sent the same bytes again.
     pub(crate) fn records(&self, checked: &[CheckedTransition<'_>]) -> Vec<Stored> {
         let mut records: Vec<Stored> = Vec::with_capacity(checked.len());
         for c in checked {

@@ -20,14 +20,26 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition};
 
+use crate::arena::ServerArena;
+
 /// A depth frame shared by the transitions that contain it. It counts itself in and out of its
 /// [`FramePool`] (so the buffer knows how many frames are alive) and, when the last transition
 /// holding it goes, hands its allocation back to the pool for the next frame: at capacity every
 /// insert evicts, and reusing the evicted frame's memory saves an allocation and a free per frame.
+///
+/// A frame lives on the heap (gRPC, demonstrations, snapshots) or, from the iceoryx2 intake, in
+/// the slot of an actor's shared-memory arena where the actor wrote it ([`crate::arena`]): the
+/// buffer keeps that slot, holding it against reuse until the frame goes.
 #[derive(Debug)]
 pub(crate) struct Frame {
-    pub(crate) bytes: Box<[u8]>,
+    storage: FrameStorage,
     pool: Arc<FramePool>,
+}
+
+#[derive(Debug)]
+enum FrameStorage {
+    Heap(Box<[u8]>),
+    Shared { arena: Arc<ServerArena>, slot: u32 },
 }
 
 /// Live-frame count and the allocations of dropped frames, shared by one buffer's frames.
@@ -51,7 +63,21 @@ impl Frame {
             }
             _ => bytes.into(),
         };
-        Arc::new(Frame { bytes: storage, pool: pool.clone() })
+        Arc::new(Frame { storage: FrameStorage::Heap(storage), pool: pool.clone() })
+    }
+
+    /// The frame's bytes.
+    pub(crate) fn bytes(&self) -> &[u8] {
+        match &self.storage {
+            FrameStorage::Heap(b) => b,
+            FrameStorage::Shared { arena, slot } => arena.frame(*slot),
+        }
+    }
+
+    /// Whether the frame is a slot of an actor's arena (stored without a copy).
+    #[cfg(test)]
+    pub(crate) fn in_shared_memory(&self) -> bool {
+        matches!(self.storage, FrameStorage::Shared { .. })
     }
 }
 
@@ -67,6 +93,14 @@ impl FrameMaker {
         Frame::new(bytes, &self.0)
     }
 
+    /// The frame an actor wrote into `slot` of its `arena`, kept there (no copy); the slot is
+    /// held against reuse until the frame goes.
+    pub(crate) fn shared_frame(&self, arena: &Arc<ServerArena>, slot: u32) -> Arc<Frame> {
+        arena.hold(slot);
+        self.0.alive.fetch_add(1, Ordering::Relaxed);
+        Arc::new(Frame { storage: FrameStorage::Shared { arena: arena.clone(), slot }, pool: self.0.clone() })
+    }
+
     /// Records for checked transitions (the gRPC intake; `insert_batch`): each frame copied
     /// once, straight out of the message. An s shares the previous record's s' frame when the
     /// wire chained it, or when a client that does not chain sent the same bytes again.
@@ -76,7 +110,7 @@ impl FrameMaker {
             let previous = records.last().map(|p| &p.next_depth);
             let depth = match (c.depth, previous) {
                 (None, Some(p)) => p.clone(),
-                (Some(bytes), Some(p)) if *p.bytes == *bytes => p.clone(),
+                (Some(bytes), Some(p)) if p.bytes() == bytes => p.clone(),
                 (Some(bytes), _) => self.frame(bytes),
                 (None, None) => unreachable!("check_insert_request refuses a chained first transition"),
             };
@@ -99,9 +133,14 @@ impl FrameMaker {
 impl Drop for Frame {
     fn drop(&mut self) {
         self.pool.alive.fetch_sub(1, Ordering::Relaxed);
-        let mut free = self.pool.free.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        if free.len() < POOLED_FRAMES {
-            free.push(std::mem::take(&mut self.bytes));
+        match &mut self.storage {
+            FrameStorage::Heap(bytes) => {
+                let mut free = self.pool.free.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                if free.len() < POOLED_FRAMES {
+                    free.push(std::mem::take(bytes));
+                }
+            }
+            FrameStorage::Shared { arena, slot } => arena.release(*slot),
         }
     }
 }
@@ -124,10 +163,10 @@ impl Stored {
     #[cfg(test)]
     pub(crate) fn to_transition(&self) -> Transition {
         Transition {
-            observation: sim::Observation { depth: self.depth.bytes.to_vec(), state: self.state },
+            observation: sim::Observation { depth: self.depth.bytes().to_vec(), state: self.state },
             action: self.action,
             reward: self.reward,
-            next_observation: sim::Observation { depth: self.next_depth.bytes.to_vec(), state: self.next_state },
+            next_observation: sim::Observation { depth: self.next_depth.bytes().to_vec(), state: self.next_state },
             terminated: self.terminated,
             truncated: self.truncated,
             is_demo: self.is_demo,
@@ -283,7 +322,7 @@ impl ReplayBuffer {
             return duplicate;
         }
         if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0))
-            && first.depth.bytes == last.bytes
+            && first.depth.bytes() == last.bytes()
         {
             first.depth = last.clone();
         }
@@ -343,7 +382,7 @@ impl ReplayBuffer {
         for _ in 0..batch_size {
             let k = rng.gen_range(0..n);
             let s = if k < self.pinned.len() { &self.pinned[k] } else { &self.ring[k - self.pinned.len()] };
-            batch.push_parts(&s.depth.bytes, &s.state, &s.action, s.reward, &s.next_depth.bytes, &s.next_state, s.terminated, s.truncated, s.is_demo);
+            batch.push_parts(s.depth.bytes(), &s.state, &s.action, s.reward, s.next_depth.bytes(), &s.next_state, s.terminated, s.truncated, s.is_demo);
         }
         debug_assert_eq!(batch.action.len(), batch_size * ACTION_DIM);
         batch
@@ -477,13 +516,13 @@ pub(crate) mod tests {
         let b = ReplayBuffer::new(4, false);
         let maker = b.frame_maker();
         let first = maker.frame(&[1u8; DEPTH_FRAME_BYTES]);
-        let address = first.bytes.as_ptr();
+        let address = first.bytes().as_ptr();
         assert_eq!(b.frames_alive(), 1);
         drop(first);
         assert_eq!(b.frames_alive(), 0);
         let second = maker.frame(&[2u8; DEPTH_FRAME_BYTES]);
-        assert_eq!(second.bytes.as_ptr(), address, "the allocation is reused");
-        assert!(second.bytes.iter().all(|&x| x == 2), "with the new frame's bytes");
+        assert_eq!(second.bytes().as_ptr(), address, "the allocation is reused");
+        assert!(second.bytes().iter().all(|&x| x == 2), "with the new frame's bytes");
         assert_eq!(b.frames_alive(), 1);
     }
 

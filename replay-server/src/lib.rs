@@ -7,12 +7,14 @@
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
 //! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, and its writer.
+//! - [`arena`]: the actors' shared-memory frame arenas that `shm` stores frames from in place.
 //! - [`client`]: [`Writer`](client::Writer), the actors' side over either transport: sequence
 //!   numbers, acks, resend after reconnect.
 //!
 //! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
 //! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
 
+pub mod arena;
 pub mod buffer;
 pub mod cli;
 pub mod client;

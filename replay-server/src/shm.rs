@@ -1,23 +1,29 @@
 //! Same-host intake over iceoryx2 shared memory, into the same [`Replay`] as gRPC.
 //!
 //! One iceoryx2 request-response service, [`SERVICE_NAME`] (or a name given per cluster): actors
-//! are clients, the replay server is the server. An actor loans a slice in shared memory and writes
-//! its batch there in the fixed little-endian layout below (no protobuf, no socket, no kernel
-//! copy); the server reads it in place, validates and stores it, and answers with a [`ShmAck`].
-//! Per-actor sequence numbers and the replay's dedupe work exactly as over gRPC: a batch resent
-//! after a restart is acknowledged as a duplicate, never stored twice.
+//! are clients, the replay server is the server. An actor writes each depth frame once, into a
+//! slot of its own shared-memory frame arena ([`crate::arena`]); a batch is a small loaned slice
+//! in the fixed little-endian layout below that names those slots (no protobuf, no socket, no
+//! kernel copy); the server validates it in place and stores the slots themselves as the
+//! frames, copying nothing, and answers with a [`ShmAck`]. A frame with no free slot travels
+//! inline in the batch and is copied once. Per-actor sequence numbers and the replay's dedupe
+//! work exactly as over gRPC: a batch resent after a restart is acknowledged as a duplicate,
+//! never stored twice.
 //!
 //! Lossless: requests never overwrite (`enable_safe_overflow_for_requests(false)`), a full
 //! server queue makes the client retry until delivered, and the client keeps every unacknowledged
-//! batch and resends them in order when its pending responses lose their server (a restarted
-//! replay server).
+//! batch (its frames held in the arena) and resends them in order when its pending responses
+//! lose their server (a restarted replay server maps the same arena).
 //!
 //! ```text
-//! batch   := magic "TDSH" · version u16 (1) · id_len u16 · count u32 · reserved u32 ·
-//!            sequence u64 · policy_version u64 · actor_id (id_len bytes, padded to 8) · record*count
-//! record  := flags u8 (1 terminated, 2 truncated, 4 is_demo, 8 s's frame is the previous s' one) · pad 3 ·
-//!            state f32×6 · action f32×3 · reward f32 · next_state f32×6 ·
-//!            next_depth u8×8000 · [depth u8×8000 unless flag 8]
+//! batch   := magic "TDSH" · version u16 (2) · id_len u16 · count u32 · arena_len u16 · reserved u16 ·
+//!            sequence u64 · policy_version u64 · actor_id (id_len bytes, padded to 8) ·
+//!            arena name (arena_len bytes, padded to 8) · record*count
+//! record  := flags u8 · pad 3 · state f32×6 · action f32×3 · reward f32 · next_state f32×6 ·
+//!            frame (s') · [frame (s) unless flag 8]
+//! flags   := 1 terminated · 2 truncated · 4 is_demo · 8 s is the previous record's s' ·
+//!            16 s' is in a slot · 32 s is in a slot
+//! frame   := slot u32 · 0 u32 (in a slot of the batch's arena) | u8×8000 (inline)
 //! ```
 
 use std::sync::Arc;
@@ -26,19 +32,27 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, bail};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
-use proto::domain::{InsertAck, InsertBatch};
-use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
+use proto::domain::InsertAck;
+use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
 use tracing::{info, warn};
 
+use crate::arena::{ARENA_SLOTS, ClientArena, FrameWriter, ServerArenas, ShmFrame};
 use crate::buffer::{FrameMaker, Stored};
 use crate::core::{Replay, ReplayError};
 
 /// Default iceoryx2 service name of the intake.
 pub const SERVICE_NAME: &str = "td3fd/replay/intake";
 const MAGIC: &[u8; 4] = b"TDSH";
-const VERSION: u16 = 1;
-const HEADER: usize = 4 + 2 + 2 + 4 + 4 + 8 + 8;
+const VERSION: u16 = 2;
+const HEADER: usize = 4 + 2 + 2 + 4 + 2 + 2 + 8 + 8;
 const META: usize = 4 + 4 * (STATE_DIM + ACTION_DIM + 1 + STATE_DIM);
+const SLOT_REF: usize = 8;
+const TERMINATED: u8 = 1;
+const TRUNCATED: u8 = 2;
+const IS_DEMO: u8 = 4;
+const CHAINED: u8 = 8;
+const NEXT_IN_SLOT: u8 = 16;
+const DEPTH_IN_SLOT: u8 = 32;
 /// Most actors (clients) one intake serves.
 pub const MAX_CLIENTS: usize = 64;
 /// Batches one actor may have in flight.
@@ -56,57 +70,101 @@ pub struct ShmAck {
     pub duplicate: u32,
     /// 0 = stored; 1 = refused as malformed (do not resend); 2 = not stored now (retry).
     pub error: u32,
-    /// Reserved.
-    pub reserved: u32,
+    /// The answering server's generation: holds of any other generation in an arena are stale.
+    pub server_generation: u32,
+}
+
+/// A transition whose frames are [`ShmFrame`]s: written in place into the actor's arena, and
+/// shared between consecutive steps (s of one step is s' of the step before: the same frame).
+#[derive(Debug, Clone)]
+pub struct ShmTransition {
+    /// s's depth frame.
+    pub depth: ShmFrame,
+    /// s's state vector.
+    pub state: [f32; STATE_DIM],
+    /// The action taken.
+    pub action: Action,
+    /// The reward received.
+    pub reward: f32,
+    /// s′'s depth frame.
+    pub next_depth: ShmFrame,
+    /// s′'s state vector.
+    pub next_state: [f32; STATE_DIM],
+    /// The episode ended in a terminal state.
+    pub terminated: bool,
+    /// The episode was cut (time limit).
+    pub truncated: bool,
+    /// A demonstration.
+    pub is_demo: bool,
 }
 
 fn padded(n: usize) -> usize {
     n.div_ceil(8) * 8
 }
 
-/// Which records of `batch` ride on the previous record's s' frame (their s frame has the same
-/// bytes), decided once for both [`encoded_len`] and [`encode`].
-pub fn chained_frames(batch: &InsertBatch) -> Vec<bool> {
-    let mut previous: Option<&[u8]> = None;
-    batch
-        .transitions
+/// How each frame of a batch travels: by slot of `arena`, or inline.
+struct Plan<'a> {
+    arena: Option<&'a Arc<ClientArena>>,
+    /// Per record: (s chained to the previous s', s' slot, s slot).
+    records: Vec<(bool, Option<u32>, Option<u32>)>,
+}
+
+fn slot_in(frame: &ShmFrame, arena: Option<&Arc<ClientArena>>) -> Option<u32> {
+    let (of, slot) = frame.slot()?;
+    arena.filter(|a| Arc::ptr_eq(a, of)).map(|_| slot)
+}
+
+fn plan<'a>(transitions: &[ShmTransition], arena: Option<&'a Arc<ClientArena>>) -> Plan<'a> {
+    let mut previous: Option<&ShmFrame> = None;
+    let records = transitions
         .iter()
         .map(|t| {
-            let chained = previous == Some(t.observation.depth.as_slice());
-            previous = Some(&t.next_observation.depth);
-            chained
+            let chained = previous.is_some_and(|p| p.same(&t.depth));
+            previous = Some(&t.next_depth);
+            (chained, slot_in(&t.next_depth, arena), if chained { None } else { slot_in(&t.depth, arena) })
         })
-        .collect()
+        .collect();
+    Plan { arena, records }
 }
 
-/// Bytes [`encode`] writes for `batch` with `chained` from [`chained_frames`].
-pub fn encoded_len(batch: &InsertBatch, chained: &[bool]) -> usize {
-    let frames = batch.transitions.len() + chained.iter().filter(|c| !**c).count();
-    HEADER + padded(batch.actor_id.len()) + batch.transitions.len() * META + frames * DEPTH_FRAME_BYTES
+fn encoded_len(actor_id: &str, plan: &Plan<'_>) -> usize {
+    let frame = |slot: Option<u32>| if slot.is_some() { SLOT_REF } else { DEPTH_FRAME_BYTES };
+    let arena_len = plan.arena.map_or(0, |a| a.name().len());
+    HEADER + padded(actor_id.len()) + padded(arena_len) + plan.records.iter().map(|&(chained, next, depth)| META + frame(next) + if chained { 0 } else { frame(depth) }).sum::<usize>()
 }
 
-/// Writes `batch` into `out` (exactly [`encoded_len`] bytes), straight into the loaned
-/// shared-memory slice.
-pub fn encode(batch: &InsertBatch, chained: &[bool], out: &mut [u8]) {
+/// Writes the batch into `out` (exactly [`encoded_len`] bytes), straight into the loaned
+/// shared-memory slice: slots by number, other frames inline.
+fn encode(actor_id: &str, sequence: u64, policy_version: u64, transitions: &[ShmTransition], plan: &Plan<'_>, out: &mut [u8]) {
+    let arena_name = plan.arena.map_or("", |a| a.name());
     let mut w = Cursor { buf: out, at: 0 };
     w.put(MAGIC);
     w.put(&VERSION.to_le_bytes());
-    w.put(&(batch.actor_id.len() as u16).to_le_bytes());
-    w.put(&(batch.transitions.len() as u32).to_le_bytes());
-    w.put(&0u32.to_le_bytes());
-    w.put(&batch.sequence.to_le_bytes());
-    w.put(&batch.policy_version.to_le_bytes());
-    w.put(batch.actor_id.as_bytes());
+    w.put(&(actor_id.len() as u16).to_le_bytes());
+    w.put(&(transitions.len() as u32).to_le_bytes());
+    w.put(&(arena_name.len() as u16).to_le_bytes());
+    w.put(&0u16.to_le_bytes());
+    w.put(&sequence.to_le_bytes());
+    w.put(&policy_version.to_le_bytes());
+    w.put(actor_id.as_bytes());
     w.pad_to(8);
-    for (t, &chained) in batch.transitions.iter().zip(chained) {
-        let flags = u8::from(t.terminated) | u8::from(t.truncated) << 1 | u8::from(t.is_demo) << 2 | u8::from(chained) << 3;
+    w.put(arena_name.as_bytes());
+    w.pad_to(8);
+    for (t, &(chained, next_slot, depth_slot)) in transitions.iter().zip(&plan.records) {
+        let bit = |on: bool, flag: u8| if on { flag } else { 0 };
+        let flags = bit(t.terminated, TERMINATED)
+            | bit(t.truncated, TRUNCATED)
+            | bit(t.is_demo, IS_DEMO)
+            | bit(chained, CHAINED)
+            | bit(next_slot.is_some(), NEXT_IN_SLOT)
+            | bit(depth_slot.is_some(), DEPTH_IN_SLOT);
         w.put(&[flags, 0, 0, 0]);
-        for v in t.observation.state.iter().chain(&t.action).chain(std::iter::once(&t.reward)).chain(&t.next_observation.state) {
+        for v in t.state.iter().chain(&t.action).chain(std::iter::once(&t.reward)).chain(&t.next_state) {
             w.put(&v.to_le_bytes());
         }
-        w.put(&t.next_observation.depth);
+        w.frame(&t.next_depth, next_slot);
         if !chained {
-            w.put(&t.observation.depth);
+            w.frame(&t.depth, depth_slot);
         }
     }
     debug_assert_eq!(w.at, w.buf.len());
@@ -127,10 +185,19 @@ impl Cursor<'_> {
         self.buf[self.at..end].fill(0);
         self.at = end;
     }
+    fn frame(&mut self, frame: &ShmFrame, slot: Option<u32>) {
+        match slot {
+            Some(slot) => {
+                self.put(&slot.to_le_bytes());
+                self.put(&0u32.to_le_bytes());
+            }
+            None => self.put(frame.bytes()),
+        }
+    }
 }
 
-/// One batch read out of shared memory: its frames already copied into the replay's frame
-/// store (each frame once: a chained s shares the previous s'), validated, ready to be stored.
+/// One batch read out of shared memory: its frames stored in place (slots) or copied once
+/// (inline frames), validated, ready to be stored.
 #[derive(Debug)]
 pub struct ShmBatch {
     /// Writer identity.
@@ -142,9 +209,10 @@ pub struct ShmBatch {
     records: Vec<Stored>,
 }
 
-/// Reads and validates a batch in the layout above, copying each distinct frame once, straight
-/// from `bytes` into frames made by `frames`. The error names the first bad field.
-pub fn decode(bytes: &[u8], frames: &FrameMaker) -> Result<ShmBatch, InvalidField> {
+/// Reads and validates a batch in the layout above: frames in slots of the batch's arena (opened
+/// through `arenas`) are kept where they are, inline frames are copied once into frames made by
+/// `frames`, a chained s shares the previous s'. The error names the first bad field.
+pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArenas) -> Result<ShmBatch, InvalidField> {
     let take = |at: usize, n: usize| bytes.get(at..at + n).ok_or_else(|| InvalidField::new("batch", format!("truncated at byte {at} of {}", bytes.len())));
     if take(0, 4)? != MAGIC {
         return Err(InvalidField::new("batch", "not a td3fd shared-memory batch (bad magic)"));
@@ -161,11 +229,15 @@ pub fn decode(bytes: &[u8], frames: &FrameMaker) -> Result<ShmBatch, InvalidFiel
     if count > proto::domain::MAX_TRANSITIONS_PER_INSERT {
         return Err(InvalidField::new("transitions", format!("{count} transitions, at most {}", proto::domain::MAX_TRANSITIONS_PER_INSERT)));
     }
+    let arena_len = u16_at(12)? as usize;
     let sequence = u64_at(16)?;
     let policy_version = u64_at(24)?;
     let actor_id = std::str::from_utf8(take(HEADER, id_len)?).map_err(|_| InvalidField::new("actor_id", "not UTF-8"))?.to_string();
     proto::convert::validate_actor_id(&actor_id)?;
     let mut at = HEADER + padded(id_len);
+    let arena_name = std::str::from_utf8(take(at, arena_len)?).map_err(|_| InvalidField::new("arena", "not UTF-8"))?;
+    at += padded(arena_len);
+    let mut arena = None;
     let mut records: Vec<Stored> = Vec::with_capacity(count);
     for i in 0..count {
         let field = |e: InvalidField| e.within(&format!("transitions[{i}]"));
@@ -179,19 +251,40 @@ pub fn decode(bytes: &[u8], frames: &FrameMaker) -> Result<ShmBatch, InvalidFiel
         let action: [f32; ACTION_DIM] = floats[STATE_DIM..STATE_DIM + ACTION_DIM].try_into().expect("action");
         let reward = floats[STATE_DIM + ACTION_DIM];
         let next_state: [f32; STATE_DIM] = floats[STATE_DIM + ACTION_DIM + 1..].try_into().expect("next state");
-        let (terminated, truncated, is_demo) = (flags & 1 != 0, flags & 2 != 0, flags & 4 != 0);
+        let (terminated, truncated, is_demo) = (flags & TERMINATED != 0, flags & TRUNCATED != 0, flags & IS_DEMO != 0);
         sim::validate_fields(&state, &action, reward, &next_state, terminated, truncated).map_err(field)?;
+        if flags & CHAINED != 0 && flags & DEPTH_IN_SLOT != 0 {
+            return Err(field(InvalidField::new("flags", "s both chained and in a slot")));
+        }
         at += META;
-        let next_bytes = take(at, DEPTH_FRAME_BYTES).map_err(field)?;
-        at += DEPTH_FRAME_BYTES;
-        let depth = if flags & 8 != 0 {
+        let mut frame = |in_slot: bool, name: &str| -> Result<_, InvalidField> {
+            let within = |e: InvalidField| field(e.within(name));
+            if !in_slot {
+                let bytes = take(at, DEPTH_FRAME_BYTES).map_err(within)?;
+                at += DEPTH_FRAME_BYTES;
+                return Ok(frames.frame(bytes));
+            }
+            let slot = u32_at(at).map_err(within)?;
+            at += SLOT_REF;
+            if arena.is_none() {
+                if arena_name.is_empty() {
+                    return Err(within(InvalidField::new("slot", "a frame in a slot, but the batch names no arena")));
+                }
+                arena = Some(arenas.get(arena_name)?);
+            }
+            let a = arena.as_ref().expect("opened above");
+            if slot >= a.slots() {
+                return Err(within(InvalidField::new("slot", format!("slot {slot}, the arena has {}", a.slots()))));
+            }
+            Ok(frames.shared_frame(a, slot))
+        };
+        let next_depth = frame(flags & NEXT_IN_SLOT != 0, "next_depth")?;
+        let depth = if flags & CHAINED != 0 {
             records.last().map(|p| p.next_depth.clone()).ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
         } else {
-            let d = frames.frame(take(at, DEPTH_FRAME_BYTES).map_err(field)?);
-            at += DEPTH_FRAME_BYTES;
-            d
+            frame(flags & DEPTH_IN_SLOT != 0, "depth")?
         };
-        records.push(Stored { depth, state, action, reward, next_depth: frames.frame(next_bytes), next_state, terminated, truncated, is_demo });
+        records.push(Stored { depth, state, action, reward, next_depth, next_state, terminated, truncated, is_demo });
     }
     if at != bytes.len() {
         return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));
@@ -222,10 +315,17 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
     let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
     let service = open_service(&node, name)?;
     let server = service.server_builder().backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
-    info!(service = name, "iceoryx2 intake listening");
+    let generation = crate::arena::new_generation();
+    let mut arenas = ServerArenas::new(crate::arena::arena_dir(), generation);
+    info!(service = name, generation, "iceoryx2 intake listening");
     let frames = replay.frame_maker();
     let mut idle = Duration::from_micros(50);
+    let mut last_sweep = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        if last_sweep.elapsed() > Duration::from_secs(10) {
+            arenas.forget_idle(Duration::from_secs(60));
+            last_sweep = Instant::now();
+        }
         let request = match server.receive() {
             Ok(Some(r)) => r,
             Ok(None) => {
@@ -240,7 +340,7 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
             }
         };
         idle = Duration::from_micros(50);
-        let ack = match decode(request.payload(), &frames) {
+        let ack = match decode(request.payload(), &frames, &mut arenas) {
             Err(field) => {
                 replay.record_reject(&field.field);
                 warn!(%field, "iceoryx2 batch refused");
@@ -258,6 +358,7 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
                 }
             },
         };
+        let ack = ShmAck { server_generation: generation, ..ack };
         match request.loan_uninit() {
             Ok(response) => {
                 if let Err(e) = response.write_payload(ack).send() {
@@ -271,18 +372,59 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
     Ok(())
 }
 
+/// Ordinary transitions as [`ShmTransition`]s: each distinct frame copied once into a frame from
+/// `frame`; an s with the previous s' bytes shares that frame.
+fn shm_transitions(transitions: Vec<Transition>, mut frame: impl FnMut() -> FrameWriter) -> Vec<ShmTransition> {
+    let mut previous: Option<(Vec<u8>, ShmFrame)> = None;
+    let mut out = Vec::with_capacity(transitions.len());
+    for t in transitions {
+        let mut copy = |bytes: &[u8]| {
+            let mut f = frame();
+            f.copy_from(bytes);
+            f.freeze()
+        };
+        let depth = match previous.take() {
+            Some((bytes, shared)) if bytes == t.observation.depth => shared,
+            _ => copy(&t.observation.depth),
+        };
+        let next_depth = copy(&t.next_observation.depth);
+        out.push(ShmTransition {
+            depth,
+            state: t.observation.state,
+            action: t.action,
+            reward: t.reward,
+            next_depth: next_depth.clone(),
+            next_state: t.next_observation.state,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            is_demo: t.is_demo,
+        });
+        previous = Some((t.next_observation.depth, next_depth));
+    }
+    out
+}
+
 struct InFlight {
-    batch: InsertBatch,
+    sequence: u64,
+    policy_version: u64,
+    transitions: Vec<ShmTransition>,
     pending: Option<iceoryx2::pending_response::PendingResponse<ipc::Service, [u8], (), ShmAck, ()>>,
 }
 
 /// The actors' side of the iceoryx2 intake: the same contract as the gRPC
-/// [`ReplayWriter`](crate::client::ReplayWriter) (sequence numbers, acks, resend, flush).
+/// [`ReplayWriter`](crate::client::ReplayWriter) (sequence numbers, acks, resend, flush), with
+/// frames written once into the actor's arena.
+///
+/// Two ways in: [`send`](Self::send) takes ordinary [`Transition`]s and copies each distinct
+/// frame once into the arena; [`send_frames`](Self::send_frames) takes [`ShmTransition`]s whose
+/// frames were written in place ([`frame`](Self::frame): render straight into it), so a frame
+/// costs one write in all, by the actor.
 pub struct ShmWriter {
     node: Node<ipc::Service>,
     name: String,
     client: Option<iceoryx2::port::client::Client<ipc::Service, [u8], (), ShmAck, ()>>,
     service: Option<IntakeService>,
+    arena: Option<Arc<ClientArena>>,
     actor_id: String,
     next_sequence: u64,
     in_flight: std::collections::VecDeque<InFlight>,
@@ -291,17 +433,28 @@ pub struct ShmWriter {
 
 impl std::fmt::Debug for ShmWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ShmWriter").field("actor_id", &self.actor_id).field("service", &self.name).field("unacked", &self.in_flight.len()).finish()
+        f.debug_struct("ShmWriter").field("actor_id", &self.actor_id).field("service", &self.name).field("arena", &self.arena.as_ref().map(|a| a.name())).field("unacked", &self.in_flight.len()).finish()
     }
 }
 
 impl ShmWriter {
-    /// A writer for `actor_id` to the intake service `name` on this host.
+    /// A writer for `actor_id` to the intake service `name` on this host, with a frame arena of
+    /// [`ARENA_SLOTS`] slots. Without an arena (no writable `/dev/shm`) it still works, with
+    /// every frame inline; the reason is logged.
     pub fn new(name: &str, actor_id: &str) -> Result<ShmWriter> {
+        Self::with_arena_slots(name, actor_id, ARENA_SLOTS)
+    }
+
+    /// [`new`](Self::new) with an arena of `slots` frame slots (0: no arena, frames inline).
+    pub fn with_arena_slots(name: &str, actor_id: &str, slots: u32) -> Result<ShmWriter> {
         proto::convert::validate_actor_id(actor_id)?;
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
+        let arena = match slots {
+            0 => None,
+            _ => ClientArena::create(actor_id, slots).map_err(|e| warn!(actor = actor_id, error = %format!("{e:#}"), "no frame arena; frames go inline (one copy more)")).ok(),
+        };
         let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
-        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0 })
+        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0 })
     }
 
     /// Transitions the server has acknowledged.
@@ -314,14 +467,32 @@ impl ShmWriter {
         self.in_flight.len()
     }
 
-    /// Queues a batch, sends it, and waits for acks only while [`MAX_IN_FLIGHT`] are out.
+    /// The writer's frame arena, if it has one.
+    pub fn arena(&self) -> Option<&Arc<ClientArena>> {
+        self.arena.as_ref()
+    }
+
+    /// A frame to write a depth image into: a free slot of the arena (sent by reference, never
+    /// copied), or heap memory when every slot is held.
+    pub fn frame(&self) -> FrameWriter {
+        self.arena.as_ref().and_then(ClientArena::frame).unwrap_or_else(FrameWriter::heap)
+    }
+
+    /// Queues a batch of ordinary transitions, each distinct frame copied once into the arena
+    /// (an s with the previous s' bytes shares its frame), then as [`send_frames`](Self::send_frames).
     pub async fn send(&mut self, transitions: Vec<Transition>, policy_version: u64) {
+        let frames = shm_transitions(transitions, || self.frame());
+        self.send_frames(frames, policy_version).await;
+    }
+
+    /// Queues a batch whose frames are already in place, sends it, and waits for acks only while
+    /// [`MAX_IN_FLIGHT`] are out. Frames stay held until the batch is acknowledged.
+    pub async fn send_frames(&mut self, transitions: Vec<ShmTransition>, policy_version: u64) {
         if transitions.is_empty() {
             return;
         }
-        let batch = InsertBatch { actor_id: self.actor_id.clone(), sequence: self.next_sequence, policy_version, transitions };
+        self.in_flight.push_back(InFlight { sequence: self.next_sequence, policy_version, transitions, pending: None });
         self.next_sequence += 1;
-        self.in_flight.push_back(InFlight { batch, pending: None });
         self.pump(MAX_IN_FLIGHT - 1).await;
     }
 
@@ -335,7 +506,7 @@ impl ShmWriter {
             let service = open_service(&self.node, &self.name)?;
             let client = service
                 .client_builder()
-                .initial_max_slice_len(HEADER + 64 + 64 * (META + 2 * DEPTH_FRAME_BYTES))
+                .initial_max_slice_len(HEADER + 64 + 256 + 64 * (META + 2 * SLOT_REF))
                 .allocation_strategy(AllocationStrategy::PowerOfTwo)
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
                 .create()
@@ -349,11 +520,11 @@ impl ShmWriter {
     fn send_one(&mut self, index: usize) -> Result<()> {
         self.connect()?;
         let client = self.client.as_ref().expect("connected");
-        let batch = &self.in_flight[index].batch;
-        let chained = chained_frames(batch);
-        let len = encoded_len(batch, &chained);
+        let batch = &self.in_flight[index];
+        let plan = plan(&batch.transitions, self.arena.as_ref());
+        let len = encoded_len(&self.actor_id, &plan);
         let mut request = client.loan_slice(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
-        encode(batch, &chained, request.payload_mut());
+        encode(&self.actor_id, batch.sequence, batch.policy_version, &batch.transitions, &plan, request.payload_mut());
         let pending = request.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
         if pending.number_of_server_connections() == 0 {
             bail!("no replay server is serving {:?}", self.name);
@@ -399,13 +570,17 @@ impl ShmWriter {
                 Some(response) => {
                     let ack = *response.payload();
                     drop(response);
-                    let done = self.in_flight.pop_front().expect("front exists");
+                    if let Some(arena) = &self.arena {
+                        arena.set_server_generation(ack.server_generation);
+                    }
+                    let mut done = self.in_flight.pop_front().expect("front exists");
                     match ack.error {
-                        0 => self.acked_transitions += done.batch.transitions.len() as u64,
-                        1 => tracing::error!(actor = %self.actor_id, sequence = done.batch.sequence, "replay server refused a batch; dropped it"),
+                        0 => self.acked_transitions += done.transitions.len() as u64,
+                        1 => tracing::error!(actor = %self.actor_id, sequence = done.sequence, "replay server refused a batch; dropped it"),
                         _ => {
                             // Not stored (e.g. the server is shutting down): resend it first.
-                            self.in_flight.push_front(InFlight { batch: done.batch, pending: None });
+                            done.pending = None;
+                            self.in_flight.push_front(done);
                             bail!("the replay server did not store a batch");
                         }
                     }
@@ -423,41 +598,77 @@ mod tests {
     use sim::Observation;
 
     use super::*;
+    use crate::buffer::Frame;
 
-    fn frames() -> FrameMaker {
-        crate::buffer::ReplayBuffer::new(8, false).frame_maker()
+    struct Fixture {
+        dir: tempfile::TempDir,
+        arena: Arc<ClientArena>,
+        frames: FrameMaker,
     }
 
-    fn batch() -> InsertBatch {
+    fn fixture() -> Fixture {
+        let dir = tempfile::tempdir().unwrap();
+        let arena = ClientArena::create_in(dir.path(), "shm-actor", 16).unwrap();
+        Fixture { dir, arena, frames: crate::buffer::ReplayBuffer::new(8, false).frame_maker() }
+    }
+
+    fn transitions() -> Vec<Transition> {
         let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
         let t = |k: u8| Transition { observation: obs(k), action: [0.5, -0.5, 0.0], reward: -0.1, next_observation: obs(k + 1), terminated: k == 2, truncated: false, is_demo: false };
-        InsertBatch { actor_id: "shm-actor".into(), sequence: 42, policy_version: 7, transitions: vec![t(0), t(1), t(2)] }
+        vec![t(0), t(1), t(2)]
+    }
+
+    /// The batch's bytes with frames in slots of `arena` where it has any free, inline otherwise.
+    fn encoded(f: &Fixture, arena: Option<&Arc<ClientArena>>) -> (Vec<u8>, Vec<ShmTransition>) {
+        let t = shm_transitions(transitions(), || arena.and_then(|a| a.frame()).unwrap_or_else(FrameWriter::heap));
+        let plan = plan(&t, arena);
+        let mut buf = vec![0u8; encoded_len("shm-actor", &plan)];
+        encode("shm-actor", 42, 7, &t, &plan, &mut buf);
+        let _ = &f.dir;
+        (buf, t)
+    }
+
+    fn decode_in(f: &Fixture, bytes: &[u8]) -> Result<ShmBatch, InvalidField> {
+        decode(bytes, &f.frames, &mut ServerArenas::new(f.dir.path(), 5))
+    }
+
+    fn in_shared_memory(frame: &Frame) -> bool {
+        frame.in_shared_memory()
     }
 
     #[test]
-    fn layout_round_trip_chains_frames() {
-        let b = batch();
-        let chained = chained_frames(&b);
-        assert_eq!(chained, [false, true, true], "s of steps 2 and 3 ride on the previous s'");
-        let len = encoded_len(&b, &chained);
-        assert_eq!(len, HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES);
-        let mut buf = vec![0u8; len];
-        encode(&b, &chained, &mut buf);
-        let decoded = decode(&buf, &frames()).unwrap();
+    fn frames_in_slots_are_stored_in_place_and_chained() {
+        let f = fixture();
+        let (buf, sent) = encoded(&f, Some(&f.arena));
+        assert_eq!(buf.len(), HEADER + 16 + padded(f.arena.name().len()) + 3 * (META + SLOT_REF) + SLOT_REF, "4 frames, each an 8-byte slot number");
+        let decoded = decode_in(&f, &buf).unwrap();
         assert_eq!((decoded.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
-        let transitions: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
-        assert_eq!(transitions, b.transitions);
-        assert!(Arc::ptr_eq(&decoded.records[1].depth, &decoded.records[0].next_depth), "a chained s is the previous s' frame, not a copy");
+        let stored: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
+        assert_eq!(stored, transitions());
+        assert!(decoded.records.iter().all(|r| in_shared_memory(&r.depth) && in_shared_memory(&r.next_depth)), "no frame copied");
+        assert!(Arc::ptr_eq(&decoded.records[1].depth, &decoded.records[0].next_depth), "a chained s is the previous s' frame");
+        drop(sent);
+        assert_eq!(f.arena.free_slots(), 12, "the 4 stored slots stay held while the buffer keeps them");
+        drop(decoded);
+        assert_eq!(f.arena.free_slots(), 16, "and come back when it lets them go");
+    }
+
+    #[test]
+    fn frames_without_a_slot_travel_inline() {
+        let f = fixture();
+        let (buf, _) = encoded(&f, None);
+        assert_eq!(buf.len(), HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES);
+        let decoded = decode_in(&f, &buf).unwrap();
+        assert_eq!(decoded.records.iter().map(Stored::to_transition).collect::<Vec<_>>(), transitions());
+        assert!(decoded.records.iter().all(|r| !in_shared_memory(&r.next_depth)), "copied once into the buffer's own memory");
     }
 
     #[test]
     fn malformed_batches_name_the_field() {
-        let b = batch();
-        let chained = chained_frames(&b);
-        let mut buf = vec![0u8; encoded_len(&b, &chained)];
-        encode(&b, &chained, &mut buf);
-        let decode = |bytes: &[u8]| decode(bytes, &frames());
-        assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].batch");
+        let f = fixture();
+        let (buf, _held) = encoded(&f, None);
+        let decode = |bytes: &[u8]| decode_in(&f, bytes);
+        assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].next_depth.batch");
         let mut bad = buf.clone();
         bad[0] = b'X';
         assert_eq!(decode(&bad).unwrap_err().field, "batch");
@@ -465,5 +676,27 @@ mod tests {
         let action_at = HEADER + 16 + 4 + 4 * STATE_DIM;
         nan[action_at..action_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         assert!(decode(&nan).unwrap_err().field.starts_with("transitions[0].action"));
+
+        let (slots, _held) = encoded(&f, Some(&f.arena));
+        let first_frame = HEADER + 16 + padded(f.arena.name().len()) + META;
+        let mut out_of_range = slots.clone();
+        out_of_range[first_frame..first_frame + 4].copy_from_slice(&16u32.to_le_bytes());
+        let e = decode(&out_of_range).unwrap_err();
+        assert_eq!(e.field, "transitions[0].next_depth.slot");
+        assert!(e.reason.contains("slot 16, the arena has 16"), "{e}");
+        let mut foreign = slots.clone();
+        let name_at = HEADER + 16;
+        foreign[name_at..name_at + 5].copy_from_slice(b"../..");
+        assert_eq!(decode(&foreign).unwrap_err().field, "arena");
+        let mut gone = slots.clone();
+        let last = name_at + f.arena.name().len() - 1;
+        gone[last] = if gone[last] == b'9' { b'8' } else { b'9' };
+        let e = decode(&gone).unwrap_err();
+        assert_eq!(e.field, "arena");
+        assert!(e.reason.contains("opening"), "{e}");
+        let mut both = slots.clone();
+        let second_flags = first_frame + SLOT_REF + SLOT_REF;
+        both[second_flags] |= DEPTH_IN_SLOT;
+        assert_eq!(decode(&both).unwrap_err().field, "transitions[1].flags");
     }
 }

@@ -117,7 +117,7 @@ pub fn encode(e: &Exported) -> Vec<u8> {
     }
     put_u32(&mut p, frames.len() as u32);
     for f in frames {
-        p.extend_from_slice(&f.bytes);
+        p.extend_from_slice(f.bytes());
     }
     put_u32(&mut p, transitions.len() as u32);
     for (d, n, s) in transitions {

@@ -1,0 +1,593 @@
+//! Frame arenas: depth frames written once, by the actor, into shared memory that the replay
+//! buffer keeps — the zero-copy half of the iceoryx2 intake.
+//!
+//! Each [`ShmWriter`](crate::shm::ShmWriter) owns one arena: a file in `/dev/shm` of fixed-size
+//! frame slots. The actor writes a frame into a free slot ([`ClientArena::frame`]: render into
+//! it, or copy into it), the batch sent over iceoryx2 names the slot instead of carrying 8 000
+//! bytes, and the replay server maps the arena and stores the slot itself as the frame
+//! ([`ServerArena`]). Nothing is copied on the server; a frame costs the actor one write.
+//!
+//! Who may reuse a slot: each slot has a hold word in the arena, `server generation << 32 |
+//! count`, that the server raises for every stored frame on the slot and lowers when the frame
+//! is evicted. The actor reuses a slot only when it holds no handle to it and the word says no
+//! frame of the *current* server holds it (a count of 0, or a generation of a server that is
+//! gone). So a slot is never written while the buffer holds it, and a server restart frees
+//! every slot its predecessor held. An actor can only ever spoil its own frames: arenas are
+//! per actor, and the server never writes a frame.
+//!
+//! ```text
+//! arena := header (64 bytes: magic "TDFA" · version u32 (1) · slot_bytes u32 · slots u32 · 0…)
+//!          · hold u64 × slots · (pad to 4 096) · frame u8[slot_bytes] × slots
+//! ```
+//!
+//! The file is removed by its actor when the writer goes (the server's mapping outlives the name)
+//! and, for an actor killed before it could, by the next actor with the same identity.
+//!
+//! This is the workspace's one module that maps memory, so it allows `unsafe`; every block says
+//! why it holds.
+#![allow(unsafe_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use sim::{DEPTH_FRAME_BYTES, InvalidField};
+
+/// Where arenas live: the same tmpfs iceoryx2 uses for its shared memory.
+pub const ARENA_DIR: &str = "/dev/shm";
+/// Every arena file's name starts with this.
+pub const ARENA_PREFIX: &str = "td3fd-frames.";
+/// Frame slots in one actor's arena (512 MiB of address space; tmpfs only backs the slots
+/// that have been written). An actor whose frames fill them all sends further frames inline.
+pub const ARENA_SLOTS: u32 = 1 << 16;
+const MAGIC: &[u8; 4] = b"TDFA";
+const VERSION: u32 = 1;
+const HEADER_BYTES: usize = 64;
+
+fn frames_offset(slots: usize) -> usize {
+    (HEADER_BYTES + 8 * slots).div_ceil(4096) * 4096
+}
+
+fn file_len(slots: usize) -> usize {
+    frames_offset(slots) + slots * DEPTH_FRAME_BYTES
+}
+
+/// A shared mapping of an arena file (either side).
+#[derive(Debug)]
+struct Mapping {
+    base: *mut u8,
+    len: usize,
+    slots: usize,
+}
+
+// SAFETY: the mapping is plain shared memory; frames are written only through a `FrameWriter`
+// (one per slot, never while anyone reads it) and hold words only atomically.
+unsafe impl Send for Mapping {}
+// SAFETY: see above.
+unsafe impl Sync for Mapping {}
+
+impl Mapping {
+    fn map(file: &std::fs::File, len: usize, slots: usize) -> std::io::Result<Mapping> {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a fresh shared mapping of `len` bytes of an open file; checked for failure.
+        let base = unsafe { libc::mmap(std::ptr::null_mut(), len, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_SHARED, file.as_raw_fd(), 0) };
+        if base == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(Mapping { base: base.cast(), len, slots })
+    }
+
+    fn hold(&self, slot: u32) -> &AtomicU64 {
+        assert!((slot as usize) < self.slots, "slot {slot} of {}", self.slots);
+        // SAFETY: in bounds (asserted), 8-aligned (page-aligned base, 64-byte header), and hold
+        // words are only ever accessed atomically.
+        unsafe { &*self.base.add(HEADER_BYTES + 8 * slot as usize).cast::<AtomicU64>() }
+    }
+
+    fn frame_ptr(&self, slot: u32) -> *mut u8 {
+        assert!((slot as usize) < self.slots, "slot {slot} of {}", self.slots);
+        // SAFETY: in bounds of the mapping (asserted above; the file has `slots` frames).
+        unsafe { self.base.add(frames_offset(self.slots) + slot as usize * DEPTH_FRAME_BYTES) }
+    }
+}
+
+impl Drop for Mapping {
+    fn drop(&mut self) {
+        // SAFETY: unmaps exactly what `map` mapped; nothing refers to it any more (every user
+        // holds an `Arc` of its arena).
+        unsafe { libc::munmap(self.base.cast(), self.len) };
+    }
+}
+
+fn count(word: u64) -> u32 {
+    word as u32
+}
+
+fn generation(word: u64) -> u32 {
+    (word >> 32) as u32
+}
+
+// ---------------------------------------------------------------------------------------------
+// Actor side
+// ---------------------------------------------------------------------------------------------
+
+/// One actor's arena: creates the file, hands out free slots, and knows which slots its handles
+/// and the current server still hold.
+#[derive(Debug)]
+pub struct ClientArena {
+    name: String,
+    path: PathBuf,
+    map: Mapping,
+    slots: Mutex<SlotLists>,
+}
+
+#[derive(Debug, Default)]
+struct SlotLists {
+    /// Free slots, most recently freed last (reused first: their pages are backed and warm).
+    free: Vec<u32>,
+    /// Slots whose last handle went but that a server may still hold.
+    parked: Vec<u32>,
+    /// The generation of the server that answered last (0 before any answer).
+    server_generation: u32,
+    /// Collect `parked` when it grows to this: a quarter more than the last collection left,
+    /// so each frame costs a few hold checks and the slots in use stay near what is held.
+    collect_at: usize,
+}
+
+impl ClientArena {
+    /// Creates the arena of actor `actor_id` in [`ARENA_DIR`], removing files left there by
+    /// earlier processes of the same actor.
+    pub fn create(actor_id: &str, slots: u32) -> Result<Arc<ClientArena>> {
+        Self::create_in(Path::new(ARENA_DIR), actor_id, slots)
+    }
+
+    pub(crate) fn create_in(dir: &Path, actor_id: &str, slots: u32) -> Result<Arc<ClientArena>> {
+        use std::os::unix::fs::OpenOptionsExt;
+        proto::convert::validate_actor_id(actor_id)?;
+        remove_stale(dir, actor_id);
+        let start = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros());
+        let name = format!("{ARENA_PREFIX}{actor_id}.{}.{start}", std::process::id());
+        let path = dir.join(&name);
+        let len = file_len(slots as usize);
+        let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).mode(0o600).open(&path).with_context(|| format!("creating frame arena {}", path.display()))?;
+        file.set_len(len as u64).with_context(|| format!("sizing frame arena {} to {len} bytes", path.display()))?;
+        let map = Mapping::map(&file, len, slots as usize).with_context(|| format!("mapping frame arena {}", path.display()))?;
+        // SAFETY: the header lies in the fresh mapping; nobody else has the file's name yet.
+        unsafe {
+            let h = std::slice::from_raw_parts_mut(map.base, HEADER_BYTES);
+            h[..4].copy_from_slice(MAGIC);
+            h[4..8].copy_from_slice(&VERSION.to_le_bytes());
+            h[8..12].copy_from_slice(&(DEPTH_FRAME_BYTES as u32).to_le_bytes());
+            h[12..16].copy_from_slice(&slots.to_le_bytes());
+        }
+        let lists = SlotLists { free: (0..slots).rev().collect(), server_generation: 0, collect_at: 64, parked: Vec::new() };
+        Ok(Arc::new(ClientArena { name, path, map, slots: Mutex::new(lists) }))
+    }
+
+    /// The arena's file name (what batches carry; the server opens it in [`ARENA_DIR`]).
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Slots in the arena.
+    pub fn slots(&self) -> u32 {
+        self.map.slots as u32
+    }
+
+    /// Free slots now (after collecting what servers have let go).
+    pub fn free_slots(&self) -> usize {
+        let mut lists = self.lists();
+        self.collect_parked(&mut lists);
+        lists.free.len()
+    }
+
+    fn lists(&self) -> std::sync::MutexGuard<'_, SlotLists> {
+        self.slots.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Records which server answers now; slots held by an earlier one become free.
+    pub(crate) fn set_server_generation(&self, generation: u32) {
+        self.lists().server_generation = generation;
+    }
+
+    /// A frame to write, in a free slot of this arena, or None when every slot is held.
+    pub fn frame(self: &Arc<Self>) -> Option<FrameWriter> {
+        let mut lists = self.lists();
+        if lists.parked.len() >= lists.collect_at || lists.free.is_empty() {
+            self.collect_parked(&mut lists);
+        }
+        let slot = lists.free.pop()?;
+        Some(FrameWriter(WriterData::Slot(Arc::new(SlotHandle { arena: self.clone(), slot }))))
+    }
+
+    fn collect_parked(&self, lists: &mut SlotLists) {
+        let current = lists.server_generation;
+        let SlotLists { free, parked, .. } = lists;
+        parked.retain(|&slot| {
+            let word = self.map.hold(slot).load(Ordering::Acquire);
+            let held = count(word) > 0 && (current == 0 || generation(word) == current);
+            if !held {
+                free.push(slot);
+            }
+            held
+        });
+        lists.collect_at = lists.parked.len() + (lists.parked.len() / 4).max(64);
+    }
+
+    fn release(&self, slot: u32) {
+        self.lists().parked.push(slot);
+    }
+}
+
+impl Drop for ClientArena {
+    fn drop(&mut self) {
+        // The server keeps its mapping; only the name goes.
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Removes arena files of earlier processes of `actor_id` (an identity runs once at a time; a
+/// server still holding frames there keeps its mapping).
+fn remove_stale(dir: &Path, actor_id: &str) {
+    let prefix = format!("{ARENA_PREFIX}{actor_id}.");
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(&prefix)) else { continue };
+        // Exactly "<pid>.<start>": another actor's id may extend this one's with dots.
+        let parts: Vec<&str> = rest.split('.').collect();
+        if parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit())) {
+            tracing::debug!(file = %entry.path().display(), "removing a frame arena left by an earlier process");
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// One slot held by the actor: the slot stays out of the free list while any handle lives.
+#[derive(Debug)]
+pub(crate) struct SlotHandle {
+    arena: Arc<ClientArena>,
+    slot: u32,
+}
+
+impl Drop for SlotHandle {
+    fn drop(&mut self) {
+        self.arena.release(self.slot);
+    }
+}
+
+/// A frame being written: 8 000 bytes to render or copy into, in a slot of the actor's arena
+/// (or on the heap when none was free); [`freeze`](Self::freeze) it to use it in transitions.
+#[derive(Debug)]
+pub struct FrameWriter(WriterData);
+
+#[derive(Debug)]
+enum WriterData {
+    Slot(Arc<SlotHandle>),
+    Heap(Box<[u8]>),
+}
+
+impl FrameWriter {
+    /// A frame on the heap (sent inline).
+    pub fn heap() -> FrameWriter {
+        FrameWriter(WriterData::Heap(vec![0u8; DEPTH_FRAME_BYTES].into()))
+    }
+
+    /// Whether the frame is in shared memory (sent by reference).
+    pub fn in_shared_memory(&self) -> bool {
+        matches!(self.0, WriterData::Slot(_))
+    }
+
+    /// Copies `bytes` (one frame) in. Into a slot it streams past the cache: the actor does not
+    /// read the frame again, the server reads it much later, and a cold slot costs no read.
+    ///
+    /// # Panics
+    /// If `bytes` is not one frame long.
+    pub fn copy_from(&mut self, bytes: &[u8]) {
+        assert_eq!(bytes.len(), DEPTH_FRAME_BYTES, "a depth frame is {DEPTH_FRAME_BYTES} bytes");
+        match &mut self.0 {
+            WriterData::Slot(s) => stream_copy(s.arena.map.frame_ptr(s.slot), bytes),
+            WriterData::Heap(b) => b.copy_from_slice(bytes),
+        }
+    }
+
+    /// The written frame, ready to be s and s' of transitions.
+    pub fn freeze(self) -> ShmFrame {
+        match self.0 {
+            WriterData::Slot(s) => ShmFrame(FrameData::Slot(s)),
+            WriterData::Heap(b) => ShmFrame(FrameData::Heap(b.into())),
+        }
+    }
+}
+
+impl std::ops::Deref for FrameWriter {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match &self.0 {
+            // SAFETY: the slot is in bounds and, while this writer lives, no one else uses it.
+            WriterData::Slot(s) => unsafe { std::slice::from_raw_parts(s.arena.map.frame_ptr(s.slot), DEPTH_FRAME_BYTES) },
+            WriterData::Heap(b) => b,
+        }
+    }
+}
+
+impl std::ops::DerefMut for FrameWriter {
+    fn deref_mut(&mut self) -> &mut [u8] {
+        match &mut self.0 {
+            // SAFETY: as above; the writer is the slot's only handle (it is not Clone), and the
+            // slot was free: neither a server nor another handle holds it.
+            WriterData::Slot(s) => unsafe { std::slice::from_raw_parts_mut(s.arena.map.frame_ptr(s.slot), DEPTH_FRAME_BYTES) },
+            WriterData::Heap(b) => b,
+        }
+    }
+}
+
+/// Copies one frame to `dst` (a slot: 64-byte aligned, see [`frames_offset`]) with
+/// non-temporal stores.
+fn stream_copy(dst: *mut u8, src: &[u8]) {
+    debug_assert_eq!(dst as usize % 64, 0, "slots are 64-byte aligned");
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_sfence, _mm_stream_si128};
+        const _: () = assert!(DEPTH_FRAME_BYTES.is_multiple_of(16));
+        for i in (0..DEPTH_FRAME_BYTES).step_by(16) {
+            // SAFETY: SSE2 is part of x86_64; `src` has DEPTH_FRAME_BYTES bytes (asserted by the
+            // caller), the slot at `dst` as many, 16-byte aligned; unaligned loads are allowed.
+            unsafe { _mm_stream_si128(dst.add(i).cast::<__m128i>(), _mm_loadu_si128(src.as_ptr().add(i).cast::<__m128i>())) };
+        }
+        // SAFETY: a store fence; orders the streamed stores before the batch that names the slot.
+        unsafe { _mm_sfence() };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    // SAFETY: both ranges are DEPTH_FRAME_BYTES long and do not overlap (a slot is not the heap).
+    unsafe {
+        std::ptr::copy_nonoverlapping(src.as_ptr(), dst, DEPTH_FRAME_BYTES)
+    };
+}
+
+/// A depth frame of a transition sent over iceoryx2: a slot of the actor's arena (sent by
+/// reference), or heap bytes when the arena had no free slot (sent inline). Clones share it.
+#[derive(Debug, Clone)]
+pub struct ShmFrame(pub(crate) FrameData);
+
+#[derive(Debug, Clone)]
+pub(crate) enum FrameData {
+    Slot(Arc<SlotHandle>),
+    Heap(Arc<[u8]>),
+}
+
+impl ShmFrame {
+    /// A frame holding `bytes` on the heap (sent inline).
+    pub fn heap(bytes: &[u8]) -> ShmFrame {
+        ShmFrame(FrameData::Heap(bytes.into()))
+    }
+
+    /// The frame's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        match &self.0 {
+            // SAFETY: a frozen slot is never written again while a handle lives.
+            FrameData::Slot(s) => unsafe { std::slice::from_raw_parts(s.arena.map.frame_ptr(s.slot), DEPTH_FRAME_BYTES) },
+            FrameData::Heap(b) => b,
+        }
+    }
+
+    /// The arena slot this frame is in, if any.
+    pub(crate) fn slot(&self) -> Option<(&Arc<ClientArena>, u32)> {
+        match &self.0 {
+            FrameData::Slot(s) => Some((&s.arena, s.slot)),
+            FrameData::Heap(_) => None,
+        }
+    }
+
+    /// Whether two frames are the same frame (not merely the same bytes).
+    pub fn same(&self, other: &ShmFrame) -> bool {
+        match (&self.0, &other.0) {
+            (FrameData::Slot(a), FrameData::Slot(b)) => Arc::ptr_eq(a, b),
+            (FrameData::Heap(a), FrameData::Heap(b)) => Arc::ptr_eq(a, b),
+            _ => false,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Server side
+// ---------------------------------------------------------------------------------------------
+
+/// An actor's arena as the replay server maps it: frames are read in place, holds counted.
+#[derive(Debug)]
+pub struct ServerArena {
+    map: Mapping,
+    generation: u32,
+}
+
+impl ServerArena {
+    /// Opens arena file `name` (as a batch names it) in `dir` for the server of `generation`.
+    /// The error names what is wrong with the name or the file.
+    pub fn open(dir: &Path, name: &str, generation: u32) -> Result<Arc<ServerArena>, InvalidField> {
+        let bad = |why: String| InvalidField::new("arena", why);
+        if !name.starts_with(ARENA_PREFIX) || name.len() > 255 || !name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._:-".contains(&b)) {
+            return Err(bad(format!("{name:?} is not a frame arena name ({ARENA_PREFIX}…, [A-Za-z0-9._:-])")));
+        }
+        let path = dir.join(name);
+        let file = std::fs::OpenOptions::new().read(true).write(true).open(&path).map_err(|e| bad(format!("opening {}: {e}", path.display())))?;
+        let meta = file.metadata().map_err(|e| bad(format!("{}: {e}", path.display())))?;
+        if !meta.is_file() || meta.len() < HEADER_BYTES as u64 {
+            return Err(bad(format!("{} is not a frame arena ({} bytes)", path.display(), meta.len())));
+        }
+        let mut header = [0u8; HEADER_BYTES];
+        {
+            use std::os::unix::fs::FileExt;
+            file.read_exact_at(&mut header, 0).map_err(|e| bad(format!("reading {}: {e}", path.display())))?;
+        }
+        let word = |at: usize| u32::from_le_bytes(header[at..at + 4].try_into().expect("4 bytes"));
+        if &header[..4] != MAGIC || word(4) != VERSION {
+            return Err(bad(format!("{} is not a version {VERSION} frame arena", path.display())));
+        }
+        if word(8) as usize != DEPTH_FRAME_BYTES {
+            return Err(bad(format!("{} has {}-byte slots, frames are {DEPTH_FRAME_BYTES}", path.display(), word(8))));
+        }
+        let slots = word(12) as usize;
+        let len = file_len(slots);
+        if slots == 0 || meta.len() != len as u64 {
+            return Err(bad(format!("{} is {} bytes, {slots} slots need {len}", path.display(), meta.len())));
+        }
+        let map = Mapping::map(&file, len, slots).map_err(|e| bad(format!("mapping {}: {e}", path.display())))?;
+        Ok(Arc::new(ServerArena { map, generation }))
+    }
+
+    /// Slots in the arena.
+    pub fn slots(&self) -> u32 {
+        self.map.slots as u32
+    }
+
+    /// Counts one more stored frame on `slot` (a hold of an earlier server is replaced).
+    pub(crate) fn hold(&self, slot: u32) {
+        let word = self.map.hold(slot);
+        let mut current = word.load(Ordering::Acquire);
+        loop {
+            let next = if generation(current) == self.generation { current + 1 } else { u64::from(self.generation) << 32 | 1 };
+            match word.compare_exchange_weak(current, next, Ordering::AcqRel, Ordering::Acquire) {
+                Ok(_) => return,
+                Err(seen) => current = seen,
+            }
+        }
+    }
+
+    /// Counts one stored frame on `slot` gone (left alone if a later server took the slot over).
+    pub(crate) fn release(&self, slot: u32) {
+        let word = self.map.hold(slot);
+        let mut current = word.load(Ordering::Acquire);
+        while generation(current) == self.generation && count(current) > 0 {
+            match word.compare_exchange_weak(current, current - 1, Ordering::AcqRel, Ordering::Acquire) {
+                Ok(_) => return,
+                Err(seen) => current = seen,
+            }
+        }
+    }
+
+    /// The frame in `slot`.
+    pub(crate) fn frame(&self, slot: u32) -> &[u8] {
+        // SAFETY: in bounds; the actor does not write a slot the server holds (see module docs).
+        unsafe { std::slice::from_raw_parts(self.map.frame_ptr(slot), DEPTH_FRAME_BYTES) }
+    }
+}
+
+/// The server's open arenas by name, for the intake thread; arenas unused for a while are let go
+/// (frames still stored keep their mapping).
+#[derive(Debug)]
+pub(crate) struct ServerArenas {
+    dir: PathBuf,
+    generation: u32,
+    open: std::collections::HashMap<String, (Arc<ServerArena>, std::time::Instant)>,
+}
+
+impl ServerArenas {
+    /// Arenas in `dir` for the server of `generation` (non-zero).
+    pub(crate) fn new(dir: &Path, generation: u32) -> Self {
+        assert_ne!(generation, 0, "generation 0 means no server");
+        ServerArenas { dir: dir.to_owned(), generation, open: Default::default() }
+    }
+
+    /// The arena called `name`, opened on first use.
+    pub(crate) fn get(&mut self, name: &str) -> Result<Arc<ServerArena>, InvalidField> {
+        let now = std::time::Instant::now();
+        if let Some((arena, used)) = self.open.get_mut(name) {
+            *used = now;
+            return Ok(arena.clone());
+        }
+        let arena = ServerArena::open(&self.dir, name, self.generation)?;
+        tracing::info!(arena = name, slots = arena.slots(), "mapped an actor's frame arena");
+        self.open.insert(name.to_owned(), (arena.clone(), now));
+        if self.open.len().is_multiple_of(64) {
+            self.forget_idle(std::time::Duration::from_secs(60));
+        }
+        Ok(arena)
+    }
+
+    /// Lets go of arenas no batch named within `idle`.
+    pub(crate) fn forget_idle(&mut self, idle: std::time::Duration) {
+        self.open.retain(|_, (_, used)| used.elapsed() < idle);
+    }
+}
+
+/// A generation for a server starting now: non-zero, and different from the last server's.
+pub(crate) fn new_generation() -> u32 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+    let g = (t ^ (t >> 32) ^ u64::from(std::process::id()) << 16) as u32;
+    g.max(1)
+}
+
+/// `/dev/shm` as a [`Path`], for callers that take a directory.
+pub fn arena_dir() -> &'static Path {
+    Path::new(ARENA_DIR)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dir() -> tempfile::TempDir {
+        tempfile::tempdir().unwrap()
+    }
+
+    #[test]
+    fn a_slot_held_by_the_server_is_not_reused_until_released() {
+        let d = dir();
+        let client = ClientArena::create_in(d.path(), "arena-actor", 2).unwrap();
+        let server = ServerArena::open(d.path(), client.name(), 7).unwrap();
+        client.set_server_generation(7);
+        let mut a = client.frame().unwrap();
+        a.fill(3);
+        let a = a.freeze();
+        let (_, slot) = a.slot().unwrap();
+        server.hold(slot);
+        assert_eq!(server.frame(slot), &[3u8; DEPTH_FRAME_BYTES][..], "the server reads the actor's bytes in place");
+        drop(a);
+        let b = client.frame().unwrap().freeze();
+        assert_ne!(b.slot().unwrap().1, slot, "held by the server: not handed out again");
+        assert!(client.frame().is_none(), "two slots, both taken");
+        server.release(slot);
+        let c = client.frame().expect("released by the server: free again").freeze();
+        assert_eq!(c.slot().unwrap().1, slot);
+    }
+
+    #[test]
+    fn a_new_server_frees_what_the_old_one_held() {
+        let d = dir();
+        let client = ClientArena::create_in(d.path(), "arena-actor", 1).unwrap();
+        let old = ServerArena::open(d.path(), client.name(), 1).unwrap();
+        client.set_server_generation(1);
+        let f = client.frame().unwrap().freeze();
+        old.hold(f.slot().unwrap().1);
+        drop(f);
+        assert!(client.frame().is_none());
+        client.set_server_generation(2);
+        assert!(client.frame().is_some(), "the old server is gone; its hold does not count");
+    }
+
+    #[test]
+    fn bad_names_and_files_are_refused_with_the_reason() {
+        let d = dir();
+        assert!(ServerArena::open(d.path(), "../etc/passwd", 1).unwrap_err().reason.contains("not a frame arena name"));
+        assert!(ServerArena::open(d.path(), "td3fd-frames.missing", 1).unwrap_err().reason.contains("opening"));
+        std::fs::write(d.path().join("td3fd-frames.junk"), vec![0u8; 4096]).unwrap();
+        let e = ServerArena::open(d.path(), "td3fd-frames.junk", 1).unwrap_err();
+        assert_eq!(e.field, "arena");
+        assert!(e.reason.contains("not a version 1 frame arena"), "{e}");
+    }
+
+    #[test]
+    fn files_of_earlier_processes_of_the_actor_are_removed() {
+        let d = dir();
+        std::fs::write(d.path().join("td3fd-frames.me.12.34"), b"x").unwrap();
+        std::fs::write(d.path().join("td3fd-frames.me.other.12.34"), b"x").unwrap();
+        let arena = ClientArena::create_in(d.path(), "me", 1).unwrap();
+        assert!(!d.path().join("td3fd-frames.me.12.34").exists());
+        assert!(d.path().join("td3fd-frames.me.other.12.34").exists(), "another actor's arena stays");
+        let path = d.path().join(arena.name());
+        assert!(path.exists());
+        drop(arena);
+        assert!(!path.exists(), "the writer removes its arena's name when it goes");
+    }
+}

@@ -357,3 +357,77 @@ async fn iceoryx2_and_grpc_feed_one_buffer() {
     assert!(stats.bytes_per_transition < 1.2 * DEPTH_FRAME_BYTES as f64 + 200.0, "{}", stats.bytes_per_transition);
     server.stop().await;
 }
+
+/// `batches` in-place batches of `len` steps from `writer`, chained on `previous` (the last s'),
+/// each frame filled with its step number `k` (so s' of a step holds s's byte + 1).
+async fn send_in_place(writer: &mut replay_server::shm::ShmWriter, previous: &mut replay_server::arena::ShmFrame, k: &mut u8, batches: usize, len: usize) {
+    for _ in 0..batches {
+        let mut batch = Vec::new();
+        for _ in 0..len {
+            *k = k.wrapping_add(1);
+            let mut frame = writer.frame();
+            frame.fill(*k);
+            let next = frame.freeze();
+            batch.push(replay_server::shm::ShmTransition {
+                depth: std::mem::replace(previous, next.clone()),
+                state: [0.1; STATE_DIM],
+                action: [0.5, 0.0, -0.5],
+                reward: -0.1,
+                next_depth: next,
+                next_state: [0.2; STATE_DIM],
+                terminated: false,
+                truncated: false,
+                is_demo: false,
+            });
+        }
+        writer.send_frames(batch, 1).await;
+    }
+    writer.flush().await;
+}
+
+/// Every sampled transition's frames are the ones its actor wrote: s' = s + 1, byte for byte.
+async fn assert_frames_intact(replay: &Replay) {
+    let batch = replay.sample(proto::domain::SampleSpec { batch_size: 256, timeout: None, imitation: true }).await.unwrap();
+    for (s, next) in batch.depth.chunks_exact(DEPTH_FRAME_BYTES).zip(batch.next_depth.chunks_exact(DEPTH_FRAME_BYTES)) {
+        assert!(s.iter().all(|&b| b == s[0]) && next.iter().all(|&b| b == next[0]), "a frame was overwritten");
+        assert_eq!(next[0], s[0].wrapping_add(1), "s' is the step after s");
+    }
+}
+
+/// Frames written in place into an actor's arena are stored there without a copy, held while the
+/// buffer keeps them, and survive a replay-server restart: the old server's snapshot has them,
+/// the new server frees the slots the old one held, and nothing is overwritten.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn iceoryx2_frames_in_place_survive_a_server_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = format!("td3fd-test/{}/in-place", std::process::id());
+    let config = || ReplayConfig { iceoryx2_service: Some(name.clone()), snapshot_path: Some(dir.path().join("replay.snapshot")), ..open_config() };
+    const SLOTS: usize = 256;
+    let mut writer = replay_server::shm::ShmWriter::with_arena_slots(&name, "in-place-actor", SLOTS as u32).unwrap();
+    let arena = writer.arena().expect("an arena in /dev/shm").clone();
+    let mut previous = {
+        let mut first = writer.frame();
+        first.fill(0);
+        first.freeze()
+    };
+    let mut k = 0u8;
+
+    let first = Server::start(config()).await;
+    send_in_place(&mut writer, &mut previous, &mut k, 3, 20).await;
+    assert_eq!(writer.acked_transitions(), 60);
+    assert_eq!(first.replay.stats().size, 60);
+    assert_frames_intact(&first.replay).await;
+    assert_eq!(arena.free_slots(), SLOTS - 61, "the buffer holds the 61 frames of 60 chained steps");
+    first.stop().await; // final snapshot
+
+    let second = Server::start(config()).await;
+    assert_eq!(second.replay.stats().size, 60, "restored from the snapshot");
+    send_in_place(&mut writer, &mut previous, &mut k, 2, 20).await;
+    assert_eq!(writer.acked_transitions(), 100);
+    assert_eq!(second.replay.stats().size, 100);
+    assert_frames_intact(&second.replay).await;
+    // The restarted server holds its 41 frames (40 new s' and the s they start from); what the
+    // old one held is free again (its frames were restored from the snapshot).
+    assert_eq!(arena.free_slots(), SLOTS - 41);
+    second.stop().await;
+}

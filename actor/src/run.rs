@@ -16,8 +16,8 @@ use proto::domain::{EpisodeReport, PolicyWeights};
 use proto::v1;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use replay_server::client::Writer;
-use sim::{Env, EnvConfig, Observation, Transition, World};
+use replay_server::client::{PendingSteps, Writer};
+use sim::{Env, EnvConfig, Observation, World};
 use tch::Device;
 use tokio::sync::watch;
 use tracing::{info, warn};
@@ -89,7 +89,7 @@ pub fn episode_seed(seed: u64, env: usize, episode: u64) -> u64 {
 struct Slot {
     env: Env,
     observation: Observation,
-    pending: Vec<Transition>,
+    pending: PendingSteps,
     episode: u64,
     seed: u64,
     reward: f32,
@@ -113,7 +113,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
             let mut env = Env::new(world.clone(), EnvConfig::default());
             let seed = episode_seed(options.seed, k, 0);
             let observation = env.reset(seed);
-            Slot { env, observation, pending: Vec::new(), episode: 0, seed, reward: 0.0 }
+            Slot { env, observation, pending: PendingSteps::default(), episode: 0, seed, reward: 0.0 }
         })
         .collect();
     let mut summary = ActorSummary::default();
@@ -146,16 +146,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
             let step = slot.env.step(&action);
             summary.env_steps += 1;
             slot.reward += step.reward;
-            let observation = std::mem::replace(&mut slot.observation, step.observation.clone());
-            slot.pending.push(Transition {
-                observation,
-                action,
-                reward: step.reward,
-                next_observation: step.observation,
-                terminated: step.terminated,
-                truncated: step.truncated,
-                is_demo: false,
-            });
+            writer.record(&mut slot.pending, std::mem::replace(&mut slot.observation, step.observation), action, step.reward, &slot.observation, step.terminated, step.truncated);
             let done = step.terminated || step.truncated;
             if done {
                 reports.lock().expect("reports lock").push(EpisodeReport {
@@ -174,8 +165,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
                 slot.reward = 0.0;
             }
             if done || slot.pending.len() >= options.batch_transitions {
-                let batch = std::mem::take(&mut slot.pending);
-                writer.send(batch, version).await;
+                writer.send_pending(&mut slot.pending, version).await;
             }
         }
         if last_log.elapsed() > Duration::from_secs(10) {
@@ -186,8 +176,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
 
     // Shutdown: what was stepped goes out, then wait (bounded) for the acks.
     for slot in &mut slots {
-        let batch = std::mem::take(&mut slot.pending);
-        writer.send(batch, summary.policy_version).await;
+        writer.send_pending(&mut slot.pending, summary.policy_version).await;
     }
     if tokio::time::timeout(Duration::from_secs(30), writer.flush()).await.is_err() {
         warn!(actor = %options.actor_id, unacked = writer.unacked(), "replay server did not acknowledge everything before the deadline");

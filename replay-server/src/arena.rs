@@ -20,8 +20,9 @@
 //!          · hold u64 × slots · (pad to 4 096) · frame u8[slot_bytes] × slots
 //! ```
 //!
-//! The file is removed by its actor when the writer goes (the server's mapping outlives the name)
-//! and, for an actor killed before it could, by the next actor with the same identity.
+//! The file is removed by its actor when the writer goes (the server's mapping outlives the name);
+//! one left by an actor that was killed is removed by the next writer or server that looks
+//! ([`remove_abandoned`]: a live writer holds a lock on its file).
 //!
 //! This is the workspace's one module that maps memory, so it allows `unsafe`; every block says
 //! why it holds.
@@ -120,6 +121,9 @@ pub struct ClientArena {
     path: PathBuf,
     map: Mapping,
     slots: Mutex<SlotLists>,
+    /// The open file, with a shared lock held for the writer's life: an arena nobody locks was
+    /// left by a process that is gone ([`remove_abandoned`]).
+    _owner_lock: std::fs::File,
 }
 
 #[derive(Debug, Default)]
@@ -145,24 +149,35 @@ impl ClientArena {
     pub(crate) fn create_in(dir: &Path, actor_id: &str, slots: u32) -> Result<Arc<ClientArena>> {
         use std::os::unix::fs::OpenOptionsExt;
         proto::convert::validate_actor_id(actor_id)?;
-        remove_stale(dir, actor_id);
+        remove_abandoned(dir);
         let start = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros());
         let name = format!("{ARENA_PREFIX}{actor_id}.{}.{start}", std::process::id());
         let path = dir.join(&name);
+        // Made under a name no cleaner looks at, locked, then renamed: a file with the arena
+        // prefix always has its owner's lock while the owner lives.
+        let partial = dir.join(format!(".partial-{name}"));
         let len = file_len(slots as usize);
-        let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).mode(0o600).open(&path).with_context(|| format!("creating frame arena {}", path.display()))?;
-        file.set_len(len as u64).with_context(|| format!("sizing frame arena {} to {len} bytes", path.display()))?;
-        let map = Mapping::map(&file, len, slots as usize).with_context(|| format!("mapping frame arena {}", path.display()))?;
-        // SAFETY: the header lies in the fresh mapping; nobody else has the file's name yet.
-        unsafe {
-            let h = std::slice::from_raw_parts_mut(map.base, HEADER_BYTES);
-            h[..4].copy_from_slice(MAGIC);
-            h[4..8].copy_from_slice(&VERSION.to_le_bytes());
-            h[8..12].copy_from_slice(&(DEPTH_FRAME_BYTES as u32).to_le_bytes());
-            h[12..16].copy_from_slice(&slots.to_le_bytes());
-        }
+        let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).mode(0o600).open(&partial).with_context(|| format!("creating frame arena {}", partial.display()))?;
+        let made = (|| -> Result<Mapping> {
+            lock(&file, libc::LOCK_SH).with_context(|| format!("locking frame arena {}", partial.display()))?;
+            file.set_len(len as u64).with_context(|| format!("sizing frame arena {} to {len} bytes", partial.display()))?;
+            let map = Mapping::map(&file, len, slots as usize).with_context(|| format!("mapping frame arena {}", partial.display()))?;
+            // SAFETY: the header lies in the fresh mapping; nobody else has the file's name yet.
+            unsafe {
+                let h = std::slice::from_raw_parts_mut(map.base, HEADER_BYTES);
+                h[..4].copy_from_slice(MAGIC);
+                h[4..8].copy_from_slice(&VERSION.to_le_bytes());
+                h[8..12].copy_from_slice(&(DEPTH_FRAME_BYTES as u32).to_le_bytes());
+                h[12..16].copy_from_slice(&slots.to_le_bytes());
+            }
+            std::fs::rename(&partial, &path).with_context(|| format!("naming frame arena {}", path.display()))?;
+            Ok(map)
+        })();
+        let map = made.inspect_err(|_| {
+            let _ = std::fs::remove_file(&partial);
+        })?;
         let lists = SlotLists { free: (0..slots).rev().collect(), server_generation: 0, collect_at: 64, parked: Vec::new() };
-        Ok(Arc::new(ClientArena { name, path, map, slots: Mutex::new(lists) }))
+        Ok(Arc::new(ClientArena { name, path, map, slots: Mutex::new(lists), _owner_lock: file }))
     }
 
     /// The arena's file name (what batches carry; the server opens it in [`ARENA_DIR`]).
@@ -227,21 +242,34 @@ impl Drop for ClientArena {
     }
 }
 
-/// Removes arena files of earlier processes of `actor_id` (an identity runs once at a time; a
-/// server still holding frames there keeps its mapping).
-fn remove_stale(dir: &Path, actor_id: &str) {
-    let prefix = format!("{ARENA_PREFIX}{actor_id}.");
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
+/// `flock(2)` on `file` (`LOCK_SH`, or `LOCK_EX | LOCK_NB`).
+fn lock(file: &std::fs::File, how: libc::c_int) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    // SAFETY: flock on an open descriptor; no memory is involved.
+    match unsafe { libc::flock(file.as_raw_fd(), how) } {
+        0 => Ok(()),
+        _ => Err(std::io::Error::last_os_error()),
+    }
+}
+
+/// Removes the arena files in `dir` whose writer is gone: a live writer holds a shared lock on
+/// its file (across containers too: the lock is the kernel's, on the shared tmpfs), so a file
+/// that can be locked exclusively has no owner. A server still holding frames there keeps its
+/// mapping; only the name (and, once nothing maps it, the memory) goes. Returns how many went.
+pub fn remove_abandoned(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
     for entry in entries.flatten() {
-        let name = entry.file_name();
-        let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(&prefix)) else { continue };
-        // Exactly "<pid>.<start>": another actor's id may extend this one's with dots.
-        let parts: Vec<&str> = rest.split('.').collect();
-        if parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit())) {
-            tracing::debug!(file = %entry.path().display(), "removing a frame arena left by an earlier process");
-            let _ = std::fs::remove_file(entry.path());
+        if !entry.file_name().to_str().is_some_and(|n| n.starts_with(ARENA_PREFIX)) {
+            continue;
+        }
+        let Ok(file) = std::fs::File::open(entry.path()) else { continue };
+        if lock(&file, libc::LOCK_EX | libc::LOCK_NB).is_ok() && std::fs::remove_file(entry.path()).is_ok() {
+            tracing::info!(file = %entry.path().display(), "removed a frame arena whose writer is gone");
+            removed += 1;
         }
     }
+    removed
 }
 
 /// One slot held by the actor: the slot stays out of the free list while any handle lives.
@@ -578,16 +606,19 @@ mod tests {
     }
 
     #[test]
-    fn files_of_earlier_processes_of_the_actor_are_removed() {
+    fn arenas_of_writers_that_are_gone_are_removed_and_live_ones_kept() {
         let d = dir();
-        std::fs::write(d.path().join("td3fd-frames.me.12.34"), b"x").unwrap();
-        std::fs::write(d.path().join("td3fd-frames.me.other.12.34"), b"x").unwrap();
-        let arena = ClientArena::create_in(d.path(), "me", 1).unwrap();
-        assert!(!d.path().join("td3fd-frames.me.12.34").exists());
-        assert!(d.path().join("td3fd-frames.me.other.12.34").exists(), "another actor's arena stays");
-        let path = d.path().join(arena.name());
-        assert!(path.exists());
-        drop(arena);
+        std::fs::write(d.path().join("td3fd-frames.dead.12.34"), b"x").unwrap();
+        std::fs::write(d.path().join("unrelated"), b"x").unwrap();
+        let live = ClientArena::create_in(d.path(), "live", 1).unwrap();
+        assert!(!d.path().join("td3fd-frames.dead.12.34").exists(), "nobody held its lock: removed");
+        let other = ClientArena::create_in(d.path(), "other", 1).unwrap();
+        assert!(d.path().join(live.name()).exists(), "a live writer's arena stays");
+        assert!(d.path().join("unrelated").exists());
+        assert_eq!(remove_abandoned(d.path()), 0);
+        let path = d.path().join(other.name());
+        drop(other);
         assert!(!path.exists(), "the writer removes its arena's name when it goes");
+        assert!(d.path().join(live.name()).exists());
     }
 }

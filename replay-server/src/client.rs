@@ -10,17 +10,23 @@
 //! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
 //!
 //! [`Writer`] is what actors hold: this gRPC writer or the iceoryx2
-//! [`ShmWriter`](crate::shm::ShmWriter), with one contract.
+//! [`ShmWriter`](crate::shm::ShmWriter), with one contract. An actor records each step into
+//! [`PendingSteps`] with [`Writer::record`], which keeps it in the form its transport sends (over
+//! iceoryx2: each frame written once into the writer's shared-memory arena, s the previous s'
+//! frame), and sends them with [`Writer::send_pending`].
 
 use std::collections::VecDeque;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use proto::domain::InsertBatch;
 use proto::v1;
-use sim::Transition;
+use sim::{Action, Observation, Transition};
 use tokio::sync::mpsc;
 use tonic::Streaming;
 use tracing::{error, info, warn};
+
+use crate::arena::ShmFrame;
+use crate::shm::ShmTransition;
 
 /// A batch sent or to be sent, kept in its wire form (its frames moved in once) until an ack
 /// covers it; a resend clones the message, which shares the frames.
@@ -165,7 +171,68 @@ pub enum Writer {
     Iceoryx2(crate::shm::ShmWriter),
 }
 
+/// Steps of one environment not sent yet, in the form its writer sends: ordinary transitions
+/// for gRPC; for iceoryx2, transitions whose frames are already in the arena, each s the frame of
+/// the step before's s'.
+#[derive(Debug, Default)]
+pub struct PendingSteps {
+    transitions: Vec<Transition>,
+    in_place: Vec<ShmTransition>,
+    /// s' of the last recorded step (iceoryx2): the next step's s when it has the same bytes.
+    last: Option<ShmFrame>,
+}
+
+impl PendingSteps {
+    /// Steps recorded and not sent.
+    pub fn len(&self) -> usize {
+        self.transitions.len() + self.in_place.len()
+    }
+
+    /// True when nothing waits to be sent.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 impl Writer {
+    /// Records one step (s = `observation`, s' = `next`) into `pending`. Over iceoryx2 the new
+    /// frame is copied once, into the arena, and s is the last step's s' frame when the bytes are
+    /// the same (as they are within an episode); nothing else is copied.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(&self, pending: &mut PendingSteps, observation: Observation, action: Action, reward: f32, next: &Observation, terminated: bool, truncated: bool) {
+        match self {
+            Writer::Grpc(_) => pending.transitions.push(Transition { observation, action, reward, next_observation: next.clone(), terminated, truncated, is_demo: false }),
+            Writer::Iceoryx2(w) => {
+                let copy = |bytes: &[u8]| {
+                    let mut frame = w.frame();
+                    frame.copy_from(bytes);
+                    frame.freeze()
+                };
+                let depth = match pending.last.take() {
+                    Some(last) if last.bytes() == observation.depth.as_slice() => last,
+                    _ => copy(&observation.depth),
+                };
+                let next_depth = copy(&next.depth);
+                pending.last = Some(next_depth.clone());
+                pending.in_place.push(ShmTransition { depth, state: observation.state, action, reward, next_depth, next_state: next.state, terminated, truncated, is_demo: false });
+            }
+        }
+    }
+
+    /// Sends what `pending` holds as one batch (see [`send`](Self::send)); `pending` keeps the last
+    /// s' to chain the next step on.
+    pub async fn send_pending(&mut self, pending: &mut PendingSteps, policy_version: u64) {
+        let transitions = std::mem::take(&mut pending.transitions);
+        let in_place = std::mem::take(&mut pending.in_place);
+        match self {
+            Writer::Grpc(w) => w.send(transitions, policy_version).await,
+            Writer::Iceoryx2(w) => {
+                w.send(transitions, policy_version).await;
+                w.send_frames(in_place, policy_version).await;
+            }
+        }
+    }
+
     /// Queues and sends a batch; waits for acks only when the in-flight window is full.
     pub async fn send(&mut self, transitions: Vec<Transition>, policy_version: u64) {
         match self {

@@ -320,10 +320,14 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
     info!(service = name, generation, "iceoryx2 intake listening");
     let frames = replay.frame_maker();
     let mut idle = Duration::from_micros(50);
+    crate::arena::remove_abandoned(crate::arena::arena_dir());
     let mut last_sweep = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-        if last_sweep.elapsed() > Duration::from_secs(10) {
+        if last_sweep.elapsed() > Duration::from_secs(60) {
+            // Arenas no batch named for a minute are unmapped (stored frames keep theirs), and
+            // those of actors that died without removing theirs are removed.
             arenas.forget_idle(Duration::from_secs(60));
+            crate::arena::remove_abandoned(crate::arena::arena_dir());
             last_sweep = Instant::now();
         }
         let request = match server.receive() {

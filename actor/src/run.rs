@@ -17,7 +17,7 @@ use proto::v1;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use replay_server::client::{PendingSteps, Writer};
-use sim::{Env, EnvConfig, Observation, World};
+use sim::{Env, EnvConfig, World};
 use tch::Device;
 use tokio::sync::watch;
 use tracing::{info, warn};
@@ -88,7 +88,7 @@ pub fn episode_seed(seed: u64, env: usize, episode: u64) -> u64 {
 
 struct Slot {
     env: Env,
-    observation: Observation,
+    /// The steps not sent yet and the observation the environment is at.
     pending: PendingSteps,
     episode: u64,
     seed: u64,
@@ -112,8 +112,9 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
         .map(|k| {
             let mut env = Env::new(world.clone(), EnvConfig::default());
             let seed = episode_seed(options.seed, k, 0);
-            let observation = env.reset(seed);
-            Slot { env, observation, pending: PendingSteps::default(), episode: 0, seed, reward: 0.0 }
+            let mut pending = PendingSteps::default();
+            writer.begin(&mut pending, env.reset(seed));
+            Slot { env, pending, episode: 0, seed, reward: 0.0 }
         })
         .collect();
     let mut summary = ActorSummary::default();
@@ -123,7 +124,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
 
     while !*stop.borrow() && options.max_env_steps.is_none_or(|m| summary.env_steps < m) {
         // Inference holds the lock for one forward pass; the policy task swaps versions between.
-        let decided = policy.lock().expect("policy lock").as_ref().map(|p| (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| &s.observation).collect::<Vec<_>>())));
+        let decided = policy.lock().expect("policy lock").as_ref().map(|p| (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| s.pending.observation().expect("every episode is begun")).collect::<Vec<_>>())));
         let Some((version, random, actions)) = decided else {
             tokio::select! {
                 _ = tokio::time::sleep(Duration::from_millis(100)) => {}
@@ -146,7 +147,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
             let step = slot.env.step(&action);
             summary.env_steps += 1;
             slot.reward += step.reward;
-            writer.record(&mut slot.pending, std::mem::replace(&mut slot.observation, step.observation), action, step.reward, &slot.observation, step.terminated, step.truncated);
+            writer.record(&mut slot.pending, action, step.reward, step.observation, step.terminated, step.truncated);
             let done = step.terminated || step.truncated;
             if done {
                 reports.lock().expect("reports lock").push(EpisodeReport {
@@ -161,7 +162,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
                 summary.episodes += 1;
                 slot.episode += 1;
                 slot.seed = episode_seed(options.seed, index, slot.episode);
-                slot.observation = slot.env.reset(slot.seed);
+                writer.begin(&mut slot.pending, slot.env.reset(slot.seed));
                 slot.reward = 0.0;
             }
             if done || slot.pending.len() >= options.batch_transitions {

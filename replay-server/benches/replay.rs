@@ -1,57 +1,51 @@
 //! Replay-server throughput: inserts from 1 and 4 client processes over gRPC and over iceoryx2,
-//! and mini-batches
-//! of 128 per second on the streaming sample path.
+//! and mini-batches of 128 per second on the streaming sample path.
 //!
 //! `cargo bench -p replay-server --bench replay` prints one JSON line. The server runs in its own
 //! process (the `replay-server` binary, rate limiter off), as Reverb's does in its peer
 //! (`bench/peers/reverb_replay.py`). Each transition is s and s' (100 × 80 u8 frame + 6 floats
-//! each), 3 action floats, reward and flags; consecutive steps share a frame, which the wire sends
-//! once (as an actor's episode does); clients send batches of 64.
+//! each), 3 action floats, reward and flags. Every client does what the actor does, step by step:
+//! a new observation per step (a fresh frame, as the simulator returns one), recorded with
+//! `Writer::record` (gRPC: a transition whose s' is a copy; iceoryx2: the frame copied once into
+//! the writer's arena, s the previous s' frame itself) and sent in batches of 64 with `send_pending`.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+use replay_server::client::{PendingSteps, Writer};
+use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM};
 
 const SECONDS: f64 = 5.0;
 /// Each client writes this long before it counts (connections made, an iceoryx2 writer's arena
 /// pages backed: first-touch page faults are a once-per-process cost), alike for every transport.
 const WARMUP_SECONDS: f64 = 2.0;
 
-fn transitions(tag: u64, n: usize) -> Vec<Transition> {
-    let frame = |k: u64| vec![(tag.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES];
-    (0..n as u64)
-        .map(|k| Transition {
-            observation: Observation { depth: frame(k), state: [k as f32 * 0.01; STATE_DIM] },
-            action: [0.5, 0.0, -0.5],
-            reward: -0.1,
-            next_observation: Observation { depth: frame(k + 1), state: [(k + 1) as f32 * 0.01; STATE_DIM] },
-            terminated: false,
-            truncated: false,
-            is_demo: false,
-        })
-        .collect()
+/// The observation of step `k`: a fresh frame, as the simulator's step returns.
+fn observation(k: u64) -> Observation {
+    Observation { depth: vec![(7u64.wrapping_mul(31).wrapping_add(k) % 251) as u8; DEPTH_FRAME_BYTES], state: [k as f32 * 0.01; STATE_DIM] }
 }
 
-/// Client role: insert for SECONDS, print the number of acknowledged transitions. `url` is a
-/// gRPC URL, `iceoryx2:<service name>` (ordinary transitions, each frame copied once into the
-/// writer's arena) or `iceoryx2-in-place:<service name>` (each frame written once, in place).
+/// Client role: insert for SECONDS after WARMUP_SECONDS, print the acknowledged transitions and
+/// the seconds they took. `url` is a gRPC URL or `iceoryx2:<service name>`.
 fn client(url: &str, id: &str) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    if let Some(name) = url.strip_prefix("iceoryx2-in-place:") {
-        return rt.block_on(client_in_place(name, id));
-    }
     rt.block_on(async {
         let mut writer = match url.strip_prefix("iceoryx2:") {
-            Some(name) => replay_server::client::Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, id).unwrap()),
-            None => replay_server::client::Writer::Grpc(replay_server::client::ReplayWriter::new(url, None, id).unwrap()),
+            Some(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, id).unwrap()),
+            None => Writer::Grpc(replay_server::client::ReplayWriter::new(url, None, id).unwrap()),
         };
-        let batch = transitions(7, 64);
+        let mut pending = PendingSteps::default();
+        let mut k = 0u64;
+        writer.begin(&mut pending, observation(k));
         let mut start = Instant::now();
         let mut warm = false;
         let mut acked_before = 0;
         loop {
-            writer.send(batch.clone(), 0).await;
+            for _ in 0..64 {
+                k += 1;
+                writer.record(&mut pending, [0.5, 0.0, -0.5], -0.1, observation(k), false, false);
+            }
+            writer.send_pending(&mut pending, 0).await;
             if !warm && start.elapsed().as_secs_f64() >= WARMUP_SECONDS {
                 writer.flush().await;
                 (warm, acked_before, start) = (true, writer.acked_transitions(), Instant::now());
@@ -63,51 +57,6 @@ fn client(url: &str, id: &str) {
         writer.flush().await;
         println!("{} {}", writer.acked_transitions() - acked_before, start.elapsed().as_secs_f64());
     });
-}
-
-/// An actor that renders each depth frame straight into its writer's arena: here the "render"
-/// fills the frame with one value, the cost of writing it once.
-async fn client_in_place(name: &str, id: &str) {
-    use replay_server::shm::{ShmTransition, ShmWriter};
-    let mut writer = ShmWriter::new(name, id).unwrap();
-    let render = |writer: &ShmWriter, k: u64| {
-        let mut frame = writer.frame();
-        frame.fill((7u64.wrapping_mul(31).wrapping_add(k) % 251) as u8);
-        frame.freeze()
-    };
-    let mut previous = render(&writer, 0);
-    let mut k = 0u64;
-    let mut start = Instant::now();
-    let mut warm = false;
-    let mut acked_before = 0;
-    loop {
-        if !warm && start.elapsed().as_secs_f64() >= WARMUP_SECONDS {
-            writer.flush().await;
-            (warm, acked_before, start) = (true, writer.acked_transitions(), Instant::now());
-        }
-        if warm && start.elapsed().as_secs_f64() >= SECONDS {
-            break;
-        }
-        let mut batch = Vec::with_capacity(64);
-        for _ in 0..64 {
-            k += 1;
-            let next = render(&writer, k);
-            batch.push(ShmTransition {
-                depth: std::mem::replace(&mut previous, next.clone()),
-                state: [k as f32 * 0.01; STATE_DIM],
-                action: [0.5, 0.0, -0.5],
-                reward: -0.1,
-                next_depth: next,
-                next_state: [(k + 1) as f32 * 0.01; STATE_DIM],
-                terminated: false,
-                truncated: false,
-                is_demo: false,
-            });
-        }
-        writer.send_frames(batch, 0).await;
-    }
-    writer.flush().await;
-    println!("{} {}", writer.acked_transitions() - acked_before, start.elapsed().as_secs_f64());
 }
 
 fn insert_rate(url: &str, processes: usize) -> f64 {
@@ -164,9 +113,6 @@ fn main() {
     let shm_url = format!("iceoryx2:{shm}");
     let shm_1 = insert_rate(&shm_url, 1);
     let shm_4 = insert_rate(&shm_url, 4);
-    let in_place_url = format!("iceoryx2-in-place:{shm}");
-    let in_place_1 = insert_rate(&in_place_url, 1);
-    let in_place_4 = insert_rate(&in_place_url, 4);
 
     let sample_rate = rt.block_on(async {
         use proto::v1;
@@ -217,12 +163,8 @@ fn main() {
             "sample_batches_of_128_per_second": (sample_rate * 10.0).round() / 10.0,
             "iceoryx2_insert_transitions_per_second_1_publisher": shm_1.round(),
             "iceoryx2_insert_transitions_per_second_4_publishers": shm_4.round(),
-            "iceoryx2_in_place_insert_transitions_per_second_1_publisher": in_place_1.round(),
-            "iceoryx2_in_place_insert_transitions_per_second_4_publishers": in_place_4.round(),
             "ratio_iceoryx2_to_grpc_1": (shm_1 / insert_1 * 100.0).round() / 100.0,
             "ratio_iceoryx2_to_grpc_4": (shm_4 / insert_4 * 100.0).round() / 100.0,
-            "ratio_iceoryx2_in_place_to_grpc_1": (in_place_1 / insert_1 * 100.0).round() / 100.0,
-            "ratio_iceoryx2_in_place_to_grpc_4": (in_place_4 / insert_4 * 100.0).round() / 100.0,
             "reverb": reverb,
             "ratio_insert_1_process": ratio(insert_1, "insert_items_per_second_1_process"),
             "ratio_insert_4_processes": ratio(insert_4, "insert_items_per_second_4_processes"),

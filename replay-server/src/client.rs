@@ -10,10 +10,11 @@
 //! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
 //!
 //! [`Writer`] is what actors hold: this gRPC writer or the iceoryx2
-//! [`ShmWriter`](crate::shm::ShmWriter), with one contract. An actor records each step into
-//! [`PendingSteps`] with [`Writer::record`], which keeps it in the form its transport sends (over
-//! iceoryx2: each frame written once into the writer's shared-memory arena, s the previous s'
-//! frame), and sends them with [`Writer::send_pending`].
+//! [`ShmWriter`](crate::shm::ShmWriter), with one contract. An actor keeps each environment's steps in
+//! [`PendingSteps`] ([`Writer::begin`] at an episode's first observation, [`Writer::record`] per
+//! step), in the form its transport sends (over iceoryx2: each frame written once into the
+//! writer's shared-memory arena, s the previous s' frame itself), and sends them with
+//! [`Writer::send_pending`].
 
 use std::collections::VecDeque;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -171,15 +172,16 @@ pub enum Writer {
     Iceoryx2(crate::shm::ShmWriter),
 }
 
-/// Steps of one environment not sent yet, in the form its writer sends: ordinary transitions
-/// for gRPC; for iceoryx2, transitions whose frames are already in the arena, each s the frame of
-/// the step before's s'.
+/// Steps of one environment not sent yet, in the form its writer sends, and the observation the
+/// environment is at. gRPC: ordinary transitions. iceoryx2: transitions whose frames are already
+/// in the writer's arena, each s the very frame of the step before's s'. An episode is begun at
+/// its first observation ([`Writer::begin`]), then each step recorded ([`Writer::record`]).
 #[derive(Debug, Default)]
 pub struct PendingSteps {
     transitions: Vec<Transition>,
     in_place: Vec<ShmTransition>,
-    /// s' of the last recorded step (iceoryx2): the next step's s when it has the same bytes.
-    last: Option<ShmFrame>,
+    /// The observation the environment is at (s of the next step), and over iceoryx2 its frame.
+    current: Option<(Observation, Option<ShmFrame>)>,
 }
 
 impl PendingSteps {
@@ -192,35 +194,64 @@ impl PendingSteps {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// The observation the environment is at: the episode's first, or the last step's s'. None
+    /// before [`Writer::begin`] and after an episode's last step.
+    pub fn observation(&self) -> Option<&Observation> {
+        self.current.as_ref().map(|(o, _)| o)
+    }
 }
 
 impl Writer {
-    /// Records one step (s = `observation`, s' = `next`) into `pending`. Over iceoryx2 the new
-    /// frame is copied once, into the arena, and s is the last step's s' frame when the bytes are
-    /// the same (as they are within an episode); nothing else is copied.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(&self, pending: &mut PendingSteps, observation: Observation, action: Action, reward: f32, next: &Observation, terminated: bool, truncated: bool) {
+    /// `observation`'s frame in the arena (iceoryx2: copied once), or None (gRPC).
+    fn frame_of(&self, observation: &Observation) -> Option<ShmFrame> {
         match self {
-            Writer::Grpc(_) => pending.transitions.push(Transition { observation, action, reward, next_observation: next.clone(), terminated, truncated, is_demo: false }),
+            Writer::Grpc(_) => None,
             Writer::Iceoryx2(w) => {
-                let copy = |bytes: &[u8]| {
-                    let mut frame = w.frame();
-                    frame.copy_from(bytes);
-                    frame.freeze()
-                };
-                let depth = match pending.last.take() {
-                    Some(last) if last.bytes() == observation.depth.as_slice() => last,
-                    _ => copy(&observation.depth),
-                };
-                let next_depth = copy(&next.depth);
-                pending.last = Some(next_depth.clone());
-                pending.in_place.push(ShmTransition { depth, state: observation.state, action, reward, next_depth, next_state: next.state, terminated, truncated, is_demo: false });
+                let mut frame = w.frame();
+                frame.copy_from(&observation.depth);
+                Some(frame.freeze())
             }
         }
     }
 
-    /// Sends what `pending` holds as one batch (see [`send`](Self::send)); `pending` keeps the last
-    /// s' to chain the next step on.
+    /// Begins an episode in `pending` at its first `observation`.
+    pub fn begin(&self, pending: &mut PendingSteps, observation: Observation) {
+        let frame = self.frame_of(&observation);
+        pending.current = Some((observation, frame));
+    }
+
+    /// Records one step of `pending`'s episode, from the observation it is at to `next`, which it
+    /// is at afterwards. gRPC: s' is copied once (a transition owns both observations). iceoryx2:
+    /// `next`'s frame is copied once, into the arena, and s is the previous s' frame itself. A
+    /// step that ends the episode ends `pending`'s: [`begin`](Self::begin) the next one.
+    ///
+    /// # Panics
+    /// If no episode was begun.
+    pub fn record(&self, pending: &mut PendingSteps, action: Action, reward: f32, next: Observation, terminated: bool, truncated: bool) {
+        let (observation, frame) = pending.current.take().expect("Writer::record before Writer::begin (or after the episode's last step)");
+        let next_frame = self.frame_of(&next);
+        match (frame, &next_frame) {
+            (Some(depth), Some(next_depth)) => pending.in_place.push(ShmTransition {
+                depth,
+                state: observation.state,
+                action,
+                reward,
+                next_depth: next_depth.clone(),
+                next_state: next.state,
+                terminated,
+                truncated,
+                is_demo: false,
+            }),
+            _ => pending.transitions.push(Transition { observation, action, reward, next_observation: next.clone(), terminated, truncated, is_demo: false }),
+        }
+        if !(terminated || truncated) {
+            pending.current = Some((next, next_frame));
+        }
+    }
+
+    /// Sends the steps `pending` holds as one batch (see [`send`](Self::send)); the episode goes on
+    /// from where it was.
     pub async fn send_pending(&mut self, pending: &mut PendingSteps, policy_version: u64) {
         let transitions = std::mem::take(&mut pending.transitions);
         let in_place = std::mem::take(&mut pending.in_place);

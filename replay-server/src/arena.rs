@@ -39,7 +39,7 @@ use sim::{DEPTH_FRAME_BYTES, InvalidField};
 pub const ARENA_DIR: &str = "/dev/shm";
 /// Every arena file's name starts with this.
 pub const ARENA_PREFIX: &str = "td3fd-frames.";
-/// Frame slots in one actor's arena (512 MiB of address space; tmpfs only backs the slots
+/// Frame slots in one actor's arena (500 MiB of address space; tmpfs only backs the slots
 /// that have been written). An actor whose frames fill them all sends further frames inline.
 pub const ARENA_SLOTS: u32 = 1 << 16;
 const MAGIC: &[u8; 4] = b"TDFA";

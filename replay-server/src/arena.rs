@@ -13,7 +13,9 @@
 //! frame of the *current* server holds it (a count of 0, or a generation of a server that is
 //! gone). So a slot is never written while the buffer holds it, and a server restart frees
 //! every slot its predecessor held. An actor can only ever spoil its own frames: arenas are
-//! per actor, and the server never writes a frame.
+//! per actor, and the server never writes a frame. The server does trust same-host actors not to
+//! shrink their arena file while it is mapped (reading past the end of a shrunk file would fault
+//! the server); [`ClientArena`] sizes it once and never touches the length again.
 //!
 //! ```text
 //! arena := header (64 bytes: magic "TDFA" · version u32 (1) · slot_bytes u32 · slots u32 · 0…)

@@ -82,8 +82,8 @@ impl Frame {
 }
 
 /// Makes frames that count towards one buffer's live frames, so that an intake can copy frames
-/// straight out of its wire buffer, outside the replay lock, and hand the buffer finished
-/// [`Stored`] records ([`ReplayBuffer::insert_prepared`]).
+/// straight out of its wire buffer (or keep them in an actor's arena), outside the replay lock,
+/// and hand the buffer finished `Stored` records (`ReplayBuffer::insert_prepared`).
 #[derive(Debug, Clone)]
 pub struct FrameMaker(Arc<FramePool>);
 
@@ -290,7 +290,7 @@ impl ReplayBuffer {
 
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
     /// stored. Transitions must be validated by the caller (the intake does it). Frames are
-    /// shared as in [`FrameMaker::records`] and [`insert_prepared`](Self::insert_prepared).
+    /// shared as in `FrameMaker::records` and `insert_prepared`.
     pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;

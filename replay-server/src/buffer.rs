@@ -322,7 +322,7 @@ impl ReplayBuffer {
             return duplicate;
         }
         if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0))
-            && first.depth.bytes() == last.bytes()
+            && (std::ptr::eq(first.depth.bytes(), last.bytes()) || first.depth.bytes() == last.bytes())
         {
             first.depth = last.clone();
         }

@@ -113,16 +113,20 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
 
     // Every transition an actor counts as acknowledged is counted by the replay server.
     let mut acked = 0;
+    let mut warnings = String::new();
     for (a, id) in actors.iter_mut().zip(["grpc-a", "grpc-b", "shm-a"]) {
         let summary: serde_json::Value = serde_json::from_str(sigterm(a).trim()).unwrap();
         let log = std::fs::read_to_string(dir.path().join(format!("{id}.log"))).unwrap();
         assert_eq!(summary["unacked_batches"], 0, "{summary}\n{id}.log:\n{}", log.lines().rev().take(15).collect::<Vec<_>>().join("\n"));
         acked += summary["acked_transitions"].as_u64().unwrap();
+        warnings.extend(log.lines().filter(|l| l.contains("WARN") || l.contains("ERROR")).map(|l| format!("{id}: {l}\n")));
     }
     let stats = replay_stats(&replay_url).await;
     assert!(acked > 0);
     assert_eq!(stats.actor_inserts_total, acked, "replay counts exactly what the actors saw acknowledged");
-    assert_eq!(stats.duplicates_total, 0);
+    let replay_log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap();
+    warnings.extend(replay_log.lines().filter(|l| l.contains("WARN") || l.contains("ERROR")).map(|l| format!("replay: {l}\n")));
+    assert_eq!(stats.duplicates_total, 0, "a batch was resent without a failure to resend after; warnings:\n{warnings}");
     drop(actors);
 
     // SIGKILL of one actor: training goes on; the same actor restarted rejoins.

@@ -570,7 +570,18 @@ impl ShmWriter {
         }
         while let Some(front) = self.in_flight.front_mut() {
             let pending = front.pending.as_ref().expect("sent above");
-            match pending.receive().map_err(|e| anyhow::anyhow!("receiving an ack: {e:?}"))? {
+            let receive = || pending.receive().map_err(|e| anyhow::anyhow!("receiving an ack: {e:?}"));
+            let mut response = receive()?;
+            if response.is_none() && !pending.is_connected() {
+                // The server answers, then lets the request go: an ack can land between the two
+                // calls above. Only no ack from a disconnected request means the server is gone
+                // (resending a batch it had stored would count a duplicate).
+                response = receive()?;
+                if response.is_none() {
+                    bail!("the replay server went away");
+                }
+            }
+            match response {
                 Some(response) => {
                     let ack = *response.payload();
                     drop(response);
@@ -589,7 +600,6 @@ impl ShmWriter {
                         }
                     }
                 }
-                None if !pending.is_connected() => bail!("the replay server went away"),
                 None => break,
             }
         }

@@ -88,6 +88,14 @@ impl Mapping {
         unsafe { &*self.base.add(HEADER_BYTES + 8 * slot as usize).cast::<AtomicU64>() }
     }
 
+    /// The frame in `slot`, to read. Callers hold the slot (see the module docs): nobody
+    /// writes it while the returned slice lives.
+    fn frame(&self, slot: u32) -> &[u8] {
+        // SAFETY: `frame_ptr` is in bounds with DEPTH_FRAME_BYTES behind it; writers keep off a
+        // held slot.
+        unsafe { std::slice::from_raw_parts(self.frame_ptr(slot), DEPTH_FRAME_BYTES) }
+    }
+
     fn frame_ptr(&self, slot: u32) -> *mut u8 {
         assert!((slot as usize) < self.slots, "slot {slot} of {}", self.slots);
         // SAFETY: in bounds of the mapping (asserted above; the file has `slots` frames).
@@ -335,8 +343,7 @@ impl std::ops::Deref for FrameWriter {
     type Target = [u8];
     fn deref(&self) -> &[u8] {
         match &self.0 {
-            // SAFETY: the slot is in bounds and, while this writer lives, no one else uses it.
-            WriterData::Slot(s) => unsafe { std::slice::from_raw_parts(s.arena.map.frame_ptr(s.slot), DEPTH_FRAME_BYTES) },
+            WriterData::Slot(s) => s.arena.map.frame(s.slot),
             WriterData::Heap(b) => b,
         }
     }
@@ -396,8 +403,7 @@ impl ShmFrame {
     /// The frame's bytes.
     pub fn bytes(&self) -> &[u8] {
         match &self.0 {
-            // SAFETY: a frozen slot is never written again while a handle lives.
-            FrameData::Slot(s) => unsafe { std::slice::from_raw_parts(s.arena.map.frame_ptr(s.slot), DEPTH_FRAME_BYTES) },
+            FrameData::Slot(s) => s.arena.map.frame(s.slot),
             FrameData::Heap(b) => b,
         }
     }
@@ -498,8 +504,7 @@ impl ServerArena {
 
     /// The frame in `slot`.
     pub(crate) fn frame(&self, slot: u32) -> &[u8] {
-        // SAFETY: in bounds; the actor does not write a slot the server holds (see module docs).
-        unsafe { std::slice::from_raw_parts(self.map.frame_ptr(slot), DEPTH_FRAME_BYTES) }
+        self.map.frame(slot)
     }
 }
 

@@ -612,7 +612,6 @@ mod tests {
     use sim::Observation;
 
     use super::*;
-    use crate::buffer::Frame;
 
     struct Fixture {
         dir: tempfile::TempDir,
@@ -633,12 +632,11 @@ mod tests {
     }
 
     /// The batch's bytes with frames in slots of `arena` where it has any free, inline otherwise.
-    fn encoded(f: &Fixture, arena: Option<&Arc<ClientArena>>) -> (Vec<u8>, Vec<ShmTransition>) {
+    fn encoded(arena: Option<&Arc<ClientArena>>) -> (Vec<u8>, Vec<ShmTransition>) {
         let t = shm_transitions(transitions(), || arena.and_then(|a| a.frame()).unwrap_or_else(FrameWriter::heap));
         let plan = plan(&t, arena);
         let mut buf = vec![0u8; encoded_len("shm-actor", &plan)];
         encode("shm-actor", 42, 7, &t, &plan, &mut buf);
-        let _ = &f.dir;
         (buf, t)
     }
 
@@ -646,20 +644,16 @@ mod tests {
         decode(bytes, &f.frames, &mut ServerArenas::new(f.dir.path(), 5))
     }
 
-    fn in_shared_memory(frame: &Frame) -> bool {
-        frame.in_shared_memory()
-    }
-
     #[test]
     fn frames_in_slots_are_stored_in_place_and_chained() {
         let f = fixture();
-        let (buf, sent) = encoded(&f, Some(&f.arena));
+        let (buf, sent) = encoded(Some(&f.arena));
         assert_eq!(buf.len(), HEADER + 16 + padded(f.arena.name().len()) + 3 * (META + SLOT_REF) + SLOT_REF, "4 frames, each an 8-byte slot number");
         let decoded = decode_in(&f, &buf).unwrap();
         assert_eq!((decoded.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
         let stored: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
         assert_eq!(stored, transitions());
-        assert!(decoded.records.iter().all(|r| in_shared_memory(&r.depth) && in_shared_memory(&r.next_depth)), "no frame copied");
+        assert!(decoded.records.iter().all(|r| r.depth.in_shared_memory() && r.next_depth.in_shared_memory()), "no frame copied");
         assert!(Arc::ptr_eq(&decoded.records[1].depth, &decoded.records[0].next_depth), "a chained s is the previous s' frame");
         drop(sent);
         assert_eq!(f.arena.free_slots(), 12, "the 4 stored slots stay held while the buffer keeps them");
@@ -670,17 +664,17 @@ mod tests {
     #[test]
     fn frames_without_a_slot_travel_inline() {
         let f = fixture();
-        let (buf, _) = encoded(&f, None);
+        let (buf, _) = encoded(None);
         assert_eq!(buf.len(), HEADER + 16 + 3 * (META + DEPTH_FRAME_BYTES) + DEPTH_FRAME_BYTES);
         let decoded = decode_in(&f, &buf).unwrap();
         assert_eq!(decoded.records.iter().map(Stored::to_transition).collect::<Vec<_>>(), transitions());
-        assert!(decoded.records.iter().all(|r| !in_shared_memory(&r.next_depth)), "copied once into the buffer's own memory");
+        assert!(decoded.records.iter().all(|r| !r.next_depth.in_shared_memory()), "copied once into the buffer's own memory");
     }
 
     #[test]
     fn malformed_batches_name_the_field() {
         let f = fixture();
-        let (buf, _held) = encoded(&f, None);
+        let (buf, _held) = encoded(None);
         let decode = |bytes: &[u8]| decode_in(&f, bytes);
         assert_eq!(decode(&buf[..buf.len() - 1]).unwrap_err().field, "transitions[2].next_depth.batch");
         let mut bad = buf.clone();
@@ -691,7 +685,7 @@ mod tests {
         nan[action_at..action_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         assert!(decode(&nan).unwrap_err().field.starts_with("transitions[0].action"));
 
-        let (slots, _held) = encoded(&f, Some(&f.arena));
+        let (slots, _held) = encoded(Some(&f.arena));
         let first_frame = HEADER + 16 + padded(f.arena.name().len()) + META;
         let mut out_of_range = slots.clone();
         out_of_range[first_frame..first_frame + 4].copy_from_slice(&16u32.to_le_bytes());

@@ -78,10 +78,12 @@ services:
       - --run-dir=/data/learner
     environment:
       <<: *token
-      TD3FD_LEARNER_SET: ${TD3FD_LEARNER_SET:-}
+      # The evaluation during training flies in the actors' world; later keys win.
+      TD3FD_LEARNER_SET: world=${TD3FD_WORLD:-world1} ${TD3FD_LEARNER_SET:-}
     volumes:
       - checkpoints:/data/learner/checkpoints
       - tensorboard:/data/learner/tensorboard
+      - policies:/data/learner/policies
     ports:
       - 127.0.0.1:${TD3FD_LEARNER_PORT:-50052}:50052
       - 127.0.0.1:${TD3FD_LEARNER_METRICS_PORT:-9152}:9152
@@ -129,6 +131,7 @@ volumes:
   replay:
   checkpoints:
   tensorboard:
+  policies:
   iceoryx2-shm:
     driver_opts: {type: tmpfs, device: tmpfs, o: "mode=1777"}
   iceoryx2-tmp:

@@ -14,6 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::td3fd::{Td3fdConfig, bc_lambda};
 
+/// Most episodes one evaluation during training flies.
+pub const MAX_EVAL_EPISODES: usize = 1000;
+
 /// Which learner runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -76,6 +79,12 @@ pub struct TrainConfig {
     pub bc_decay_steps: u64,
     /// Apply L_BC to every sampled transition (the authors' code) instead of demos only.
     pub bc_on_all_transitions: bool,
+    /// Q-filter L_BC (Nair et al., 2018): clone a demonstrated action only where the critic
+    /// values it above the policy's own. Not in the paper (false).
+    pub bc_q_filter: bool,
+    /// λ never falls below this: the BC term stays at `bc_lambda_min · w` after N_decay. Not in
+    /// the paper (0).
+    pub bc_lambda_min: f64,
     /// Env steps of the reinforcement phase (training ends when the actors have taken them).
     pub total_timesteps: u64,
     /// Updates per env step (the replay server's samples-per-insert ratio).
@@ -86,8 +95,20 @@ pub struct TrainConfig {
     pub checkpoint_interval: u64,
     /// Updates between logged scalars (TensorBoard, CSV).
     pub log_interval: u64,
-    /// Seed of the networks' initialisation and the learner's noise.
+    /// The run's one seed: the networks' initialisation and the learner's noise, the replay
+    /// sampler, the actors' episodes and noise (`td3fd train`), and the evaluation episodes.
     pub seed: u64,
+    /// The training world (built-in name: world1, world2, rocks, neighborhood); the evaluation
+    /// during training flies in it, and `td3fd train` starts its actors in it.
+    pub world: String,
+    /// Seed the training world is generated from.
+    pub world_seed: u64,
+    /// Env steps between evaluations of the noiseless policy during training (0: none). The
+    /// policy is evaluated at env step 0 (after imitation), every `eval_interval` env steps and
+    /// when the budget is spent; each evaluated policy is kept under `policies/`.
+    pub eval_interval: u64,
+    /// Fixed-seed episodes of each evaluation during training.
+    pub eval_episodes: usize,
     /// `cpu`, `cuda` or `cuda:N`.
     pub device: String,
     /// libtorch intra-op threads (0: libtorch's default, one per core; `td3fd train`, whose
@@ -114,12 +135,18 @@ impl Default for TrainConfig {
             bc_weight: t.bc_weight,
             bc_decay_steps: t.bc_decay_steps,
             bc_on_all_transitions: t.bc_on_all_transitions,
+            bc_q_filter: false,
+            bc_lambda_min: 0.0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
             policy_broadcast_interval: 100,
             checkpoint_interval: 1000,
             log_interval: 50,
             seed: 0,
+            world: "world1".into(),
+            world_seed: 0,
+            eval_interval: 2500,
+            eval_episodes: 20,
             device: "cpu".into(),
             threads: 0,
         }
@@ -157,10 +184,13 @@ impl TrainConfig {
         }
         ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
+        ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
         ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);
+        self.world_kind()?;
+        ensure!(self.eval_episodes > 0 && self.eval_episodes <= MAX_EVAL_EPISODES, "eval_episodes must be in 1..={MAX_EVAL_EPISODES}, got {}", self.eval_episodes);
         if self.algorithm == Algorithm::Bc {
             ensure!(self.imitation_updates > 0, "imitation_updates must be positive for bc (they are all its updates)");
         }
@@ -168,6 +198,36 @@ impl TrainConfig {
             bail!("device must be cpu, cuda or cuda:N, got {:?}", self.device);
         }
         Ok(())
+    }
+
+    /// The training world's kind.
+    pub fn world_kind(&self) -> Result<sim::WorldKind> {
+        self.world.parse::<sim::WorldKind>().map_err(|e| anyhow::anyhow!("world: {e}"))
+    }
+
+    /// The seed of evaluation episode `k` during training: fixed for the run (every evaluation
+    /// flies the same episodes), apart from the demonstration seeds (0…), `td3fd eval`'s
+    /// (10 000…) and other runs' seeds.
+    pub fn eval_episode_seed(&self, k: usize) -> u64 {
+        20_000u64.wrapping_add(self.seed.wrapping_mul(MAX_EVAL_EPISODES as u64)).wrapping_add(k as u64)
+    }
+
+    /// What the replay server's rate limiter must know of the schedule (see
+    /// `replay_server::limiter`): the actor inserts it does not count (`td3`'s random warm-up:
+    /// the learner takes no batch for them) and the rate-limited batches the learner draws in
+    /// all (after the last one, nothing is held).
+    pub fn rate_limiter_schedule(&self) -> (u64, u64) {
+        let uncounted = if self.algorithm == Algorithm::Td3 { self.learning_starts } else { 0 };
+        (uncounted, self.planned_reinforcement_updates())
+    }
+
+    /// Updates of the reinforcement phase: one per env step after the warm-up (× `gradient_steps`).
+    pub fn planned_reinforcement_updates(&self) -> u64 {
+        match self.algorithm {
+            Algorithm::Bc => 0,
+            Algorithm::Td3 => ((self.total_timesteps.saturating_sub(self.learning_starts)) as f64 * self.gradient_steps) as u64,
+            Algorithm::Td3fd => (self.total_timesteps as f64 * self.gradient_steps) as u64,
+        }
     }
 
     /// The update's hyper-parameters (w = 0 for `td3`).
@@ -198,7 +258,9 @@ impl TrainConfig {
             Algorithm::Bc if updates < self.imitation_updates => Phase::Imitation,
             Algorithm::Bc => Phase::Finished,
             Algorithm::Td3 if env_steps < self.learning_starts => Phase::Warmup,
-            _ if env_steps < self.total_timesteps => Phase::Reinforcement,
+            // The budget is spent when the actors have taken `total_timesteps` steps and the
+            // learner has made its update for each of them.
+            _ if env_steps < self.total_timesteps || updates < self.planned_updates() => Phase::Reinforcement,
             _ => Phase::Finished,
         }
     }
@@ -209,19 +271,14 @@ impl TrainConfig {
             (Algorithm::Td3, _) => 0.0,
             (_, Phase::Imitation) => 1.0,
             (Algorithm::Bc, _) => 1.0,
-            _ => bc_lambda(reinforcement_updates, self.bc_decay_steps),
+            _ => bc_lambda(reinforcement_updates, self.bc_decay_steps).max(self.bc_lambda_min),
         }
     }
 
     /// Updates the schedule plans: imitation updates plus one per reinforcement env step.
     pub fn planned_updates(&self) -> u64 {
         let imitation = if self.algorithm.uses_demonstrations() { self.imitation_updates } else { 0 };
-        let reinforcement = match self.algorithm {
-            Algorithm::Bc => 0,
-            Algorithm::Td3 => ((self.total_timesteps.saturating_sub(self.learning_starts)) as f64 * self.gradient_steps) as u64,
-            Algorithm::Td3fd => (self.total_timesteps as f64 * self.gradient_steps) as u64,
-        };
-        imitation + reinforcement
+        imitation + self.planned_reinforcement_updates()
     }
 }
 
@@ -294,9 +351,14 @@ mod tests {
         assert_eq!(c.phase(9, 0), Phase::Imitation);
         assert_eq!(c.phase(10, 0), Phase::Reinforcement);
         assert_eq!(c.phase(500, 100), Phase::Finished);
+        assert_eq!(c.phase(100, 100), Phase::Reinforcement, "one update per env step: 10 + 100 planned");
+        assert_eq!(c.phase(110, 100), Phase::Finished);
         let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c.clone() };
         assert_eq!(td3.phase(0, 4), Phase::Warmup);
         assert_eq!(td3.phase(0, 5), Phase::Reinforcement);
+        assert_eq!(td3.planned_updates(), 95, "no update for the warm-up steps");
+        assert_eq!(td3.rate_limiter_schedule(), (5, 95));
+        assert_eq!(c.rate_limiter_schedule(), (0, 100));
         let bc = TrainConfig { algorithm: Algorithm::Bc, ..c.clone() };
         assert_eq!(bc.phase(9, 0), Phase::Imitation);
         assert_eq!(bc.phase(10, 0), Phase::Finished);
@@ -308,6 +370,8 @@ mod tests {
         assert_eq!(c.lambda(Phase::Imitation, 0), 1.0);
         let at = |t| c.lambda(Phase::Reinforcement, t);
         assert_eq!((at(0), at(50), at(100), at(200)), (1.0, 0.5, 0.0, 0.0));
+        let floor = TrainConfig { bc_lambda_min: 0.25, ..c.clone() };
+        assert_eq!((floor.lambda(Phase::Reinforcement, 50), floor.lambda(Phase::Reinforcement, 200)), (0.5, 0.25));
         let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c };
         assert_eq!(td3.lambda(Phase::Reinforcement, 0), 0.0);
     }

@@ -8,6 +8,8 @@
 //! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
 //! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
 //! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
+//! - [`policy`]: a policy version loaded for inference (actors, `td3fd eval`, evaluations).
+//! - [`evaluation`]: the noiseless evaluation during training, the kept policies and the best.
 //! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
 //! - [`memory`]: allocator settings that keep freed tensor memory for the next update.
 //! - [`cli`]: the command line (the binary and `td3fd learner`).
@@ -19,7 +21,9 @@ pub mod cli;
 pub mod config;
 pub mod flat;
 pub mod memory;
+pub mod evaluation;
 pub mod networks;
+pub mod policy;
 pub mod scalars;
 pub mod service;
 pub mod td3fd;

@@ -13,8 +13,9 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result};
 use prost::Message;
 
-/// The scalars, in CSV column order; TensorBoard tags are `train/<name>`.
-pub const COLUMNS: [&str; 13] = [
+/// The scalars, in CSV column order; TensorBoard tags are `train/<name>` (the `eval_` ones:
+/// `eval/<name>` against env steps, see [`ScalarLog::log_evaluation`]).
+pub const COLUMNS: [&str; 17] = [
     "critic_loss",
     "actor_loss",
     "bc_loss",
@@ -28,7 +29,18 @@ pub const COLUMNS: [&str; 13] = [
     "crash_rate",
     "timeout_rate",
     "mean_episode_reward",
+    "eval_success_rate",
+    "eval_crash_rate",
+    "eval_timeout_rate",
+    "eval_mean_reward",
 ];
+
+/// The columns an evaluation row fills (besides `env_steps` and `policy_version`).
+const EVAL_COLUMNS: [&str; 4] = ["eval_success_rate", "eval_crash_rate", "eval_timeout_rate", "eval_mean_reward"];
+
+fn column(name: &str) -> usize {
+    COLUMNS.iter().position(|c| *c == name).expect("a known column")
+}
 
 /// One row: a value per [`COLUMNS`] entry, `None` where there is none (e.g. no episode yet).
 pub type Row = [Option<f64>; COLUMNS.len()];
@@ -55,8 +67,10 @@ struct Summary {
 struct SummaryValue {
     #[prost(string, tag = "1")]
     tag: String,
-    #[prost(float, tag = "2")]
-    simple_value: f32,
+    /// In TensorBoard's proto a member of the `value` oneof: it must be on the wire even when
+    /// 0 (a plain proto3 float 0.0 would be left out, and TensorBoard would drop the value).
+    #[prost(float, optional, tag = "2")]
+    simple_value: Option<f32>,
 }
 
 /// CRC-32C (Castagnoli), bytewise with a table built at compile time.
@@ -88,28 +102,57 @@ fn now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
-/// Writes scalars to `<dir>/events.out.tfevents.<time>.td3fd` and `<dir>/scalars.csv`.
+/// Writes scalars to `<dir>/events.out.tfevents.<time>.td3fd` and `<dir>/scalars.csv`, and the
+/// evaluations' to `<dir>/eval/events.out.tfevents.<time>.td3fd` (TensorBoard run `eval`): their
+/// step is env steps, not updates, and one event file must not mix step axes (TensorBoard drops
+/// the events after a step that goes back).
 #[derive(Debug)]
 pub struct ScalarLog {
     events: BufWriter<File>,
+    eval_events: BufWriter<File>,
     csv: BufWriter<File>,
     events_path: PathBuf,
 }
 
+fn event_file(dir: &Path) -> Result<(BufWriter<File>, PathBuf)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join(format!("events.out.tfevents.{}.td3fd", now() as u64));
+    let file = File::options().create(true).append(true).open(&path).with_context(|| format!("creating {}", path.display()))?;
+    let mut events = BufWriter::new(file);
+    record(&mut events, &Event { wall_time: now(), step: 0, file_version: Some("brain.Event:2".into()), summary: None })?;
+    Ok((events, path))
+}
+
+fn record(out: &mut BufWriter<File>, event: &Event) -> Result<()> {
+    let data = event.encode_to_vec();
+    let len = (data.len() as u64).to_le_bytes();
+    out.write_all(&len)?;
+    out.write_all(&masked_crc(&len).to_le_bytes())?;
+    out.write_all(&data)?;
+    out.write_all(&masked_crc(&data).to_le_bytes())?;
+    Ok(())
+}
+
 impl ScalarLog {
     /// Creates `dir` and a new event file in it; appends to `scalars.csv` (header when new), so a
-    /// resumed run keeps one CSV.
+    /// resumed run keeps one CSV. A CSV with other columns (written by an older version) is
+    /// moved aside to `scalars.<unix time>.csv` rather than appended to.
     pub fn create(dir: &Path) -> Result<ScalarLog> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let events_path = dir.join(format!("events.out.tfevents.{}.td3fd", now() as u64));
-        let events = File::options().create(true).append(true).open(&events_path).with_context(|| format!("creating {}", events_path.display()))?;
+        let (events, events_path) = event_file(dir)?;
+        let (eval_events, _) = event_file(&dir.join("eval"))?;
         let csv_path = dir.join("scalars.csv");
+        let header = format!("step,wall_time,phase,{}", COLUMNS.join(","));
+        if let Ok(text) = std::fs::read_to_string(&csv_path) {
+            if text.lines().next().is_some_and(|first| first != header) {
+                let aside = dir.join(format!("scalars.{}.csv", now() as u64));
+                std::fs::rename(&csv_path, &aside).with_context(|| format!("moving {} aside", csv_path.display()))?;
+            }
+        }
         let new_csv = !csv_path.exists() || std::fs::metadata(&csv_path).map(|m| m.len() == 0).unwrap_or(true);
         let csv = File::options().create(true).append(true).open(&csv_path).with_context(|| format!("opening {}", csv_path.display()))?;
-        let mut log = ScalarLog { events: BufWriter::new(events), csv: BufWriter::new(csv), events_path };
-        log.record(&Event { wall_time: now(), step: 0, file_version: Some("brain.Event:2".into()), summary: None })?;
+        let mut log = ScalarLog { events, eval_events, csv: BufWriter::new(csv), events_path };
         if new_csv {
-            writeln!(log.csv, "step,wall_time,phase,{}", COLUMNS.join(","))?;
+            writeln!(log.csv, "{header}")?;
         }
         log.flush()?;
         Ok(log)
@@ -120,15 +163,6 @@ impl ScalarLog {
         &self.events_path
     }
 
-    fn record(&mut self, event: &Event) -> Result<()> {
-        let data = event.encode_to_vec();
-        let len = (data.len() as u64).to_le_bytes();
-        self.events.write_all(&len)?;
-        self.events.write_all(&masked_crc(&len).to_le_bytes())?;
-        self.events.write_all(&data)?;
-        self.events.write_all(&masked_crc(&data).to_le_bytes())?;
-        Ok(())
-    }
 
     /// Logs one row at update `step` in `phase`, and flushes both files.
     pub fn log(&mut self, step: u64, phase: &str, row: &Row) -> Result<()> {
@@ -136,16 +170,40 @@ impl ScalarLog {
         let value = COLUMNS
             .iter()
             .zip(row)
-            .filter_map(|(name, v)| v.map(|v| SummaryValue { tag: format!("train/{name}"), simple_value: v as f32 }))
+            .filter_map(|(name, v)| v.map(|v| SummaryValue { tag: format!("train/{name}"), simple_value: Some(v as f32) }))
             .collect();
-        self.record(&Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value }) })?;
+        record(&mut self.events, &Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value }) })?;
         let cells: Vec<String> = row.iter().map(|v| v.map(|v| format!("{v}")).unwrap_or_default()).collect();
         writeln!(self.csv, "{step},{wall_time:.3},{phase},{}", cells.join(","))?;
         self.flush()
     }
 
+    /// Logs an evaluation during training: TensorBoard `eval/success_rate`, `eval/crash_rate`,
+    /// `eval/timeout_rate`, `eval/mean_reward` at step = its env-step point (so curves of runs
+    /// line up by experience, as in the paper's Fig. 3; in the `eval/` event file), and a CSV row with phase `evaluation`
+    /// (step = update step; `env_steps` = the point).
+    pub fn log_evaluation(&mut self, e: &crate::evaluation::Evaluation) -> Result<()> {
+        let wall_time = now();
+        let values = [e.success_rate, e.crash_rate, e.timeout_rate, e.mean_reward];
+        let value = EVAL_COLUMNS
+            .iter()
+            .zip(values)
+            .map(|(name, v)| SummaryValue { tag: format!("eval/{}", name.trim_start_matches("eval_")), simple_value: Some(v as f32) })
+            .collect();
+        record(&mut self.eval_events, &Event { wall_time, step: e.env_steps as i64, file_version: None, summary: Some(Summary { value }) })?;
+        let mut row: Row = [None; COLUMNS.len()];
+        row[column("env_steps")] = Some(e.env_steps as f64);
+        for (name, v) in EVAL_COLUMNS.iter().zip(values) {
+            row[column(name)] = Some(v);
+        }
+        let cells: Vec<String> = row.iter().map(|v| v.map(|v| format!("{v}")).unwrap_or_default()).collect();
+        writeln!(self.csv, "{},{wall_time:.3},evaluation,{}", e.update_step, cells.join(","))?;
+        self.flush()
+    }
+
     fn flush(&mut self) -> Result<()> {
         self.events.flush()?;
+        self.eval_events.flush()?;
         self.csv.flush()?;
         Ok(())
     }
@@ -174,5 +232,35 @@ mod tests {
         assert_eq!(lines.len(), 3, "{csv}");
         assert!(lines[0].starts_with("step,wall_time,phase,critic_loss"));
         assert!(lines[2].starts_with("20,") && lines[2].contains(",imitation,1.5,"));
+    }
+
+    #[test]
+    fn an_evaluation_row_names_its_env_step_point() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("scalars.csv"), "step,wall_time,phase,critic_loss\n1,2,imitation,3\n").unwrap();
+        let e = crate::evaluation::Evaluation {
+            env_steps: 2500,
+            actual_env_steps: 2513,
+            update_step: 7600,
+            episodes: 20,
+            success_rate: 0.85,
+            crash_rate: 0.1,
+            timeout_rate: 0.05,
+            mean_reward: 31.5,
+            policy: "policies/step-2500.safetensors".into(),
+            best: true,
+            wall_time: 0.0,
+        };
+        ScalarLog::create(dir.path()).unwrap().log_evaluation(&e).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("scalars.csv")).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 2, "an older CSV is moved aside, not appended to: {csv}");
+        let header: Vec<&str> = lines[0].split(',').collect();
+        let row: Vec<&str> = lines[1].split(',').collect();
+        let cell = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+        assert_eq!((row[0], row[2], cell("env_steps"), cell("eval_success_rate"), cell("eval_mean_reward")), ("7600", "evaluation", "2500", "0.85", "31.5"));
+        assert_eq!(cell("critic_loss"), "");
+        let aside = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("scalars.1")).count();
+        assert_eq!(aside, 1);
     }
 }

@@ -12,6 +12,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use proto::domain::{EpisodeReport, PolicyWeights};
+
+use crate::evaluation::Evaluation;
 use proto::v1;
 use proto::v1::learner_service_server::LearnerService;
 use sim::EpisodeOutcome;
@@ -50,6 +52,32 @@ pub struct Progress {
     pub env_steps_per_second: f64,
     /// Updates the schedule plans in all.
     pub total_updates_planned: u64,
+    /// Evaluations queued or running.
+    pub evaluations_pending: u32,
+}
+
+/// The evaluations during training, as status shows them.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Evaluations {
+    last: Option<Evaluation>,
+    best: Option<Evaluation>,
+    count: u32,
+}
+
+impl From<&Evaluation> for v1::Evaluation {
+    fn from(e: &Evaluation) -> Self {
+        v1::Evaluation {
+            env_steps: e.env_steps,
+            actual_env_steps: e.actual_env_steps,
+            update_step: e.update_step,
+            episodes: e.episodes as u32,
+            success_rate: e.success_rate,
+            crash_rate: e.crash_rate,
+            timeout_rate: e.timeout_rate,
+            mean_reward: e.mean_reward,
+            policy: e.policy.clone(),
+        }
+    }
 }
 
 #[derive(Debug, Default)]
@@ -73,6 +101,7 @@ pub struct Shared {
     episodes: Mutex<Episodes>,
     policy: watch::Sender<Option<Arc<v1::PolicyUpdate>>>,
     connected: AtomicU32,
+    evaluations: Mutex<Evaluations>,
 }
 
 fn now_ms() -> u64 {
@@ -117,7 +146,7 @@ impl EpisodeSummary {
 
 impl Default for Shared {
     fn default() -> Self {
-        Shared { progress: Mutex::new(Progress { phase: "starting".into(), ..Default::default() }), episodes: Mutex::default(), policy: watch::channel(None).0, connected: AtomicU32::new(0) }
+        Shared { progress: Mutex::new(Progress { phase: "starting".into(), ..Default::default() }), episodes: Mutex::default(), policy: watch::channel(None).0, connected: AtomicU32::new(0), evaluations: Mutex::default() }
     }
 }
 
@@ -130,6 +159,18 @@ impl Shared {
     /// The published counters.
     pub fn progress(&self) -> Progress {
         self.progress.lock().expect("progress lock").clone()
+    }
+
+    /// Records a finished evaluation (`history` at start: what a resumed run evaluated before).
+    pub fn record_evaluations(&self, evaluations: &[Evaluation]) {
+        let mut state = self.evaluations.lock().expect("evaluations lock");
+        for e in evaluations {
+            if state.best.as_ref().is_none_or(|b| e.better_than(b)) {
+                state.best = Some(e.clone());
+            }
+            state.last = Some(e.clone());
+            state.count += 1;
+        }
     }
 
     /// Publishes a policy version to every connected (and future) actor.
@@ -185,6 +226,7 @@ impl Shared {
             .map(|(id, a)| v1::ActorInfo { actor_id: id.clone(), policy_version: a.policy_version, episodes: a.episodes, last_seen_unix_ms: a.last_seen_unix_ms })
             .collect();
         actors.sort_by(|a, b| a.actor_id.cmp(&b.actor_id));
+        let evaluations = self.evaluations.lock().expect("evaluations lock").clone();
         v1::LearnerStatus {
             phase: p.phase,
             algorithm: p.algorithm,
@@ -210,6 +252,10 @@ impl Shared {
             }),
             actors,
             total_updates_planned: p.total_updates_planned,
+            last_evaluation: evaluations.last.as_ref().map(v1::Evaluation::from),
+            best_evaluation: evaluations.best.as_ref().map(v1::Evaluation::from),
+            evaluations: evaluations.count,
+            evaluations_pending: p.evaluations_pending,
         }
     }
 
@@ -231,6 +277,12 @@ impl Shared {
         m(&mut out, "td3fd_learner_connected_actors", "gauge", "Actors with an open policy stream.", f64::from(s.connected_actors));
         m(&mut out, "td3fd_learner_episodes_total", "counter", "Episodes reported.", e.episodes_total as f64);
         m(&mut out, "td3fd_learner_success_rate", "gauge", "Success rate over the last 100 episodes.", e.success_rate);
+        if let Some(l) = &s.last_evaluation {
+            m(&mut out, "td3fd_learner_eval_success_rate", "gauge", "Success rate of the latest noiseless evaluation.", l.success_rate);
+            m(&mut out, "td3fd_learner_eval_mean_reward", "gauge", "Mean reward of the latest noiseless evaluation.", l.mean_reward);
+            m(&mut out, "td3fd_learner_eval_env_steps", "gauge", "Env-step point of the latest evaluation.", l.env_steps as f64);
+        }
+        m(&mut out, "td3fd_learner_evaluations_total", "counter", "Evaluations finished.", f64::from(s.evaluations));
         out
     }
 }

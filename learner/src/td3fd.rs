@@ -82,6 +82,11 @@ pub fn bc_loss(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor
     (per_row * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
+/// The Q-filter's mask: 1 where the recorded action's value beats the policy's, `[B, 1]`.
+pub fn q_filter(q_recorded: &Tensor, q_policy: &Tensor) -> Tensor {
+    q_recorded.gt_tensor(q_policy).to_kind(Kind::Float)
+}
+
 /// A mini-batch as tensors on the learner's device.
 #[derive(Debug)]
 pub struct Batch {
@@ -162,6 +167,8 @@ pub struct Agent {
     actor_target_params: FlatParameters,
     critic_target_params: FlatParameters,
     updates: u64,
+    /// Whether L_BC is Q-filtered ([`Agent::set_q_filter`]).
+    q_filter: bool,
 }
 
 impl std::fmt::Debug for Agent {
@@ -210,7 +217,16 @@ impl Agent {
             actor_target_params,
             critic_target_params,
             updates: 0,
+            q_filter: false,
         })
+    }
+
+    /// Q-filter L_BC from now on (Nair et al., 2018: clone a row's action only where the critic
+    /// values it above the policy's own, `Q₁(s, a) > Q₁(s, π(s))`; not in the paper). The
+    /// trainer turns it on for the reinforcement phase only: during imitation the critic has
+    /// seen nothing but the demonstrations.
+    pub fn set_q_filter(&mut self, on: bool) {
+        self.q_filter = on;
     }
 
     /// Updates performed.
@@ -277,7 +293,11 @@ impl Agent {
         self.critic_vs.freeze();
         let pi = self.actor.forward(&batch.depth, &batch.state);
         let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
-        let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
+        let mut mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
+        if self.q_filter && lambda > 0.0 {
+            let better = tch::no_grad(|| q_filter(&self.critic1.forward(&batch.depth, &batch.state, &batch.action), &self.critic1.forward(&batch.depth, &batch.state, &pi.detach())));
+            mask = mask * better;
+        }
         let bc = bc_loss(&pi, &batch.action, &mask);
         let actor_loss = -q + &bc * (lambda * c.bc_weight);
         self.actor_opt.backward_step(&actor_loss);
@@ -415,6 +435,18 @@ mod tests {
         assert_relative_eq!(bc_loss(&pi, &a, &t(&[0.0, 1.0], 2)).double_value(&[]), 0.0);
         assert_relative_eq!(bc_loss(&pi, &a, &t(&[1.0, 1.0], 2)).double_value(&[]), 1.0);
         assert_relative_eq!(bc_loss(&pi, &a, &t(&[0.0, 0.0], 2)).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn q_filter_keeps_the_rows_whose_recorded_action_the_critic_prefers() {
+        let q_recorded = t(&[2.0, 0.5, 1.0], 3);
+        let q_policy = t(&[1.0, 1.0, 1.0], 3);
+        // Strictly better only: a tie leaves the policy alone.
+        assert_eq!(values(&q_filter(&q_recorded, &q_policy)), vec![1.0, 0.0, 0.0]);
+        let pi = t(&[0.0, 0.0, 0.0], 3);
+        let a = t(&[1.0, 1.0, 1.0], 3);
+        let mask = t(&[1.0, 1.0, 0.0], 3) * q_filter(&q_recorded, &q_policy);
+        assert_relative_eq!(bc_loss(&pi, &a, &mask).double_value(&[]), 1.0);
     }
 
     fn batch(n: i64) -> Batch {

@@ -29,6 +29,7 @@ use tracing::{info, warn};
 
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::config::{Algorithm, Phase, TrainConfig};
+use crate::evaluation::{EvaluationJob, EvaluationSetup, Evaluator};
 use crate::scalars::{COLUMNS, Row, ScalarLog};
 use crate::service::{Progress, Shared};
 use crate::td3fd::{Agent, Batch, Losses};
@@ -275,6 +276,10 @@ struct Trainer {
     lambda: f64,
     rate_mark: (Instant, u64),
     updates_per_second: f64,
+    /// The evaluation thread (`None` when `eval_interval` is 0).
+    evaluator: Option<Evaluator>,
+    /// The next env-step point to evaluate at (`None`: every point is done).
+    next_evaluation: Option<u64>,
 }
 
 impl Trainer {
@@ -300,6 +305,19 @@ impl Trainer {
             info!(update_step = m.update_step, phase = %m.phase, bc_lambda = m.bc_lambda, env_steps = m.env_steps, policy_version, "resumed from checkpoint {}", path.display());
         }
         let scalars = ScalarLog::create(&paths.tensorboard())?;
+        let (evaluator, next_evaluation) = if config.eval_interval > 0 {
+            let history = crate::evaluation::read_log(&paths.dir)?;
+            shared.record_evaluations(&history);
+            let world = Arc::new(sim::World::generate(config.world_kind()?, config.world_seed));
+            let seeds = (0..config.eval_episodes).map(|k| config.eval_episode_seed(k)).collect();
+            let next = match history.last() {
+                None => Some(0),
+                Some(last) => next_evaluation_point(&config, last.env_steps),
+            };
+            (Some(Evaluator::start(EvaluationSetup { world, seeds, run_dir: paths.dir.clone() }, &history)?), next)
+        } else {
+            (None, None)
+        };
         let lambda = config.lambda(config.phase(agent.updates(), view.env_steps.load(Ordering::Relaxed)), reinforcement_updates);
         let trainer = Trainer {
             rate_mark: (Instant::now(), agent.updates()),
@@ -318,6 +336,8 @@ impl Trainer {
             last: Losses::default(),
             lambda,
             updates_per_second: 0.0,
+            evaluator,
+            next_evaluation,
         };
         trainer.publish_progress("starting");
         Ok(trainer)
@@ -348,6 +368,7 @@ impl Trainer {
             if self.phase != Some(phase) {
                 self.enter(phase)?;
             }
+            self.evaluate_when_due(phase)?;
             match phase {
                 Phase::Warmup | Phase::Finished => {
                     self.publish_progress(phase.name());
@@ -368,11 +389,49 @@ impl Trainer {
         self.save_checkpoint()
     }
 
+    /// Hands the current policy to the evaluator when an evaluation point is reached, and logs
+    /// the evaluations that finished.
+    fn evaluate_when_due(&mut self, phase: Phase) -> Result<()> {
+        let Some(evaluator) = self.evaluator.as_mut() else { return Ok(()) };
+        let finished = evaluator.finished();
+        if !finished.is_empty() {
+            self.shared.record_evaluations(&finished);
+            for e in &finished {
+                self.scalars.log_evaluation(e)?;
+            }
+        }
+        let Some(point) = self.next_evaluation else { return Ok(()) };
+        // One evaluation at a time: a point reached while the last one still runs is taken
+        // when it is done, at the latest point reached then (actors far faster than the
+        // evaluator skip points rather than queue them). The final one always waits its turn.
+        if evaluator.pending() > 0 && phase != Phase::Finished {
+            return Ok(());
+        }
+        let env_steps = self.view.env_steps.load(Ordering::Relaxed);
+        let point = match phase {
+            Phase::Imitation => return Ok(()),
+            // The final policy is always evaluated, at the end of the budget.
+            Phase::Finished => final_evaluation_point(&self.config),
+            // The latest point reached (a resumed run may have passed several); the last one
+            // waits for the learner's last update.
+            Phase::Warmup | Phase::Reinforcement if env_steps >= point && point < final_evaluation_point(&self.config) => {
+                let interval = self.config.eval_interval;
+                (env_steps / interval * interval).clamp(point, final_evaluation_point(&self.config) - 1) / interval * interval
+            }
+            Phase::Warmup | Phase::Reinforcement => return Ok(()),
+        };
+        let safetensors = self.agent.policy_safetensors()?;
+        evaluator.submit(EvaluationJob { env_steps: point, actual_env_steps: env_steps, update_step: self.agent.updates(), safetensors });
+        self.next_evaluation = if phase == Phase::Finished { None } else { next_evaluation_point(&self.config, point) };
+        Ok(())
+    }
+
     fn enter(&mut self, phase: Phase) -> Result<()> {
         let from = self.phase.map_or("start", Phase::name);
         info!(from, to = phase.name(), update_step = self.agent.updates(), env_steps = self.env_steps(), "phase");
         let resumed_or_moved = self.phase.is_some() || self.agent.updates() > 0;
         self.phase = Some(phase);
+        self.agent.set_q_filter(self.config.bc_q_filter && phase == Phase::Reinforcement);
         match phase {
             Phase::Imitation => {
                 let _ = self.mode.send(Some(true));
@@ -451,6 +510,10 @@ impl Trainer {
             Some(episodes.crash_rate).filter(|_| has_episodes),
             Some(episodes.timeout_rate).filter(|_| has_episodes),
             Some(episodes.mean_reward).filter(|_| has_episodes),
+            None,
+            None,
+            None,
+            None,
         ];
         row.copy_from_slice(&values);
         self.scalars.log(step, phase.name(), &row)?;
@@ -481,6 +544,7 @@ impl Trainer {
             updates_per_second: self.updates_per_second,
             env_steps_per_second: f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed)),
             total_updates_planned: self.config.planned_updates(),
+            evaluations_pending: self.evaluator.as_ref().map_or(0, |e| e.pending() as u32),
         });
     }
 
@@ -522,6 +586,17 @@ impl Trainer {
         info!(update_step = meta.update_step, phase, bytes, ms = started.elapsed().as_millis() as u64, "checkpoint written to {}", path.display());
         Ok(())
     }
+}
+
+/// The last evaluation point: the end of the reinforcement budget (`bc`, which has none: 0).
+fn final_evaluation_point(config: &TrainConfig) -> u64 {
+    if config.algorithm == Algorithm::Bc { 0 } else { config.total_timesteps }
+}
+
+/// The point after `point` (`None` after the last).
+fn next_evaluation_point(config: &TrainConfig, point: u64) -> Option<u64> {
+    let last = final_evaluation_point(config);
+    (point < last).then(|| ((point / config.eval_interval + 1) * config.eval_interval).min(last))
 }
 
 fn phase_rank(p: Phase) -> u8 {

@@ -113,7 +113,7 @@ async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::ones
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let config = ReplayConfig {
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 16, samples_per_insert: 1.0, error_buffer: 64.0 },
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 16, samples_per_insert: 1.0, error_buffer: 64.0, ..Default::default() },
         snapshot_interval: None,
         ..ReplayConfig::default()
     };
@@ -148,7 +148,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     let (replay_addr, replay, _stop_replay) = start_replay().await;
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
-    let overrides = ["imitation_updates=200", "bc_decay_steps=400", "batch_size=16", "checkpoint_interval=20", "log_interval=10", "policy_broadcast_interval=10", "total_timesteps=100000", "threads=1"];
+    let overrides = ["imitation_updates=200", "bc_decay_steps=400", "batch_size=16", "checkpoint_interval=20", "log_interval=10", "policy_broadcast_interval=10", "total_timesteps=100000", "threads=1", "eval_interval=40", "eval_episodes=2"];
 
     // Imitation runs with no actor connected; the first policy comes when it ends.
     let first = Learner::spawn(replay_addr, &run_dir, &overrides);
@@ -158,10 +158,20 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     let s = first.wait_for("the reinforcement phase", |s| s.phase == "reinforcement").await;
     assert!(s.policy_version >= 1 && s.update_step >= 200, "{s:?}");
     assert_eq!(s.env_steps, 0, "no actor has inserted yet");
+    // The policy the reinforcement phase starts from is evaluated at env step 0, off the
+    // training path (updates go on meanwhile).
+    let s = first.wait_for("the evaluation at env step 0", |s| s.last_evaluation.is_some()).await;
+    let e = s.last_evaluation.clone().unwrap();
+    assert_eq!((e.env_steps, e.update_step, e.episodes, e.policy.as_str()), (0, 200, 2, "policies/step-0.safetensors"), "{e:?}");
+    assert!((e.success_rate + e.crash_rate + e.timeout_rate - 1.0).abs() < 1e-9, "{e:?}");
+    assert!(run_dir.join("policies/step-0.safetensors").exists() && run_dir.join("policies/best.safetensors").exists());
 
     // Reinforcement updates are paced by actor inserts (samples-per-insert 1).
     let actor = feed(replay.clone());
-    first.wait_for("reinforcement updates", |s| s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0).await;
+    let s = first.wait_for("reinforcement updates and a later evaluation", |s| s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0 && s.evaluations >= 2).await;
+    let e = s.last_evaluation.clone().unwrap();
+    assert!(e.env_steps > 0 && e.env_steps.is_multiple_of(40) && e.actual_env_steps >= e.env_steps, "{e:?}");
+    let evaluated_before_the_kill = learner::evaluation::read_log(&run_dir).unwrap();
 
     // kill -9: what is on disk is the last checkpoint.
     let mut first = first;
@@ -181,6 +191,8 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     let resumed = second.log_lines().into_iter().find(|l| l.contains("resumed from checkpoint")).expect("a resume line in the log");
     assert!(resumed.contains(&format!("update_step={}", meta.update_step)) && resumed.contains("phase=reinforcement"), "{resumed}");
     assert!(resumed.contains(&format!("bc_lambda={}", meta.bc_lambda)), "{resumed}");
+    let s = second.wait_for("the resumed learner's evaluations", |s| s.evaluations as usize >= evaluated_before_the_kill.len()).await;
+    assert!(s.best_evaluation.is_some(), "the best so far is read back: {s:?}");
     let s = second.wait_for("updates after the resume", |s| s.update_step >= meta.update_step + 10).await;
     assert_eq!(s.phase, "reinforcement");
     assert!(s.bc_lambda < meta.bc_lambda, "λ keeps decaying from where it was: {} vs {}", s.bc_lambda, meta.bc_lambda);
@@ -217,7 +229,16 @@ print(json.dumps(out))
     let scalars: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let critic = scalars["train/critic_loss"].as_array().expect("train/critic_loss in the event files");
     let csv = std::fs::read_to_string(tb_dir.join("scalars.csv")).unwrap();
-    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let (rows, evaluation_rows): (Vec<Vec<&str>>, Vec<Vec<&str>>) = csv.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).partition(|row| row[2] != "evaluation");
+    let eval_success = scalars["eval/success_rate"].as_array().expect("eval/success_rate in the event files");
+    assert_eq!(eval_success.len(), evaluation_rows.len(), "one eval event per evaluation row");
+    let logged = learner::evaluation::read_log(&run_dir).unwrap();
+    assert!(logged.len() >= evaluation_rows.len() && !logged.is_empty());
+    for event in eval_success {
+        // Eval events are at their env-step point (a kill can leave a logged evaluation without its event).
+        let e = logged.iter().find(|e| e.env_steps == event[0].as_u64().unwrap()).unwrap_or_else(|| panic!("{event} has no evaluation in {logged:?}"));
+        assert!((event[1].as_f64().unwrap() - e.success_rate).abs() < 1e-6, "{event} vs {e:?}");
+    }
     assert_eq!(critic.len(), rows.len(), "one event per CSV row");
     for (event, row) in critic.iter().zip(&rows) {
         assert_eq!(event[0].as_u64().unwrap(), row[0].parse::<u64>().unwrap());

@@ -40,6 +40,14 @@ pub struct Args {
     /// How far, in batches, sampling and inserting may drift apart.
     #[arg(long, default_value_t = 256.0)]
     pub error_buffer: f64,
+    /// Actor inserts the learner takes no batch for at the start (TD3's warm-up,
+    /// `learning_starts`): admitted without the ratio and not counted by it.
+    #[arg(long, env = "TD3FD_UNCOUNTED_INSERTS", default_value_t = 0)]
+    pub uncounted_inserts: u64,
+    /// Rate-limited batches the learner draws in all (its reinforcement updates); once drawn,
+    /// inserts are no longer held (absent = no end).
+    #[arg(long, env = "TD3FD_SAMPLE_BUDGET")]
+    pub sample_budget: Option<u64>,
     /// Seed of the sampler.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -62,6 +70,8 @@ async fn serve_args(args: Args) -> Result<()> {
             min_size_to_sample: args.min_size_to_sample,
             samples_per_insert: args.samples_per_insert,
             error_buffer: args.error_buffer,
+            uncounted_inserts: args.uncounted_inserts,
+            sample_budget: args.sample_budget,
         },
         demos: args.demos,
         snapshot_path: args.snapshot,

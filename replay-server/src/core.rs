@@ -391,7 +391,7 @@ mod tests {
 
     fn replay(min: usize, spi: f64, err: f64) -> Arc<Replay> {
         let config = ReplayConfig {
-            rate_limiter: RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err },
+            rate_limiter: RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err, ..Default::default() },
             default_timeout: Duration::from_secs(5),
             ..ReplayConfig::default()
         };

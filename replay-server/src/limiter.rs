@@ -11,6 +11,13 @@
 //!   admitted while `diff ≤ error_buffer` (actors may run at most that far ahead of the learner).
 //!   An insert batch is admitted whole once the condition holds, so large batches never deadlock.
 //! - `samples_per_insert = 0` turns the ratio off (minimum size still applies).
+//! - **Only what the learner can consume is counted** (Reverb offsets its ratio by
+//!   `min_size_to_sample` for the same reason): the first `uncounted_inserts` actor inserts (TD3's
+//!   random warm-up, `learning_starts`: the learner draws no batch until then) are admitted at
+//!   once and not counted; and once the learner has drawn its `sample_budget` of rate-limited
+//!   batches (its schedule is done) no insert is held any more. Neither a warm-up nor the
+//!   actors' last flush after the final update waits for a sample that will not come, while
+//!   every batch of the budget still sees at most `error_buffer` transitions beyond its ratio.
 //!
 //! Callers wait on [`tokio::sync::Notify`] with a deadline; nobody spins.
 
@@ -23,11 +30,16 @@ pub struct RateLimiterConfig {
     pub samples_per_insert: f64,
     /// How far (in batches) sampling and inserting may drift apart.
     pub error_buffer: f64,
+    /// Actor inserts at the start that the ratio neither holds nor counts.
+    pub uncounted_inserts: u64,
+    /// Rate-limited batches the learner draws in all (`None`: no end); once they are drawn,
+    /// inserts are admitted at once.
+    pub sample_budget: Option<u64>,
 }
 
 impl Default for RateLimiterConfig {
     fn default() -> Self {
-        RateLimiterConfig { min_size_to_sample: 128, samples_per_insert: 1.0, error_buffer: 256.0 }
+        RateLimiterConfig { min_size_to_sample: 128, samples_per_insert: 1.0, error_buffer: 256.0, uncounted_inserts: 0, sample_budget: None }
     }
 }
 
@@ -69,9 +81,20 @@ impl RateLimiter {
         self.config.samples_per_insert > 0.0
     }
 
-    /// `samples_per_insert · inserts − samples`.
+    /// Inserts the ratio counts.
+    fn counted_inserts(&self) -> u64 {
+        self.inserts.saturating_sub(self.config.uncounted_inserts)
+    }
+
+    /// Whether inserts are admitted without the ratio: during the uncounted start, or once the
+    /// learner has drawn its whole budget.
+    fn unlimited_now(&self) -> bool {
+        self.inserts < self.config.uncounted_inserts || self.config.sample_budget.is_some_and(|b| self.samples >= b)
+    }
+
+    /// `samples_per_insert · counted inserts − samples`.
     pub fn diff(&self) -> f64 {
-        self.config.samples_per_insert * self.inserts as f64 - self.samples as f64
+        self.config.samples_per_insert * self.counted_inserts() as f64 - self.samples as f64
     }
 
     /// Whether a batch may be drawn from a buffer of `size` transitions now.
@@ -83,7 +106,7 @@ impl RateLimiter {
 
     /// Whether an insert is admitted now.
     pub fn can_insert(&self) -> bool {
-        !self.ratio_on() || self.diff() <= self.config.error_buffer
+        !self.ratio_on() || self.unlimited_now() || self.diff() <= self.config.error_buffer
     }
 
     /// Records `n` inserted transitions.
@@ -104,7 +127,7 @@ mod tests {
     use super::*;
 
     fn limiter(min: usize, spi: f64, err: f64) -> RateLimiter {
-        RateLimiter::new(RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err })
+        RateLimiter::new(RateLimiterConfig { min_size_to_sample: min, samples_per_insert: spi, error_buffer: err, uncounted_inserts: 0, sample_budget: None })
     }
 
     #[test]
@@ -136,6 +159,40 @@ mod tests {
         assert!(!l.can_insert(), "diff 3 exceeds the buffer");
         l.record_sample(false);
         assert!(l.can_insert());
+    }
+
+    #[test]
+    fn a_warm_up_and_the_end_of_the_budget_hold_no_insert() {
+        // TD3: 1 000 warm-up steps the learner takes no batch for, then 1 000 batches.
+        let config = RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 1.0, error_buffer: 2.0, uncounted_inserts: 1000, sample_budget: Some(1000) };
+        let mut l = RateLimiter::new(config);
+        for _ in 0..1000 {
+            assert!(l.can_insert(), "the warm-up is never held (inserts {})", l.inserts());
+            l.record_inserts(1);
+        }
+        assert_eq!(l.diff(), 0.0, "warm-up inserts are not counted");
+        assert!(l.can_sample(5000, false), "the learner starts with the usual slack");
+        l.record_inserts(2);
+        assert!(l.can_insert());
+        l.record_inserts(1);
+        assert!(!l.can_insert(), "after the warm-up the ratio holds: diff {}", l.diff());
+        for _ in 0..3 {
+            l.record_sample(false);
+        }
+        // The learner keeps pace to the last batch of its budget: the ratio holds throughout.
+        while l.samples() < 1000 {
+            assert!(l.diff() <= 2.0);
+            if l.can_insert() {
+                l.record_inserts(1);
+            }
+            assert!(l.can_sample(5000, false));
+            l.record_sample(false);
+        }
+        // It draws no more: the actors' last flushes are admitted.
+        for _ in 0..10 {
+            assert!(l.can_insert(), "after the budget nothing is held (inserts {})", l.inserts());
+            l.record_inserts(64);
+        }
     }
 
     #[test]

@@ -97,7 +97,7 @@ async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::proces
 
 fn open_config() -> ReplayConfig {
     ReplayConfig {
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 0.0, error_buffer: 0.0 },
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 0.0, error_buffer: 0.0, ..Default::default() },
         default_timeout: Duration::from_secs(5),
         ..ReplayConfig::default()
     }

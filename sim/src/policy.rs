@@ -5,7 +5,7 @@
 //! lives in the learner crate; here are the scripted baselines the worlds are checked against and
 //! the [`evaluate`] loop that produces the paper's evaluation table.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, StepResult};
 use crate::math::{Real, Vec3, wrap_angle};
@@ -103,7 +103,7 @@ pub(crate) fn head_for(env: &Env, target: Vec3, speed: Real) -> Action {
 }
 
 /// One flown episode.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     /// Seed the episode was reset with.
     pub seed: u64,

@@ -128,6 +128,16 @@ impl serde::Serialize for EpisodeOutcome {
     }
 }
 
+impl<'de> serde::Deserialize<'de> for EpisodeOutcome {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        [EpisodeOutcome::Success, EpisodeOutcome::Crash, EpisodeOutcome::Timeout]
+            .into_iter()
+            .find(|o| o.as_str() == name)
+            .ok_or_else(|| serde::de::Error::custom(format!("unknown episode outcome {name:?} (expected success, crash or timeout)")))
+    }
+}
+
 impl fmt::Display for EpisodeOutcome {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())

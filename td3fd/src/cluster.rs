@@ -7,9 +7,16 @@
 //! the run directory. Ctrl-C (or SIGTERM) stops the actors first (they flush), then the learner
 //! (final checkpoint), then the replay server (final snapshot).
 //!
-//! Run directory: `config.toml`, `checkpoints/`, `tensorboard/` (+ `scalars.csv`),
-//! `policy.safetensors`, `replay/snapshot.bin`, `logs/<process>.log`, `eval.md`, `eval.json`,
-//! `trajectories.png`.
+//! Run directory: `run.json` (command, commit, seed, host, wall-clock of each session),
+//! `config.toml`, `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the
+//! final policy), `policies/` (each policy evaluated during training, `best.safetensors`,
+//! `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
+//! of the final and the best policy: `eval.md`, `eval.json`, `eval-best.json`,
+//! `trajectories.png`, `trajectories-best.png`.
+//!
+//! At the end the actors are stopped first (the replay server no longer holds their last
+//! flush: the rate limiter counts only inserts the learner takes batches for), the learner
+//! finishes its last evaluation, then it and the replay server stop.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -19,9 +26,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use learner::config::TrainConfig;
+use learner::config::{Algorithm, TrainConfig};
 use proto::v1;
-use sim::{Env, EnvConfig, World, WorldKind};
+use sim::{World, WorldKind};
 use tracing::{info, warn};
 
 /// Budgets of `--quick`: every phase in a few minutes on a laptop CPU. λ decays over the whole
@@ -44,9 +51,10 @@ pub(crate) struct Train {
     /// Run directory (default: runs/<unix time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// World the actors fly in.
-    #[arg(long, default_value = "world1")]
-    world: WorldKind,
+    /// Training world (the actors fly in it, evaluations during training too); sets the
+    /// configuration's `world` (default world1).
+    #[arg(long)]
+    world: Option<WorldKind>,
     /// Demonstration file; recorded with the expert when missing (default:
     /// runs/demos/<world>-<episodes>.safetensors).
     #[arg(long)]
@@ -72,6 +80,21 @@ pub(crate) struct Train {
     /// Learner gRPC port on 127.0.0.1 (`td3fd status` asks here by default).
     #[arg(long, default_value_t = 50052)]
     learner_port: u16,
+    /// Replay server's Prometheus port on 127.0.0.1 (0 = off; default 9151, moved by as much as
+    /// `--replay-port` is moved from 50051).
+    #[arg(long)]
+    replay_metrics_port: Option<u16>,
+    /// Learner's Prometheus port on 127.0.0.1 (0 = off; default 9152, moved like the replay's).
+    #[arg(long)]
+    learner_metrics_port: Option<u16>,
+}
+
+/// The `--metrics-addr` of a service: the port asked for (0 = off), else the default port moved
+/// by as much as the service's gRPC port is moved from its default (two clusters on other gRPC
+/// ports get other metrics ports); off when that leaves the port range.
+fn metrics_addr(asked: Option<u16>, default: u16, grpc_port: u16, default_grpc_port: u16) -> String {
+    let port = asked.or_else(|| u16::try_from(i32::from(default) + i32::from(grpc_port) - i32::from(default_grpc_port)).ok().filter(|p| *p > 0));
+    port.filter(|p| *p > 0).map_or(String::new(), |p| format!("127.0.0.1:{p}"))
 }
 
 /// A child process of the cluster.
@@ -148,16 +171,21 @@ fn local_learner_threads(cores: usize) -> usize {
 fn status_line(s: &v1::LearnerStatus) -> String {
     let e = s.episodes.unwrap_or_default();
     let success = if e.episodes > 0 { format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes) } else { "–".into() };
+    let eval = s.last_evaluation.as_ref().map_or(String::new(), |e| format!("  eval {:.0} % @{}", 100.0 * e.success_rate, e.env_steps));
     format!(
-        "{:<13} update {}/{}  λ {:.2}  env steps {}  success {}  {:.1} upd/s  {:.0} steps/s  policy v{}  actors {}",
+        "{:<13} update {}/{}  λ {:.2}  env steps {}  success {}{eval}  {:.1} upd/s  {:.0} steps/s  policy v{}  actors {}",
         s.phase, s.update_step, s.total_updates_planned, s.bc_lambda, s.env_steps, success, s.updates_per_second, s.env_steps_per_second, s.policy_version, s.connected_actors
     )
 }
 
 pub(crate) fn train(args: &Train) -> Result<()> {
     let mut overrides: Vec<String> = if args.quick { QUICK.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
+    if let Some(world) = args.world {
+        overrides.push(format!("world={}", world.name()));
+    }
     overrides.extend(args.overrides.iter().cloned());
     let mut config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    let world_kind = config.world_kind()?;
     if config.threads == 0 && config.device == "cpu" {
         // The replay server and the actors share this machine with the learner: libtorch's
         // default (every core) leaves its two-thread convolutions waiting at each barrier for a
@@ -171,13 +199,18 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, config.to_toml())?;
-    let world = Arc::new(World::generate(args.world, 0));
+    let mut record = RunRecord::start(&run_dir, &config)?;
+    let world = Arc::new(World::generate(world_kind, config.world_seed));
     let demo_episodes = args.demo_episodes.unwrap_or(10);
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
-    info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = args.world.name(), actors = args.actors, iceoryx2_actors = args.iceoryx2_actors, "starting the local cluster");
+    // `bc` learns from the demonstrations alone: no actor would be used.
+    let (grpc_actors, shm_actors) = if config.algorithm == Algorithm::Bc { (0, 0) } else { (args.actors, args.iceoryx2_actors) };
+    info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = world_kind.name(), seed = config.seed, actors = grpc_actors, iceoryx2_actors = shm_actors, "starting the local cluster");
 
-    let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{}-{demo_episodes}.safetensors", args.world.name())));
+    let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{}-{demo_episodes}.safetensors", world_kind.name())));
     if config.algorithm.uses_demonstrations() && !demos.exists() {
+        // The demonstrations are the expert's on seeds 0…: the same for every run seed, as the
+        // paper's one set of 10 episodes.
         crate::record_demonstrations(&world, demo_episodes, 0, &demos)?;
     }
 
@@ -200,13 +233,19 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         "--addr".into(),
         format!("127.0.0.1:{}", args.replay_port),
         "--metrics-addr".into(),
-        format!("127.0.0.1:{}", 9151 + args.replay_port.saturating_sub(50051)),
+        metrics_addr(args.replay_metrics_port, 9151, args.replay_port, 50051),
         "--buffer-size".into(),
         config.buffer_size.to_string(),
         "--samples-per-insert".into(),
         config.gradient_steps.to_string(),
         "--min-size-to-sample".into(),
         config.batch_size.to_string(),
+        "--uncounted-inserts".into(),
+        config.rate_limiter_schedule().0.to_string(),
+        "--sample-budget".into(),
+        config.rate_limiter_schedule().1.to_string(),
+        "--seed".into(),
+        config.seed.to_string(),
         "--snapshot".into(),
         run_dir.join("replay/snapshot.bin").display().to_string(),
         "--iceoryx2".into(),
@@ -222,7 +261,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         "--addr".into(),
         format!("127.0.0.1:{}", args.learner_port),
         "--metrics-addr".into(),
-        format!("127.0.0.1:{}", 9152 + args.learner_port.saturating_sub(50052)),
+        metrics_addr(args.learner_metrics_port, 9152, args.learner_port, 50052),
         "--replay".into(),
         replay_url.clone(),
         "--run-dir".into(),
@@ -235,10 +274,10 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         replay.terminate(Duration::from_secs(30));
         return Err(e);
     }
-    let mut actors: Vec<Proc> = (0..args.actors + args.iceoryx2_actors)
+    let mut actors: Vec<Proc> = (0..grpc_actors + shm_actors)
         .map(|k| {
-            let shm = k >= args.actors;
-            let id = if shm { format!("actor-shm-{}", k - args.actors) } else { format!("actor-{k}") };
+            let shm = k >= grpc_actors;
+            let id = if shm { format!("actor-shm-{}", k - grpc_actors) } else { format!("actor-{k}") };
             let actor_args = vec![
                 "actor".into(),
                 "--id".into(),
@@ -252,7 +291,9 @@ pub(crate) fn train(args: &Train) -> Result<()> {
                 "--iceoryx2-service".into(),
                 shm_service.clone(),
                 "--world".into(),
-                args.world.name().into(),
+                world_kind.name().into(),
+                "--world-seed".into(),
+                config.world_seed.to_string(),
                 "--envs".into(),
                 args.envs.to_string(),
                 "--seed".into(),
@@ -271,6 +312,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let mut client = None;
     let mut last_line = Instant::now() - Duration::from_secs(60);
     let mut outcome: Result<bool> = Ok(false);
+    let mut actors_stopped = false;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(500));
         if !replay.alive() || !learner.alive() {
@@ -278,7 +320,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
             outcome = Err(anyhow::anyhow!("{} exited; see {}", dead.name, dead.log.display()));
             break;
         }
-        for a in &mut actors {
+        for a in actors.iter_mut().filter(|_| !actors_stopped) {
             if !a.alive() && Instant::now() >= a.next_restart {
                 a.restarts += 1;
                 // Back off when an actor keeps dying: 1 s, 2 s, 4 s, … up to a minute.
@@ -312,57 +354,167 @@ pub(crate) fn train(args: &Train) -> Result<()> {
             last_line = Instant::now();
         }
         if status.phase == "finished" {
-            outcome = Ok(true);
-            break;
+            if !actors_stopped {
+                // The budget is spent: the actors' last flushes are admitted at once (outside the
+                // rate limiter's window), so they stop within seconds.
+                stop_actors(&mut actors, Duration::from_secs(15));
+                actors_stopped = true;
+            }
+            if status.evaluations_pending == 0 {
+                outcome = Ok(true);
+                break;
+            }
         }
     }
     bar.finish_and_clear();
     // Close the status connection first: a server's graceful shutdown waits for open connections.
     drop(client);
     drop(rt);
-    let finished = outcome.as_ref().is_ok_and(|f| *f);
-    for a in &mut actors {
-        let _ = Command::new("kill").args(["-TERM", &a.child.id().to_string()]).status();
-    }
     // Stopped mid-run, actors flush what they stepped (the learner still samples, so the rate
-    // limiter lets it in). After the last update nothing samples any more: what they still hold
-    // is not needed, so they get a short grace.
-    let grace = if finished { Duration::from_secs(5) } else { Duration::from_secs(40) };
-    let deadline = Instant::now() + grace;
-    for a in &mut actors {
-        a.terminate(deadline.saturating_duration_since(Instant::now()));
+    // limiter lets it in); they get the writer's own flush bound and a margin.
+    if !actors_stopped {
+        stop_actors(&mut actors, Duration::from_secs(40));
     }
     learner.terminate(Duration::from_secs(60));
     replay.terminate(Duration::from_secs(60));
-    let finished = finished && outcome?;
+    record.end(match &outcome {
+        Ok(true) => "finished",
+        Ok(false) => "stopped",
+        Err(_) => "failed",
+    })?;
+    let finished = outcome?;
     if finished {
-        evaluate(&world, &run_dir, eval_episodes)?;
+        evaluate(&world, &run_dir, eval_episodes, &config)?;
     } else {
         eprintln!("td3fd: stopped; the run directory {} resumes with `td3fd train --run-dir {}`", run_dir.display(), run_dir.display());
     }
     Ok(())
 }
 
-fn evaluate(world: &Arc<World>, run_dir: &Path, episodes: usize) -> Result<()> {
-    let policy = actor::LoadedPolicy::from_file(&run_dir.join("policy.safetensors"), tch::Device::Cpu)?;
-    let mut policy = actor::NetworkPolicy::new(policy, "td3fd (learned)");
-    let mut env = Env::new(world.clone(), EnvConfig::default());
-    let bar = ProgressBar::new(episodes as u64);
-    bar.set_message("final evaluation");
-    let records = (0..episodes as u64)
-        .map(|k| {
-            let r = sim::policy::run_episode(&mut env, &mut policy, 10_000 + k, |_, _, _| {});
-            bar.inc(1);
-            r
-        })
-        .collect();
-    bar.finish_and_clear();
-    let report = sim::EvalReport::new(world.name(), "td3fd (learned)", records);
-    let table = format!("{}\n{}\n", sim::EvalReport::MARKDOWN_HEADER, report.markdown_row());
+/// SIGTERM to every actor, then waits up to `grace` for all of them (a straggler is killed).
+fn stop_actors(actors: &mut [Proc], grace: Duration) {
+    for a in actors.iter_mut() {
+        let _ = Command::new("kill").args(["-TERM", &a.child.id().to_string()]).status();
+    }
+    let deadline = Instant::now() + grace;
+    for a in actors.iter_mut() {
+        a.terminate(deadline.saturating_duration_since(Instant::now()));
+    }
+}
+
+/// What `run.json` in a run directory records: how the run was made and how long it took.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct RunRecord {
+    /// The run's seed (also in `config.toml`).
+    seed: u64,
+    /// `td3fd`, `td3` or `bc`.
+    algorithm: String,
+    /// The training world.
+    world: String,
+    /// One entry per `td3fd train` on this directory (a resumed run has several).
+    sessions: Vec<RunSession>,
+    /// Wall-clock of the sessions together, seconds.
+    wall_clock_s: f64,
+    #[serde(skip)]
+    path: PathBuf,
+}
+
+/// One `td3fd train` on a run directory.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct RunSession {
+    /// The exact command line.
+    command: Vec<String>,
+    /// The commit the binary was built from (`git describe --always --dirty`).
+    commit: String,
+    /// Host name, logical cores, and CPU model and memory.
+    host: String,
+    cores: usize,
+    #[serde(default)]
+    machine: String,
+    started_unix_s: f64,
+    ended_unix_s: Option<f64>,
+    /// `running`, `finished`, `stopped` (Ctrl-C / SIGTERM) or `failed`.
+    outcome: String,
+}
+
+/// CPU model and memory of this machine, as Linux reports them.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string())).unwrap_or_else(|| "unknown CPU".into());
+    let memory = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())).map_or(String::new(), |kb| format!(", {:.0} GiB", kb / 1024.0 / 1024.0));
+    format!("{cpu}{memory}")
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+impl RunRecord {
+    /// Reads `run.json` (a fresh record when there is none), adds this session, writes it.
+    fn start(run_dir: &Path, config: &TrainConfig) -> Result<RunRecord> {
+        let path = run_dir.join("run.json");
+        let mut record = match std::fs::read(&path) {
+            Ok(bytes) => serde_json::from_slice::<RunRecord>(&bytes).with_context(|| format!("{} is not a run record (move it away to start afresh)", path.display()))?,
+            Err(_) => RunRecord { seed: config.seed, algorithm: config.algorithm.name().into(), world: config.world.clone(), sessions: Vec::new(), wall_clock_s: 0.0, path: PathBuf::new() },
+        };
+        record.path = path;
+        // A session that never wrote its end was killed: it ran until its last write at most.
+        for s in record.sessions.iter_mut().filter(|s| s.ended_unix_s.is_none()) {
+            s.outcome = "killed".into();
+        }
+        record.sessions.push(RunSession {
+            command: std::env::args().collect(),
+            commit: env!("TD3FD_COMMIT").into(),
+            host: std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_default(),
+            cores: std::thread::available_parallelism().map_or(1, usize::from),
+            machine: machine(),
+            started_unix_s: unix_now(),
+            ended_unix_s: None,
+            outcome: "running".into(),
+        });
+        record.seed = config.seed;
+        record.write()?;
+        Ok(record)
+    }
+
+    /// Marks this session ended with `outcome`.
+    fn end(&mut self, outcome: &str) -> Result<()> {
+        if let Some(s) = self.sessions.last_mut() {
+            s.ended_unix_s = Some(unix_now());
+            s.outcome = outcome.into();
+        }
+        self.wall_clock_s = self.sessions.iter().filter_map(|s| s.ended_unix_s.map(|e| e - s.started_unix_s)).sum();
+        self.write()
+    }
+
+    fn write(&self) -> Result<()> {
+        sim::files::write_atomic(&self.path, serde_json::to_string_pretty(self)?.as_bytes()).with_context(|| format!("writing {}", self.path.display()))?;
+        Ok(())
+    }
+}
+
+/// The final evaluation of a finished run: its final policy and (when the run kept one) its
+/// best, `episodes` noiseless episodes each from `td3fd eval`'s seeds.
+fn evaluate(world: &Arc<World>, run_dir: &Path, episodes: usize, config: &TrainConfig) -> Result<()> {
+    let algorithm = config.algorithm;
+    let mut rows = Vec::new();
+    let best = learner::evaluation::read_log(run_dir)?;
+    let best = learner::evaluation::best_of(&best);
+    let mut policies = vec![(run_dir.join("policy.safetensors"), format!("{} (final)", algorithm.name()), "")];
+    // The best is worth its own row unless it is the final policy itself.
+    let final_point = if algorithm == Algorithm::Bc { 0 } else { config.total_timesteps };
+    if let Some(b) = best.filter(|b| b.env_steps != final_point) {
+        let label = format!("{} (best: {:.0} % at {} env steps)", algorithm.name(), 100.0 * b.success_rate, b.env_steps);
+        policies.push((learner::evaluation::policies_dir(run_dir).join("best.safetensors"), label, "-best"));
+    }
+    for (path, label, suffix) in policies {
+        let report = crate::evaluate_weights(world, &path, &label, episodes, crate::EVAL_FIRST_SEED)?;
+        rows.push(report.markdown_row());
+        std::fs::write(run_dir.join(format!("eval{suffix}.json")), serde_json::to_string_pretty(&report)?)?;
+        let title = format!("{label} in {}: {:.0} % success over {} episodes", report.world, report.success_rate * 100.0, report.episodes);
+        crate::plot::trajectories(world, &report.records, &title, &run_dir.join(format!("trajectories{suffix}.png")))?;
+    }
+    let table = format!("{}\n{}\n", sim::EvalReport::MARKDOWN_HEADER, rows.join("\n"));
     std::fs::write(run_dir.join("eval.md"), &table)?;
-    std::fs::write(run_dir.join("eval.json"), serde_json::to_string_pretty(&report)?)?;
-    let title = format!("learned policy in {}: {:.0} % success over {} episodes", report.world, report.success_rate * 100.0, report.episodes);
-    crate::plot::trajectories(world, &report.records, &title, &run_dir.join("trajectories.png"))?;
     println!("{table}");
     eprintln!("td3fd: finished; evaluation in {}", run_dir.join("eval.md").display());
     Ok(())
@@ -417,6 +569,31 @@ pub(crate) fn status(args: &Status) -> Result<()> {
         100.0 * e.timeout_rate,
         e.mean_reward
     );
+    let evaluation = |e: &v1::Evaluation| {
+        format!(
+            "at {} env steps ({} updates): success {:.0} %  crash {:.0} %  timeout {:.0} %  mean reward {:.2} over {} episodes, {}",
+            e.env_steps,
+            e.update_step,
+            100.0 * e.success_rate,
+            100.0 * e.crash_rate,
+            100.0 * e.timeout_rate,
+            e.mean_reward,
+            e.episodes,
+            e.policy
+        )
+    };
+    match (&s.last_evaluation, &s.best_evaluation) {
+        (Some(last), best) => {
+            println!("evaluation       {}", evaluation(last));
+            if let Some(best) = best.as_ref().filter(|b| b.env_steps != last.env_steps) {
+                println!("  best           {}", evaluation(best));
+            }
+            if s.evaluations_pending > 0 {
+                println!("  pending        {}", s.evaluations_pending);
+            }
+        }
+        (None, _) => println!("evaluation       none yet{}", if s.evaluations_pending > 0 { " (one running)" } else { "" }),
+    }
     println!("actors           {} connected", s.connected_actors);
     for a in &s.actors {
         println!("  {:<24} policy v{:<6} episodes {:<6}", a.actor_id, a.policy_version, a.episodes);
@@ -467,13 +644,31 @@ fn status_json(s: &v1::LearnerStatus) -> serde_json::Value {
         "policy_version": s.policy_version, "connected_actors": s.connected_actors, "total_updates_planned": s.total_updates_planned,
         "episodes": {"window": e.window, "episodes": e.episodes, "success_rate": e.success_rate, "crash_rate": e.crash_rate,
                      "timeout_rate": e.timeout_rate, "mean_reward": e.mean_reward, "episodes_total": e.episodes_total},
+        "last_evaluation": s.last_evaluation.as_ref().map(evaluation_json), "best_evaluation": s.best_evaluation.as_ref().map(evaluation_json),
+        "evaluations": s.evaluations, "evaluations_pending": s.evaluations_pending,
         "actors": s.actors.iter().map(|a| serde_json::json!({"actor_id": a.actor_id, "policy_version": a.policy_version, "episodes": a.episodes, "last_seen_unix_ms": a.last_seen_unix_ms})).collect::<Vec<_>>(),
+    })
+}
+
+fn evaluation_json(e: &v1::Evaluation) -> serde_json::Value {
+    serde_json::json!({
+        "env_steps": e.env_steps, "actual_env_steps": e.actual_env_steps, "update_step": e.update_step, "episodes": e.episodes,
+        "success_rate": e.success_rate, "crash_rate": e.crash_rate, "timeout_rate": e.timeout_rate, "mean_reward": e.mean_reward, "policy": e.policy,
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn metrics_ports_follow_the_grpc_ports_or_are_off() {
+        assert_eq!(metrics_addr(None, 9151, 50051, 50051), "127.0.0.1:9151");
+        assert_eq!(metrics_addr(None, 9151, 50061, 50051), "127.0.0.1:9161");
+        assert_eq!(metrics_addr(None, 9151, 40000, 50051), "", "below the range: off, not another cluster's port");
+        assert_eq!(metrics_addr(Some(0), 9151, 50051, 50051), "");
+        assert_eq!(metrics_addr(Some(9999), 9151, 50051, 50051), "127.0.0.1:9999");
+    }
 
     #[test]
     fn the_local_learner_leaves_a_core_to_the_others() {

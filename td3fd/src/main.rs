@@ -6,11 +6,13 @@
 //! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
 //! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
 //! td3fd status            # the learner's status (--json for scripts)
+//! td3fd reproduce --seeds 3 --out results/   # the paper's experiments, resumable
 //! td3fd replay-server | learner | actor   # one service (what `train` and the containers run)
 //! ```
 
 mod cluster;
 mod plot;
+mod reproduce;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -42,6 +44,9 @@ enum Command {
     ExportScene(ExportScene),
     /// Run the local cluster: demonstrations, replay server, learner and actors.
     Train(cluster::Train),
+    /// The paper's experiments: BC, TD3fD and TD3 over seeds, every policy in every test world,
+    /// Table II and Fig. 3 beside the paper's (resumable; `--plots-only` redraws).
+    Reproduce(reproduce::Reproduce),
     /// Show the learner's status (phase, step, λ, losses, rates, episodes, actors).
     Status(cluster::Status),
     /// Run the replay server (the `replay-server` binary's command).
@@ -113,14 +118,18 @@ struct Eval {
     /// The policy to fly.
     #[arg(long, value_enum, default_value = "expert", conflicts_with = "weights")]
     policy: PolicyChoice,
-    /// Fly a learned policy instead: the learner's `policy.safetensors` (in its run directory).
+    /// Fly a learned policy instead: the learner's `policy.safetensors` (in its run directory),
+    /// or one of its `policies/*.safetensors`.
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Name of the learned policy in the table and the plot (default: `learned (<path>)`).
+    #[arg(long, requires = "weights")]
+    label: Option<String>,
     /// Episodes (the paper: 50).
     #[arg(long, default_value_t = 50)]
     episodes: usize,
     /// Seed of the first episode (kept apart from the demonstration seeds by default).
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = EVAL_FIRST_SEED)]
     seed: u64,
     /// Write the report (summary and every episode) as JSON here.
     #[arg(long)]
@@ -154,6 +163,7 @@ fn main() -> Result<()> {
         Command::ExportScene(args) => export_scene(&args),
         Command::Train(args) => cluster::train(&args),
         Command::Status(args) => cluster::status(&args),
+        Command::Reproduce(args) => reproduce::reproduce(&args),
         Command::ReplayServer(args) => replay_server::cli::main(args),
         Command::Learner(args) => learner::cli::main(args),
         Command::Actor(args) => actor::cli::main(args),
@@ -204,26 +214,41 @@ pub(crate) fn record_demonstrations(world: &Arc<World>, episodes: u64, first_see
     Ok(())
 }
 
-fn eval(args: &Eval) -> Result<()> {
-    let world = Arc::new(args.world.load()?);
+/// The first episode seed of `td3fd eval` and of the final evaluations (apart from the
+/// demonstrations' 0… and the evaluations during training, 20 000…).
+pub(crate) const EVAL_FIRST_SEED: u64 = 10_000;
+
+/// Flies `policy` for `episodes` noiseless episodes from `first_seed` on, with a progress bar.
+pub(crate) fn evaluate_policy(world: &Arc<World>, policy: &mut dyn Policy, episodes: usize, first_seed: u64) -> EvalReport {
     let mut env = Env::new(world.clone(), EnvConfig::default());
-    let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
-        (Some(path), _) => Box::new(actor::NetworkPolicy::new(actor::LoadedPolicy::from_file(path, tch::Device::Cpu)?, format!("learned ({})", path.display()))),
-        (None, PolicyChoice::Expert) => Box::new(Expert::default()),
-        (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
-        (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
-        (None, PolicyChoice::Random) => Box::new(sim::UniformRandom::new(args.seed)),
-    };
-    let bar = progress(args.episodes as u64, "evaluating");
-    let records = (0..args.episodes as u64)
+    let bar = progress(episodes as u64, "evaluating");
+    let records = (0..episodes as u64)
         .map(|k| {
-            let r = run_episode(&mut env, policy.as_mut(), args.seed + k, |_, _, _| {});
+            let r = run_episode(&mut env, policy, first_seed + k, |_, _, _| {});
             bar.inc(1);
             r
         })
         .collect();
     bar.finish_and_clear();
-    let report = EvalReport::new(world.name(), policy.name(), records);
+    EvalReport::new(world.name(), policy.name(), records)
+}
+
+/// [`evaluate_policy`] for a learned policy file, shown as `label`.
+pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, episodes: usize, first_seed: u64) -> Result<EvalReport> {
+    let policy = learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+    Ok(evaluate_policy(world, &mut learner::policy::NetworkPolicy::new(policy, label), episodes, first_seed))
+}
+
+fn eval(args: &Eval) -> Result<()> {
+    let world = Arc::new(args.world.load()?);
+    let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
+        (Some(path), _) => Box::new(learner::policy::NetworkPolicy::new(learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, args.label.clone().unwrap_or_else(|| format!("learned ({})", path.display())))),
+        (None, PolicyChoice::Expert) => Box::new(Expert::default()),
+        (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
+        (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
+        (None, PolicyChoice::Random) => Box::new(sim::UniformRandom::new(args.seed)),
+    };
+    let report = evaluate_policy(&world, policy.as_mut(), args.episodes, args.seed);
     let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
     println!("{table}");
     if let Some(path) = &args.markdown {

@@ -89,7 +89,7 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     let learner_args = [
         "learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir,
         "--set", "imitation_updates=40", "--set", "batch_size=32", "--set", "policy_broadcast_interval=5",
-        "--set", "bc_decay_steps=300", "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10",
+        "--set", "bc_decay_steps=300", "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10", "--set", "eval_interval=0",
     ];
     let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
 

@@ -271,7 +271,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
             ("TD3FD_ENVS", "2".into()),
             // On CPU the learner sets the pace: the limiter off lets more actors insert more.
             ("TD3FD_SAMPLES_PER_INSERT", "0".into()),
-            ("TD3FD_LEARNER_SET", "imitation_updates=60 batch_size=64 bc_decay_steps=100000 total_timesteps=10000000 policy_broadcast_interval=10 threads=1 log_interval=20".into()),
+            ("TD3FD_LEARNER_SET", "imitation_updates=60 batch_size=64 bc_decay_steps=100000 total_timesteps=10000000 policy_broadcast_interval=10 threads=1 log_interval=20 eval_interval=0".into()),
         ],
         learner_url: format!("http://127.0.0.1:{learner_port}"),
         replay_url: format!("http://127.0.0.1:{replay_port}"),

@@ -37,7 +37,7 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
         .unwrap();
     let mut learner = Command::new(TD3FD)
         .args(["learner", "--addr", &format!("127.0.0.1:{learner_port}"), "--metrics-addr", "", "--replay", &format!("http://127.0.0.1:{replay_port}"), "--run-dir", &d("run")])
-        .args(["--set", "imitation_updates=1500", "--set", "total_timesteps=0", "--set", "threads=2"])
+        .args(["--set", "imitation_updates=1500", "--set", "total_timesteps=0", "--set", "threads=2", "--set", "eval_interval=0"])
         .stderr(log("learner.log"))
         .stdout(Stdio::null())
         .spawn()

@@ -1,8 +1,9 @@
-//! The policy an actor flies with: the learner's network (batched, no_grad inference) or, during
-//! TD3's warm-up, uniform random actions.
+//! A policy version ready to fly: the learner's actor network (batched, no_grad inference) or,
+//! during TD3's warm-up, uniform random actions. Actors, `td3fd eval` and the evaluation during
+//! training all load policies here.
 
 use anyhow::{Context, Result};
-use learner::Actor;
+use crate::Actor;
 use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
 use tch::{Device, Kind, Tensor, nn};
@@ -29,11 +30,16 @@ impl LoadedPolicy {
         Ok(LoadedPolicy { version: weights.version, network: Some(load_network(&weights.safetensors, device)?) })
     }
 
-    /// Loads a policy file written by the learner (`policy.safetensors` in a run directory).
+    /// Loads a policy file written by the learner (`policy.safetensors` in a run directory, or
+    /// one of its `policies/`).
     pub fn from_file(path: &std::path::Path, device: Device) -> Result<LoadedPolicy> {
         let bytes = std::fs::read(path).with_context(|| format!("reading policy weights {}", path.display()))?;
-        let network = load_network(&bytes, device).with_context(|| format!("{} is not a td3fd policy", path.display()))?;
-        Ok(LoadedPolicy { version: 0, network: Some(network) })
+        LoadedPolicy::from_bytes(&bytes, device).with_context(|| format!("{} is not a td3fd policy", path.display()))
+    }
+
+    /// Loads the actor network from safetensors bytes (what the learner broadcasts).
+    pub fn from_bytes(bytes: &[u8], device: Device) -> Result<LoadedPolicy> {
+        Ok(LoadedPolicy { version: 0, network: Some(load_network(bytes, device)?) })
     }
 
     /// Whether this version explores uniformly at random.
@@ -61,11 +67,11 @@ impl LoadedPolicy {
 fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
     let vs = nn::VarStore::new(device);
     let actor = Actor::new(&(vs.root() / "actor"));
-    learner::td3fd::load_safetensors(&vs, bytes)?;
+    crate::td3fd::load_safetensors(&vs, bytes)?;
     Ok((vs, actor))
 }
 
-/// A learned policy as a [`sim::Policy`], for `td3fd eval` (no noise).
+/// A learned policy as a [`sim::Policy`] (no noise), for `td3fd eval` and evaluations.
 #[derive(Debug)]
 pub struct NetworkPolicy {
     policy: LoadedPolicy,

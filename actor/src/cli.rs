@@ -46,11 +46,15 @@ pub struct Args {
     /// Stop after this many env steps (default: run until SIGTERM).
     #[arg(long)]
     pub max_env_steps: Option<u64>,
+    /// Subtracted from the reward of a crashing step (the paper: none, 0).
+    #[arg(long, env = "TD3FD_CRASH_PENALTY", default_value_t = 0.0)]
+    pub crash_penalty: f32,
 }
 
 /// Runs the actor until SIGTERM, Ctrl-C or `--max-env-steps`; prints its summary as one JSON
 /// line on stdout (logging is the caller's).
 pub fn main(args: Args) -> Result<()> {
+    anyhow::ensure!(args.crash_penalty.is_finite() && args.crash_penalty >= 0.0, "--crash-penalty must be a finite number ≥ 0, got {}", args.crash_penalty);
     tch::set_num_threads(1);
     let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "actor".into());
     let actor_id = args.id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
@@ -74,6 +78,7 @@ pub fn main(args: Args) -> Result<()> {
         batch_transitions: args.batch_transitions.max(1),
         device: tch::Device::Cpu,
         max_env_steps: args.max_env_steps,
+        env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..sim::EnvConfig::default() },
     };
     let world = Arc::new(World::generate(args.world, args.world_seed));
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's

@@ -56,6 +56,8 @@ pub struct ActorOptions {
     pub device: Device,
     /// Stop after this many env steps (all environments together); `None` = until shutdown.
     pub max_env_steps: Option<u64>,
+    /// The environments' settings (the training reward among them).
+    pub env: EnvConfig,
 }
 
 /// What an actor did, reported at exit.
@@ -107,10 +109,9 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
     let reporter = tokio::spawn(report_loop(options.clone(), reports.clone(), stop.clone()));
 
     let mut rng = ChaCha8Rng::seed_from_u64(mix(options.seed));
-    let normal = rand_distr_normal(options.action_noise_sigma);
     let mut slots: Vec<Slot> = (0..options.envs.max(1))
         .map(|k| {
-            let mut env = Env::new(world.clone(), EnvConfig::default());
+            let mut env = Env::new(world.clone(), options.env);
             let seed = episode_seed(options.seed, k, 0);
             let mut pending = PendingSteps::default();
             writer.begin(&mut pending, env.reset(seed));
@@ -139,7 +140,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
         let actions: Vec<[f32; 3]> = match actions {
             Some(actions) => actions
                 .into_iter()
-                .map(|a| a.map(|x| (x + normal(&mut rng)).clamp(-1.0, 1.0)))
+                .map(|a| sim::policy::add_exploration_noise(a, options.action_noise_sigma, &mut rng))
                 .collect(),
             None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
         };
@@ -187,15 +188,6 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
     let _ = tokio::time::timeout(Duration::from_secs(5), reporter).await;
     info!(actor = %options.actor_id, env_steps = summary.env_steps, acked = summary.acked_transitions, episodes = summary.episodes, "actor stopped");
     Ok(summary)
-}
-
-/// A sampler of N(0, σ) from two uniforms (Box–Muller), so no extra distribution crate is needed.
-fn rand_distr_normal(sigma: f64) -> impl Fn(&mut ChaCha8Rng) -> f32 {
-    move |rng: &mut ChaCha8Rng| {
-        let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
-        let u2: f64 = rng.r#gen();
-        (sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
-    }
 }
 
 /// Keeps a policy stream open and swaps each new version in.

@@ -85,6 +85,10 @@ pub struct TrainConfig {
     /// λ never falls below this: the BC term stays at `bc_lambda_min · w` after N_decay. Not in
     /// the paper (0).
     pub bc_lambda_min: f64,
+    /// Subtracted from the training reward of a crashing step (the paper: none, 0). The actors
+    /// compute rewards: `td3fd train` passes it to them. Evaluations always report the paper's
+    /// reward.
+    pub crash_penalty: f64,
     /// Env steps of the reinforcement phase (training ends when the actors have taken them).
     pub total_timesteps: u64,
     /// Updates per env step (the replay server's samples-per-insert ratio).
@@ -137,6 +141,7 @@ impl Default for TrainConfig {
             bc_on_all_transitions: t.bc_on_all_transitions,
             bc_q_filter: false,
             bc_lambda_min: 0.0,
+            crash_penalty: 0.0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
             policy_broadcast_interval: 100,
@@ -185,7 +190,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
-        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight)] {
+        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight), ("crash_penalty", self.crash_penalty)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
         ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);

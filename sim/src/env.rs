@@ -44,6 +44,10 @@ pub struct EnvConfig {
     pub success_reward: Real,
     /// Time penalty C per step.
     pub time_penalty: Real,
+    /// Subtracted from the reward of a crashing step. The paper uses none ("to reduce the
+    /// variance"); 0 by default. Without one, a crash that ends an episode early can be worth
+    /// more than a detour that first moves away from the goal (−Δd < 0 on every step of it).
+    pub crash_penalty: Real,
     /// Take-off and goal altitude, metres.
     pub takeoff_altitude: Real,
     /// Flying above this is leaving the workspace, metres.
@@ -77,6 +81,7 @@ impl Default for EnvConfig {
             success_radius: 2.0,
             success_reward: 10.0,
             time_penalty: 0.1,
+            crash_penalty: 0.0,
             takeoff_altitude: 5.0,
             ceiling: 15.0,
             workspace_margin: 15.0,
@@ -311,10 +316,10 @@ impl Env {
         }
         self.steps += 1;
         let distance = (self.vehicle.position - self.goal).norm();
-        let reward = if outcome == Some(EpisodeOutcome::Success) {
-            c.success_reward
-        } else {
-            -(distance - self.previous_distance) - c.time_penalty
+        let reward = match outcome {
+            Some(EpisodeOutcome::Success) => c.success_reward,
+            Some(EpisodeOutcome::Crash) => -(distance - self.previous_distance) - c.time_penalty - c.crash_penalty,
+            _ => -(distance - self.previous_distance) - c.time_penalty,
         };
         self.previous_distance = distance;
         if outcome.is_none() && self.steps >= c.max_steps {
@@ -510,6 +515,26 @@ mod tests {
         let last = (0..100).map(|_| env.step(&down)).find(|r| r.terminated).unwrap();
         assert_eq!(last.info.outcome, Some(EpisodeOutcome::Crash));
         assert_relative_eq!(env.vehicle().position.z, 0.4, epsilon = 1e-3);
+        // The same crash with a crash penalty: only the crashing step's reward changes.
+        let penalised = |penalty: Real| {
+            let config = EnvConfig { initial_heading_spread_deg: 0.0, crash_penalty: penalty, ..Default::default() };
+            let mut env = Env::new(open_world(vec![]), config);
+            env.reset(0);
+            let down = env.action_for(0.0, -1.0, 0.0);
+            let mut rewards = Vec::new();
+            while rewards.len() < 100 {
+                let r = env.step(&down);
+                rewards.push(r.reward);
+                if r.terminated {
+                    break;
+                }
+            }
+            rewards
+        };
+        let (free, penalised) = (penalised(0.0), penalised(10.0));
+        assert_eq!(free.len(), penalised.len());
+        assert_eq!(free[..free.len() - 1], penalised[..free.len() - 1]);
+        assert_relative_eq!(free[free.len() - 1] - penalised[free.len() - 1], 10.0, epsilon = 1e-4);
         // Through the ceiling.
         let mut env = straight_env(vec![]);
         env.reset(0);

@@ -91,6 +91,17 @@ impl Policy for ClimbThenStraight {
     }
 }
 
+/// The actors' exploration: `action` plus N(0, σ) on each component (Box–Muller from two
+/// uniforms, so no distribution crate is needed), clipped to [-1, 1].
+pub fn add_exploration_noise(action: Action, sigma: f64, rng: &mut impl rand::Rng) -> Action {
+    action.map(|x| {
+        let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.r#gen();
+        let noise = sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        (x + noise as f32).clamp(-1.0, 1.0)
+    })
+}
+
 /// Turns towards `target`, flies at up to `speed` once roughly facing it, and holds its altitude.
 pub(crate) fn head_for(env: &Env, target: Vec3, speed: Real) -> Action {
     let v = env.vehicle();

@@ -300,6 +300,8 @@ pub(crate) fn train(args: &Train) -> Result<()> {
                 (config.seed.wrapping_mul(1000) + k as u64).to_string(),
                 "--action-noise-sigma".into(),
                 config.action_noise_sigma.to_string(),
+                "--crash-penalty".into(),
+                config.crash_penalty.to_string(),
             ];
             Proc::spawn(&id, actor_args, &logs)
         })

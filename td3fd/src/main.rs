@@ -125,6 +125,11 @@ struct Eval {
     /// Name of the learned policy in the table and the plot (default: `learned (<path>)`).
     #[arg(long, requires = "weights")]
     label: Option<String>,
+    /// Add the actors' exploration noise, N(0, σ) clipped to [-1, 1], to every action (seeded
+    /// from --seed): how the policy's noisy twin flies the same episodes. 0 = none (the paper's
+    /// evaluation).
+    #[arg(long, default_value_t = 0.0)]
+    action_noise_sigma: f64,
     /// Episodes (the paper: 50).
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -248,6 +253,10 @@ fn eval(args: &Eval) -> Result<()> {
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
         (None, PolicyChoice::Random) => Box::new(sim::UniformRandom::new(args.seed)),
     };
+    anyhow::ensure!(args.action_noise_sigma.is_finite() && args.action_noise_sigma >= 0.0, "--action-noise-sigma must be ≥ 0, got {}", args.action_noise_sigma);
+    if args.action_noise_sigma > 0.0 {
+        policy = Box::new(NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
+    }
     let report = evaluate_policy(&world, policy.as_mut(), args.episodes, args.seed);
     let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
     println!("{table}");
@@ -265,6 +274,35 @@ fn eval(args: &Eval) -> Result<()> {
         info!(path = %path.display(), "trajectory plot written");
     }
     Ok(())
+}
+
+/// A policy with the actors' Gaussian exploration noise on every action.
+struct NoisyPolicy {
+    inner: Box<dyn Policy>,
+    sigma: f64,
+    rng: rand_chacha::ChaCha8Rng,
+    name: String,
+}
+
+impl NoisyPolicy {
+    fn new(inner: Box<dyn Policy>, sigma: f64, seed: u64) -> NoisyPolicy {
+        let name = format!("{} + noise σ {sigma}", inner.name());
+        NoisyPolicy { inner, sigma, rng: rand::SeedableRng::seed_from_u64(seed), name }
+    }
+}
+
+impl Policy for NoisyPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, env: &Env) {
+        self.inner.reset(env);
+    }
+
+    fn act(&mut self, env: &Env, observation: &sim::Observation) -> sim::Action {
+        sim::policy::add_exploration_noise(self.inner.act(env, observation), self.sigma, &mut self.rng)
+    }
 }
 
 fn export_scene(args: &ExportScene) -> Result<()> {

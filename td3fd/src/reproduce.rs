@@ -578,12 +578,25 @@ pub(crate) fn report(out: &Path) -> Result<()> {
     }
     md.push_str(&targets(&raw, &worlds));
     if let Some(paper_variant) = raw.variants.iter().find(|v| v.experiment.variant == "paper").or(raw.variants.first()) {
-        if curves(paper_variant, &raw, &out.join("fig3.png"))? {
+        let title = format!("noiseless evaluation in {} during training (mean and min-max over seeds)", paper_variant.experiment.train_world);
+        let lines: Vec<(&VariantData, &str)> = ["td3fd", "td3", "bc"].into_iter().map(|a| (paper_variant, a)).collect();
+        if curves(&lines, &raw, &title, &out.join("fig3.png"))? {
             md.push_str("\n## Fig. 3: noiseless evaluation during training\n\n![success and reward against env steps](fig3.png)\n\n");
             md.push_str(&format!(
                 "Each point: {} fixed-seed episodes in the training world without noise; line: mean over seeds, band: min–max. BC has no env steps: its one evaluation is a line.\n",
                 paper_variant.runs.iter().flat_map(|r| r.evaluations.first()).map(|e| e.episodes).next().unwrap_or(0)
             ));
+        }
+    }
+    // Each ablation's TD3fD curve beside the paper's recipe.
+    let paper_variant = raw.variants.iter().find(|v| v.experiment.variant == "paper");
+    for v in raw.variants.iter().filter(|v| v.experiment.variant != "paper") {
+        let mut lines: Vec<(&VariantData, &str)> = paper_variant.map(|p| (p, "td3fd")).into_iter().collect();
+        lines.extend(algorithms_of(v).iter().filter_map(|a| ["td3fd", "td3", "bc"].into_iter().find(|k| k == a)).map(|a| (v, a)));
+        let file = format!("fig3-{}.png", v.experiment.variant);
+        let title = format!("ablation {}: {}", v.experiment.variant, v.experiment.overrides.join(", "));
+        if curves(&lines, &raw, &title, &out.join(&file))? {
+            md.push_str(&format!("\n### Ablation `{}` ({})\n\n![{} against the paper's recipe]({file})\n", v.experiment.variant, v.experiment.overrides.join(", "), v.experiment.variant));
         }
     }
     let mut plots = Vec::new();
@@ -680,18 +693,24 @@ fn curve(v: &VariantData, algorithm: &str, value: fn(&learner::evaluation::Evalu
     points.into_iter().filter_map(|(x, vals)| Spread::of(&vals).map(|s| (x, s))).collect()
 }
 
-/// Fig. 3: success rate and mean reward of the evaluations during training; `false` when there
-/// is nothing to draw yet.
-fn curves(v: &VariantData, raw: &Raw, path: &Path) -> Result<bool> {
+/// Fig. 3: success rate and mean reward of the evaluations during training of each
+/// `(variant, algorithm)` in `lines`; `false` when there is nothing to draw yet.
+fn curves(lines: &[(&VariantData, &str)], raw: &Raw, title: &str, path: &Path) -> Result<bool> {
     let panels: [(&str, fn(&learner::evaluation::Evaluation) -> f64); 2] = [("success rate (%)", |e| 100.0 * e.success_rate), ("mean episode reward", |e| e.mean_reward)];
-    let series: Vec<(String, Vec<Vec<(u64, Spread)>>)> = ["td3fd", "td3", "bc"].iter().map(|a| (a.to_string(), panels.iter().map(|(_, f)| curve(v, a, *f)).collect())).collect();
+    let series: Vec<(String, Vec<Vec<(u64, Spread)>>)> = lines
+        .iter()
+        .map(|(v, a)| {
+            let seeds = v.runs.iter().filter(|r| r.algorithm == *a).count();
+            let variant = if v.experiment.variant == "paper" { String::new() } else { format!(", {}", v.experiment.variant) };
+            (format!("{a}{variant} ({seeds} seed{})", if seeds == 1 { "" } else { "s" }), panels.iter().map(|(_, f)| curve(v, a, *f)).collect())
+        })
+        .collect();
     if series.iter().all(|(_, p)| p[0].is_empty()) {
         return Ok(false);
     }
-    let expert = raw.baselines.get(&("expert".to_string(), v.experiment.train_world.clone())).map(|e| (format!("expert ({} episodes)", e.episodes), [100.0 * e.success_rate, e.average_reward]));
-    let seeds = v.runs.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
-    let title = format!("noiseless evaluation in {} during training (mean and min-max over {seeds} seed{})", v.experiment.train_world, if seeds == 1 { "" } else { "s" });
-    crate::plot::learning_curves(path, &title, &panels.map(|(name, _)| name), &series, expert.as_ref().map(|(l, r)| (l.as_str(), *r)))?;
+    let world = lines.first().map_or(String::new(), |(v, _)| v.experiment.train_world.clone());
+    let expert = raw.baselines.get(&("expert".to_string(), world)).map(|e| (format!("expert ({} episodes)", e.episodes), [100.0 * e.success_rate, e.average_reward]));
+    crate::plot::learning_curves(path, title, &panels.map(|(name, _)| name), &series, expert.as_ref().map(|(l, r)| (l.as_str(), *r)))?;
     Ok(true)
 }
 

@@ -590,7 +590,7 @@ pub(crate) fn report(out: &Path) -> Result<()> {
     }
     // Each ablation's TD3fD curve beside the paper's recipe.
     let paper_variant = raw.variants.iter().find(|v| v.experiment.variant == "paper");
-    for v in raw.variants.iter().filter(|v| v.experiment.variant != "paper") {
+    for v in raw.variants.iter().filter(|v| v.experiment.variant != "paper" && v.runs.iter().any(|r| !r.evaluations.is_empty())) {
         let mut lines: Vec<(&VariantData, &str)> = paper_variant.map(|p| (p, "td3fd")).into_iter().collect();
         lines.extend(algorithms_of(v).iter().filter_map(|a| ["td3fd", "td3", "bc"].into_iter().find(|k| k == a)).map(|a| (v, a)));
         let file = format!("fig3-{}.png", v.experiment.variant);

@@ -561,7 +561,7 @@ pub(crate) fn report(out: &Path) -> Result<()> {
                     }
                     let s = |f: fn(&EvalSummary) -> f64| Spread::of(&evals.iter().map(|e| f(e)).collect::<Vec<_>>()).expect("evaluations");
                     let success = s(|e| e.success_rate);
-                    let (pr, ps) = if v.experiment.variant == "paper" && which == "final" { paper(world, &algorithm) } else { ("".into(), "".into()) };
+                    let (pr, ps) = if v.experiment.variant == "paper" && which == "final" { paper(world, &algorithm) } else { ("–".into(), "–".into()) };
                     let label = if v.experiment.variant == "paper" { format!("{algorithm} ({which})") } else { format!("{algorithm} ({which}), {}", v.experiment.variant) };
                     md.push_str(&format!(
                         "| {world} | {label} | {} | {pr} | {ps} | {} | {} | {:.0} % | {} | {} |\n",

@@ -98,8 +98,13 @@ pub fn log_path(run_dir: &Path) -> PathBuf {
 /// Reads a run's evaluations (oldest first); a line that does not parse (cut short by a kill)
 /// is skipped with a warning, a missing file is an empty history.
 pub fn read_log(run_dir: &Path) -> Result<Vec<Evaluation>> {
-    let path = log_path(run_dir);
-    let text = match std::fs::read_to_string(&path) {
+    read_log_file(&log_path(run_dir))
+}
+
+/// [`read_log`] of an evaluation log at any path (a copy kept elsewhere, as `td3fd reproduce`
+/// keeps one per run).
+pub fn read_log_file(path: &Path) -> Result<Vec<Evaluation>> {
+    let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
@@ -145,24 +150,18 @@ impl Evaluator {
             .name("evaluator".into())
             .spawn(move || {
                 for job in job_rx {
-                    let outcome = evaluate(&setup, &job, best.as_ref(), &stop).map_err(|e| format!("{e:#}"));
-                    if let Ok(Some(e)) = &outcome {
-                        if e.best {
-                            best = Some(e.clone());
-                        }
-                    }
-                    match outcome {
+                    let result = match evaluate(&setup, &job, best.as_ref(), &stop) {
                         Ok(None) => return, // cancelled
                         Ok(Some(e)) => {
-                            if result_tx.send(Ok(e)).is_err() {
-                                return;
+                            if e.best {
+                                best = Some(e.clone());
                             }
+                            Ok(e)
                         }
-                        Err(e) => {
-                            if result_tx.send(Err(e)).is_err() {
-                                return;
-                            }
-                        }
+                        Err(e) => Err(format!("{e:#}")),
+                    };
+                    if result_tx.send(result).is_err() {
+                        return;
                     }
                 }
             })

@@ -416,7 +416,7 @@ impl Trainer {
             // waits for the learner's last update.
             Phase::Warmup | Phase::Reinforcement if env_steps >= point && point < final_evaluation_point(&self.config) => {
                 let interval = self.config.eval_interval;
-                (env_steps / interval * interval).clamp(point, final_evaluation_point(&self.config) - 1) / interval * interval
+                (env_steps.min(final_evaluation_point(&self.config) - 1) / interval * interval).max(point)
             }
             Phase::Warmup | Phase::Reinforcement => return Ok(()),
         };

@@ -93,7 +93,7 @@ pub(crate) struct Train {
 /// by as much as the service's gRPC port is moved from its default (two clusters on other gRPC
 /// ports get other metrics ports); off when that leaves the port range.
 fn metrics_addr(asked: Option<u16>, default: u16, grpc_port: u16, default_grpc_port: u16) -> String {
-    let port = asked.or_else(|| u16::try_from(i32::from(default) + i32::from(grpc_port) - i32::from(default_grpc_port)).ok().filter(|p| *p > 0));
+    let port = asked.or_else(|| u16::try_from(i32::from(default) + i32::from(grpc_port) - i32::from(default_grpc_port)).ok());
     port.filter(|p| *p > 0).map_or(String::new(), |p| format!("127.0.0.1:{p}"))
 }
 
@@ -357,8 +357,8 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         }
         if status.phase == "finished" {
             if !actors_stopped {
-                // The budget is spent: the actors' last flushes are admitted at once (outside the
-                // rate limiter's window), so they stop within seconds.
+                // The budget is spent: the replay server no longer holds the actors' last
+                // flushes (the learner has drawn its sample budget), so they stop within seconds.
                 stop_actors(&mut actors, Duration::from_secs(15));
                 actors_stopped = true;
             }

@@ -34,7 +34,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use sim::policy::EpisodeRecord;
-use sim::{ClimbThenStraight, EvalReport, Expert, Policy, StraightLine, World, WorldKind};
+use sim::{ClimbThenStraight, Expert, Policy, StraightLine, World, WorldKind};
 use tracing::info;
 
 /// The paper's Table II: (world, policy, average reward, success rate).
@@ -136,7 +136,9 @@ struct Experiment {
     eval_episodes: usize,
 }
 
-/// The summary fields of an evaluation file (an [`EvalReport`] as JSON).
+/// The summary fields of an evaluation file (a [`sim::EvalReport`] as JSON), read as f64: the
+/// shortest decimal of `0.95_f32` is "0.95", and comparing against a target of 0.95 must not
+/// fail on the f32's binary rounding.
 #[derive(Debug, Clone, Deserialize)]
 struct EvalSummary {
     world: String,
@@ -353,14 +355,13 @@ fn evaluate_job(job: &EvalJob, episodes: usize) -> Result<()> {
         PolicySource::Baseline(_) => Box::new(ClimbThenStraight::default()),
         PolicySource::Weights(path) => Box::new(learner::policy::NetworkPolicy::new(learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone())),
     };
-    let mut env = sim::Env::new(world.clone(), sim::EnvConfig::default());
-    let records: Vec<EpisodeRecord> = (0..episodes as u64).map(|k| sim::policy::run_episode(&mut env, policy.as_mut(), crate::EVAL_FIRST_SEED + k, |_, _, _| {})).collect();
-    let report = EvalReport::new(world.name(), &job.label, records);
+    let mut env = sim::Env::new(world, sim::EnvConfig::default());
+    let report = sim::evaluate(&mut env, policy.as_mut(), crate::EVAL_FIRST_SEED, episodes);
     if job.trajectories {
         write_trajectories(&trajectories_path(&job.out), &report.records)?;
     }
     write_json(&job.out, &report)?;
-    info!(policy = %job.label, world = world.name(), success_rate = report.success_rate, out = %job.out.display(), "evaluated");
+    info!(policy = %job.label, world = %report.world, success_rate = report.success_rate, out = %job.out.display(), "evaluated");
     Ok(())
 }
 
@@ -445,7 +446,7 @@ fn read_raw(out: &Path) -> Result<Raw> {
             let name = run.file_name().unwrap_or_default().to_string_lossy().to_string();
             let Some((algorithm, seed)) = name.rsplit_once("-seed").and_then(|(a, s)| Some((a.to_string(), s.parse::<u64>().ok()?))) else { continue };
             let record: serde_json::Value = read_json(&run.join("run.json")).unwrap_or(serde_json::Value::Null);
-            let evaluations = read_jsonl(&run.join("evaluations.jsonl"));
+            let evaluations = learner::evaluation::read_log_file(&run.join("evaluations.jsonl"))?;
             let eval_dir = dir.join("eval").join(&name);
             let mut evals = BTreeMap::new();
             for file in list(&eval_dir)?.into_iter().filter(|f| f.to_string_lossy().ends_with(".json")) {
@@ -462,10 +463,6 @@ fn read_raw(out: &Path) -> Result<Raw> {
     // The paper's configuration first, then the ablations by name.
     variants.sort_by_key(|v| (v.experiment.variant != "paper", v.experiment.variant.clone()));
     Ok(Raw { baselines, variants })
-}
-
-fn read_jsonl(path: &Path) -> Vec<learner::evaluation::Evaluation> {
-    std::fs::read_to_string(path).map(|t| t.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()).unwrap_or_default()
 }
 
 /// The entries of a folder, sorted; a missing folder is empty.

@@ -61,9 +61,20 @@ impl Adam {
     /// Back-propagates `loss` to the parameters and takes one step. Every loss of this crate
     /// reaches every parameter of its store; one that did not would get a zero gradient (and
     /// still move by its momentum), where `torch.optim.Adam` would leave it.
-    pub fn backward_step(&mut self, loss: &Tensor) {
+    ///
+    /// Returns false, and changes nothing, when the loss or any gradient entry is not finite: one
+    /// such step would write NaN into every parameter and the moments for good.
+    #[must_use = "a skipped step must be counted"]
+    pub fn backward_step(&mut self, loss: &Tensor) -> bool {
+        if !loss.double_value(&[]).is_finite() {
+            return false;
+        }
         let gradient = self.parameters.gradient(loss);
+        if !tch::no_grad(|| gradient.isfinite().all().int64_value(&[]) != 0) {
+            return false;
+        }
         self.step(&gradient);
+        true
     }
 
     /// One Adam step with `gradient`, laid out like the parameter buffer.
@@ -140,7 +151,7 @@ mod tests {
         let x = Tensor::randn([8, 4], (Kind::Float, Device::Cpu));
         for _ in 0..20 {
             use tch::nn::Module;
-            ours.backward_step(&lin_a.forward(&x).square().mean(Kind::Float));
+            assert!(ours.backward_step(&lin_a.forward(&x).square().mean(Kind::Float)));
             theirs.backward_step(&lin_b.forward(&x).square().mean(Kind::Float));
         }
         for (name, a) in vs_a.variables() {

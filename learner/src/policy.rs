@@ -59,7 +59,14 @@ impl LoadedPolicy {
             let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
             actor.forward(&depth, &state).to_device(Device::Cpu)
         });
-        let flat = Vec::<f32>::try_from(out.flatten(0, -1)).expect("float actions");
+        let mut flat = Vec::<f32>::try_from(out.flatten(0, -1)).expect("float actions");
+        // Weights are checked finite at load, but finite weights can still overflow on an odd
+        // input: such an action entry becomes 0 (the middle of its range), never a NaN command.
+        let bad = flat.iter().filter(|a| !a.is_finite()).count();
+        if bad > 0 {
+            tracing::warn!(version = self.version, entries = bad, "the policy network gave non-finite actions; using 0 for them");
+            flat.iter_mut().filter(|a| !a.is_finite()).for_each(|a| *a = 0.0);
+        }
         Some(flat.chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2]]).collect())
     }
 }
@@ -68,6 +75,13 @@ fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
     let vs = nn::VarStore::new(device);
     let actor = Actor::new(&(vs.root() / "actor"));
     crate::td3fd::load_safetensors(&vs, bytes)?;
+    // One NaN or infinite weight makes every action NaN: refuse the file, naming the tensor.
+    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, tensor) in variables {
+        let non_finite = tch::no_grad(|| tensor.isfinite().logical_not().sum(Kind::Int64).int64_value(&[]));
+        anyhow::ensure!(non_finite == 0, "tensor {name} has {non_finite} non-finite values (NaN or infinite)");
+    }
     Ok((vs, actor))
 }
 
@@ -92,5 +106,29 @@ impl sim::Policy for NetworkPolicy {
 
     fn act(&mut self, _env: &Env, observation: &Observation) -> Action {
         self.policy.act_batch(&[observation]).and_then(|a| a.into_iter().next()).expect("a network policy acts")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A policy file with one NaN tensor is refused, naming the tensor (it used to load and make
+    /// `td3fd eval` panic on the first NaN action).
+    #[test]
+    fn a_policy_with_a_non_finite_tensor_is_refused_by_name() {
+        tch::manual_seed(1);
+        let agent = crate::td3fd::Agent::new(crate::td3fd::Td3fdConfig::default(), Device::Cpu).unwrap();
+        assert!(LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).is_ok());
+        let mut names: Vec<String> = agent.actor_vs.variables().into_keys().collect();
+        names.sort();
+        let poisoned = &names[names.len() / 2];
+        tch::no_grad(|| {
+            let t = agent.actor_vs.variables()[poisoned].shallow_clone();
+            let _ = t.narrow(0, 0, 1).fill_(f64::NAN);
+        });
+        assert!(!agent.policy_is_finite());
+        let e = LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).unwrap_err();
+        assert!(format!("{e:#}").contains(poisoned.as_str()) && format!("{e:#}").contains("non-finite"), "{e:#}");
     }
 }

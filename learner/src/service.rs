@@ -54,6 +54,8 @@ pub struct Progress {
     pub total_updates_planned: u64,
     /// Evaluations queued or running.
     pub evaluations_pending: u32,
+    /// Gradient steps skipped for a non-finite loss or gradient.
+    pub skipped_updates: u64,
 }
 
 /// The evaluations during training, as status shows them.
@@ -256,6 +258,7 @@ impl Shared {
             best_evaluation: evaluations.best.as_ref().map(v1::Evaluation::from),
             evaluations: evaluations.count,
             evaluations_pending: p.evaluations_pending,
+            skipped_updates: p.skipped_updates,
         }
     }
 
@@ -274,6 +277,7 @@ impl Shared {
         m(&mut out, "td3fd_learner_updates_per_second", "gauge", "Updates per second.", s.updates_per_second);
         m(&mut out, "td3fd_learner_env_steps_per_second", "gauge", "Env steps per second.", s.env_steps_per_second);
         m(&mut out, "td3fd_learner_policy_version", "gauge", "Latest policy version.", s.policy_version as f64);
+        m(&mut out, "td3fd_learner_skipped_updates_total", "counter", "Gradient steps skipped for a non-finite loss or gradient.", s.skipped_updates as f64);
         m(&mut out, "td3fd_learner_connected_actors", "gauge", "Actors with an open policy stream.", f64::from(s.connected_actors));
         m(&mut out, "td3fd_learner_episodes_total", "counter", "Episodes reported.", e.episodes_total as f64);
         m(&mut out, "td3fd_learner_success_rate", "gauge", "Success rate over the last 100 episodes.", e.success_rate);

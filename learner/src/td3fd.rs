@@ -141,6 +141,9 @@ pub struct Losses {
     pub bc: Option<f64>,
     /// Mean Q₁(s, a) on the batch.
     pub mean_q: f64,
+    /// Gradient steps of this update skipped because a loss or gradient was not finite (the
+    /// networks are unchanged by them).
+    pub skipped: u32,
 }
 
 /// Networks, targets and optimisers.
@@ -245,9 +248,10 @@ impl Agent {
     pub fn update(&mut self, batch: &Batch, lambda: f64) -> Losses {
         let mut losses = self.critic_step(batch);
         if self.actor_due() {
-            let (actor, bc) = self.actor_step(batch, lambda);
+            let (actor, bc, stepped) = self.actor_step(batch, lambda);
             losses.actor = Some(actor);
             losses.bc = Some(bc);
+            losses.skipped += u32::from(!stepped);
         }
         losses
     }
@@ -274,9 +278,9 @@ impl Agent {
         let q1 = self.critic1.q_from_features(&q1_features, &batch.action);
         let q2 = self.critic2.q_from_features(&q2_features, &batch.action);
         let critic_loss = (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
-        self.critic_opt.backward_step(&critic_loss);
+        let stepped = self.critic_opt.backward_step(&critic_loss);
         self.updates += 1;
-        Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), ..Default::default() }
+        Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), skipped: u32::from(!stepped), ..Default::default() }
     }
 
     /// Whether the update just counted is one that also moves the actor (policy delay).
@@ -285,8 +289,9 @@ impl Agent {
     }
 
     /// Eq. (6)/(7): one actor step on −Q₁(s, π(s)) + λ·w·L_BC, then Polyak averaging of the
-    /// targets. Returns (actor loss, L_BC).
-    pub fn actor_step(&mut self, batch: &Batch, lambda: f64) -> (f64, f64) {
+    /// targets. Returns (actor loss, L_BC, whether the step was taken: not when the loss or a
+    /// gradient was non-finite; the targets do not move then either).
+    pub fn actor_step(&mut self, batch: &Batch, lambda: f64) -> (f64, f64, bool) {
         let c = self.config;
         // The actor step must not move the critics. With their parameters untracked for this
         // pass, autograd also skips the critic encoder's backward (its input is data).
@@ -300,10 +305,12 @@ impl Agent {
         }
         let bc = bc_loss(&pi, &batch.action, &mask);
         let actor_loss = -q + &bc * (lambda * c.bc_weight);
-        self.actor_opt.backward_step(&actor_loss);
+        let stepped = self.actor_opt.backward_step(&actor_loss);
         self.critic_vs.unfreeze();
-        self.soft_update();
-        (actor_loss.double_value(&[]), bc.double_value(&[]))
+        if stepped {
+            self.soft_update();
+        }
+        (actor_loss.double_value(&[]), bc.double_value(&[]), stepped)
     }
 
     /// Pure behaviour cloning on `batch` (the `bc` baseline): one actor step on L_BC.
@@ -311,9 +318,17 @@ impl Agent {
         let pi = self.actor.forward(&batch.depth, &batch.state);
         let mask = if self.config.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         let loss = bc_loss(&pi, &batch.action, &mask);
-        self.actor_opt.backward_step(&loss);
+        let stepped = self.actor_opt.backward_step(&loss);
         self.updates += 1;
+        if !stepped {
+            tracing::warn!(update = self.updates, "behaviour-cloning loss or gradient not finite; step skipped");
+        }
         loss.double_value(&[])
+    }
+
+    /// Whether every actor parameter is finite (checked before a broadcast).
+    pub fn policy_is_finite(&self) -> bool {
+        tch::no_grad(|| self.actor_vs.variables().values().all(|t| t.isfinite().all().int64_value(&[]) != 0))
     }
 
     /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
@@ -556,6 +571,38 @@ mod tests {
             after = agent.bc_update(&b);
         }
         assert!(after < before * 0.7, "L_BC {before} -> {after}");
+    }
+
+    /// A non-finite loss (here from NaN inputs, which the intake refuses, so only a diverging
+    /// run could produce one) skips the step: no parameter changes and nothing non-finite appears.
+    #[test]
+    fn a_non_finite_loss_skips_the_step_and_changes_nothing() {
+        tch::manual_seed(5);
+        let mut agent = Agent::new(Td3fdConfig { policy_delay: 1, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+        let before = agent.policy_safetensors().unwrap();
+        let critics = snapshot(&agent.critic_vs);
+        // A NaN reward poisons the critics' loss only.
+        let mut poisoned = batch(8);
+        let _ = poisoned.reward.fill_(f64::NAN);
+        let l = agent.update(&poisoned, 0.5);
+        assert_eq!(l.skipped, 1, "the critic step is skipped");
+        assert!(!l.critic.is_finite());
+        assert!(snapshot(&agent.critic_vs).iter().zip(&critics).all(|((_, a), (_, b))| a.equal(b)), "the critics are unchanged");
+        // A NaN state poisons both.
+        let before_actor = agent.policy_safetensors().unwrap();
+        assert_ne!(before_actor, before, "the actor stepped on the finite actor loss");
+        let mut poisoned = batch(8);
+        let _ = poisoned.state.fill_(f64::NAN);
+        let l = agent.update(&poisoned, 0.5);
+        assert_eq!(l.skipped, 2, "the critic and the actor step are both skipped");
+        assert_eq!(agent.policy_safetensors().unwrap(), before_actor, "the policy is unchanged");
+        assert!(agent.policy_is_finite());
+        let before = before_actor;
+        // A good batch afterwards trains as usual.
+        let l = agent.update(&batch(8), 0.5);
+        assert_eq!(l.skipped, 0);
+        assert!(l.critic.is_finite());
+        assert_ne!(agent.policy_safetensors().unwrap(), before);
     }
 
     #[test]

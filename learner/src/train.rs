@@ -54,6 +54,11 @@ impl RunPaths {
     pub fn policy(&self) -> PathBuf {
         self.dir.join("policy.safetensors")
     }
+    /// The last policy version broadcast (written with every broadcast, so that versions stay
+    /// monotonic across a restart from an older checkpoint).
+    pub fn policy_version(&self) -> PathBuf {
+        self.dir.join("policy-version")
+    }
     /// The configuration in effect.
     pub fn config(&self) -> PathBuf {
         self.dir.join("config.toml")
@@ -280,6 +285,8 @@ struct Trainer {
     evaluator: Option<Evaluator>,
     /// The next env-step point to evaluate at (`None`: every point is done).
     next_evaluation: Option<u64>,
+    /// Gradient steps skipped for a non-finite loss or gradient since start.
+    skipped_updates: u64,
 }
 
 impl Trainer {
@@ -303,6 +310,18 @@ impl Trainer {
             // A resumed run draws fresh (but reproducible) noise from where it stopped.
             tch::manual_seed(config.seed.wrapping_add(m.update_step) as i64);
             info!(update_step = m.update_step, phase = %m.phase, bc_lambda = m.bc_lambda, env_steps = m.env_steps, policy_version, "resumed from checkpoint {}", path.display());
+        }
+        // Versions broadcast after the checkpoint (before a crash) are never issued again for
+        // other weights: actors holding them take the next ones.
+        if let Ok(text) = std::fs::read_to_string(paths.policy_version()) {
+            match text.trim().parse::<u64>() {
+                Ok(last) if last > policy_version => {
+                    info!(checkpoint = policy_version, broadcast = last, "policy versions go on after the last one broadcast");
+                    policy_version = last;
+                }
+                Ok(_) => {}
+                Err(_) => warn!(path = %paths.policy_version().display(), "not a policy version; ignored"),
+            }
         }
         let scalars = ScalarLog::create(&paths.tensorboard())?;
         let (evaluator, next_evaluation) = if config.eval_interval > 0 {
@@ -338,6 +357,7 @@ impl Trainer {
             updates_per_second: 0.0,
             evaluator,
             next_evaluation,
+            skipped_updates: 0,
         };
         trainer.publish_progress("starting");
         Ok(trainer)
@@ -465,7 +485,14 @@ impl Trainer {
             self.last = Losses { bc: Some(bc), actor: Some(bc), ..self.last };
         } else {
             let l = self.agent.update(&batch, self.lambda);
-            self.last = Losses { critic: l.critic, mean_q: l.mean_q, actor: l.actor.or(self.last.actor), bc: l.bc.or(self.last.bc) };
+            if l.skipped > 0 {
+                self.skipped_updates += u64::from(l.skipped);
+                // The first few, then one in a hundred: a diverging run must not flood the log.
+                if self.skipped_updates <= 10 || self.skipped_updates.is_multiple_of(100) {
+                    warn!(update_step = self.agent.updates(), critic_loss = l.critic, actor_loss = l.actor, skipped_total = self.skipped_updates, "non-finite loss or gradient: gradient step skipped, networks unchanged");
+                }
+            }
+            self.last = Losses { critic: l.critic, mean_q: l.mean_q, actor: l.actor.or(self.last.actor), bc: l.bc.or(self.last.bc), skipped: 0 };
         }
         if phase == Phase::Reinforcement {
             self.reinforcement_updates += 1;
@@ -545,16 +572,22 @@ impl Trainer {
             env_steps_per_second: f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed)),
             total_updates_planned: self.config.planned_updates(),
             evaluations_pending: self.evaluator.as_ref().map_or(0, |e| e.pending() as u32),
+            skipped_updates: self.skipped_updates,
         });
     }
 
     /// Broadcasts a new version: the current weights, or (TD3's warm-up) "explore at random".
     fn publish_policy(&mut self, explore_randomly: bool) -> Result<()> {
+        if !explore_randomly && !self.agent.policy_is_finite() {
+            warn!(update_step = self.agent.updates(), "policy weights are not finite: not broadcast (actors keep the last version)");
+            return Ok(());
+        }
         self.policy_version += 1;
         let safetensors = if explore_randomly { Bytes::new() } else { Bytes::from(self.agent.policy_safetensors()?) };
         if !explore_randomly {
             checkpoint::write_atomic(&self.paths.policy(), &safetensors)?;
         }
+        checkpoint::write_atomic(&self.paths.policy_version(), self.policy_version.to_string().as_bytes())?;
         self.shared.publish(&PolicyWeights {
             version: self.policy_version,
             update_step: self.agent.updates(),

@@ -130,7 +130,7 @@ async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::ones
 fn feed(replay: Arc<Replay>) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         for sequence in 1u64.. {
-            let batch = InsertBatch { actor_id: "fake-actor".into(), sequence, policy_version: 1, transitions: transitions(1, false, sequence as u8) };
+            let batch = InsertBatch { actor_id: "fake-actor".into(), incarnation: 7, sequence, policy_version: 1, transitions: transitions(1, false, sequence as u8) };
             if replay.insert(&batch, Some(Duration::from_secs(5))).await.is_err() {
                 return;
             }

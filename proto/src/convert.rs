@@ -83,6 +83,23 @@ pub struct CheckedTransition<'a> {
     pub is_demo: bool,
 }
 
+impl<'a> CheckedTransition<'a> {
+    /// The view of an already validated domain transition (s sent in full).
+    pub fn of(t: &'a Transition) -> Self {
+        CheckedTransition {
+            depth: Some(&t.observation.depth),
+            state: t.observation.state,
+            action: t.action,
+            reward: t.reward,
+            next_depth: &t.next_observation.depth,
+            next_state: t.next_observation.state,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            is_demo: t.is_demo,
+        }
+    }
+}
+
 /// Checks one wire transition; `previous` is the checked transition before it in its request
 /// (`None` for the first or a lone one), whose s' a chained transition takes as its s.
 fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&CheckedTransition<'a>>) -> Result<CheckedTransition<'a>, InvalidField> {
@@ -182,7 +199,7 @@ impl From<InsertBatch> for v1::InsertRequest {
             let chained = transitions.last().and_then(|p| p.next_observation.as_ref()).is_some_and(|p| *p.depth == *t.observation.depth && p.state == t.observation.state);
             transitions.push(transition_to_wire(t, chained));
         }
-        v1::InsertRequest { actor_id: b.actor_id, sequence: b.sequence, transitions, policy_version: b.policy_version }
+        v1::InsertRequest { actor_id: b.actor_id, sequence: b.sequence, transitions, policy_version: b.policy_version, incarnation: b.incarnation }
     }
 }
 
@@ -204,7 +221,7 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
             let t = transition_from_checked(c, transitions.last());
             transitions.push(t);
         }
-        Ok(InsertBatch { actor_id: r.actor_id, sequence: r.sequence, policy_version: r.policy_version, transitions })
+        Ok(InsertBatch { actor_id: r.actor_id, incarnation: r.incarnation, sequence: r.sequence, policy_version: r.policy_version, transitions })
     }
 }
 
@@ -503,7 +520,7 @@ mod tests {
     }
 
     fn insert_batch() -> InsertBatch {
-        InsertBatch { actor_id: "actor-7".into(), sequence: 42, policy_version: 3, transitions: (0..5).map(transition).collect() }
+        InsertBatch { actor_id: "actor-7".into(), incarnation: 7, sequence: 42, policy_version: 3, transitions: (0..5).map(transition).collect() }
     }
 
     /// Encodes to bytes and decodes again, as the network would.
@@ -545,7 +562,7 @@ mod tests {
         let first = transition(0);
         let mut second = transition(1);
         second.observation = first.next_observation.clone();
-        let b = InsertBatch { actor_id: "a".into(), sequence: 1, policy_version: 0, transitions: vec![first, second] };
+        let b = InsertBatch { actor_id: "a".into(), incarnation: 7, sequence: 1, policy_version: 0, transitions: vec![first, second] };
         let wire = v1::InsertRequest::from(&b);
         assert!(wire.transitions[1].observation.is_none() && wire.transitions[1].observation_is_previous_next);
         assert!(wire.transitions[0].observation.is_some());

@@ -22,7 +22,9 @@ pub const MAX_ACTOR_ID_LEN: usize = 128;
 pub struct InsertBatch {
     /// Stable identity of the sending actor (e.g. `actor-3`); sequence numbers are per identity.
     pub actor_id: String,
-    /// Increases by one per batch; a repeated sequence is a retry and is not stored again.
+    /// The sending process's random non-zero id: sequences count per (actor_id, incarnation).
+    pub incarnation: u64,
+    /// 1, 2, 3, … within the incarnation; a repeated sequence is a retry and is not stored again.
     pub sequence: u64,
     /// Policy version the transitions were collected with (0 = random or expert).
     pub policy_version: u64,

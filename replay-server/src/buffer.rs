@@ -6,8 +6,13 @@
 //! - **Frames once**: s' of step t is s of step t+1. Each writer (an actor, or the demonstration
 //!   preload) remembers the last s' frame it stored; when the next transition's s has the same
 //!   bytes the frame is shared, not copied. A frame is freed when no transition holds it.
-//! - **Dedupe**: per writer, the highest stored batch sequence. A batch at or below it is a retry
-//!   and is acknowledged without being stored again.
+//! - **Dedupe**: per writer incarnation ([`WriterKey`]: actor id and the random id the writer
+//!   picked at its start), the highest stored batch sequence. Batches are numbered 1, 2, 3, … within
+//!   an incarnation and the intake admits only the next one, so a batch at or below it is a retry
+//!   that really was stored, and is acknowledged without being stored again.
+//! - **Bounded writer state**: at most [`MAX_WRITERS`] incarnations are remembered; beyond that the
+//!   least recently used one is forgotten (a writer that comes back after that is told so and
+//!   starts a new incarnation).
 //!
 //! Everything here is synchronous; the service holds it behind a mutex and never across an await.
 
@@ -160,7 +165,6 @@ pub(crate) struct Stored {
 }
 
 impl Stored {
-    #[cfg(test)]
     pub(crate) fn to_transition(&self) -> Transition {
         Transition {
             observation: sim::Observation { depth: self.depth.bytes().to_vec(), state: self.state },
@@ -177,8 +181,51 @@ impl Stored {
 /// A stored transition with the indices of its two frames in an exported frame list.
 pub(crate) type IndexedTransition = (u32, u32, Stored);
 
-/// Writer identity used for the demonstration preload.
+/// Writer identity used for the demonstration preload (incarnation 0, which no network writer
+/// may use).
 pub const DEMO_WRITER: &str = "demonstrations";
+
+/// Most writer incarnations whose dedupe state is kept (least recently used ones go first).
+pub const MAX_WRITERS: usize = 4096;
+
+/// One writer incarnation: the actor's identity and the random non-zero id its process drew at
+/// start (Kafka's producer id and epoch). Sequences count per key.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct WriterKey {
+    /// The actor's identity (`actor-3`).
+    pub actor_id: String,
+    /// The incarnation (0 only for the server's own preloads).
+    pub incarnation: u64,
+}
+
+impl WriterKey {
+    /// A key.
+    pub fn new(actor_id: &str, incarnation: u64) -> Self {
+        WriterKey { actor_id: actor_id.to_owned(), incarnation }
+    }
+
+    /// The demonstration preload's key.
+    pub fn demonstrations() -> Self {
+        WriterKey::new(DEMO_WRITER, 0)
+    }
+}
+
+impl std::fmt::Display for WriterKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} (incarnation {:016x})", self.actor_id, self.incarnation)
+    }
+}
+
+/// What the buffer keeps per writer incarnation.
+#[derive(Debug, Clone, Default)]
+struct WriterState {
+    /// The s' frame of its last stored transition (frame sharing across batches).
+    last_frame: Option<Arc<Frame>>,
+    /// Highest stored sequence.
+    sequence: u64,
+    /// When it last stored, in stores since start (for least-recently-used eviction).
+    last_used: u64,
+}
 
 /// The outcome of [`ReplayBuffer::insert_batch`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -198,9 +245,12 @@ pub struct ReplayBuffer {
     pin_demos: bool,
     ring: VecDeque<Stored>,
     pinned: Vec<Stored>,
-    /// Per writer: the s' frame of its last stored transition (frame sharing) and its highest
-    /// stored sequence (dedupe).
-    writers: HashMap<String, (Option<Arc<Frame>>, u64)>,
+    /// Per writer incarnation: last frame, highest stored sequence, last use.
+    writers: HashMap<WriterKey, WriterState>,
+    /// Most writers remembered.
+    max_writers: usize,
+    /// Stores so far (the clock of `last_used`).
+    stores: u64,
     frames: Arc<FramePool>,
     /// Demonstrations in `ring` (kept as a count so stats never scan the ring).
     demos_in_ring: usize,
@@ -217,6 +267,8 @@ impl ReplayBuffer {
             ring: VecDeque::with_capacity(capacity.min(1 << 20)),
             pinned: Vec::new(),
             writers: HashMap::new(),
+            max_writers: MAX_WRITERS,
+            stores: 0,
             frames: Arc::default(),
             demos_in_ring: 0,
             inserts_total: 0,
@@ -259,14 +311,19 @@ impl ReplayBuffer {
         self.duplicates_total
     }
 
-    /// Writers (actors, the demonstration preload) seen so far.
+    /// Writer incarnations (actors, the demonstration preload) remembered.
     pub fn writers(&self) -> usize {
         self.writers.len()
     }
 
-    /// Highest stored sequence of `writer` (0 = none).
-    pub fn acked_sequence(&self, writer: &str) -> u64 {
-        self.writers.get(writer).map_or(0, |w| w.1)
+    /// Remember at most `max` writer incarnations (at least 1).
+    pub fn set_max_writers(&mut self, max: usize) {
+        self.max_writers = max.max(1);
+    }
+
+    /// Highest stored sequence of `writer` (0 = none, or forgotten).
+    pub fn acked_sequence(&self, writer: &WriterKey) -> u64 {
+        self.writers.get(writer).map_or(0, |w| w.sequence)
     }
 
     /// Depth frames alive (shared ones counted once).
@@ -291,24 +348,11 @@ impl ReplayBuffer {
     /// Stores `transitions` from `writer` as batch `sequence`, unless that sequence is already
     /// stored. Transitions must be validated by the caller (the intake does it). Frames are
     /// shared as in `FrameMaker::records` and `insert_prepared`.
-    pub fn insert_batch(&mut self, writer: &str, sequence: u64, transitions: &[Transition]) -> Inserted {
+    pub fn insert_batch(&mut self, writer: &WriterKey, sequence: u64, transitions: &[Transition]) -> Inserted {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;
         }
-        let views: Vec<CheckedTransition<'_>> = transitions
-            .iter()
-            .map(|t| CheckedTransition {
-                depth: Some(&t.observation.depth),
-                state: t.observation.state,
-                action: t.action,
-                reward: t.reward,
-                next_depth: &t.next_observation.depth,
-                next_state: t.next_observation.state,
-                terminated: t.terminated,
-                truncated: t.truncated,
-                is_demo: t.is_demo,
-            })
-            .collect();
+        let views: Vec<CheckedTransition<'_>> = transitions.iter().map(CheckedTransition::of).collect();
         let records = self.frame_maker().records(&views);
         self.insert_prepared(writer, sequence, records)
     }
@@ -317,11 +361,11 @@ impl ReplayBuffer {
     /// [`frame_maker`](Self::frame_maker) (frames within the batch shared by the intake). The
     /// first record's s is shared with the writer's last s' when the bytes match. Records must
     /// be validated by the caller.
-    pub(crate) fn insert_prepared(&mut self, writer: &str, sequence: u64, mut records: Vec<Stored>) -> Inserted {
+    pub(crate) fn insert_prepared(&mut self, writer: &WriterKey, sequence: u64, mut records: Vec<Stored>) -> Inserted {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;
         }
-        if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.0))
+        if let (Some(first), Some(Some(last))) = (records.first_mut(), self.writers.get(writer).map(|w| &w.last_frame))
             && (std::ptr::eq(first.depth.bytes(), last.bytes()) || first.depth.bytes() == last.bytes())
         {
             first.depth = last.clone();
@@ -329,8 +373,13 @@ impl ReplayBuffer {
         self.store(writer, sequence, records)
     }
 
+    /// Counts a retried batch acknowledged without storing.
+    pub(crate) fn record_duplicate(&mut self) {
+        self.duplicates_total += 1;
+    }
+
     /// The acknowledgement of a batch at or below `writer`'s stored sequence (counted), or None.
-    fn duplicate(&mut self, writer: &str, sequence: u64) -> Option<Inserted> {
+    fn duplicate(&mut self, writer: &WriterKey, sequence: u64) -> Option<Inserted> {
         let acked = self.acked_sequence(writer);
         (sequence <= acked).then(|| {
             self.duplicates_total += 1;
@@ -338,18 +387,37 @@ impl ReplayBuffer {
         })
     }
 
-    fn store(&mut self, writer: &str, sequence: u64, records: Vec<Stored>) -> Inserted {
+    fn store(&mut self, writer: &WriterKey, sequence: u64, records: Vec<Stored>) -> Inserted {
         let count = records.len();
-        let entry = self.writers.entry(writer.to_owned()).or_insert((None, 0));
-        if let Some(last) = records.last() {
-            entry.0 = Some(last.next_depth.clone());
+        self.stores += 1;
+        if !self.writers.contains_key(writer) {
+            self.forget_least_recent(self.max_writers.saturating_sub(1));
         }
-        entry.1 = sequence;
+        let entry = self.writers.entry(writer.clone()).or_default();
+        if let Some(last) = records.last() {
+            entry.last_frame = Some(last.next_depth.clone());
+        }
+        entry.sequence = sequence;
+        entry.last_used = self.stores;
         for s in records {
             self.push(s);
         }
         self.inserts_total += count as u64;
         Inserted { acked_sequence: sequence, stored: count as u32, duplicate: false }
+    }
+
+    /// Forgets least recently used writers until at most `keep` remain (the preload's stays).
+    fn forget_least_recent(&mut self, keep: usize) {
+        while self.writers.len() > keep {
+            let oldest = self.writers.iter().filter(|(k, _)| k.incarnation != 0).min_by_key(|(_, w)| w.last_used).map(|(k, _)| k.clone());
+            match oldest {
+                Some(k) => {
+                    tracing::info!(writer = %k, "forgetting the least recently used writer incarnation");
+                    self.writers.remove(&k);
+                }
+                None => break,
+            }
+        }
     }
 
     fn push(&mut self, s: Stored) {
@@ -388,6 +456,12 @@ impl ReplayBuffer {
         batch
     }
 
+    /// Copies of every held transition, oldest first (pinned demonstrations first): for tools
+    /// and tests that read a snapshot back.
+    pub fn transitions(&self) -> Vec<Transition> {
+        self.pinned.iter().chain(self.ring.iter()).map(Stored::to_transition).collect()
+    }
+
     /// Every held transition, oldest first (pinned demonstrations first), with frame sharing
     /// visible as equal frame indices: `(frames, transitions as (depth index, next index, stored))`.
     pub(crate) fn export(&self) -> (Vec<Arc<Frame>>, Vec<IndexedTransition>) {
@@ -408,11 +482,12 @@ impl ReplayBuffer {
         (frames, out)
     }
 
-    /// Per-writer acknowledged sequences (for snapshots).
-    pub(crate) fn writer_sequences(&self) -> Vec<(String, u64)> {
-        let mut v: Vec<_> = self.writers.iter().map(|(k, (_, s))| (k.clone(), *s)).collect();
+    /// Per-writer stored sequences, least recently used first (for snapshots: restoring them
+    /// in this order keeps the eviction order).
+    pub(crate) fn writer_sequences(&self) -> Vec<(WriterKey, u64)> {
+        let mut v: Vec<_> = self.writers.iter().map(|(k, w)| (w.last_used, k.clone(), w.sequence)).collect();
         v.sort();
-        v
+        v.into_iter().map(|(_, k, s)| (k, s)).collect()
     }
 
     /// Rebuilds a buffer from snapshot parts.
@@ -421,7 +496,7 @@ impl ReplayBuffer {
         pin_demos: bool,
         frames: Vec<Vec<u8>>,
         transitions: Vec<(u32, u32, StoredFields)>,
-        writers: Vec<(String, u64)>,
+        writers: Vec<(WriterKey, u64)>,
         inserts_total: u64,
         duplicates_total: u64,
     ) -> Self {
@@ -441,7 +516,10 @@ impl ReplayBuffer {
             });
         }
         drop(frames);
-        buffer.writers = writers.into_iter().map(|(w, s)| (w, (None, s))).collect();
+        for (k, (w, sequence)) in writers.into_iter().enumerate() {
+            buffer.writers.insert(w, WriterState { last_frame: None, sequence, last_used: k as u64 + 1 });
+        }
+        buffer.stores = buffer.writers.len() as u64;
         buffer.inserts_total = inserts_total;
         buffer.duplicates_total = duplicates_total;
         buffer
@@ -469,6 +547,29 @@ pub(crate) mod tests {
 
     use super::*;
 
+    /// A writer key for tests (incarnation 1).
+    pub(crate) fn w(actor_id: &str) -> WriterKey {
+        WriterKey::new(actor_id, 1)
+    }
+
+    /// Past the cap, the least recently used incarnation is forgotten; the preload never is.
+    #[test]
+    fn writer_state_is_bounded_least_recently_used_first() {
+        let mut b = ReplayBuffer::new(1000, false);
+        b.set_max_writers(3);
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 1, true));
+        b.insert_batch(&w("a"), 1, &episode(2, 1, false));
+        b.insert_batch(&w("b"), 1, &episode(3, 1, false));
+        b.insert_batch(&w("a"), 2, &episode(4, 1, false));
+        b.insert_batch(&w("c"), 1, &episode(5, 1, false));
+        assert_eq!(b.writers(), 3);
+        assert_eq!(b.acked_sequence(&w("b")), 0, "b was the least recently used");
+        assert_eq!(b.acked_sequence(&w("a")), 2);
+        assert_eq!(b.acked_sequence(&WriterKey::demonstrations()), 1);
+        let order: Vec<String> = b.writer_sequences().into_iter().map(|(k, _)| k.actor_id).collect();
+        assert_eq!(order, ["demonstrations", "a", "c"], "least recently used first");
+    }
+
     /// An episode of `len` transitions whose frames chain (s' of t is s of t+1); `tag`
     /// distinguishes frames of different episodes, `reward` encodes the step for order checks.
     pub(crate) fn episode(tag: u8, len: usize, is_demo: bool) -> Vec<Transition> {
@@ -494,7 +595,7 @@ pub(crate) mod tests {
         let frames = buffer.frame_maker();
         let mut steps = episode(4, 3, false);
         steps[2].observation.depth[0] ^= 1; // s of step 2 differs from s' of step 1
-        let mut chained = v1::InsertRequest::from(InsertBatch { actor_id: "a".into(), sequence: 1, policy_version: 0, transitions: steps.clone() });
+        let mut chained = v1::InsertRequest::from(InsertBatch { actor_id: "a".into(), incarnation: 7, sequence: 1, policy_version: 0, transitions: steps.clone() });
         assert!(chained.transitions[1].observation_is_previous_next && !chained.transitions[2].observation_is_previous_next);
         let records = frames.records(&proto::convert::check_insert_request(&chained).unwrap());
         assert!(Arc::ptr_eq(&records[0].next_depth, &records[1].depth), "chained on the wire");
@@ -530,24 +631,24 @@ pub(crate) mod tests {
     fn retried_batches_are_stored_once() {
         let mut b = ReplayBuffer::new(100, false);
         let e = episode(1, 5, false);
-        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 5, duplicate: false });
-        assert_eq!(b.insert_batch("actor-1", 1, &e), Inserted { acked_sequence: 1, stored: 0, duplicate: true });
+        assert_eq!(b.insert_batch(&w("actor-1"), 1, &e), Inserted { acked_sequence: 1, stored: 5, duplicate: false });
+        assert_eq!(b.insert_batch(&w("actor-1"), 1, &e), Inserted { acked_sequence: 1, stored: 0, duplicate: true });
         assert_eq!(b.len(), 5);
         // Another actor's sequence 1 is its own.
-        assert!(!b.insert_batch("actor-2", 1, &e).duplicate);
+        assert!(!b.insert_batch(&w("actor-2"), 1, &e).duplicate);
         assert_eq!(b.len(), 10);
         // An older sequence after a newer one is a retry too.
-        b.insert_batch("actor-1", 2, &e);
-        assert!(b.insert_batch("actor-1", 1, &e).duplicate);
+        b.insert_batch(&w("actor-1"), 2, &e);
+        assert!(b.insert_batch(&w("actor-1"), 1, &e).duplicate);
         assert_eq!(b.duplicates_total(), 2);
-        assert_eq!(b.acked_sequence("actor-1"), 2);
+        assert_eq!(b.acked_sequence(&w("actor-1")), 2);
     }
 
     #[test]
     fn fifo_eviction_drops_the_oldest() {
         let mut b = ReplayBuffer::new(10, false);
-        b.insert_batch("a", 1, &episode(1, 8, true));
-        b.insert_batch("a", 2, &episode(2, 8, false));
+        b.insert_batch(&w("a"), 1, &episode(1, 8, true));
+        b.insert_batch(&w("a"), 2, &episode(2, 8, false));
         assert_eq!(b.len(), 10);
         let (_, held) = b.export();
         // The first 6 of episode 1 went; 2 of it and all 8 of episode 2 remain, in order.
@@ -559,9 +660,9 @@ pub(crate) mod tests {
     #[test]
     fn pinned_demos_survive_eviction() {
         let mut b = ReplayBuffer::new(10, true);
-        b.insert_batch(DEMO_WRITER, 1, &episode(1, 4, true));
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 4, true));
         for seq in 1..=5 {
-            b.insert_batch("actor", seq, &episode(seq as u8 + 1, 8, false));
+            b.insert_batch(&w("actor"), seq, &episode(seq as u8 + 1, 8, false));
         }
         assert_eq!(b.len(), 10);
         assert_eq!(b.demos_held(), 4);
@@ -575,23 +676,23 @@ pub(crate) mod tests {
         let mut b = ReplayBuffer::new(1000, false);
         // Two batches of one episode: the chain continues across the batch boundary.
         let e = episode(3, 100, false);
-        b.insert_batch("a", 1, &e[..50]);
-        b.insert_batch("a", 2, &e[50..]);
+        b.insert_batch(&w("a"), 1, &e[..50]);
+        b.insert_batch(&w("a"), 2, &e[50..]);
         assert_eq!(b.frames_alive(), 101, "100 transitions of one episode need 101 frames");
         let per = b.bytes_per_transition();
         let limit = 1.2 * DEPTH_FRAME_BYTES as f64 + (2 * STATE_DIM + ACTION_DIM + 1) as f64 * 4.0 + 3.0;
         assert!(per <= limit, "{per} bytes per transition, limit {limit}");
         // Eviction frees frames.
         let mut small = ReplayBuffer::new(10, false);
-        small.insert_batch("a", 1, &e);
+        small.insert_batch(&w("a"), 1, &e);
         assert_eq!(small.frames_alive(), 11, "10 held in a chain (the writer's last s' is the newest one's)");
     }
 
     #[test]
     fn sampling_is_uniform_over_what_is_held() {
         let mut b = ReplayBuffer::new(100, false);
-        b.insert_batch("a", 1, &episode(1, 4, true));
-        b.insert_batch("b", 1, &episode(2, 4, false));
+        b.insert_batch(&w("a"), 1, &episode(1, 4, true));
+        b.insert_batch(&w("b"), 1, &episode(2, 4, false));
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let batch = b.sample(4000, &mut rng);
         batch.validate().unwrap();

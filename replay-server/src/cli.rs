@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 
-use crate::{RateLimiterConfig, ReplayConfig};
+use crate::{Durability, RateLimiterConfig, ReplayConfig};
 
 /// TD3fD replay server: gRPC intake from actors, sampling for the learner, snapshots.
 #[derive(Debug, Clone, clap::Args)]
@@ -28,6 +28,17 @@ pub struct Args {
     /// Snapshot file: restored at start, written periodically, on request and on SIGTERM.
     #[arg(long, env = "TD3FD_REPLAY_SNAPSHOT")]
     pub snapshot: Option<PathBuf>,
+    /// When an insert is acknowledged: `wal` once it is in the synced write-ahead log (kept at
+    /// `<snapshot>.wal/`, truncated by each snapshot; a crash loses nothing acknowledged), or
+    /// `snapshot` once it is in memory (a crash loses what came after the last snapshot).
+    #[arg(long, env = "TD3FD_REPLAY_DURABILITY", value_enum, default_value_t = Durability::Wal)]
+    pub durability: Durability,
+    /// Directory of the write-ahead log (default: the snapshot path with `.wal` appended).
+    #[arg(long, env = "TD3FD_REPLAY_WAL_DIR")]
+    pub wal_dir: Option<PathBuf>,
+    /// Most writer incarnations whose dedupe state is kept (least recently used forgotten first).
+    #[arg(long, default_value_t = crate::buffer::MAX_WRITERS)]
+    pub max_writers: usize,
     /// Seconds between automatic snapshots (0 = only on request and at shutdown).
     #[arg(long, default_value_t = 300)]
     pub snapshot_interval_s: u64,
@@ -78,6 +89,9 @@ async fn serve_args(args: Args) -> Result<()> {
         snapshot_interval: (args.snapshot_interval_s > 0).then(|| Duration::from_secs(args.snapshot_interval_s)),
         seed: args.seed,
         iceoryx2_service: args.iceoryx2,
+        durability: args.durability,
+        wal_dir: args.wal_dir,
+        max_writers: args.max_writers,
         ..ReplayConfig::default()
     };
     let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;

@@ -1,12 +1,16 @@
 //! The writer side, for actors: batches with sequence numbers, kept until acknowledged, resent
 //! after a reconnect.
 //!
-//! - **Sequence numbers** start at the writer's creation time in microseconds, so a restarted
-//!   actor with the same identity never collides with what it stored before (the server dedupes
-//!   per identity on "sequence ≤ highest stored").
+//! - **Incarnations and sequence numbers**: each writer draws a random non-zero 64-bit
+//!   incarnation when it is made ([`new_incarnation`]) and numbers its batches 1, 2, 3, … within
+//!   it; the server dedupes per (actor id, incarnation), so two writers under one identity, or a
+//!   restarted actor, never shadow each other, whatever the clocks say.
 //! - **Nothing acknowledged is lost, nothing is stored twice**: a batch stays in `unacked` until
 //!   an ack covers it; after any error the writer reconnects with exponential backoff and resends
 //!   every unacknowledged batch in order — the server acks the ones it already has as duplicates.
+//!   A batch refused as out of sequence (a server that forgot this incarnation) makes the writer
+//!   start a new incarnation and renumber what is unacknowledged from 1. A batch refused as
+//!   malformed cannot succeed on a resend: it is dropped and logged as an error.
 //! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
 //!
 //! [`Writer`] is what actors hold: this gRPC writer or the iceoryx2
@@ -17,7 +21,7 @@
 //! [`Writer::send_pending`].
 
 use std::collections::VecDeque;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use proto::domain::InsertBatch;
 use proto::v1;
@@ -45,11 +49,22 @@ struct Link {
     sent: usize,
 }
 
+/// A random non-zero 64-bit writer incarnation (from the operating system's generator).
+pub fn new_incarnation() -> u64 {
+    loop {
+        let id: u64 = rand::random();
+        if id != 0 {
+            return id;
+        }
+    }
+}
+
 /// Writes transitions to a replay server over gRPC, with acks, retries and dedupe.
 pub struct ReplayWriter {
     url: String,
     token: Option<String>,
     actor_id: String,
+    incarnation: u64,
     next_sequence: u64,
     unacked: VecDeque<Pending>,
     link: Option<Link>,
@@ -69,12 +84,12 @@ impl ReplayWriter {
     pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
         proto::convert::validate_actor_id(actor_id)?;
         proto::serve::endpoint(url)?; // a malformed URL is refused here, not at first send
-        let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
         Ok(ReplayWriter {
             url: url.to_owned(),
             token,
             actor_id: actor_id.to_owned(),
-            next_sequence: start,
+            incarnation: new_incarnation(),
+            next_sequence: 1,
             unacked: VecDeque::new(),
             link: None,
             acked_transitions: 0,
@@ -92,6 +107,11 @@ impl ReplayWriter {
         self.unacked.len()
     }
 
+    /// The incarnation this writer numbers its batches in now.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
     /// Queues a batch and sends what the in-flight window allows; waits for acks only when the
     /// window is full. Never drops a batch: errors are retried with backoff.
     pub async fn send(&mut self, transitions: Vec<Transition>, policy_version: u64) {
@@ -101,7 +121,7 @@ impl ReplayWriter {
         let sequence = self.next_sequence;
         self.next_sequence += 1;
         let count = transitions.len() as u64;
-        let request = v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), sequence, policy_version, transitions });
+        let request = v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), incarnation: self.incarnation, sequence, policy_version, transitions });
         self.unacked.push_back(Pending { sequence, transitions: count, request });
         self.pump(self.max_in_flight).await;
     }
@@ -148,8 +168,13 @@ impl ReplayWriter {
                 Err(status) if status.code() == tonic::Code::InvalidArgument => {
                     // The oldest unacknowledged batch is the one refused; resending it cannot help.
                     let dropped = self.unacked.pop_front();
-                    error!(actor = %self.actor_id, %status, sequence = dropped.map(|b| b.sequence), "replay server refused a batch; dropped it");
+                    error!(actor = %self.actor_id, %status, sequence = dropped.map(|b| b.sequence), "replay server refused a batch as malformed; dropped it");
                     anyhow::bail!("batch refused: {status}");
+                }
+                Err(status) if status.code() == tonic::Code::FailedPrecondition => {
+                    self.reincarnate();
+                    warn!(actor = %self.actor_id, %status, incarnation = format!("{:016x}", self.incarnation), unacked = self.unacked.len(), "replay server refused a batch as out of sequence; resending under a new incarnation");
+                    anyhow::bail!("out of sequence: {status}");
                 }
                 Err(status) => return Err(status.into()),
             };
@@ -160,6 +185,19 @@ impl ReplayWriter {
             }
         }
         Ok(())
+    }
+}
+
+impl ReplayWriter {
+    /// A new incarnation, every unacknowledged batch renumbered from 1 (sent again on the next link).
+    fn reincarnate(&mut self) {
+        self.incarnation = new_incarnation();
+        for (k, p) in self.unacked.iter_mut().enumerate() {
+            p.sequence = k as u64 + 1;
+            p.request.sequence = p.sequence;
+            p.request.incarnation = self.incarnation;
+        }
+        self.next_sequence = self.unacked.len() as u64 + 1;
     }
 }
 

@@ -1,9 +1,18 @@
-//! The replay core shared by every intake (gRPC today) and the sampling paths: the buffer, the
-//! rate limiter, counters, and the waits with deadlines.
+//! The replay core shared by every intake (gRPC, iceoryx2) and the sampling paths: the buffer,
+//! the rate limiter, the write-ahead log, counters, and the waits with deadlines.
+//!
+//! **The insert contract** (both transports): a writer incarnation ([`WriterKey`]) numbers its
+//! batches 1, 2, 3, …; the core admits only the next one ([`Replay::admit`]): a sequence at or
+//! below the stored one is a retry of a batch that really was stored and is acknowledged as a
+//! duplicate; one being logged right now is acknowledged once it is stored; sequence 0 or
+//! incarnation 0 is invalid; a gap or a jump ahead is refused as out of sequence. With
+//! `Durability::Wal` an admitted batch goes into the log first and is stored and acknowledged
+//! only once the log is synced, in log order, on the log's thread; recovery is the snapshot plus
+//! every logged batch after the position it covers.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use proto::domain::{InsertAck, InsertBatch, SampleSpec};
@@ -11,12 +20,35 @@ use proto::v1;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sim::{DEPTH_FRAME_BYTES, InvalidField, SampleBatch, Transition};
-use tokio::sync::Notify;
-use tracing::info;
+use tokio::sync::{Notify, oneshot};
+use tracing::{info, warn};
 
-use crate::buffer::{DEMO_WRITER, FrameMaker, Inserted, ReplayBuffer, Stored};
+use crate::buffer::{FrameMaker, ReplayBuffer, Stored, WriterKey};
 use crate::limiter::{RateLimiter, RateLimiterConfig};
 use crate::snapshot::{self, Counters, Exported, SnapshotError};
+use crate::wal::{self, Wal, WalError};
+
+/// When an acknowledgement is given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Durability {
+    /// Once the batch is in the write-ahead log and the log is synced (group commit): a crash
+    /// loses nothing acknowledged. Needs a snapshot path (the log lives beside it and snapshots
+    /// truncate it); without one nothing is durable.
+    #[default]
+    Wal,
+    /// Once the batch is in memory: a crash loses what came after the last snapshot.
+    Snapshot,
+}
+
+impl Durability {
+    /// The name used on the command line and in stats.
+    pub fn name(self) -> &'static str {
+        match self {
+            Durability::Wal => "wal",
+            Durability::Snapshot => "snapshot",
+        }
+    }
+}
 
 /// Replay-server configuration (SPEC §3 defaults).
 #[derive(Debug, Clone, PartialEq)]
@@ -39,6 +71,28 @@ pub struct ReplayConfig {
     pub seed: u64,
     /// Also take inserts over iceoryx2 shared memory under this service name (same host).
     pub iceoryx2_service: Option<String>,
+    /// When an ack is given.
+    pub durability: Durability,
+    /// The write-ahead log's directory (default: `<snapshot path>.wal`).
+    pub wal_dir: Option<PathBuf>,
+    /// Most writer incarnations whose dedupe state is kept.
+    pub max_writers: usize,
+}
+
+impl ReplayConfig {
+    /// Where the write-ahead log lives, when there is one.
+    pub fn wal_dir(&self) -> Option<PathBuf> {
+        if self.durability != Durability::Wal {
+            return None;
+        }
+        self.wal_dir.clone().or_else(|| {
+            self.snapshot_path.as_ref().map(|p| {
+                let mut name = p.file_name().unwrap_or_default().to_os_string();
+                name.push(".wal");
+                p.with_file_name(name)
+            })
+        })
+    }
 }
 
 impl Default for ReplayConfig {
@@ -53,6 +107,9 @@ impl Default for ReplayConfig {
             snapshot_interval: Some(Duration::from_secs(300)),
             seed: 0,
             iceoryx2_service: None,
+            durability: Durability::Wal,
+            wal_dir: None,
+            max_writers: crate::buffer::MAX_WRITERS,
         }
     }
 }
@@ -75,6 +132,15 @@ pub enum ReplayError {
     /// A demonstration file could not be loaded.
     #[error(transparent)]
     Demos(#[from] sim::demos::DemoError),
+    /// The batch is not the next one of its writer incarnation; nothing was stored.
+    #[error("out of sequence: {0}")]
+    OutOfSequence(String),
+    /// The write-ahead log cannot be read or written.
+    #[error(transparent)]
+    Wal(#[from] WalError),
+    /// Not stored now, for a reason a retry may not have.
+    #[error("{0}")]
+    Unavailable(String),
 }
 
 /// Events per second over a sliding 10 s window.
@@ -107,6 +173,14 @@ impl RateMeter {
 #[derive(Debug)]
 struct State {
     buffer: ReplayBuffer,
+    /// Per writer incarnation with batches in the log but not stored yet: the highest such
+    /// sequence.
+    admitted: HashMap<WriterKey, u64>,
+    /// The last log record stored (what a snapshot taken now covers).
+    applied_lsn: u64,
+    /// Transitions admitted (and counted by the limiter) but not stored yet: a snapshot counts
+    /// only what it holds, recovery counts the rest as it stores them.
+    pending_inserts: u64,
     limiter: RateLimiter,
     rng: ChaCha8Rng,
     samples_total: u64,
@@ -117,18 +191,91 @@ struct State {
     connected_writers: u32,
 }
 
+/// The state and its change signal, shared with the log thread (which stores what it synced).
+#[derive(Debug)]
+struct Shared {
+    state: Mutex<State>,
+    changed: Notify,
+}
+
+impl Shared {
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Runs on the log thread for each batch, in log order: store it once it is durable, then
+    /// acknowledge it.
+    fn logged(&self, result: Result<u64, WalError>, batch: LoggedInsert) {
+        let LoggedInsert { writer, sequence, records, ack } = batch;
+        let mut s = self.lock();
+        s.pending_inserts = s.pending_inserts.saturating_sub(records.len() as u64);
+        if s.admitted.get(&writer).is_some_and(|&a| a <= sequence) {
+            s.admitted.remove(&writer);
+        }
+        let reply = match result {
+            Ok(lsn) => {
+                let r = s.buffer.insert_prepared(&writer, sequence, records);
+                s.applied_lsn = lsn;
+                s.insert_rate.record(u64::from(r.stored));
+                Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate })
+            }
+            Err(e) => {
+                s.admitted.remove(&writer);
+                Err(ReplayError::Wal(e))
+            }
+        };
+        drop(s);
+        self.changed.notify_waiters();
+        let _ = ack.send(reply);
+    }
+}
+
+/// A batch in the log's queue: stored and acknowledged by [`Shared::logged`].
+struct LoggedInsert {
+    writer: WriterKey,
+    sequence: u64,
+    records: Vec<Stored>,
+    ack: oneshot::Sender<Result<InsertAck, ReplayError>>,
+}
+
+/// What [`Replay::admit`] did with a batch.
+#[derive(Debug)]
+pub enum Admission {
+    /// Answered now: a duplicate, or (without a log) stored.
+    Acked(InsertAck),
+    /// In the log's queue: the ack comes once it is synced and stored.
+    Logged(oneshot::Receiver<Result<InsertAck, ReplayError>>),
+}
+
+impl Admission {
+    /// The acknowledgement, once there is one.
+    pub async fn acked(self) -> Result<InsertAck, ReplayError> {
+        match self {
+            Admission::Acked(a) => Ok(a),
+            Admission::Logged(rx) => rx.await.unwrap_or_else(|_| Err(ReplayError::Unavailable("the write-ahead log stopped before the batch was synced; retry".into()))),
+        }
+    }
+}
+
 /// The shared replay core. Cheap calls hold the lock briefly and never across an await.
 #[derive(Debug)]
 pub struct Replay {
     config: ReplayConfig,
-    state: Mutex<State>,
-    changed: Notify,
+    shared: Arc<Shared>,
+    wal: Option<Wal<LoggedInsert>>,
     /// Serialises snapshot writers (a periodic one and a requested one never interleave).
     snapshotting: tokio::sync::Mutex<()>,
 }
 
+impl std::fmt::Debug for LoggedInsert {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LoggedInsert").field("writer", &self.writer).field("sequence", &self.sequence).finish_non_exhaustive()
+    }
+}
+
 impl Replay {
-    /// Builds the core: restores the snapshot if one exists, otherwise preloads the demonstrations.
+    /// Builds the core: restores the snapshot if one exists, otherwise preloads the
+    /// demonstrations; then stores every logged batch the snapshot does not hold.
     pub fn open(config: ReplayConfig) -> Result<Replay, ReplayError> {
         let restored = match &config.snapshot_path {
             Some(path) if path.exists() => Some(snapshot::read(path, config.buffer_size, config.pin_demos)?),
@@ -143,14 +290,19 @@ impl Replay {
                 let mut buffer = ReplayBuffer::new(config.buffer_size, config.pin_demos);
                 if let Some(path) = &config.demos {
                     let demos = sim::Demonstrations::load(path)?;
-                    buffer.insert_batch(DEMO_WRITER, 1, &demos.transitions);
+                    buffer.insert_batch(&WriterKey::demonstrations(), 1, &demos.transitions);
                     info!(path = %path.display(), transitions = demos.transitions.len(), "preloaded demonstrations");
                 }
                 (buffer, Counters::default())
             }
         };
+        let mut buffer = buffer;
+        buffer.set_max_writers(config.max_writers);
         let state = State {
             buffer,
+            admitted: HashMap::new(),
+            applied_lsn: counters.wal_lsn,
+            pending_inserts: 0,
             limiter: RateLimiter::with_counts(config.rate_limiter, counters.limiter_inserts, counters.limiter_samples),
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             samples_total: counters.samples_total,
@@ -160,7 +312,41 @@ impl Replay {
             last_snapshot_unix_ms: 0,
             connected_writers: 0,
         };
-        Ok(Replay { config, state: Mutex::new(state), changed: Notify::new(), snapshotting: tokio::sync::Mutex::new(()) })
+        let shared = Arc::new(Shared { state: Mutex::new(state), changed: Notify::new() });
+        let wal = match config.wal_dir() {
+            Some(dir) => {
+                let on_durable = {
+                    let shared = shared.clone();
+                    Box::new(move |result, batch| shared.logged(result, batch)) as wal::OnDurable<LoggedInsert>
+                };
+                let (wal, recovered) = Wal::open(&dir, counters.wal_lsn, on_durable)?;
+                let mut s = shared.lock();
+                let frames = s.buffer.frame_maker();
+                let (mut batches, mut transitions) = (0u64, 0u64);
+                for (lsn, body) in recovered.records {
+                    let batch = wal::decode_batch(&body, &frames).map_err(|message| WalError::Corrupt { path: dir.clone(), message: format!("record LSN {lsn}: {message}") })?;
+                    let r = s.buffer.insert_prepared(&batch.writer, batch.sequence, batch.records);
+                    if !r.duplicate {
+                        s.limiter.record_inserts(u64::from(r.stored));
+                    }
+                    s.applied_lsn = lsn;
+                    batches += 1;
+                    transitions += u64::from(r.stored);
+                }
+                if batches > 0 || recovered.torn_bytes > 0 {
+                    info!(dir = %dir.display(), batches, transitions, torn_bytes = recovered.torn_bytes, "replayed the write-ahead log");
+                }
+                drop(s);
+                Some(wal)
+            }
+            None => {
+                if config.durability == Durability::Wal {
+                    warn!("no --snapshot: acknowledged batches live in memory only and a crash loses them");
+                }
+                None
+            }
+        };
+        Ok(Replay { config, shared, wal, snapshotting: tokio::sync::Mutex::new(()) })
     }
 
     /// The configuration.
@@ -169,7 +355,7 @@ impl Replay {
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.shared.lock()
     }
 
     /// Counts a rejected request under `reason` (its field path without indices).
@@ -200,17 +386,12 @@ impl Replay {
         }
     }
 
-    /// Stores a validated batch once the rate limiter admits it (a retry is acknowledged at once).
+    /// Stores a validated batch once the rate limiter admits it and (with a log) it is durable;
+    /// a retry is acknowledged at once. See [`admit`](Self::admit).
     pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
-        self.insert_with(&batch.actor_id, batch.sequence, timeout, |buffer| buffer.insert_batch(&batch.actor_id, batch.sequence, &batch.transitions)).await
-    }
-
-    /// [`insert`](Self::insert) for records an intake decoded in place with
-    /// [`frame_maker`](Self::frame_maker) (the gRPC and iceoryx2 intakes): same dedupe, limiter
-    /// and acks.
-    pub(crate) async fn insert_prepared(&self, actor_id: &str, sequence: u64, records: Vec<Stored>, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
-        let mut records = Some(records);
-        self.insert_with(actor_id, sequence, timeout, |buffer| buffer.insert_prepared(actor_id, sequence, records.take().expect("a batch is stored at most once"))).await
+        let views: Vec<proto::convert::CheckedTransition<'_>> = batch.transitions.iter().map(proto::convert::CheckedTransition::of).collect();
+        let records = self.frame_maker().records(&views);
+        self.admit(&WriterKey::new(&batch.actor_id, batch.incarnation), batch.sequence, records, timeout).await?.acked().await
     }
 
     /// The maker of frames that count as the buffer's, for intakes that decode in place.
@@ -218,28 +399,64 @@ impl Replay {
         self.lock().buffer.frame_maker()
     }
 
-    /// Waits (up to the deadline) until the rate limiter admits the batch, then stores it with
-    /// `store`, which runs at most once; a retried sequence is acknowledged at once.
-    async fn insert_with(&self, actor_id: &str, sequence: u64, timeout: Option<Duration>, mut store: impl FnMut(&mut ReplayBuffer) -> Inserted) -> Result<InsertAck, ReplayError> {
+    /// Admits batch `sequence` of `writer` (records validated, frames made with
+    /// [`frame_maker`](Self::frame_maker)) by the module's contract: waits (up to the deadline)
+    /// for the rate limiter, or for an earlier copy of the same batch that is being logged. With
+    /// a log, the returned admission is already in the log's queue, so batches admitted one
+    /// after another are logged, stored and acknowledged in that order; the caller may admit
+    /// the next before this one is acknowledged (pipelining).
+    pub(crate) async fn admit(&self, writer: &WriterKey, sequence: u64, records: Vec<Stored>, timeout: Option<Duration>) -> Result<Admission, ReplayError> {
+        if writer.incarnation == 0 {
+            return Err(InvalidField::new("incarnation", "0: a writer draws a random non-zero 64-bit incarnation when it starts").into());
+        }
+        if sequence == 0 {
+            return Err(InvalidField::new("sequence", "0: batches are numbered 1, 2, 3, … within an incarnation").into());
+        }
+        let count = records.len() as u64;
+        // Encoded (frames compressed) before taking the lock; wasted only on a duplicate.
+        let mut body = self.wal.as_ref().map(|_| wal::encode_batch(writer, sequence, &records));
+        let mut records = Some(records);
         let deadline = tokio::time::Instant::now() + timeout.unwrap_or(self.config.default_timeout);
         loop {
-            let notified = self.changed.notified();
+            let notified = self.shared.changed.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
             {
                 let mut s = self.lock();
-                let acked = s.buffer.acked_sequence(actor_id);
-                if sequence <= acked {
-                    let r = store(&mut s.buffer);
-                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
+                let stored = s.buffer.acked_sequence(writer);
+                if sequence <= stored {
+                    s.buffer.record_duplicate();
+                    return Ok(Admission::Acked(InsertAck { acked_sequence: stored, stored: 0, duplicate: true }));
                 }
-                if s.limiter.can_insert() {
-                    let r = store(&mut s.buffer);
-                    s.limiter.record_inserts(u64::from(r.stored));
-                    s.insert_rate.record(u64::from(r.stored));
-                    drop(s);
-                    self.changed.notify_waiters();
-                    return Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate });
+                let admitted = s.admitted.get(writer).copied().unwrap_or(0).max(stored);
+                if sequence > admitted + 1 {
+                    return Err(ReplayError::OutOfSequence(if admitted == 0 {
+                        format!("batch {sequence} of {writer}, which has stored nothing here: an incarnation starts at sequence 1 (a writer the server forgot starts a new incarnation)")
+                    } else {
+                        format!("batch {sequence} of {writer}: the next is {} (sequences have no gaps)", admitted + 1)
+                    }));
+                }
+                // sequence == admitted + 1 is new; below it, a copy is being logged: wait for it.
+                if sequence == admitted + 1 && s.limiter.can_insert() {
+                    s.limiter.record_inserts(count);
+                    let records = records.take().expect("a batch is admitted at most once");
+                    match (&self.wal, body.take()) {
+                        (Some(wal), Some(body)) => {
+                            let (ack, acked) = oneshot::channel();
+                            // Queued under the lock: the log's order is the admission order.
+                            wal.append(body, LoggedInsert { writer: writer.clone(), sequence, records, ack })?;
+                            s.admitted.insert(writer.clone(), sequence);
+                            s.pending_inserts += count;
+                            return Ok(Admission::Logged(acked));
+                        }
+                        _ => {
+                            let r = s.buffer.insert_prepared(writer, sequence, records);
+                            s.insert_rate.record(u64::from(r.stored));
+                            drop(s);
+                            self.shared.changed.notify_waiters();
+                            return Ok(Admission::Acked(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate }));
+                        }
+                    }
                 }
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
@@ -251,15 +468,18 @@ impl Replay {
     }
 
     /// Preloads transitions from a writer without rate limiting (demonstrations, tests).
+    /// Not logged: a preload is the server's own data (it comes back with the next snapshot, or
+    /// from its source).
     pub fn preload(&self, writer: &str, transitions: &[Transition]) -> Result<(), ReplayError> {
         for (i, t) in transitions.iter().enumerate() {
             t.validate().map_err(|e| e.within(&format!("transitions[{i}]")))?;
         }
+        let key = WriterKey::new(writer, 0);
         let mut s = self.lock();
-        let next = s.buffer.acked_sequence(writer) + 1;
-        s.buffer.insert_batch(writer, next, transitions);
+        let next = s.buffer.acked_sequence(&key) + 1;
+        s.buffer.insert_batch(&key, next, transitions);
         drop(s);
-        self.changed.notify_waiters();
+        self.shared.changed.notify_waiters();
         Ok(())
     }
 
@@ -267,7 +487,7 @@ impl Replay {
     pub async fn sample(&self, spec: SampleSpec) -> Result<SampleBatch, ReplayError> {
         let deadline = tokio::time::Instant::now() + spec.timeout.unwrap_or(self.config.default_timeout);
         loop {
-            let notified = self.changed.notified();
+            let notified = self.shared.changed.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
             {
@@ -279,7 +499,7 @@ impl Replay {
                     s.samples_total += 1;
                     s.sample_rate.record(1);
                     drop(s);
-                    self.changed.notify_waiters();
+                    self.shared.changed.notify_waiters();
                     return Ok(batch);
                 }
             }
@@ -298,6 +518,7 @@ impl Replay {
 
     /// The statistics message.
     pub fn stats(&self) -> v1::ReplayStats {
+        let wal_stats = self.wal.as_ref().map(Wal::stats).unwrap_or_default();
         let mut s = self.lock();
         let limiter = s.limiter;
         let size = s.buffer.len();
@@ -325,6 +546,17 @@ impl Replay {
             last_snapshot_unix_ms: s.last_snapshot_unix_ms,
             connected_writers: s.connected_writers,
             actor_inserts_total: limiter.inserts(),
+            durability: match (&self.wal, self.config.durability) {
+                (Some(_), _) => "wal",
+                (None, _) if self.config.snapshot_path.is_none() => "memory",
+                (None, d) => d.name(),
+            }
+            .into(),
+            wal_lsn: s.applied_lsn,
+            wal_records: wal_stats.records,
+            wal_bytes: wal_stats.bytes,
+            wal_syncs: wal_stats.syncs,
+            writers: s.buffer.writers() as u64,
         }
     }
 
@@ -337,24 +569,34 @@ impl Replay {
             .ok_or_else(|| ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into()))?;
         let _one_at_a_time = self.snapshotting.lock().await;
         let started = Instant::now();
-        let exported = {
+        // A new log segment first: every record before it is then stored, and the segments
+        // before it can go once the snapshot is written.
+        if let Some(wal) = &self.wal {
+            wal.rotate().await?;
+        }
+        let (exported, covered_lsn) = {
             let s = self.lock();
             let counters = Counters {
-                limiter_inserts: s.limiter.inserts(),
+                limiter_inserts: s.limiter.inserts() - s.pending_inserts,
                 limiter_samples: s.limiter.samples(),
                 samples_total: s.samples_total,
+                wal_lsn: s.applied_lsn,
             };
-            Exported::of(&s.buffer, counters)
+            (Exported::of(&s.buffer, counters), s.applied_lsn)
         };
         let transitions = exported.len() as u64;
         let target = path.clone();
         let bytes = tokio::task::spawn_blocking(move || snapshot::write(&target, &exported))
             .await
             .map_err(|e| ReplayError::FailedPrecondition(format!("snapshot task failed: {e}")))??;
+        if let Some(wal) = &self.wal {
+            let removed = wal.truncate_through(covered_lsn).await?;
+            tracing::debug!(removed, covered_lsn, "write-ahead log truncated");
+        }
         let now_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
         self.lock().last_snapshot_unix_ms = now_ms;
         let duration_ms = started.elapsed().as_millis() as u64;
-        info!(path = %path.display(), transitions, bytes, duration_ms, "snapshot written");
+        info!(path = %path.display(), transitions, bytes, duration_ms, covered_lsn, "snapshot written");
         Ok(v1::SnapshotResponse { path: path.display().to_string(), transitions, bytes, duration_ms })
     }
 
@@ -375,6 +617,12 @@ impl Replay {
         m(&mut out, "td3fd_replay_sample_rate", "gauge", "Batches sampled per second (10 s window).", st.sample_rate);
         m(&mut out, "td3fd_replay_bytes_per_transition", "gauge", "Memory per held transition.", st.bytes_per_transition);
         m(&mut out, "td3fd_replay_connected_writers", "gauge", "Open insert streams.", f64::from(st.connected_writers));
+        m(&mut out, "td3fd_replay_writers", "gauge", "Writer incarnations whose dedupe state is kept.", st.writers as f64);
+        if self.wal.is_some() {
+            m(&mut out, "td3fd_replay_wal_records_total", "counter", "Write-ahead log records written.", st.wal_records as f64);
+            m(&mut out, "td3fd_replay_wal_bytes_total", "counter", "Write-ahead log bytes written.", st.wal_bytes as f64);
+            m(&mut out, "td3fd_replay_wal_syncs_total", "counter", "Write-ahead log syncs (group commits).", st.wal_syncs as f64);
+        }
         if let Some(l) = st.rate_limiter {
             m(&mut out, "td3fd_replay_rate_limiter_diff", "gauge", "samples_per_insert * inserts - samples.", l.diff);
         }
@@ -399,7 +647,7 @@ mod tests {
     }
 
     fn batch(actor: &str, sequence: u64, tag: u8, len: usize) -> InsertBatch {
-        InsertBatch { actor_id: actor.into(), sequence, policy_version: 0, transitions: episode(tag, len, false) }
+        InsertBatch { actor_id: actor.into(), incarnation: 7, sequence, policy_version: 0, transitions: episode(tag, len, false) }
     }
 
     fn spec(imitation: bool, timeout_ms: u64) -> SampleSpec {

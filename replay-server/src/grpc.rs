@@ -6,12 +6,19 @@ use std::sync::Arc;
 use proto::domain::{SampleSpec, SampleStreamSpec};
 use proto::v1;
 use proto::v1::replay_service_server::ReplayService;
+use std::future::Future;
+
+use futures_util::stream::FuturesOrdered;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use tracing::{debug, warn};
 
+use crate::buffer::WriterKey;
 use crate::core::{Replay, ReplayError};
+
+/// Batches of one insert stream that may wait for the log's sync at once.
+const PIPELINE: usize = 32;
 
 /// The one mapping from replay errors to gRPC statuses.
 impl From<ReplayError> for Status {
@@ -20,6 +27,8 @@ impl From<ReplayError> for Status {
             ReplayError::Invalid(field) => proto::serve::invalid_argument(&field),
             ReplayError::DeadlineExceeded(m) => Status::deadline_exceeded(m),
             ReplayError::FailedPrecondition(m) => Status::failed_precondition(m),
+            e @ ReplayError::OutOfSequence(_) => Status::failed_precondition(e.to_string()),
+            e @ (ReplayError::Wal(_) | ReplayError::Unavailable(_)) => Status::unavailable(e.to_string()),
             e @ (ReplayError::Snapshot(_) | ReplayError::Demos(_)) => Status::internal(e.to_string()),
         }
     }
@@ -72,33 +81,80 @@ impl ReplayService for ReplayGrpc {
         let frames = replay.frame_maker();
         tokio::spawn(async move {
             let _guard = WriterGuard(replay.clone());
+            // Batches are admitted in the order they arrive and their acks sent in that order;
+            // up to PIPELINE of them wait for the log's sync at once, so one stream gets the
+            // benefit of group commit too.
+            let mut waiting: FuturesOrdered<Pin<Box<dyn Future<Output = Result<v1::InsertAck, Status>> + Send>>> = FuturesOrdered::new();
+            let mut ended = false;
+            enum Event {
+                Ack(Result<v1::InsertAck, Status>),
+                Message(Option<Result<v1::InsertRequest, Status>>),
+                Close,
+            }
             loop {
-                let message = tokio::select! {
-                    m = incoming.next() => match m { Some(m) => m, None => break },
-                    _ = closing.wait_for(|c| *c) => break,
+                if ended && waiting.is_empty() {
+                    break;
+                }
+                let event = tokio::select! {
+                    biased;
+                    Some(reply) = waiting.next(), if !waiting.is_empty() => Event::Ack(reply),
+                    m = incoming.next(), if !ended && waiting.len() < PIPELINE => Event::Message(m),
+                    _ = closing.wait_for(|c| *c) => Event::Close,
+                    else => Event::Close,
                 };
-                let reply = match message {
+                let message = match event {
+                    Event::Ack(reply) => {
+                        let failed = reply.is_err();
+                        if tx.send(reply).await.is_err() || failed {
+                            break;
+                        }
+                        continue;
+                    }
+                    Event::Message(Some(m)) => m,
+                    Event::Message(None) => {
+                        ended = true;
+                        continue;
+                    }
+                    Event::Close => break,
+                };
+                let wire = match message {
                     Err(status) => {
                         debug!(%status, "insert stream ended by the client");
-                        break;
+                        ended = true;
+                        continue;
                     }
-                    // Checked in place; each frame is copied once, from the message into
-                    // the buffer's frame, outside the replay lock.
-                    Ok(wire) => match proto::convert::check_insert_request(&wire) {
-                        Err(e) => Err(this.reject(e)),
-                        Ok(checked) => {
-                            let records = frames.records(&checked);
-                            replay
-                                .insert_prepared(&wire.actor_id, wire.sequence, records, None)
-                                .await
-                                .map(|ack| proto::convert::insert_ack_to_wire(&wire.actor_id, ack))
-                                .map_err(Status::from)
-                        }
-                    },
+                    Ok(wire) => wire,
                 };
-                let failed = reply.is_err();
-                if tx.send(reply).await.is_err() || failed {
-                    break;
+                // Checked in place; each frame is copied once, from the message into the
+                // buffer's frame, outside the replay lock.
+                let admitted = match proto::convert::check_insert_request(&wire) {
+                    Err(e) => Err(this.reject(e)),
+                    Ok(checked) => {
+                        let records = frames.records(&checked);
+                        let writer = WriterKey::new(&wire.actor_id, wire.incarnation);
+                        replay.admit(&writer, wire.sequence, records, None).await.map_err(|e| {
+                            if let ReplayError::Invalid(field) = &e {
+                                replay.record_reject(&field.field);
+                            }
+                            Status::from(e)
+                        })
+                    }
+                };
+                match admitted {
+                    Ok(admission) => {
+                        let actor_id = wire.actor_id;
+                        waiting.push_back(Box::pin(async move { admission.acked().await.map(|ack| proto::convert::insert_ack_to_wire(&actor_id, ack)).map_err(Status::from) }));
+                    }
+                    Err(status) => {
+                        // Acks of what was admitted before come first, then the refusal.
+                        while let Some(reply) = waiting.next().await {
+                            if tx.send(reply).await.is_err() {
+                                return;
+                            }
+                        }
+                        let _ = tx.send(Err(status)).await;
+                        return;
+                    }
                 }
             }
         });

@@ -4,6 +4,7 @@
 //! - [`buffer`]: FIFO ring with shared depth frames, demo pinning and per-writer dedupe.
 //! - [`limiter`]: Reverb-style rate limiting (minimum size, samples-per-insert with error buffer).
 //! - [`snapshot`]: atomic, checksummed, versioned snapshots.
+//! - [`wal`]: the write-ahead log with group commit that makes an ack durable.
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
 //! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, and its writer.
@@ -23,6 +24,7 @@ pub mod grpc;
 pub mod limiter;
 pub mod shm;
 pub mod snapshot;
+pub mod wal;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -36,7 +38,8 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
-pub use crate::core::{Replay, ReplayConfig, ReplayError};
+pub use crate::buffer::WriterKey;
+pub use crate::core::{Durability, Replay, ReplayConfig, ReplayError};
 pub use crate::limiter::RateLimiterConfig;
 
 /// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`

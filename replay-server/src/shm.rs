@@ -6,9 +6,10 @@
 //! in the fixed little-endian layout below that names those slots (no protobuf, no socket, no
 //! kernel copy); the server validates it in place and stores the slots themselves as the
 //! frames, copying nothing, and answers with a [`ShmAck`]. A frame with no free slot travels
-//! inline in the batch and is copied once. Per-actor sequence numbers and the replay's dedupe
-//! work exactly as over gRPC: a batch resent after a restart is acknowledged as a duplicate,
-//! never stored twice.
+//! inline in the batch and is copied once. Incarnations, sequence numbers, dedupe and durable
+//! acks work exactly as over gRPC ([`crate::core`]): a batch resent after a restart is
+//! acknowledged as a duplicate, never stored twice, and with the write-ahead log its frames are
+//! copied into the log (compressed) before it is acknowledged.
 //!
 //! Lossless: requests never overwrite (`enable_safe_overflow_for_requests(false)`), a full
 //! server queue makes the client retry until delivered, and the client keeps every unacknowledged
@@ -16,8 +17,8 @@
 //! lose their server (a restarted replay server maps the same arena).
 //!
 //! ```text
-//! batch   := magic "TDSH" · version u16 (2) · id_len u16 · count u32 · arena_len u16 · reserved u16 ·
-//!            sequence u64 · policy_version u64 · actor_id (id_len bytes, padded to 8) ·
+//! batch   := magic "TDSH" · version u16 (3) · id_len u16 · count u32 · arena_len u16 · reserved u16 ·
+//!            sequence u64 · policy_version u64 · incarnation u64 · actor_id (id_len bytes, padded to 8) ·
 //!            arena name (arena_len bytes, padded to 8) · record*count
 //! record  := flags u8 · pad 3 · state f32×6 · action f32×3 · reward f32 · next_state f32×6 ·
 //!            frame (s') · [frame (s) unless flag 8]
@@ -27,7 +28,7 @@
 //! ```
 
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
@@ -37,14 +38,14 @@ use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transi
 use tracing::{info, warn};
 
 use crate::arena::{ARENA_SLOTS, ClientArena, FrameWriter, ServerArenas, ShmFrame};
-use crate::buffer::{FrameMaker, Stored};
-use crate::core::{Replay, ReplayError};
+use crate::buffer::{FrameMaker, Stored, WriterKey};
+use crate::core::{Admission, Replay, ReplayError};
 
 /// Default iceoryx2 service name of the intake.
 pub const SERVICE_NAME: &str = "td3fd/replay/intake";
 const MAGIC: &[u8; 4] = b"TDSH";
-const VERSION: u16 = 2;
-const HEADER: usize = 4 + 2 + 2 + 4 + 2 + 2 + 8 + 8;
+const VERSION: u16 = 3;
+const HEADER: usize = 4 + 2 + 2 + 4 + 2 + 2 + 8 + 8 + 8;
 const META: usize = 4 + 4 * (STATE_DIM + ACTION_DIM + 1 + STATE_DIM);
 const SLOT_REF: usize = 8;
 const TERMINATED: u8 = 1;
@@ -68,7 +69,8 @@ pub struct ShmAck {
     pub stored: u32,
     /// 1 when the batch had been stored before.
     pub duplicate: u32,
-    /// 0 = stored; 1 = refused as malformed (do not resend); 2 = not stored now (retry).
+    /// 0 = stored; 1 = refused as malformed (do not resend); 2 = not stored now (retry);
+    /// 3 = out of sequence (start a new incarnation, renumber from 1, resend).
     pub error: u32,
     /// The answering server's generation: holds of any other generation in an arena are stale.
     pub server_generation: u32,
@@ -135,7 +137,8 @@ fn encoded_len(actor_id: &str, plan: &Plan<'_>) -> usize {
 
 /// Writes the batch into `out` (exactly [`encoded_len`] bytes), straight into the loaned
 /// shared-memory slice: slots by number, other frames inline.
-fn encode(actor_id: &str, sequence: u64, policy_version: u64, transitions: &[ShmTransition], plan: &Plan<'_>, out: &mut [u8]) {
+fn encode(writer: &WriterKey, sequence: u64, policy_version: u64, transitions: &[ShmTransition], plan: &Plan<'_>, out: &mut [u8]) {
+    let actor_id = writer.actor_id.as_str();
     let arena_name = plan.arena.map_or("", |a| a.name());
     let mut w = Cursor { buf: out, at: 0 };
     w.put(MAGIC);
@@ -146,6 +149,7 @@ fn encode(actor_id: &str, sequence: u64, policy_version: u64, transitions: &[Shm
     w.put(&0u16.to_le_bytes());
     w.put(&sequence.to_le_bytes());
     w.put(&policy_version.to_le_bytes());
+    w.put(&writer.incarnation.to_le_bytes());
     w.put(actor_id.as_bytes());
     w.pad_to(8);
     w.put(arena_name.as_bytes());
@@ -200,9 +204,9 @@ impl Cursor<'_> {
 /// (inline frames), validated, ready to be stored.
 #[derive(Debug)]
 pub struct ShmBatch {
-    /// Writer identity.
-    pub actor_id: String,
-    /// Per-actor batch sequence.
+    /// Writer incarnation.
+    pub writer: WriterKey,
+    /// Batch sequence within the incarnation.
     pub sequence: u64,
     /// Policy version the batch was collected with.
     pub policy_version: u64,
@@ -232,6 +236,7 @@ pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArena
     let arena_len = u16_at(12)? as usize;
     let sequence = u64_at(16)?;
     let policy_version = u64_at(24)?;
+    let incarnation = u64_at(32)?;
     let actor_id = std::str::from_utf8(take(HEADER, id_len)?).map_err(|_| InvalidField::new("actor_id", "not UTF-8"))?.to_string();
     proto::convert::validate_actor_id(&actor_id)?;
     let mut at = HEADER + padded(id_len);
@@ -289,7 +294,7 @@ pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArena
     if at != bytes.len() {
         return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));
     }
-    Ok(ShmBatch { actor_id, sequence, policy_version, records })
+    Ok(ShmBatch { writer: WriterKey { actor_id, incarnation }, sequence, policy_version, records })
 }
 
 type IntakeService = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), ShmAck, ()>;
@@ -322,6 +327,7 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
     let mut idle = Duration::from_micros(50);
     crate::arena::remove_abandoned(crate::arena::arena_dir());
     let mut last_sweep = Instant::now();
+    let mut waiting: std::collections::VecDeque<(ActiveRequest, tokio::sync::oneshot::Receiver<Result<InsertAck, ReplayError>>)> = Default::default();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         if last_sweep.elapsed() > Duration::from_secs(60) {
             // Arenas no batch named for a minute are unmapped (stored frames keep theirs), and
@@ -330,10 +336,22 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
             crate::arena::remove_abandoned(crate::arena::arena_dir());
             last_sweep = Instant::now();
         }
+        // Acks of logged batches, in the order they were admitted, as their syncs complete.
+        while let Some((_, acked)) = waiting.front_mut() {
+            let result = match acked.try_recv() {
+                Ok(r) => r,
+                Err(tokio::sync::oneshot::error::TryRecvError::Empty) => break,
+                Err(tokio::sync::oneshot::error::TryRecvError::Closed) => Err(ReplayError::Unavailable("the write-ahead log stopped".into())),
+            };
+            let (request, _) = waiting.pop_front().expect("front exists");
+            respond(request, ack_of(result), generation);
+        }
         let request = match server.receive() {
             Ok(Some(r)) => r,
             Ok(None) => {
-                std::thread::sleep(idle);
+                // With acks outstanding, look again soon: a sync takes about a millisecond.
+                let wait = if waiting.is_empty() { idle } else { Duration::from_micros(20) };
+                std::thread::sleep(wait);
                 idle = (idle * 2).min(Duration::from_millis(2));
                 continue;
             }
@@ -344,36 +362,64 @@ pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, s
             }
         };
         idle = Duration::from_micros(50);
-        let ack = match decode(request.payload(), &frames, &mut arenas) {
+        match decode(request.payload(), &frames, &mut arenas) {
             Err(field) => {
                 replay.record_reject(&field.field);
                 warn!(%field, "iceoryx2 batch refused");
-                ShmAck { error: 1, ..Default::default() }
+                respond(request, ShmAck { error: 1, ..Default::default() }, generation);
             }
-            Ok(batch) => match runtime.block_on(replay.insert_prepared(&batch.actor_id, batch.sequence, batch.records, None)) {
-                Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored, duplicate: u32::from(duplicate), ..Default::default() },
-                Err(ReplayError::Invalid(field)) => {
-                    warn!(%field, "iceoryx2 batch refused");
-                    ShmAck { error: 1, ..Default::default() }
-                }
+            Ok(batch) => match runtime.block_on(replay.admit(&batch.writer, batch.sequence, batch.records, None)) {
+                Ok(Admission::Acked(ack)) => respond(request, ack_of(Ok(ack)), generation),
+                Ok(Admission::Logged(acked)) => waiting.push_back((request, acked)),
                 Err(e) => {
-                    warn!(error = %e, "iceoryx2 batch not stored; the actor retries");
-                    ShmAck { error: 2, ..Default::default() }
+                    if let ReplayError::Invalid(field) = &e {
+                        replay.record_reject(&field.field);
+                    }
+                    respond(request, ack_of(Err(e)), generation);
                 }
             },
-        };
-        let ack = ShmAck { server_generation: generation, ..ack };
-        match request.loan_uninit() {
-            Ok(response) => {
-                if let Err(e) = response.write_payload(ack).send() {
-                    warn!(error = ?e, "iceoryx2 ack not sent");
-                }
-            }
-            Err(e) => warn!(error = ?e, "iceoryx2 ack not loaned"),
         }
+    }
+    // What was admitted is acknowledged before the intake stops.
+    for (request, acked) in waiting {
+        let result = acked.blocking_recv().unwrap_or_else(|_| Err(ReplayError::Unavailable("the write-ahead log stopped".into())));
+        respond(request, ack_of(result), generation);
     }
     info!("iceoryx2 intake stopped");
     Ok(())
+}
+
+type ActiveRequest = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), ShmAck, ()>;
+
+/// The ack of an admitted batch, or the error code its writer acts on.
+fn ack_of(result: Result<InsertAck, ReplayError>) -> ShmAck {
+    match result {
+        Ok(InsertAck { acked_sequence, stored, duplicate }) => ShmAck { acked_sequence, stored, duplicate: u32::from(duplicate), ..Default::default() },
+        Err(ReplayError::Invalid(field)) => {
+            warn!(%field, "iceoryx2 batch refused");
+            ShmAck { error: 1, ..Default::default() }
+        }
+        Err(e @ ReplayError::OutOfSequence(_)) => {
+            warn!(error = %e, "iceoryx2 batch refused; the writer starts a new incarnation");
+            ShmAck { error: 3, ..Default::default() }
+        }
+        Err(e) => {
+            warn!(error = %e, "iceoryx2 batch not stored; the actor retries");
+            ShmAck { error: 2, ..Default::default() }
+        }
+    }
+}
+
+fn respond(request: ActiveRequest, ack: ShmAck, generation: u32) {
+    let ack = ShmAck { server_generation: generation, ..ack };
+    match request.loan_uninit() {
+        Ok(response) => {
+            if let Err(e) = response.write_payload(ack).send() {
+                warn!(error = ?e, "iceoryx2 ack not sent");
+            }
+        }
+        Err(e) => warn!(error = ?e, "iceoryx2 ack not loaned"),
+    }
 }
 
 /// Ordinary transitions as [`ShmTransition`]s: each distinct frame copied once into a frame from
@@ -429,7 +475,7 @@ pub struct ShmWriter {
     client: Option<iceoryx2::port::client::Client<ipc::Service, [u8], (), ShmAck, ()>>,
     service: Option<IntakeService>,
     arena: Option<Arc<ClientArena>>,
-    actor_id: String,
+    writer: WriterKey,
     next_sequence: u64,
     in_flight: std::collections::VecDeque<InFlight>,
     acked_transitions: u64,
@@ -437,7 +483,7 @@ pub struct ShmWriter {
 
 impl std::fmt::Debug for ShmWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ShmWriter").field("actor_id", &self.actor_id).field("service", &self.name).field("arena", &self.arena.as_ref().map(|a| a.name())).field("unacked", &self.in_flight.len()).finish()
+        f.debug_struct("ShmWriter").field("writer", &self.writer).field("service", &self.name).field("arena", &self.arena.as_ref().map(|a| a.name())).field("unacked", &self.in_flight.len()).finish()
     }
 }
 
@@ -457,8 +503,8 @@ impl ShmWriter {
             0 => None,
             _ => ClientArena::create(actor_id, slots).map_err(|e| warn!(actor = actor_id, error = %format!("{e:#}"), "no frame arena; frames go inline (one copy more)")).ok(),
         };
-        let start = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64);
-        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, actor_id: actor_id.to_string(), next_sequence: start, in_flight: Default::default(), acked_transitions: 0 })
+        let writer = WriterKey::new(actor_id, crate::client::new_incarnation());
+        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, writer, next_sequence: 1, in_flight: Default::default(), acked_transitions: 0 })
     }
 
     /// Transitions the server has acknowledged.
@@ -469,6 +515,11 @@ impl ShmWriter {
     /// Batches waiting for an ack.
     pub fn unacked(&self) -> usize {
         self.in_flight.len()
+    }
+
+    /// The incarnation this writer numbers its batches in now.
+    pub fn writer(&self) -> &WriterKey {
+        &self.writer
     }
 
     /// The writer's frame arena, if it has one.
@@ -526,9 +577,9 @@ impl ShmWriter {
         let client = self.client.as_ref().expect("connected");
         let batch = &self.in_flight[index];
         let plan = plan(&batch.transitions, self.arena.as_ref());
-        let len = encoded_len(&self.actor_id, &plan);
+        let len = encoded_len(&self.writer.actor_id, &plan);
         let mut request = client.loan_slice(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes: {e:?}"))?;
-        encode(&self.actor_id, batch.sequence, batch.policy_version, &batch.transitions, &plan, request.payload_mut());
+        encode(&self.writer, batch.sequence, batch.policy_version, &batch.transitions, &plan, request.payload_mut());
         let pending = request.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
         if pending.number_of_server_connections() == 0 {
             bail!("no replay server is serving {:?}", self.name);
@@ -546,7 +597,7 @@ impl ShmWriter {
                 Ok(false) => tokio::time::sleep(Duration::from_micros(50)).await,
                 Err(e) => {
                     if last_warning.elapsed() > Duration::from_secs(5) {
-                        warn!(actor = %self.actor_id, error = %e, unacked = self.in_flight.len(), "iceoryx2 intake unavailable; retrying");
+                        warn!(writer = %self.writer, error = %e, unacked = self.in_flight.len(), "iceoryx2 intake unavailable; retrying");
                         last_warning = Instant::now();
                     }
                     for f in &mut self.in_flight {
@@ -591,7 +642,21 @@ impl ShmWriter {
                     let mut done = self.in_flight.pop_front().expect("front exists");
                     match ack.error {
                         0 => self.acked_transitions += done.transitions.len() as u64,
-                        1 => tracing::error!(actor = %self.actor_id, sequence = done.sequence, "replay server refused a batch; dropped it"),
+                        1 => tracing::error!(writer = %self.writer, sequence = done.sequence, "replay server refused a batch as malformed; dropped it"),
+                        3 => {
+                            // The server has no record of this incarnation's earlier batches
+                            // (it forgot it): a new incarnation, everything unacknowledged renumbered.
+                            self.in_flight.push_front(done);
+                            let fresh = WriterKey::new(&self.writer.actor_id, crate::client::new_incarnation());
+                            let previous = std::mem::replace(&mut self.writer, fresh);
+                            warn!(from = %previous, to = %self.writer, unacked = self.in_flight.len(), "replay server refused a batch as out of sequence; starting a new incarnation");
+                            for (k, f) in self.in_flight.iter_mut().enumerate() {
+                                f.sequence = k as u64 + 1;
+                                f.pending = None;
+                            }
+                            self.next_sequence = self.in_flight.len() as u64 + 1;
+                            bail!("out of sequence; resending under a new incarnation");
+                        }
                         _ => {
                             // Not stored (e.g. the server is shutting down): resend it first.
                             done.pending = None;
@@ -636,7 +701,7 @@ mod tests {
         let t = shm_transitions(transitions(), || arena.and_then(|a| a.frame()).unwrap_or_else(FrameWriter::heap));
         let plan = plan(&t, arena);
         let mut buf = vec![0u8; encoded_len("shm-actor", &plan)];
-        encode("shm-actor", 42, 7, &t, &plan, &mut buf);
+        encode(&WriterKey::new("shm-actor", 5), 42, 7, &t, &plan, &mut buf);
         (buf, t)
     }
 
@@ -650,7 +715,7 @@ mod tests {
         let (buf, sent) = encoded(Some(&f.arena));
         assert_eq!(buf.len(), HEADER + 16 + padded(f.arena.name().len()) + 3 * (META + SLOT_REF) + SLOT_REF, "4 frames, each an 8-byte slot number");
         let decoded = decode_in(&f, &buf).unwrap();
-        assert_eq!((decoded.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
+        assert_eq!((decoded.writer.actor_id.as_str(), decoded.sequence, decoded.policy_version), ("shm-actor", 42, 7));
         let stored: Vec<Transition> = decoded.records.iter().map(Stored::to_transition).collect();
         assert_eq!(stored, transitions());
         assert!(decoded.records.iter().all(|r| r.depth.in_shared_memory() && r.next_depth.in_shared_memory()), "no frame copied");

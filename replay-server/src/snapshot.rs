@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! magic      8 bytes  "TD3FDRPL"
-//! version    u32      1
+//! version    u32      2 (1 is still read: its writer table, keyed by actor id alone, is dropped)
 //! length     u64      payload bytes
 //! payload    ...      see `encode`
 //! crc32      u32      CRC-32 of everything before it
@@ -19,11 +19,11 @@ use std::path::{Path, PathBuf};
 
 use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, STATE_DIM};
 
-use crate::buffer::{ReplayBuffer, StoredFields};
+use crate::buffer::{ReplayBuffer, StoredFields, WriterKey};
 
 const MAGIC: &[u8; 8] = b"TD3FDRPL";
-/// Snapshot format version this build writes and reads.
-pub const VERSION: u32 = 1;
+/// Snapshot format version this build writes (it also reads 1).
+pub const VERSION: u32 = 2;
 
 /// Why a snapshot could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +55,8 @@ pub struct Counters {
     pub limiter_samples: u64,
     /// Batches sampled in total (imitation included).
     pub samples_total: u64,
+    /// The write-ahead log position the snapshot holds everything up to (0: none).
+    pub wal_lsn: u64,
 }
 
 /// Everything a snapshot holds, taken from the buffer under its lock (cheap: frames are shared,
@@ -65,7 +67,7 @@ pub struct Exported {
     pin_demos: bool,
     inserts_total: u64,
     duplicates_total: u64,
-    writers: Vec<(String, u64)>,
+    writers: Vec<(WriterKey, u64)>,
     frames: Vec<std::sync::Arc<crate::buffer::Frame>>,
     transitions: Vec<crate::buffer::IndexedTransition>,
     counters: Counters,
@@ -109,10 +111,12 @@ pub fn encode(e: &Exported) -> Vec<u8> {
     put_u64(&mut p, counters.limiter_inserts);
     put_u64(&mut p, counters.limiter_samples);
     put_u64(&mut p, counters.samples_total);
+    put_u64(&mut p, counters.wal_lsn);
     put_u32(&mut p, writers.len() as u32);
     for (w, seq) in writers {
-        put_u32(&mut p, w.len() as u32);
-        p.extend_from_slice(w.as_bytes());
+        put_u32(&mut p, w.actor_id.len() as u32);
+        p.extend_from_slice(w.actor_id.as_bytes());
+        put_u64(&mut p, w.incarnation);
         put_u64(&mut p, *seq);
     }
     put_u32(&mut p, frames.len() as u32);
@@ -159,8 +163,8 @@ pub fn decode(bytes: &[u8], capacity: usize, pin_demos: bool) -> Result<(ReplayB
         return Err("not a td3fd replay snapshot (bad magic)".into());
     }
     let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-    if version != VERSION {
-        return Err(format!("snapshot version {version} is not supported (this build reads {VERSION})"));
+    if !(1..=VERSION).contains(&version) {
+        return Err(format!("snapshot version {version} is not supported (this build reads 1 to {VERSION})"));
     }
     let len = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes")) as usize;
     if bytes.len() != 20 + len + 4 {
@@ -175,13 +179,22 @@ pub fn decode(bytes: &[u8], capacity: usize, pin_demos: bool) -> Result<(ReplayB
     let _pinned = r.u8()?;
     let inserts_total = r.u64()?;
     let duplicates_total = r.u64()?;
-    let counters = Counters { limiter_inserts: r.u64()?, limiter_samples: r.u64()?, samples_total: r.u64()? };
+    let mut counters = Counters { limiter_inserts: r.u64()?, limiter_samples: r.u64()?, samples_total: r.u64()?, wal_lsn: 0 };
+    if version >= 2 {
+        counters.wal_lsn = r.u64()?;
+    }
     let n_writers = r.u32()? as usize;
     let mut writers = Vec::with_capacity(n_writers.min(1 << 16));
     for _ in 0..n_writers {
         let n = r.u32()? as usize;
         let name = String::from_utf8(r.take(n)?.to_vec()).map_err(|_| "writer name is not UTF-8".to_string())?;
-        writers.push((name, r.u64()?));
+        let incarnation = if version >= 2 { r.u64()? } else { 0 };
+        let sequence = r.u64()?;
+        // Version 1 keyed writers by actor id alone (time-based sequences): no writer of this
+        // build can continue one of those, so only the preload's entry is kept.
+        if version >= 2 || name == crate::buffer::DEMO_WRITER {
+            writers.push((WriterKey { actor_id: name, incarnation }, sequence));
+        }
     }
     let n_frames = r.u32()? as usize;
     let frames: Vec<Vec<u8>> = (0..n_frames).map(|_| r.take(DEPTH_FRAME_BYTES).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
@@ -258,14 +271,14 @@ fn put_f32(v: &mut Vec<u8>, x: f32) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::buffer::tests::episode;
+    use crate::buffer::tests::{episode, w};
 
     fn filled() -> ReplayBuffer {
         let mut b = ReplayBuffer::new(100, false);
-        b.insert_batch("demonstrations", 1, &episode(1, 30, true));
-        b.insert_batch("actor-1", 1, &episode(2, 20, false));
-        b.insert_batch("actor-1", 2, &episode(3, 10, false));
-        b.insert_batch("actor-1", 2, &episode(3, 10, false));
+        b.insert_batch(&w("demonstrations"), 1, &episode(1, 30, true));
+        b.insert_batch(&w("actor-1"), 1, &episode(2, 20, false));
+        b.insert_batch(&w("actor-1"), 2, &episode(3, 10, false));
+        b.insert_batch(&w("actor-1"), 2, &episode(3, 10, false));
         b
     }
 
@@ -278,12 +291,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.snap");
         let b = filled();
-        let counters = Counters { limiter_inserts: 30, limiter_samples: 7, samples_total: 12 };
+        let counters = Counters { limiter_inserts: 30, limiter_samples: 7, samples_total: 12, wal_lsn: 41 };
         write(&path, &Exported::of(&b, counters)).unwrap();
         let (back, c) = read(&path, 100, false).unwrap();
         assert_eq!(c, counters);
         assert_eq!(contents(&back), contents(&b));
-        assert_eq!(back.acked_sequence("actor-1"), 2);
+        assert_eq!(back.acked_sequence(&w("actor-1")), 2);
         assert_eq!(back.inserts_total(), b.inserts_total());
         assert_eq!(back.duplicates_total(), 1);
         assert_eq!(back.frames_alive(), b.export().0.len(), "shared frames stay shared");

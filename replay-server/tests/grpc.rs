@@ -35,7 +35,7 @@ fn episode(tag: u8, len: usize) -> Vec<Transition> {
 }
 
 fn request(actor: &str, sequence: u64, tag: u8, len: usize) -> v1::InsertRequest {
-    v1::InsertRequest::from(&InsertBatch { actor_id: actor.into(), sequence, policy_version: 1, transitions: episode(tag, len) })
+    v1::InsertRequest::from(&InsertBatch { actor_id: actor.into(), incarnation: 7, sequence, policy_version: 1, transitions: episode(tag, len) })
 }
 
 struct Server {
@@ -78,6 +78,11 @@ impl Server {
 /// until it accepts connections.
 async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::process::Child, std::net::SocketAddr) {
     let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    (spawn_replay_server_at(addr, args, token).await, addr)
+}
+
+/// [`spawn_replay_server`] on a given address (a restart where the writers expect it).
+async fn spawn_replay_server_at(addr: std::net::SocketAddr, args: &[&str], token: Option<&str>) -> std::process::Child {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
     command.args(["--addr", &addr.to_string(), "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
     if let Some(token) = token {
@@ -86,7 +91,7 @@ async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::proces
     let mut child = command.spawn().unwrap();
     for _ in 0..200 {
         if tokio::net::TcpStream::connect(addr).await.is_ok() {
-            return (child, addr);
+            return child;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -147,11 +152,18 @@ async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     shape.transitions[0].next_observation.as_mut().unwrap().depth = bytes::Bytes::from(vec![0u8; 100]);
     let mut nobody = request("actor-1", 2, 2, 3);
     nobody.actor_id.clear();
+    // Finite but not what any real environment gives.
+    let mut huge_reward = request("actor-1", 2, 2, 3);
+    huge_reward.transitions[0].reward = 3e38;
+    let mut huge_state = request("actor-1", 2, 2, 3);
+    huge_state.transitions[2].next_observation.as_mut().unwrap().state[0] = 1e30;
     for (bad, field) in [
         (nan, "transitions[1].observation.state"),
         (wide, "transitions[2].action"),
         (shape, "transitions[0].next_observation.depth"),
         (nobody, "actor_id"),
+        (huge_reward, "transitions[0].reward"),
+        (huge_state, "transitions[2].next_observation.state"),
     ] {
         let status = insert_all(&mut c, vec![bad]).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument);
@@ -165,7 +177,7 @@ async fn malformed_input_is_rejected_naming_the_field_and_changes_nothing() {
     assert_eq!(after.size, before.size);
     assert_eq!(after.inserts_total, before.inserts_total);
     let rejects: u64 = after.rejects.iter().map(|r| r.count).sum();
-    assert_eq!(rejects, 5);
+    assert_eq!(rejects, 7);
     assert!(after.rejects.iter().any(|r| r.reason == "transitions.action"));
     server.stop().await;
 }
@@ -430,4 +442,222 @@ async fn iceoryx2_frames_in_place_survive_a_server_restart() {
     // old one held is free again (its frames were restored from the snapshot).
     assert_eq!(arena.free_slots(), SLOTS - 41);
     second.stop().await;
+}
+
+/// A depth frame carrying `(writer, step)` in its first five bytes, so that every stored
+/// transition names who sent it and which step it was.
+fn tagged_frame(writer: u8, step: u32) -> Vec<u8> {
+    let mut frame = vec![writer.wrapping_mul(29); DEPTH_FRAME_BYTES];
+    frame[0] = writer;
+    frame[1..5].copy_from_slice(&step.to_le_bytes());
+    frame
+}
+
+/// `len` chained steps of `writer` from `start`: step k goes from frame k to frame k + 1.
+fn tagged_steps(writer: u8, start: u32, len: u32) -> Vec<Transition> {
+    (start..start + len)
+        .map(|k| Transition {
+            observation: Observation { depth: tagged_frame(writer, k), state: [0.1; STATE_DIM] },
+            action: [0.5, 0.0, -0.5],
+            reward: -0.1,
+            next_observation: Observation { depth: tagged_frame(writer, k + 1), state: [0.2; STATE_DIM] },
+            terminated: false,
+            truncated: false,
+            is_demo: false,
+        })
+        .collect()
+}
+
+/// `(writer, step)` of every transition in a snapshot file.
+fn tags_in_snapshot(path: &std::path::Path) -> Vec<(u8, u32)> {
+    let (buffer, _) = replay_server::snapshot::read(path, 10_000_000, false).unwrap();
+    buffer.transitions().iter().map(|t| (t.next_observation.depth[0], u32::from_le_bytes(t.next_observation.depth[1..5].try_into().unwrap()))).collect()
+}
+
+/// The acceptance test of durable acks: 4 writers over gRPC and 1 over iceoryx2 stream into a
+/// replay-server process that is `kill -9`ed 10 times at random moments (snapshots every second
+/// in between, so the log is truncated under load too) and restarted each time with the same
+/// arguments. Writers keep every unacknowledged batch and resend it; at the end each has every
+/// batch acknowledged, and the buffer holds each of those transitions exactly once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    let name = format!("td3fd-test/{}/kill-9", std::process::id());
+    let snap_arg = snap.to_str().unwrap().to_string();
+    let args = ["--samples-per-insert", "0", "--buffer-size", "1000000", "--snapshot-interval-s", "1", "--snapshot", &snap_arg, "--iceoryx2", &name];
+    let (mut child, addr) = spawn_replay_server(&args, None).await;
+    let url = format!("http://{addr}");
+    let running = Arc::new(std::sync::atomic::AtomicBool::new(true));
+
+    const STEPS: u32 = 8;
+    let mut grpc_writers = Vec::new();
+    for w in 0..4u8 {
+        let (url, running) = (url.clone(), running.clone());
+        grpc_writers.push(tokio::spawn(async move {
+            let mut writer = replay_server::client::ReplayWriter::new(&url, None, &format!("grpc-{w}")).unwrap();
+            let mut step = 0;
+            while running.load(std::sync::atomic::Ordering::Relaxed) {
+                writer.send(tagged_steps(w, step, STEPS), 1).await;
+                step += STEPS;
+                tokio::time::sleep(Duration::from_millis(3)).await;
+            }
+            writer.flush().await;
+            assert_eq!(writer.acked_transitions(), u64::from(step), "grpc-{w}: every batch acknowledged in the end");
+            (w, step)
+        }));
+    }
+    let shm_writer = {
+        let (name, running) = (name.clone(), running.clone());
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            rt.block_on(async move {
+                let mut writer = replay_server::shm::ShmWriter::new(&name, "shm-0").unwrap();
+                let mut step = 0;
+                while running.load(std::sync::atomic::Ordering::Relaxed) {
+                    writer.send(tagged_steps(4, step, STEPS), 1).await;
+                    step += STEPS;
+                    tokio::time::sleep(Duration::from_millis(3)).await;
+                }
+                writer.flush().await;
+                assert_eq!(writer.acked_transitions(), u64::from(step), "shm-0: every batch acknowledged in the end");
+                (4u8, step)
+            })
+        })
+    };
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for _kill in 0..10 {
+        tokio::time::sleep(Duration::from_millis(rng.gen_range(200..1200))).await;
+        child.kill().unwrap(); // SIGKILL, wherever it is: mid-sync, mid-snapshot, mid-ack
+        child.wait().unwrap();
+        let addr_arg = addr.to_string();
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
+        command.args(["--addr", &addr_arg, "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
+        child = command.spawn().unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    running.store(false, std::sync::atomic::Ordering::Relaxed);
+    let mut sent: Vec<(u8, u32)> = Vec::new();
+    let mut finished = Vec::new();
+    for h in grpc_writers {
+        finished.push(tokio::time::timeout(Duration::from_secs(60), h).await.expect("a gRPC writer finished").unwrap());
+    }
+    finished.push(tokio::task::spawn_blocking(move || shm_writer.join().unwrap()).await.unwrap());
+    for (w, steps) in finished {
+        assert!(steps > 10 * STEPS, "writer {w} sent only {steps} steps");
+        sent.extend((1..=steps).map(|k| (w, k)));
+    }
+
+    // SIGTERM: the final snapshot holds everything.
+    let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    assert!(tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap().success());
+    let mut stored = tags_in_snapshot(&snap);
+    stored.sort_unstable();
+    let before = stored.len();
+    stored.dedup();
+    assert_eq!(before, stored.len(), "{} transitions stored twice", before - stored.len());
+    sent.sort_unstable();
+    let missing: Vec<_> = sent.iter().filter(|t| stored.binary_search(t).is_err()).take(5).collect();
+    assert!(missing.is_empty(), "acknowledged but not stored, e.g. {missing:?}");
+    assert_eq!(stored.len(), sent.len(), "nothing stored that was not sent");
+}
+
+/// Sequence 0, incarnation 0, a gap, a jump ahead and a first batch above 1 are refused, naming
+/// the field or the expected sequence; none is acknowledged and nothing is stored.
+#[tokio::test]
+async fn out_of_sequence_and_zero_ids_are_refused_by_name() {
+    let server = Server::start(open_config()).await;
+    let mut c = server.client(Some(TOKEN)).await;
+    let with = |incarnation: u64, sequence: u64| {
+        let mut r = request("strict", sequence, sequence as u8, 2);
+        r.incarnation = incarnation;
+        r
+    };
+    let e = insert_all(&mut c, vec![with(9, 0)]).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("sequence"), "{e}");
+    let e = insert_all(&mut c, vec![with(0, 1)]).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("incarnation"), "{e}");
+    let e = insert_all(&mut c, vec![with(9, 5)]).await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("starts at sequence 1"), "{e}");
+    let acks = insert_all(&mut c, vec![with(9, 1), with(9, 2)]).await.unwrap();
+    assert_eq!(acks.iter().map(|a| a.acked_sequence).collect::<Vec<_>>(), vec![1, 2]);
+    for bad in [4, u64::MAX] {
+        let e = insert_all(&mut c, vec![with(9, bad)]).await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "sequence {bad}");
+        assert!(e.message().contains("the next is 3"), "{e}");
+    }
+    // After the refusals the real writer goes on where it was.
+    let acks = insert_all(&mut c, vec![with(9, 3)]).await.unwrap();
+    assert_eq!((acks[0].acked_sequence, acks[0].stored, acks[0].duplicate), (3, 2, false));
+    let stats = server.replay.stats();
+    assert_eq!((stats.size, stats.duplicates_total), (6, 0));
+    server.stop().await;
+}
+
+/// Two writer processes under one actor id (a copied `--id`, cloned hosts), and a writer
+/// restarted under its id (whatever its clock says): each is its own incarnation, so no batch of
+/// either is taken for a duplicate of the other's.
+#[tokio::test]
+async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
+    let server = Server::start(open_config()).await;
+    let url = format!("http://{}", server.addr);
+    let mut a = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut b = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    assert_ne!(a.incarnation(), b.incarnation());
+    for k in 0..10 {
+        a.send(tagged_steps(1, k * 4, 4), 1).await;
+        b.send(tagged_steps(2, k * 4, 4), 1).await;
+    }
+    a.flush().await;
+    b.flush().await;
+    drop(a);
+    // The same id again, as after a restart with the clock stepped back: numbering starts at 1
+    // under a fresh incarnation.
+    let mut again = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    for k in 0..5 {
+        again.send(tagged_steps(3, k * 4, 4), 1).await;
+    }
+    again.flush().await;
+    assert_eq!((b.acked_transitions(), again.acked_transitions()), (40, 20));
+    let stats = server.replay.stats();
+    assert_eq!((stats.size, stats.duplicates_total), (100, 0));
+    server.stop().await;
+}
+
+/// The reproduction: 300 transitions acknowledged after the last snapshot, then
+/// `kill -9` and a restart with the same `--snapshot`: all 300 are there (from the log).
+#[tokio::test]
+async fn acks_after_the_last_snapshot_survive_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    let snap_arg = snap.to_str().unwrap();
+    let args = ["--samples-per-insert", "0", "--snapshot-interval-s", "0", "--snapshot", snap_arg];
+    let (mut child, addr) = spawn_replay_server(&args, None).await;
+    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    for k in 0..30 {
+        writer.send(tagged_steps(1, k * 10, 10), 1).await;
+    }
+    writer.flush().await;
+    assert_eq!(writer.acked_transitions(), 300);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!snap.exists(), "no snapshot was written: only the log has them");
+    let mut child = spawn_replay_server_at(addr, &args, None).await;
+    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+    let mut c = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(None).unwrap());
+    let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((stats.size, stats.durability.as_str()), (300, "wal"));
+    // The writer resends nothing twice: it goes on under its incarnation after the restart.
+    writer.send(tagged_steps(1, 300, 10), 1).await;
+    writer.flush().await;
+    let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((stats.size, stats.duplicates_total), (310, 0));
+    child.kill().unwrap();
+    child.wait().unwrap();
 }

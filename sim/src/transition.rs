@@ -19,6 +19,14 @@ pub const STATE_DIM: usize = 6;
 /// Length of the action vector: forward speed, climb rate, yaw rate, each in [-1, 1].
 pub const ACTION_DIM: usize = 3;
 
+/// Largest magnitude a state entry may have. The state is normalised (about [-1, 1] per entry;
+/// a vehicle far outside its workspace reaches a few units): a larger value is not a real
+/// environment's, and one such value would dominate every network input.
+pub const MAX_ABS_STATE: f32 = 100.0;
+/// Largest magnitude a reward may have (the paper's: +10 on success, about ±1 per step; a crash
+/// penalty adds its own few units).
+pub const MAX_ABS_REWARD: f32 = 1000.0;
+
 /// A policy action in [-1, 1]^3 (forward, climb, yaw rate), before mapping to physical units.
 pub type Action = [f32; ACTION_DIM];
 
@@ -35,7 +43,7 @@ impl Observation {
     /// Checks the frame size and that every state entry is finite; `field` prefixes the error.
     pub fn validate(&self, field: &str) -> Result<(), InvalidField> {
         self.validate_depth(field)?;
-        check_finite(&format!("{field}.state"), &self.state)
+        check_state(&format!("{field}.state"), &self.state)
     }
 
     fn validate_depth(&self, field: &str) -> Result<(), InvalidField> {
@@ -87,15 +95,27 @@ pub fn validate_fields(
     terminated: bool,
     truncated: bool,
 ) -> Result<(), InvalidField> {
-    check_finite("observation.state", state)?;
+    check_state("observation.state", state)?;
     check_finite("action", action)?;
     if let Some((i, a)) = action.iter().enumerate().find(|(_, a)| !(-1.0..=1.0).contains(*a)) {
         return Err(InvalidField::new("action", format!("entry {i} is {a}, outside [-1, 1]")));
     }
     check_finite("reward", &[reward])?;
-    check_finite("next_observation.state", next_state)?;
+    if reward.abs() > MAX_ABS_REWARD {
+        return Err(InvalidField::new("reward", format!("{reward} is beyond ±{MAX_ABS_REWARD} (MAX_ABS_REWARD)")));
+    }
+    check_state("next_observation.state", next_state)?;
     if terminated && truncated {
         return Err(InvalidField::new("truncated", "a step cannot be both terminated and truncated"));
+    }
+    Ok(())
+}
+
+/// Finite and within ±[`MAX_ABS_STATE`].
+fn check_state(field: &str, state: &[f32; STATE_DIM]) -> Result<(), InvalidField> {
+    check_finite(field, state)?;
+    if let Some((i, x)) = state.iter().enumerate().find(|(_, x)| x.abs() > MAX_ABS_STATE) {
+        return Err(InvalidField::new(field, format!("entry {i} is {x}, beyond ±{MAX_ABS_STATE} (MAX_ABS_STATE)")));
     }
     Ok(())
 }

@@ -596,6 +596,9 @@ pub(crate) fn status(args: &Status) -> Result<()> {
         }
         (None, _) => println!("evaluation       none yet{}", if s.evaluations_pending > 0 { " (one running)" } else { "" }),
     }
+    if s.skipped_updates > 0 {
+        println!("skipped          {} gradient steps (non-finite loss or gradient; networks left as they were)", s.skipped_updates);
+    }
     println!("actors           {} connected", s.connected_actors);
     for a in &s.actors {
         println!("  {:<24} policy v{:<6} episodes {:<6}", a.actor_id, a.policy_version, a.episodes);
@@ -608,6 +611,13 @@ pub(crate) fn status(args: &Status) -> Result<()> {
             println!("replay           {} of {} transitions ({} demonstrations{pinned}), {:.0} bytes each", r.size, r.capacity, r.demos_held, r.bytes_per_transition);
             println!("  intake         {:.1} inserts/s from {} writers, {} from actors in all, {} duplicates dropped", r.insert_rate, r.connected_writers, r.actor_inserts_total, r.duplicates_total);
             println!("  sampling       {:.1} batches/s, {} in all", r.sample_rate, r.samples_total);
+            let durability = match r.durability.as_str() {
+                "wal" => format!("acks once in the synced write-ahead log (record {}, {} batches in {} syncs)", r.wal_lsn, r.wal_records, r.wal_syncs),
+                "snapshot" => "acks once in memory; a crash loses what came after the last snapshot".to_string(),
+                "memory" => "acks once in memory; no snapshot, nothing survives a restart".to_string(),
+                other => other.to_string(),
+            };
+            println!("  durability     {durability}; {} writer incarnations known", r.writers);
             if let Some(l) = &r.rate_limiter {
                 let ratio = if l.samples_per_insert > 0.0 { format!("{} samples per insert ± {}", l.samples_per_insert, l.error_buffer) } else { "ratio off".to_string() };
                 println!("  rate limiter   min size {}, {ratio}, can sample {}, can insert {}", l.min_size_to_sample, l.can_sample, l.can_insert);
@@ -633,6 +643,8 @@ fn replay_json(r: &v1::ReplayStats) -> serde_json::Value {
         "duplicates_total": r.duplicates_total, "insert_rate": r.insert_rate, "sample_rate": r.sample_rate,
         "bytes_per_transition": r.bytes_per_transition, "connected_writers": r.connected_writers,
         "last_snapshot_unix_ms": r.last_snapshot_unix_ms,
+        "durability": r.durability, "wal_lsn": r.wal_lsn, "wal_records": r.wal_records, "wal_bytes": r.wal_bytes, "wal_syncs": r.wal_syncs,
+        "writers": r.writers,
         "rejects": r.rejects.iter().map(|x| serde_json::json!({"reason": x.reason, "count": x.count})).collect::<Vec<_>>(),
     })
 }
@@ -647,7 +659,7 @@ fn status_json(s: &v1::LearnerStatus) -> serde_json::Value {
         "episodes": {"window": e.window, "episodes": e.episodes, "success_rate": e.success_rate, "crash_rate": e.crash_rate,
                      "timeout_rate": e.timeout_rate, "mean_reward": e.mean_reward, "episodes_total": e.episodes_total},
         "last_evaluation": s.last_evaluation.as_ref().map(evaluation_json), "best_evaluation": s.best_evaluation.as_ref().map(evaluation_json),
-        "evaluations": s.evaluations, "evaluations_pending": s.evaluations_pending,
+        "evaluations": s.evaluations, "evaluations_pending": s.evaluations_pending, "skipped_updates": s.skipped_updates,
         "actors": s.actors.iter().map(|a| serde_json::json!({"actor_id": a.actor_id, "policy_version": a.policy_version, "episodes": a.episodes, "last_seen_unix_ms": a.last_seen_unix_ms})).collect::<Vec<_>>(),
     })
 }

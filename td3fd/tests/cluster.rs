@@ -142,3 +142,64 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     sigterm(&mut survivor);
     drop(restarted);
 }
+
+/// Durable acks end to end: the replay server (write-ahead log beside its snapshot) is `kill -9`ed
+/// three times while a learner trains and two gRPC actors and one iceoryx2 actor stream into
+/// it, and restarted each time with the same arguments. After every restart the learner trains
+/// on; at the end every transition an actor saw acknowledged is counted by the replay server
+/// exactly once (nothing acknowledged lost, nothing resent stored twice).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_goes_on_across_replay_server_kill_9s_and_no_ack_is_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name).display().to_string();
+    let status = Command::new(TD3FD).args(["record-demos", "--episodes", "2", "--out", &d("demos.safetensors")]).status().unwrap();
+    assert!(status.success());
+    let (replay_port, learner_port) = (free_port(), free_port());
+    let replay_url = format!("http://127.0.0.1:{replay_port}");
+    let learner_url = format!("http://127.0.0.1:{learner_port}");
+    let shm = format!("td3fd-test/{}/kill-replay", std::process::id());
+    let replay_addr = format!("127.0.0.1:{replay_port}");
+    let (demos, snapshot) = (d("demos.safetensors"), d("replay.snap"));
+    let replay_args = [
+        "replay-server", "--addr", &replay_addr, "--metrics-addr", "", "--demos", &demos, "--iceoryx2", &shm, "--min-size-to-sample", "32",
+        "--snapshot", &snapshot, "--snapshot-interval-s", "2", "--samples-per-insert", "0",
+    ];
+    let mut replay = spawn(&replay_args, &dir.path().join("replay-0.log"));
+    let learner_addr = format!("127.0.0.1:{learner_port}");
+    let run_dir = d("run");
+    let learner_args = [
+        "learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir,
+        "--set", "imitation_updates=20", "--set", "batch_size=32", "--set", "policy_broadcast_interval=5",
+        "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10", "--set", "eval_interval=0",
+    ];
+    let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
+    wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
+    let actor = |id: &str, transport: &str| -> Proc {
+        spawn(
+            &["actor", "--id", id, "--replay", &replay_url, "--learner", &learner_url, "--transport", transport, "--iceoryx2-service", &shm, "--envs", "2", "--batch-transitions", "16"],
+            &dir.path().join(format!("{id}.log")),
+        )
+    };
+    let mut actors = vec![actor("grpc-a", "grpc"), actor("grpc-b", "grpc"), actor("shm-a", "iceoryx2")];
+    wait_for(&learner_url, "env steps from the actors", |s| s.env_steps > 100).await;
+
+    for kill in 1..=3 {
+        let before = wait_for(&learner_url, "the learner to train", |_| true).await;
+        replay.0.kill().unwrap(); // SIGKILL
+        replay.0.wait().unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        replay = spawn(&replay_args, &dir.path().join(format!("replay-{kill}.log")));
+        wait_for(&learner_url, "training to go on after the replay server came back", |s| s.update_step > before.update_step + 30 && s.env_steps > before.env_steps).await;
+    }
+
+    let mut acked = 0;
+    for a in &mut actors {
+        let summary: serde_json::Value = serde_json::from_str(sigterm(a).trim()).unwrap();
+        assert_eq!(summary["unacked_batches"], 0, "{summary}");
+        acked += summary["acked_transitions"].as_u64().unwrap();
+    }
+    let stats = replay_stats(&replay_url).await;
+    assert_eq!(stats.durability, "wal");
+    assert_eq!(stats.actor_inserts_total, acked, "the replay server counts exactly what the actors saw acknowledged, across 3 kills");
+    assert_eq!(stats.size, acked + stats.demos_held, "and holds each of those transitions once");
+}

@@ -1,0 +1,719 @@
+//! The write-ahead log that makes an acknowledgement durable (`--durability wal`, the default).
+//!
+//! A batch is acknowledged only once its record is in the log and the log is synced. One thread
+//! owns the log file and commits in groups: it takes every record that arrived while the last
+//! `fdatasync` ran, writes them with one `write`, syncs once, and only then hands each record on
+//! (in log order) to be stored and acknowledged. Under load one sync covers many batches, so
+//! throughput is bounded by the disk's bandwidth rather than its sync latency.
+//!
+//! Recovery is the latest snapshot plus every record after the log position the snapshot covers
+//! ([`Recovered`]); a snapshot lets the segments it covers go ([`Wal::truncate_through`]).
+//!
+//! ```text
+//! directory  := segment*              named <first LSN, 20 digits>.wal
+//! segment    := record*
+//! record     := length u32 · crc32 u32 (of lsn and body) · lsn u64 · body (length − 8 bytes)
+//! ```
+//!
+//! LSNs (log sequence numbers) start at 1 and increase by one per record, across segments. A
+//! record cut by a crash can only be the last one of the last segment (it was never synced, so
+//! never acknowledged): recovery detects it by its length or checksum and cuts it off. Damage
+//! anywhere else is an error that names the file and offset; the log is never misread.
+//!
+//! The body is opaque here; [`crate::core`] encodes batches into it ([`encode_batch`]).
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use sim::{DEPTH_FRAME_BYTES, STATE_DIM};
+use tracing::{info, warn};
+
+use crate::buffer::{FrameMaker, Stored, WriterKey};
+
+/// Largest record body accepted when reading a log (a batch of 1024 transitions with two
+/// incompressible frames each is ≈ 16.5 MB).
+pub const MAX_RECORD_BYTES: usize = 32 << 20;
+/// Most bytes one group commit writes before syncing (a group larger than this is split).
+const MAX_GROUP_BYTES: usize = 64 << 20;
+const RECORD_HEADER: usize = 4 + 4;
+const SEGMENT_SUFFIX: &str = "wal";
+
+/// Why the log could not be read or written.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum WalError {
+    /// The file system refused.
+    #[error("write-ahead log {path}: {message}")]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The cause.
+        message: String,
+    },
+    /// A record is damaged where a crash cannot have left it.
+    #[error("write-ahead log {path}: {message}")]
+    Corrupt {
+        /// The segment.
+        path: PathBuf,
+        /// What is wrong and where.
+        message: String,
+    },
+}
+
+fn io_error(path: &Path, e: &std::io::Error) -> WalError {
+    WalError::Io { path: path.to_owned(), message: e.to_string() }
+}
+
+fn segment_path(dir: &Path, first_lsn: u64) -> PathBuf {
+    dir.join(format!("{first_lsn:020}.{SEGMENT_SUFFIX}"))
+}
+
+/// The segments of `dir` by first LSN, oldest first.
+fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>, WalError> {
+    let mut out = Vec::new();
+    let entries = std::fs::read_dir(dir).map_err(|e| io_error(dir, &e))?;
+    for entry in entries {
+        let path = entry.map_err(|e| io_error(dir, &e))?.path();
+        if path.extension().and_then(|e| e.to_str()) != Some(SEGMENT_SUFFIX) {
+            continue;
+        }
+        let first = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<u64>().ok());
+        match first {
+            Some(first) if first > 0 => out.push((first, path)),
+            _ => warn!(path = %path.display(), "not a log segment name; ignored"),
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+fn sync_dir(dir: &Path) -> Result<(), WalError> {
+    File::open(dir).and_then(|d| d.sync_all()).map_err(|e| io_error(dir, &e))
+}
+
+/// What [`Wal::open`] found in the log.
+#[derive(Debug, Default)]
+pub struct Recovered {
+    /// Records after the position the caller's snapshot covers, in LSN order: (LSN, body).
+    pub records: Vec<(u64, Vec<u8>)>,
+    /// Bytes cut from a torn tail (0 when the log ended cleanly).
+    pub torn_bytes: u64,
+    /// The LSN the next record gets.
+    pub next_lsn: u64,
+}
+
+/// Reads every record of `dir` after `covered_lsn`, cutting a torn tail off the last segment.
+fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
+    let segments = segments(dir)?;
+    let mut recovered = Recovered { next_lsn: covered_lsn + 1, ..Default::default() };
+    let mut expected: Option<u64> = None;
+    let last = segments.len().saturating_sub(1);
+    for (k, (first, path)) in segments.iter().enumerate() {
+        if let Some(e) = expected
+            && *first != e
+        {
+            return Err(WalError::Corrupt { path: path.clone(), message: format!("segment starts at LSN {first}, the one before ended at {}", e - 1) });
+        }
+        let file = File::open(path).map_err(|e| io_error(path, &e))?;
+        let len = file.metadata().map_err(|e| io_error(path, &e))?.len();
+        let mut reader = BufReader::with_capacity(1 << 20, file);
+        let mut offset = 0u64;
+        let mut lsn = *first;
+        loop {
+            match read_record(&mut reader, len - offset) {
+                Ok(None) => break,
+                Ok(Some((record_lsn, body, size))) => {
+                    if record_lsn != lsn {
+                        return Err(WalError::Corrupt { path: path.clone(), message: format!("record at offset {offset} has LSN {record_lsn}, expected {lsn}") });
+                    }
+                    if lsn > covered_lsn {
+                        recovered.records.push((lsn, body));
+                    }
+                    offset += size;
+                    lsn += 1;
+                }
+                Err(damage) if k == last => {
+                    // A record the crash cut: never synced, so never acknowledged.
+                    warn!(path = %path.display(), offset, bytes = len - offset, %damage, "cutting the torn tail of the write-ahead log");
+                    let f = OpenOptions::new().write(true).open(path).map_err(|e| io_error(path, &e))?;
+                    f.set_len(offset).and_then(|()| f.sync_all()).map_err(|e| io_error(path, &e))?;
+                    recovered.torn_bytes = len - offset;
+                    break;
+                }
+                Err(damage) => {
+                    return Err(WalError::Corrupt { path: path.clone(), message: format!("record at offset {offset}: {damage} (not the last segment, so not a torn tail)") });
+                }
+            }
+        }
+        expected = Some(lsn);
+        recovered.next_lsn = recovered.next_lsn.max(lsn);
+    }
+    if let Some((first, path)) = segments.first()
+        && *first > covered_lsn + 1
+    {
+        return Err(WalError::Corrupt { path: path.clone(), message: format!("the log starts at LSN {first}, but the snapshot covers only up to {covered_lsn}: records {}..{first} are missing", covered_lsn + 1) });
+    }
+    Ok(recovered)
+}
+
+/// One record from `reader`, `remaining` bytes before the end of the file: `Ok(None)` at a clean
+/// end, `Err` for a cut or damaged record.
+fn read_record(reader: &mut impl Read, remaining: u64) -> Result<Option<(u64, Vec<u8>, u64)>, String> {
+    if remaining == 0 {
+        return Ok(None);
+    }
+    if remaining < RECORD_HEADER as u64 + 8 {
+        return Err(format!("{remaining} bytes, less than a record header"));
+    }
+    let mut header = [0u8; RECORD_HEADER];
+    reader.read_exact(&mut header).map_err(|e| e.to_string())?;
+    let length = u32::from_le_bytes(header[..4].try_into().expect("4 bytes")) as usize;
+    let crc = u32::from_le_bytes(header[4..].try_into().expect("4 bytes"));
+    if !(8..=MAX_RECORD_BYTES + 8).contains(&length) {
+        return Err(format!("record length {length} is out of bounds"));
+    }
+    if (length + RECORD_HEADER) as u64 > remaining {
+        return Err(format!("record of {length} bytes, {} left in the file", remaining - RECORD_HEADER as u64));
+    }
+    let mut data = vec![0u8; length];
+    reader.read_exact(&mut data).map_err(|e| e.to_string())?;
+    if crc32fast::hash(&data) != crc {
+        return Err("checksum mismatch".into());
+    }
+    let lsn = u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
+    data.drain(..8);
+    Ok(Some((lsn, data, (length + RECORD_HEADER) as u64)))
+}
+
+/// A record handed to the log: its body, and what to do with it once it is durable.
+struct Append<T> {
+    body: Vec<u8>,
+    item: T,
+}
+
+enum Command<T> {
+    Append(Append<T>),
+    /// Start a new segment; answers the LSN it starts at.
+    Rotate(tokio::sync::oneshot::Sender<Result<u64, WalError>>),
+    /// Remove every segment whose records all lie at or below the LSN.
+    Truncate(u64, tokio::sync::oneshot::Sender<Result<usize, WalError>>),
+}
+
+/// Called on the log thread for each record, in LSN order: `Ok(lsn)` once the record is synced,
+/// `Err` when it could not be written (then nothing after it is written either).
+pub type OnDurable<T> = Box<dyn FnMut(Result<u64, WalError>, T) + Send>;
+
+/// Counters of the log, for stats and metrics.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct WalStats {
+    /// Records written.
+    pub records: u64,
+    /// Bytes written (headers included).
+    pub bytes: u64,
+    /// Syncs (group commits).
+    pub syncs: u64,
+    /// Seconds spent in sync calls.
+    pub sync_seconds: f64,
+}
+
+/// The log: a writer thread with group commit.
+pub struct Wal<T: Send + 'static> {
+    dir: PathBuf,
+    commands: mpsc::Sender<Command<T>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    stats: Arc<Mutex<WalStats>>,
+    failed: Arc<Mutex<Option<WalError>>>,
+}
+
+impl<T: Send + 'static> std::fmt::Debug for Wal<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Wal").field("dir", &self.dir).finish_non_exhaustive()
+    }
+}
+
+impl<T: Send + 'static> Wal<T> {
+    /// Opens (creating) the log in `dir`: returns the records after `covered_lsn` (what the
+    /// caller's snapshot does not hold) and a log that appends from the next LSN on, in a new
+    /// segment. `on_durable` runs on the log thread for every appended record, in order.
+    pub fn open(dir: &Path, covered_lsn: u64, on_durable: OnDurable<T>) -> Result<(Wal<T>, Recovered), WalError> {
+        std::fs::create_dir_all(dir).map_err(|e| io_error(dir, &e))?;
+        let recovered = recover(dir, covered_lsn)?;
+        let next_lsn = recovered.next_lsn;
+        let path = segment_path(dir, next_lsn);
+        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| io_error(&path, &e))?;
+        sync_dir(dir)?;
+        let (commands, rx) = mpsc::channel();
+        let stats = Arc::new(Mutex::new(WalStats::default()));
+        let failed = Arc::new(Mutex::new(None));
+        let mut writer = LogWriter { dir: dir.to_owned(), file, path, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
+        let thread = std::thread::Builder::new()
+            .name("replay-wal".into())
+            .spawn(move || writer.run(&rx))
+            .map_err(|e| io_error(dir, &e))?;
+        info!(dir = %dir.display(), replayed = recovered.records.len(), next_lsn, "write-ahead log open");
+        Ok((Wal { dir: dir.to_owned(), commands, thread: Some(thread), stats, failed }, recovered))
+    }
+
+    /// The log directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Queues a record; `on_durable` gets `item` once it is synced. Never blocks.
+    pub fn append(&self, body: Vec<u8>, item: T) -> Result<(), WalError> {
+        if let Some(e) = self.failure() {
+            return Err(e);
+        }
+        self.commands.send(Command::Append(Append { body, item })).map_err(|_| WalError::Io { path: self.dir.clone(), message: "the log thread has stopped".into() })
+    }
+
+    /// The error that stopped the log, if one did (every append fails after it).
+    pub fn failure(&self) -> Option<WalError> {
+        self.failed.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
+    }
+
+    /// Starts a new segment once everything queued before is durable and handed on; returns its
+    /// first LSN (every record below it has gone through `on_durable`).
+    pub async fn rotate(&self) -> Result<u64, WalError> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.commands.send(Command::Rotate(tx)).map_err(|_| self.stopped())?;
+        rx.await.map_err(|_| self.stopped())?
+    }
+
+    /// Removes the segments a snapshot covering LSNs up to `lsn` makes unnecessary; returns how
+    /// many went.
+    pub async fn truncate_through(&self, lsn: u64) -> Result<usize, WalError> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.commands.send(Command::Truncate(lsn, tx)).map_err(|_| self.stopped())?;
+        rx.await.map_err(|_| self.stopped())?
+    }
+
+    fn stopped(&self) -> WalError {
+        WalError::Io { path: self.dir.clone(), message: "the log thread has stopped".into() }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> WalStats {
+        *self.stats.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+}
+
+impl<T: Send + 'static> Drop for Wal<T> {
+    fn drop(&mut self) {
+        // Closing the channel ends the thread after it has committed what was queued.
+        let (tx, _) = mpsc::channel();
+        drop(std::mem::replace(&mut self.commands, tx));
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+struct LogWriter<T> {
+    dir: PathBuf,
+    file: File,
+    path: PathBuf,
+    next_lsn: u64,
+    segment_first: u64,
+    on_durable: OnDurable<T>,
+    stats: Arc<Mutex<WalStats>>,
+    failed: Arc<Mutex<Option<WalError>>>,
+}
+
+impl<T> LogWriter<T> {
+    fn run(&mut self, rx: &mpsc::Receiver<Command<T>>) {
+        let mut group: Vec<Append<T>> = Vec::new();
+        let mut bytes = Vec::with_capacity(1 << 20);
+        while let Ok(first) = rx.recv() {
+            let mut next = Some(first);
+            // Everything that arrived while the last sync ran joins this group.
+            loop {
+                let command = match next.take() {
+                    Some(c) => c,
+                    None => match rx.try_recv() {
+                        Ok(c) => c,
+                        Err(_) => break,
+                    },
+                };
+                match command {
+                    Command::Append(a) => {
+                        group.push(a);
+                        if group.iter().map(|a| a.body.len()).sum::<usize>() >= MAX_GROUP_BYTES {
+                            self.commit(&mut group, &mut bytes);
+                        }
+                    }
+                    Command::Rotate(answer) => {
+                        self.commit(&mut group, &mut bytes);
+                        let _ = answer.send(self.rotate());
+                    }
+                    Command::Truncate(lsn, answer) => {
+                        self.commit(&mut group, &mut bytes);
+                        let _ = answer.send(self.truncate(lsn));
+                    }
+                }
+            }
+            self.commit(&mut group, &mut bytes);
+        }
+    }
+
+    fn failure(&self) -> Option<WalError> {
+        self.failed.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
+    }
+
+    /// Writes and syncs `group`, then hands each record on in order.
+    fn commit(&mut self, group: &mut Vec<Append<T>>, bytes: &mut Vec<u8>) {
+        if group.is_empty() {
+            return;
+        }
+        let first_lsn = self.next_lsn;
+        let result = match self.failure() {
+            Some(e) => Err(e),
+            None => {
+                bytes.clear();
+                for (k, a) in group.iter().enumerate() {
+                    let lsn = first_lsn + k as u64;
+                    let length = (a.body.len() + 8) as u32;
+                    let mut hasher = crc32fast::Hasher::new();
+                    hasher.update(&lsn.to_le_bytes());
+                    hasher.update(&a.body);
+                    bytes.extend_from_slice(&length.to_le_bytes());
+                    bytes.extend_from_slice(&hasher.finalize().to_le_bytes());
+                    bytes.extend_from_slice(&lsn.to_le_bytes());
+                    bytes.extend_from_slice(&a.body);
+                }
+                let started = Instant::now();
+                let written = self.file.write_all(bytes).and_then(|()| self.file.sync_data());
+                let mut stats = self.stats.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                stats.sync_seconds += started.elapsed().as_secs_f64();
+                match written {
+                    Ok(()) => {
+                        stats.records += group.len() as u64;
+                        stats.bytes += bytes.len() as u64;
+                        stats.syncs += 1;
+                        self.next_lsn += group.len() as u64;
+                        Ok(())
+                    }
+                    Err(e) => {
+                        let e = io_error(&self.path, &e);
+                        tracing::error!(error = %e, "write-ahead log write failed; no further batch is acknowledged");
+                        *self.failed.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(e.clone());
+                        Err(e)
+                    }
+                }
+            }
+        };
+        for (k, a) in group.drain(..).enumerate() {
+            (self.on_durable)(result.clone().map(|()| first_lsn + k as u64), a.item);
+        }
+    }
+
+    fn rotate(&mut self) -> Result<u64, WalError> {
+        if let Some(e) = self.failure() {
+            return Err(e);
+        }
+        if self.next_lsn == self.segment_first {
+            return Ok(self.next_lsn); // the current segment is empty: it is the new one
+        }
+        let path = segment_path(&self.dir, self.next_lsn);
+        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| io_error(&path, &e))?;
+        sync_dir(&self.dir)?;
+        self.file = file;
+        self.path = path;
+        self.segment_first = self.next_lsn;
+        Ok(self.next_lsn)
+    }
+
+    fn truncate(&mut self, lsn: u64) -> Result<usize, WalError> {
+        let segments = segments(&self.dir)?;
+        let mut removed = 0;
+        for pair in segments.windows(2) {
+            let ((_, path), (next_first, _)) = (&pair[0], &pair[1]);
+            // This segment ends at next_first − 1.
+            if *next_first <= lsn + 1 {
+                std::fs::remove_file(path).map_err(|e| io_error(path, &e))?;
+                removed += 1;
+            }
+        }
+        if removed > 0 {
+            sync_dir(&self.dir)?;
+        }
+        Ok(removed)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Batch records
+// ---------------------------------------------------------------------------------------------
+
+const KIND_BATCH: u8 = 1;
+const F_TERMINATED: u8 = 1;
+const F_TRUNCATED: u8 = 2;
+const F_DEMO: u8 = 4;
+/// s is the previous record's s' (the frame is not repeated).
+const F_CHAINED: u8 = 8;
+
+/// A batch as the log holds it: the writer, its sequence and the records.
+#[derive(Debug)]
+pub(crate) struct LoggedBatch {
+    /// Who sent it.
+    pub writer: WriterKey,
+    /// Its sequence within the writer's incarnation.
+    pub sequence: u64,
+    /// The transitions, frames shared as they were when logged.
+    pub records: Vec<Stored>,
+}
+
+/// The log body of a batch. Frames are LZ4-compressed (depth images compress several-fold) and a
+/// frame shared by consecutive records is written once.
+pub(crate) fn encode_batch(writer: &WriterKey, sequence: u64, records: &[Stored]) -> Vec<u8> {
+    let id = writer.actor_id.as_bytes();
+    let mut out = Vec::with_capacity(64 + records.len() * (DEPTH_FRAME_BYTES / 2));
+    out.push(KIND_BATCH);
+    out.extend_from_slice(&writer.incarnation.to_le_bytes());
+    out.extend_from_slice(&sequence.to_le_bytes());
+    out.extend_from_slice(&(id.len() as u16).to_le_bytes());
+    out.extend_from_slice(id);
+    out.extend_from_slice(&(records.len() as u32).to_le_bytes());
+    let mut previous: Option<&Stored> = None;
+    for s in records {
+        let chained = previous.is_some_and(|p| Arc::ptr_eq(&p.next_depth, &s.depth));
+        let flags = u8::from(s.terminated) * F_TERMINATED | u8::from(s.truncated) * F_TRUNCATED | u8::from(s.is_demo) * F_DEMO | u8::from(chained) * F_CHAINED;
+        out.push(flags);
+        for x in s.state.iter().chain(&s.action).chain(std::iter::once(&s.reward)).chain(&s.next_state) {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+        if !chained {
+            put_frame(&mut out, s.depth.bytes());
+        }
+        put_frame(&mut out, s.next_depth.bytes());
+        previous = Some(s);
+    }
+    out
+}
+
+fn put_frame(out: &mut Vec<u8>, frame: &[u8]) {
+    let compressed = lz4_flex::block::compress(frame);
+    out.extend_from_slice(&(compressed.len() as u32).to_le_bytes());
+    out.extend_from_slice(&compressed);
+}
+
+/// Parses a batch body written by [`encode_batch`]; frames are made with `frames`. Every field is
+/// checked: a body that does not parse whole is an error, never a partial batch.
+pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBatch, String> {
+    let mut r = Cursor { bytes: body, at: 0 };
+    if r.u8()? != KIND_BATCH {
+        return Err("unknown record kind".into());
+    }
+    let incarnation = r.u64()?;
+    let sequence = r.u64()?;
+    let id_len = u16::from_le_bytes(r.take(2)?.try_into().expect("2 bytes")) as usize;
+    let actor_id = std::str::from_utf8(r.take(id_len)?).map_err(|_| "actor id is not UTF-8".to_string())?.to_owned();
+    proto::convert::validate_actor_id(&actor_id).map_err(|e| e.to_string())?;
+    let n = r.u32()? as usize;
+    if n > proto::domain::MAX_TRANSITIONS_PER_INSERT.max(1 << 16) {
+        return Err(format!("{n} transitions in one record"));
+    }
+    let mut records: Vec<Stored> = Vec::with_capacity(n);
+    let mut scratch = vec![0u8; DEPTH_FRAME_BYTES];
+    for k in 0..n {
+        let flags = r.u8()?;
+        if flags & !(F_TERMINATED | F_TRUNCATED | F_DEMO | F_CHAINED) != 0 {
+            return Err(format!("transition {k}: unknown flags {flags:#x}"));
+        }
+        let mut floats = [0f32; 2 * STATE_DIM + sim::ACTION_DIM + 1];
+        for f in &mut floats {
+            *f = f32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
+        }
+        if !floats.iter().all(|f| f.is_finite()) {
+            return Err(format!("transition {k}: a value is not finite"));
+        }
+        let depth = if flags & F_CHAINED != 0 {
+            records.last().ok_or_else(|| format!("transition {k}: chained to no previous transition"))?.next_depth.clone()
+        } else {
+            frames.frame(r.frame(&mut scratch)?)
+        };
+        let next_depth = frames.frame(r.frame(&mut scratch)?);
+        records.push(Stored {
+            depth,
+            state: floats[..STATE_DIM].try_into().expect("sized"),
+            action: floats[STATE_DIM..STATE_DIM + sim::ACTION_DIM].try_into().expect("sized"),
+            reward: floats[STATE_DIM + sim::ACTION_DIM],
+            next_depth,
+            next_state: floats[STATE_DIM + sim::ACTION_DIM + 1..].try_into().expect("sized"),
+            terminated: flags & F_TERMINATED != 0,
+            truncated: flags & F_TRUNCATED != 0,
+            is_demo: flags & F_DEMO != 0,
+        });
+    }
+    if r.at != body.len() {
+        return Err(format!("{} bytes after the last transition", body.len() - r.at));
+    }
+    Ok(LoggedBatch { writer: WriterKey { actor_id, incarnation }, sequence, records })
+}
+
+struct Cursor<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Cursor<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or("record ends early")?;
+        let s = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8, String> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+    }
+    /// One compressed frame, decompressed into `scratch`.
+    fn frame<'s>(&mut self, scratch: &'s mut [u8]) -> Result<&'s [u8], String> {
+        let len = self.u32()? as usize;
+        let compressed = self.take(len)?;
+        let n = lz4_flex::block::decompress_into(compressed, scratch).map_err(|e| format!("depth frame does not decompress: {e}"))?;
+        if n != DEPTH_FRAME_BYTES {
+            return Err(format!("depth frame of {n} bytes, expected {DEPTH_FRAME_BYTES}"));
+        }
+        Ok(&scratch[..n])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::mpsc::{Receiver, channel};
+
+    use super::*;
+
+    fn open(dir: &Path, covered: u64) -> (Wal<u32>, Recovered, Receiver<(Result<u64, WalError>, u32)>) {
+        let (tx, rx) = channel();
+        let (wal, recovered) = Wal::open(dir, covered, Box::new(move |r, item| tx.send((r, item)).unwrap())).unwrap();
+        (wal, recovered, rx)
+    }
+
+    fn body(k: u32) -> Vec<u8> {
+        format!("record {k} ").repeat(k as usize + 1).into_bytes()
+    }
+
+    #[test]
+    fn records_come_back_in_order_after_a_reopen() {
+        let dir = tempfile::tempdir().unwrap();
+        let (wal, recovered, rx) = open(dir.path(), 0);
+        assert!(recovered.records.is_empty());
+        for k in 0..50 {
+            wal.append(body(k), k).unwrap();
+        }
+        let lsns: Vec<(u64, u32)> = (0..50).map(|_| rx.recv().unwrap()).map(|(r, k)| (r.unwrap(), k)).collect();
+        assert_eq!(lsns, (0..50).map(|k| (u64::from(k) + 1, k)).collect::<Vec<_>>(), "handed on in order, LSNs from 1");
+        assert!(wal.stats().syncs <= 50);
+        drop(wal);
+        let (_wal, recovered, _) = open(dir.path(), 20);
+        assert_eq!(recovered.records.len(), 30, "only what the snapshot (LSN 20) does not cover");
+        assert_eq!(recovered.records[0], (21, body(20)));
+        assert_eq!(recovered.next_lsn, 51);
+    }
+
+    #[tokio::test]
+    async fn a_torn_tail_is_cut_and_everything_before_it_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let (wal, _, rx) = open(dir.path(), 0);
+        for k in 0..5 {
+            wal.append(body(k), k).unwrap();
+            rx.recv().unwrap().0.unwrap();
+        }
+        drop(wal);
+        let (_, path) = segments(dir.path()).unwrap().pop().unwrap();
+        let full = std::fs::read(&path).unwrap();
+        // Every cut point inside the last record, and a flipped byte in it.
+        let last_start = full.len() - (RECORD_HEADER + 8 + body(4).len());
+        for cut in [last_start + 1, last_start + 7, last_start + 12, full.len() - 1] {
+            std::fs::write(&path, &full[..cut]).unwrap();
+            let (wal, recovered, _) = open(dir.path(), 0);
+            assert_eq!(recovered.records.iter().map(|r| r.0).collect::<Vec<_>>(), vec![1, 2, 3, 4], "cut at {cut}");
+            assert_eq!(recovered.torn_bytes, (cut - last_start) as u64);
+            drop(wal);
+            for (_, p) in segments(dir.path()).unwrap().into_iter().skip(1) {
+                std::fs::remove_file(p).unwrap();
+            }
+        }
+        let mut flipped = full.clone();
+        flipped[last_start + RECORD_HEADER + 10] ^= 1;
+        std::fs::write(&path, &flipped).unwrap();
+        let (_, recovered, _) = open(dir.path(), 0);
+        assert_eq!(recovered.records.len(), 4, "a damaged last record is cut, not misread");
+    }
+
+    #[tokio::test]
+    async fn damage_before_the_tail_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let (wal, _, rx) = open(dir.path(), 0);
+        wal.append(body(1), 1).unwrap();
+        rx.recv().unwrap().0.unwrap();
+        let second = wal.rotate().await.unwrap();
+        assert_eq!(second, 2);
+        wal.append(body(2), 2).unwrap();
+        rx.recv().unwrap().0.unwrap();
+        drop(wal);
+        let first = segment_path(dir.path(), 1);
+        let mut bytes = std::fs::read(&first).unwrap();
+        bytes[RECORD_HEADER + 9] ^= 0x80;
+        std::fs::write(&first, &bytes).unwrap();
+        let (tx, _rx) = channel();
+        let e = Wal::<u32>::open(dir.path(), 0, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
+        assert!(e.to_string().contains("00000000000000000001.wal") && e.to_string().contains("checksum"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn truncation_removes_only_covered_segments() {
+        let dir = tempfile::tempdir().unwrap();
+        let (wal, _, rx) = open(dir.path(), 0);
+        for k in 0..3 {
+            wal.append(body(k), k).unwrap();
+        }
+        for _ in 0..3 {
+            rx.recv().unwrap().0.unwrap();
+        }
+        assert_eq!(wal.rotate().await.unwrap(), 4);
+        wal.append(body(3), 3).unwrap();
+        rx.recv().unwrap().0.unwrap();
+        assert_eq!(wal.truncate_through(2).await.unwrap(), 0, "LSN 3 is not covered yet");
+        assert_eq!(wal.truncate_through(3).await.unwrap(), 1);
+        drop(wal);
+        let (_, recovered, _) = open(dir.path(), 3);
+        assert_eq!(recovered.records.iter().map(|r| r.0).collect::<Vec<_>>(), vec![4]);
+        let (_, path) = segments(dir.path()).unwrap().remove(0);
+        std::fs::remove_file(path).unwrap();
+        let (tx, _rx) = channel();
+        let e = Wal::<u32>::open(dir.path(), 0, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
+        assert!(e.to_string().contains("missing"), "a snapshot older than the log is refused: {e}");
+    }
+
+    #[test]
+    fn batches_round_trip_with_frames_shared() {
+        let mut buffer = crate::buffer::ReplayBuffer::new(100, false);
+        let maker = buffer.frame_maker();
+        let transitions = crate::buffer::tests::episode(7, 6, false);
+        let views: Vec<_> = transitions.iter().map(proto::convert::CheckedTransition::of).collect();
+        let records = maker.records(&views);
+        let key = WriterKey { actor_id: "actor-1".into(), incarnation: 0xfeed };
+        let body = encode_batch(&key, 9, &records);
+        assert!(body.len() < 6 * DEPTH_FRAME_BYTES, "frames are compressed and shared frames written once ({} bytes)", body.len());
+        let back = decode_batch(&body, &maker).unwrap();
+        assert_eq!((&back.writer, back.sequence), (&key, 9));
+        assert!(back.records.windows(2).all(|w| Arc::ptr_eq(&w[0].next_depth, &w[1].depth)));
+        buffer.insert_prepared(&back.writer, back.sequence, back.records);
+        let stored: Vec<_> = buffer.export().1.iter().map(|(_, _, s)| s.to_transition()).collect();
+        assert_eq!(stored, transitions);
+        for cut in [0, 1, 10, body.len() / 2, body.len() - 1] {
+            assert!(decode_batch(&body[..cut], &maker).is_err(), "a cut body ({cut} bytes) is refused");
+        }
+    }
+}

@@ -51,7 +51,7 @@ fn rendered_frames(n: usize) -> Vec<Vec<u8>> {
 
 /// The observation of step `k`: a fresh copy of a rendered frame, as the simulator's step returns.
 fn observation(frames: &[Vec<u8>], k: u64) -> Observation {
-    Observation { depth: frames[k as usize % frames.len()].clone(), state: [k as f32 * 0.01; STATE_DIM] }
+    Observation { depth: frames[k as usize % frames.len()].clone(), state: [(k % 100) as f32 * 0.01; STATE_DIM] }
 }
 
 /// Client role: insert for SECONDS after WARMUP_SECONDS, print the acknowledged transitions and

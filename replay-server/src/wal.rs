@@ -33,6 +33,7 @@ use sim::{DEPTH_FRAME_BYTES, STATE_DIM};
 use tracing::{info, warn};
 
 use crate::buffer::{FrameMaker, Stored, WriterKey};
+use crate::snapshot::Reader;
 
 /// Largest record body accepted when reading a log (a batch of 1024 transitions with two
 /// incompressible frames each is ≈ 16.5 MB).
@@ -503,7 +504,7 @@ fn put_frame(out: &mut Vec<u8>, frame: &[u8]) {
 /// Parses a batch body written by [`encode_batch`]; frames are made with `frames`. Every field is
 /// checked: a body that does not parse whole is an error, never a partial batch.
 pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBatch, String> {
-    let mut r = Cursor { bytes: body, at: 0 };
+    let mut r = Reader { bytes: body, at: 0 };
     if r.u8()? != KIND_BATCH {
         return Err("unknown record kind".into());
     }
@@ -525,7 +526,7 @@ pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBat
         }
         let mut floats = [0f32; 2 * STATE_DIM + sim::ACTION_DIM + 1];
         for f in &mut floats {
-            *f = f32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
+            *f = r.f32()?;
         }
         if !floats.iter().all(|f| f.is_finite()) {
             return Err(format!("transition {k}: a value is not finite"));
@@ -533,9 +534,9 @@ pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBat
         let depth = if flags & F_CHAINED != 0 {
             records.last().ok_or_else(|| format!("transition {k}: chained to no previous transition"))?.next_depth.clone()
         } else {
-            frames.frame(r.frame(&mut scratch)?)
+            frames.frame(read_frame(&mut r, &mut scratch)?)
         };
-        let next_depth = frames.frame(r.frame(&mut scratch)?);
+        let next_depth = frames.frame(read_frame(&mut r, &mut scratch)?);
         records.push(Stored {
             depth,
             state: floats[..STATE_DIM].try_into().expect("sized"),
@@ -554,37 +555,15 @@ pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBat
     Ok(LoggedBatch { writer: WriterKey { actor_id, incarnation }, sequence, records })
 }
 
-struct Cursor<'a> {
-    bytes: &'a [u8],
-    at: usize,
-}
-
-impl<'a> Cursor<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or("record ends early")?;
-        let s = &self.bytes[self.at..end];
-        self.at = end;
-        Ok(s)
+/// One compressed frame from `r`, decompressed into `scratch`.
+fn read_frame<'s>(r: &mut Reader<'_>, scratch: &'s mut [u8]) -> Result<&'s [u8], String> {
+    let len = r.u32()? as usize;
+    let compressed = r.take(len)?;
+    let n = lz4_flex::block::decompress_into(compressed, scratch).map_err(|e| format!("depth frame does not decompress: {e}"))?;
+    if n != DEPTH_FRAME_BYTES {
+        return Err(format!("depth frame of {n} bytes, expected {DEPTH_FRAME_BYTES}"));
     }
-    fn u8(&mut self) -> Result<u8, String> {
-        Ok(self.take(1)?[0])
-    }
-    fn u32(&mut self) -> Result<u32, String> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
-    }
-    fn u64(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
-    }
-    /// One compressed frame, decompressed into `scratch`.
-    fn frame<'s>(&mut self, scratch: &'s mut [u8]) -> Result<&'s [u8], String> {
-        let len = self.u32()? as usize;
-        let compressed = self.take(len)?;
-        let n = lz4_flex::block::decompress_into(compressed, scratch).map_err(|e| format!("depth frame does not decompress: {e}"))?;
-        if n != DEPTH_FRAME_BYTES {
-            return Err(format!("depth frame of {n} bytes, expected {DEPTH_FRAME_BYTES}"));
-        }
-        Ok(&scratch[..n])
-    }
+    Ok(&scratch[..n])
 }
 
 #[cfg(test)]

@@ -49,6 +49,11 @@ pub struct Args {
     /// Subtracted from the reward of a crashing step (the paper: none, 0).
     #[arg(long, env = "TD3FD_CRASH_PENALTY", default_value_t = 0.0)]
     pub crash_penalty: f32,
+    /// Append one JSON line per batch the replay server acknowledged (actor, incarnation,
+    /// sequence, a digest of each transition) to this file: an audit of what the server promised
+    /// to keep, to check against what it holds.
+    #[arg(long, env = "TD3FD_ACKED_LOG")]
+    pub acked_log: Option<std::path::PathBuf>,
 }
 
 /// Runs the actor until SIGTERM, Ctrl-C or `--max-env-steps`; prints its summary as one JSON
@@ -79,6 +84,7 @@ pub fn main(args: Args) -> Result<()> {
         device: tch::Device::Cpu,
         max_env_steps: args.max_env_steps,
         env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..sim::EnvConfig::default() },
+        acked_log: args.acked_log,
     };
     let world = Arc::new(World::generate(args.world, args.world_seed));
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's

@@ -58,6 +58,8 @@ pub struct ActorOptions {
     pub max_env_steps: Option<u64>,
     /// The environments' settings (the training reward among them).
     pub env: EnvConfig,
+    /// Where to record every acknowledged batch ([`AckLog`](replay_server::client::AckLog)), if anywhere.
+    pub acked_log: Option<std::path::PathBuf>,
 }
 
 /// What an actor did, reported at exit.
@@ -103,6 +105,9 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
         Transport::Grpc(url) => Writer::Grpc(replay_server::client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
         Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, &options.actor_id)?),
     };
+    if let Some(path) = &options.acked_log {
+        writer.set_ack_log(replay_server::client::AckLog::open(path)?);
+    }
     let policy: Arc<Mutex<Option<LoadedPolicy>>> = Arc::default();
     tokio::spawn(policy_loop(options.clone(), policy.clone(), stop.clone()));
     let reports: Arc<Mutex<Vec<EpisodeReport>>> = Arc::default();

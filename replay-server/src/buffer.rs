@@ -11,13 +11,16 @@
 //!   an incarnation and the intake admits only the next one, so a batch at or below it is a retry
 //!   that really was stored, and is acknowledged without being stored again.
 //! - **Bounded writer state**: at most [`MAX_WRITERS`] incarnations are remembered; beyond that the
-//!   least recently used one is forgotten (a writer that comes back after that is told so and
-//!   starts a new incarnation).
+//!   least recently used one is forgotten, and one idle for longer than the server's expiry
+//!   (`--writer-idle-expiry-s`, a day by default: Kafka's producer-id expiry) is forgotten too
+//!   ([`ReplayBuffer::forget_idle`]). A writer that comes back after that is told so and starts a
+//!   new incarnation.
 //!
 //! Everything here is synchronous; the service holds it behind a mutex and never across an await.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use proto::convert::CheckedTransition;
@@ -225,6 +228,8 @@ struct WriterState {
     sequence: u64,
     /// When it last stored, in stores since start (for least-recently-used eviction).
     last_used: u64,
+    /// When it last stored (or, restored from a snapshot, when the server started): for expiry.
+    last_seen: Option<Instant>,
 }
 
 /// The outcome of [`ReplayBuffer::insert_batch`].
@@ -399,11 +404,27 @@ impl ReplayBuffer {
         }
         entry.sequence = sequence;
         entry.last_used = self.stores;
+        entry.last_seen = Some(Instant::now());
         for s in records {
             self.push(s);
         }
         self.inserts_total += count as u64;
         Inserted { acked_sequence: sequence, stored: count as u32, duplicate: false }
+    }
+
+    /// Forgets every writer incarnation that has stored nothing for longer than `idle` before
+    /// `now` (the preload's stays); returns how many. One restored from a snapshot counts as seen
+    /// when it was restored.
+    pub fn forget_idle(&mut self, now: Instant, idle: Duration) -> usize {
+        let before = self.writers.len();
+        self.writers.retain(|k, w| {
+            let keep = k.incarnation == 0 || w.last_seen.is_none_or(|seen| now.saturating_duration_since(seen) <= idle);
+            if !keep {
+                tracing::info!(writer = %k, idle_s = idle.as_secs(), "forgetting an idle writer incarnation");
+            }
+            keep
+        });
+        before - self.writers.len()
     }
 
     /// Forgets least recently used writers until at most `keep` remain (the preload's stays).
@@ -517,7 +538,7 @@ impl ReplayBuffer {
         }
         drop(frames);
         for (k, (w, sequence)) in writers.into_iter().enumerate() {
-            buffer.writers.insert(w, WriterState { last_frame: None, sequence, last_used: k as u64 + 1 });
+            buffer.writers.insert(w, WriterState { last_frame: None, sequence, last_used: k as u64 + 1, last_seen: Some(Instant::now()) });
         }
         buffer.stores = buffer.writers.len() as u64;
         buffer.inserts_total = inserts_total;
@@ -568,6 +589,20 @@ pub(crate) mod tests {
         assert_eq!(b.acked_sequence(&WriterKey::demonstrations()), 1);
         let order: Vec<String> = b.writer_sequences().into_iter().map(|(k, _)| k.actor_id).collect();
         assert_eq!(order, ["demonstrations", "a", "c"], "least recently used first");
+    }
+
+    /// An incarnation idle for longer than the expiry is forgotten; a busy one and the preload stay.
+    #[test]
+    fn idle_writer_incarnations_expire() {
+        let mut b = ReplayBuffer::new(1000, false);
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 1, true));
+        b.insert_batch(&w("idle"), 1, &episode(2, 1, false));
+        let later = Instant::now() + Duration::from_secs(3600);
+        assert_eq!(b.forget_idle(later, Duration::from_secs(7200)), 0, "within the expiry");
+        assert_eq!(b.forget_idle(later, Duration::from_secs(600)), 1);
+        assert_eq!(b.acked_sequence(&w("idle")), 0, "forgotten: its next batch is out of sequence");
+        assert_eq!(b.acked_sequence(&WriterKey::demonstrations()), 1, "the preload stays");
+        assert_eq!(b.len(), 2, "only writer state goes, never data");
     }
 
     /// An episode of `len` transitions whose frames chain (s' of t is s of t+1); `tag`

@@ -39,6 +39,11 @@ pub struct Args {
     /// Most writer incarnations whose dedupe state is kept (least recently used forgotten first).
     #[arg(long, default_value_t = crate::buffer::MAX_WRITERS)]
     pub max_writers: usize,
+    /// Seconds after which the dedupe state of a writer incarnation that stored nothing is
+    /// forgotten (0 = never). A writer that comes back later starts a new incarnation; a batch
+    /// whose ack it lost that long ago could then be stored twice.
+    #[arg(long, default_value_t = 24 * 3600)]
+    pub writer_idle_expiry_s: u64,
     /// Seconds between automatic snapshots (0 = only on request and at shutdown).
     #[arg(long, default_value_t = 300)]
     pub snapshot_interval_s: u64,
@@ -92,6 +97,7 @@ async fn serve_args(args: Args) -> Result<()> {
         durability: args.durability,
         wal_dir: args.wal_dir,
         max_writers: args.max_writers,
+        writer_idle_expiry: (args.writer_idle_expiry_s > 0).then(|| Duration::from_secs(args.writer_idle_expiry_s)),
         ..ReplayConfig::default()
     };
     let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;

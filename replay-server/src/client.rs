@@ -12,6 +12,9 @@
 //!   start a new incarnation and renumber what is unacknowledged from 1. A batch refused as
 //!   malformed cannot succeed on a resend: it is dropped and logged as an error.
 //! - [`ReplayWriter::flush`] waits until everything sent is acknowledged (used on SIGTERM).
+//! - An [`AckLog`] (the actor's `--acked-log`) records every acknowledged batch with the
+//!   [digest](sim::transition_digest) of each of its transitions, for audits: what a writer saw
+//!   acknowledged can be checked against what the replay server holds.
 //!
 //! [`Writer`] is what actors hold: this gRPC writer or the iceoryx2
 //! [`ShmWriter`](crate::shm::ShmWriter), with one contract. An actor keeps each environment's steps in
@@ -39,6 +42,47 @@ struct Pending {
     sequence: u64,
     transitions: u64,
     request: v1::InsertRequest,
+    /// Digests of the transitions, kept only while an [`AckLog`] is on.
+    digests: Vec<u64>,
+}
+
+/// An append-only record of what the replay server acknowledged to one writer: one JSON line per
+/// acknowledged batch, `{"actor_id", "incarnation" (16 hex digits), "sequence", "digests"}`, the
+/// digests ([`sim::transition_digest`], 16 hex digits each) in the batch's order. Each line is
+/// written and flushed when its ack arrives, so the log never lists a batch before its ack. A
+/// batch acked as a duplicate (stored before, its first ack lost with a connection) is listed
+/// once, like any other.
+#[derive(Debug)]
+pub struct AckLog {
+    path: std::path::PathBuf,
+    file: std::io::BufWriter<std::fs::File>,
+    failed: bool,
+}
+
+impl AckLog {
+    /// Opens `path` for appending (created if missing).
+    pub fn open(path: &std::path::Path) -> anyhow::Result<AckLog> {
+        use anyhow::Context;
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("opening the acked log {}", path.display()))?;
+        Ok(AckLog { path: path.to_owned(), file: std::io::BufWriter::new(file), failed: false })
+    }
+
+    /// Records one acknowledged batch. A write error is logged once; the writer goes on.
+    pub(crate) fn record(&mut self, actor_id: &str, incarnation: u64, sequence: u64, digests: &[u64]) {
+        use std::io::Write;
+        let line = serde_json::json!({
+            "actor_id": actor_id,
+            "incarnation": format!("{incarnation:016x}"),
+            "sequence": sequence,
+            "digests": digests.iter().map(|d| format!("{d:016x}")).collect::<Vec<_>>(),
+        });
+        let written = writeln!(self.file, "{line}").and_then(|()| self.file.flush());
+        if let Err(e) = written
+            && !std::mem::replace(&mut self.failed, true)
+        {
+            error!(path = %self.path.display(), error = %e, "cannot write the acked log; acks go unrecorded from here");
+        }
+    }
 }
 
 /// An open insert stream.
@@ -70,6 +114,7 @@ pub struct ReplayWriter {
     link: Option<Link>,
     acked_transitions: u64,
     max_in_flight: usize,
+    ack_log: Option<AckLog>,
 }
 
 impl std::fmt::Debug for ReplayWriter {
@@ -94,7 +139,13 @@ impl ReplayWriter {
             link: None,
             acked_transitions: 0,
             max_in_flight: 8,
+            ack_log: None,
         })
+    }
+
+    /// Records every acknowledged batch in `log` from now on.
+    pub fn set_ack_log(&mut self, log: AckLog) {
+        self.ack_log = Some(log);
     }
 
     /// Transitions the server has acknowledged (stored now or before).
@@ -121,8 +172,9 @@ impl ReplayWriter {
         let sequence = self.next_sequence;
         self.next_sequence += 1;
         let count = transitions.len() as u64;
+        let digests = if self.ack_log.is_some() { transitions.iter().map(Transition::digest).collect() } else { Vec::new() };
         let request = v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), incarnation: self.incarnation, sequence, policy_version, transitions });
-        self.unacked.push_back(Pending { sequence, transitions: count, request });
+        self.unacked.push_back(Pending { sequence, transitions: count, request, digests });
         self.pump(self.max_in_flight).await;
     }
 
@@ -182,6 +234,9 @@ impl ReplayWriter {
                 let done = self.unacked.pop_front().expect("front exists");
                 self.acked_transitions += done.transitions;
                 link.sent -= 1;
+                if let Some(log) = &mut self.ack_log {
+                    log.record(&self.actor_id, self.incarnation, done.sequence, &done.digests);
+                }
             }
         }
         Ok(())
@@ -331,6 +386,14 @@ impl Writer {
         match self {
             Writer::Grpc(w) => w.unacked(),
             Writer::Iceoryx2(w) => w.unacked(),
+        }
+    }
+
+    /// Records every acknowledged batch in `log` from now on.
+    pub fn set_ack_log(&mut self, log: AckLog) {
+        match self {
+            Writer::Grpc(w) => w.set_ack_log(log),
+            Writer::Iceoryx2(w) => w.set_ack_log(log),
         }
     }
 }

@@ -77,6 +77,8 @@ pub struct ReplayConfig {
     pub wal_dir: Option<PathBuf>,
     /// Most writer incarnations whose dedupe state is kept.
     pub max_writers: usize,
+    /// A writer incarnation that stores nothing for this long is forgotten (`None`: never).
+    pub writer_idle_expiry: Option<Duration>,
 }
 
 impl ReplayConfig {
@@ -110,6 +112,7 @@ impl Default for ReplayConfig {
             durability: Durability::Wal,
             wal_dir: None,
             max_writers: crate::buffer::MAX_WRITERS,
+            writer_idle_expiry: Some(Duration::from_secs(24 * 3600)),
         }
     }
 }
@@ -557,6 +560,15 @@ impl Replay {
             wal_bytes: wal_stats.bytes,
             wal_syncs: wal_stats.syncs,
             writers: s.buffer.writers() as u64,
+        }
+    }
+
+    /// Forgets the writer incarnations idle for longer than the configured expiry; returns how
+    /// many (0 when expiry is off).
+    pub fn forget_idle_writers(&self) -> usize {
+        match self.config.writer_idle_expiry {
+            Some(idle) => self.lock().buffer.forget_idle(std::time::Instant::now(), idle),
+            None => 0,
         }
     }
 

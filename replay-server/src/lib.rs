@@ -28,6 +28,7 @@ pub mod wal;
 
 use std::future::Future;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Result;
 use proto::auth::RequireBearer;
@@ -85,6 +86,20 @@ pub async fn serve(
             loop {
                 tokio::select! {
                     _ = tick.tick() => if let Err(e) = r.snapshot().await { warn!(error = %e, "periodic snapshot failed") },
+                    _ = stop.recv() => return,
+                }
+            }
+        });
+    }
+
+    if let Some(expiry) = replay.config().writer_idle_expiry {
+        let r = replay.clone();
+        let mut stop = stop_tx.subscribe();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval((expiry / 10).clamp(Duration::from_secs(1), Duration::from_secs(60)));
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => { r.forget_idle_writers(); }
                     _ = stop.recv() => return,
                 }
             }

@@ -458,6 +458,8 @@ struct InFlight {
     sequence: u64,
     policy_version: u64,
     transitions: Vec<ShmTransition>,
+    /// Digests of the transitions, kept only while an ack log is on.
+    digests: Vec<u64>,
     pending: Option<iceoryx2::pending_response::PendingResponse<ipc::Service, [u8], (), ShmAck, ()>>,
 }
 
@@ -479,6 +481,7 @@ pub struct ShmWriter {
     next_sequence: u64,
     in_flight: std::collections::VecDeque<InFlight>,
     acked_transitions: u64,
+    ack_log: Option<crate::client::AckLog>,
 }
 
 impl std::fmt::Debug for ShmWriter {
@@ -504,7 +507,7 @@ impl ShmWriter {
             _ => ClientArena::create(actor_id, slots).map_err(|e| warn!(actor = actor_id, error = %format!("{e:#}"), "no frame arena; frames go inline (one copy more)")).ok(),
         };
         let writer = WriterKey::new(actor_id, crate::client::new_incarnation());
-        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, writer, next_sequence: 1, in_flight: Default::default(), acked_transitions: 0 })
+        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, writer, next_sequence: 1, in_flight: Default::default(), acked_transitions: 0, ack_log: None })
     }
 
     /// Transitions the server has acknowledged.
@@ -546,7 +549,12 @@ impl ShmWriter {
         if transitions.is_empty() {
             return;
         }
-        self.in_flight.push_back(InFlight { sequence: self.next_sequence, policy_version, transitions, pending: None });
+        let digests = if self.ack_log.is_some() {
+            transitions.iter().map(|t| sim::transition_digest(t.depth.bytes(), &t.state, &t.action, t.reward, t.next_depth.bytes(), &t.next_state, t.terminated, t.truncated, t.is_demo)).collect()
+        } else {
+            Vec::new()
+        };
+        self.in_flight.push_back(InFlight { sequence: self.next_sequence, policy_version, transitions, digests, pending: None });
         self.next_sequence += 1;
         self.pump(MAX_IN_FLIGHT - 1).await;
     }
@@ -554,6 +562,11 @@ impl ShmWriter {
     /// Waits until every queued batch is acknowledged.
     pub async fn flush(&mut self) {
         self.pump(0).await;
+    }
+
+    /// Records every acknowledged batch in `log` from now on.
+    pub fn set_ack_log(&mut self, log: crate::client::AckLog) {
+        self.ack_log = Some(log);
     }
 
     fn connect(&mut self) -> Result<()> {
@@ -641,7 +654,12 @@ impl ShmWriter {
                     }
                     let mut done = self.in_flight.pop_front().expect("front exists");
                     match ack.error {
-                        0 => self.acked_transitions += done.transitions.len() as u64,
+                        0 => {
+                            self.acked_transitions += done.transitions.len() as u64;
+                            if let Some(log) = &mut self.ack_log {
+                                log.record(&self.writer.actor_id, self.writer.incarnation, done.sequence, &done.digests);
+                            }
+                        }
                         1 => tracing::error!(writer = %self.writer, sequence = done.sequence, "replay server refused a batch as malformed; dropped it"),
                         3 => {
                             // The server has no record of this incarnation's earlier batches

@@ -85,6 +85,49 @@ impl Transition {
     }
 }
 
+impl Transition {
+    /// A 64-bit fingerprint of the transition's content (see [`transition_digest`]).
+    pub fn digest(&self) -> u64 {
+        transition_digest(&self.observation.depth, &self.observation.state, &self.action, self.reward, &self.next_observation.depth, &self.next_observation.state, self.terminated, self.truncated, self.is_demo)
+    }
+}
+
+/// A 64-bit fingerprint of a transition given by its parts: FNV-1a over both frames, both
+/// states, the action, the reward (as their little-endian bits) and the three flags. Equal
+/// transitions have equal digests on every machine and in every process, so an actor's record of
+/// what was acknowledged (its `--acked-log`) can be checked against what a replay server holds.
+/// Not a cryptographic hash: it detects loss and duplication, not tampering.
+#[allow(clippy::too_many_arguments)]
+pub fn transition_digest(
+    depth: &[u8],
+    state: &[f32; STATE_DIM],
+    action: &Action,
+    reward: f32,
+    next_depth: &[u8],
+    next_state: &[f32; STATE_DIM],
+    terminated: bool,
+    truncated: bool,
+    is_demo: bool,
+) -> u64 {
+    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+    let mut h = OFFSET;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h = (h ^ u64::from(b)).wrapping_mul(PRIME);
+        }
+    };
+    let floats = |xs: &[f32]| xs.iter().flat_map(|x| x.to_bits().to_le_bytes()).collect::<Vec<u8>>();
+    eat(depth);
+    eat(&floats(state));
+    eat(&floats(action));
+    eat(&reward.to_bits().to_le_bytes());
+    eat(next_depth);
+    eat(&floats(next_state));
+    eat(&[u8::from(terminated), u8::from(truncated), u8::from(is_demo)]);
+    h
+}
+
 /// The checks of [`Transition::validate`] on everything but the depth frames, for an intake
 /// whose layout fixes the frames' length and that reads them in place.
 pub fn validate_fields(

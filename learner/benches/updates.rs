@@ -55,7 +55,7 @@ fn filled_buffer() -> ReplayBuffer {
                 is_demo: e % 2 == 0,
             })
             .collect();
-        buffer.insert_batch("bench", e as u64 + 1, &transitions);
+        buffer.insert_batch(&replay_server::buffer::WriterKey::new("bench", 1), e as u64 + 1, &transitions);
     }
     buffer
 }

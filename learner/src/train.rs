@@ -50,6 +50,10 @@ impl RunPaths {
     pub fn tensorboard(&self) -> PathBuf {
         self.dir.join("tensorboard")
     }
+    /// Where the trainer thread's time went ([`TrainerTime`]).
+    pub fn trainer_time(&self) -> PathBuf {
+        self.dir.join("trainer-time.json")
+    }
     /// The latest policy weights (what actors receive), for `td3fd eval`.
     pub fn policy(&self) -> PathBuf {
         self.dir.join("policy.safetensors")
@@ -173,7 +177,11 @@ pub async fn run(
 
     let handle = tokio::runtime::Handle::current();
     let stop_trainer = stop.clone();
-    let mut training = tokio::task::spawn_blocking(move || trainer.run(&stop_trainer, &handle));
+    // A named thread, so that profiles (`td3fd train --profile`, `top -H`) show it as `trainer`.
+    let (trained, mut training) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new().name("trainer".into()).spawn(move || {
+        let _ = trained.send(trainer.run(&stop_trainer, &handle));
+    })?;
     let result = tokio::select! {
         r = &mut training => r,
         () = shutdown => {
@@ -190,6 +198,43 @@ pub async fn run(
     let outcome = result.context("the training thread panicked")?;
     info!("learner stopped");
     outcome
+}
+
+/// Where the trainer thread's wall-clock goes, by part, since the process started: written to
+/// `trainer-time.json` in the run directory with every checkpoint and at exit, and summarised in
+/// the log at exit. `td3fd train --profile` prints it beside every thread's CPU time.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct TrainerTime {
+    /// Blocked on the next batch: the replay server's rate limiter pacing the learner to the
+    /// actors, or the sample stream itself.
+    pub waiting_for_a_batch: Duration,
+    /// Sampled batch → tensors on the device.
+    pub converting: Duration,
+    /// The gradient steps (forward, backward, Adam, Polyak).
+    pub updating: Duration,
+    /// Policy weights out (safetensors, broadcast, `policy.safetensors`).
+    pub broadcasting: Duration,
+    /// Handing policies to the evaluator and taking its results.
+    pub evaluating: Duration,
+    /// Checkpoints.
+    pub checkpointing: Duration,
+    /// Scalars, status and everything else.
+    pub other: Duration,
+}
+
+impl TrainerTime {
+    fn json(&self) -> serde_json::Value {
+        let s = |d: Duration| (d.as_secs_f64() * 1000.0).round() / 1000.0;
+        serde_json::json!({
+            "waiting_for_a_batch": s(self.waiting_for_a_batch),
+            "converting": s(self.converting),
+            "updating": s(self.updating),
+            "broadcasting": s(self.broadcasting),
+            "evaluating": s(self.evaluating),
+            "checkpointing": s(self.checkpointing),
+            "other": s(self.other),
+        })
+    }
 }
 
 /// Keeps one sample stream open in the mode the trainer asks for.
@@ -287,6 +332,8 @@ struct Trainer {
     next_evaluation: Option<u64>,
     /// Gradient steps skipped for a non-finite loss or gradient since start.
     skipped_updates: u64,
+    /// Where the trainer thread's time went.
+    time: TrainerTime,
 }
 
 impl Trainer {
@@ -358,6 +405,7 @@ impl Trainer {
             evaluator,
             next_evaluation,
             skipped_updates: 0,
+            time: TrainerTime::default(),
         };
         trainer.publish_progress("starting");
         Ok(trainer)
@@ -388,14 +436,19 @@ impl Trainer {
             if self.phase != Some(phase) {
                 self.enter(phase)?;
             }
+            let started = Instant::now();
             self.evaluate_when_due(phase)?;
+            self.time.evaluating += started.elapsed();
             match phase {
                 Phase::Warmup | Phase::Finished => {
                     self.publish_progress(phase.name());
                     std::thread::sleep(Duration::from_millis(100));
                 }
                 Phase::Imitation | Phase::Reinforcement => {
-                    let Some(sampled) = rt.block_on(async { tokio::time::timeout(Duration::from_millis(200), self.batches.recv()).await.ok().flatten() }) else {
+                    let started = Instant::now();
+                    let sampled = rt.block_on(async { tokio::time::timeout(Duration::from_millis(200), self.batches.recv()).await.ok().flatten() });
+                    self.time.waiting_for_a_batch += started.elapsed();
+                    let Some(sampled) = sampled else {
                         self.publish_progress(phase.name());
                         continue;
                     };
@@ -406,6 +459,17 @@ impl Trainer {
                 }
             }
         }
+        let t = self.time;
+        info!(
+            waiting_for_a_batch_s = t.waiting_for_a_batch.as_secs(),
+            converting_s = t.converting.as_secs(),
+            updating_s = t.updating.as_secs(),
+            broadcasting_s = t.broadcasting.as_secs(),
+            evaluating_s = t.evaluating.as_secs(),
+            checkpointing_s = t.checkpointing.as_secs(),
+            other_s = t.other.as_secs(),
+            "where the trainer's time went"
+        );
         self.save_checkpoint()
     }
 
@@ -478,7 +542,10 @@ impl Trainer {
     }
 
     fn update(&mut self, phase: Phase, sample: &sim::SampleBatch) -> Result<()> {
+        let started = Instant::now();
         let batch = Batch::from_sample(sample, self.device);
+        let converted = Instant::now();
+        self.time.converting += converted - started;
         self.lambda = self.config.lambda(phase, self.reinforcement_updates);
         if self.config.algorithm == Algorithm::Bc {
             let bc = self.agent.bc_update(&batch);
@@ -497,19 +564,26 @@ impl Trainer {
         if phase == Phase::Reinforcement {
             self.reinforcement_updates += 1;
         }
+        let updated = Instant::now();
+        self.time.updating += updated - converted;
         let step = self.agent.updates();
+        let accounted_before = self.time.broadcasting + self.time.checkpointing;
         if step.is_multiple_of(self.config.log_interval) {
             self.log(phase)?;
         }
         // td3fd's imitation phase has no interaction: its policy goes out when the phase ends.
         let interacting = phase == Phase::Reinforcement || self.config.algorithm == Algorithm::Bc;
         if interacting && step.is_multiple_of(self.config.policy_broadcast_interval) {
+            let started = Instant::now();
             self.publish_policy(false)?;
+            self.time.broadcasting += started.elapsed();
         }
         if self.config.checkpoint_interval > 0 && step.is_multiple_of(self.config.checkpoint_interval) {
             self.save_checkpoint()?;
         }
         self.publish_progress(phase.name());
+        let accounted = self.time.broadcasting + self.time.checkpointing - accounted_before;
+        self.time.other += updated.elapsed().saturating_sub(accounted);
         Ok(())
     }
 
@@ -617,6 +691,8 @@ impl Trainer {
         let path = self.paths.checkpoint();
         let bytes = checkpoint::save(&path, &self.agent.state(), &meta)?;
         info!(update_step = meta.update_step, phase, bytes, ms = started.elapsed().as_millis() as u64, "checkpoint written to {}", path.display());
+        self.time.checkpointing += started.elapsed();
+        checkpoint::write_atomic(&self.paths.trainer_time(), serde_json::to_string_pretty(&self.time.json())?.as_bytes())?;
         Ok(())
     }
 }

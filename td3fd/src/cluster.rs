@@ -31,6 +31,8 @@ use proto::v1;
 use sim::{World, WorldKind};
 use tracing::{info, warn};
 
+use crate::profile::CpuProfile;
+
 /// Budgets of `--quick`: every phase in a few minutes on a laptop CPU. λ decays over the whole
 /// short reinforcement phase, so the policy keeps what imitation taught it.
 const QUICK: [&str; 6] = ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
@@ -87,6 +89,10 @@ pub(crate) struct Train {
     /// Learner's Prometheus port on 127.0.0.1 (0 = off; default 9152, moved like the replay's).
     #[arg(long)]
     learner_metrics_port: Option<u16>,
+    /// Print where the CPU time went at the end (per process and thread, and the learner's
+    /// trainer thread by part); `profile.json` in the run directory is written either way.
+    #[arg(long)]
+    profile: bool,
 }
 
 /// The `--metrics-addr` of a service: the port asked for (0 = off), else the default port moved
@@ -313,10 +319,23 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let mut client = None;
     let mut last_line = Instant::now() - Duration::from_secs(60);
+    let mut profile = CpuProfile::new();
+    let mut last_sample = Instant::now() - Duration::from_secs(60);
+    let sample_all = |profile: &mut CpuProfile, replay: &Proc, learner: &Proc, actors: &[Proc]| {
+        profile.sample("td3fd train", std::process::id());
+        for p in std::iter::once(replay).chain(std::iter::once(learner)).chain(actors) {
+            let label = if p.name.starts_with("actor") { "actors" } else { &p.name };
+            profile.sample(label, p.child.id());
+        }
+    };
     let mut outcome: Result<bool> = Ok(false);
     let mut actors_stopped = false;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(500));
+        if last_sample.elapsed() >= Duration::from_secs(2) {
+            sample_all(&mut profile, &replay, &learner, &actors);
+            last_sample = Instant::now();
+        }
         if !replay.alive() || !learner.alive() {
             let dead = if replay.alive() { &learner } else { &replay };
             outcome = Err(anyhow::anyhow!("{} exited; see {}", dead.name, dead.log.display()));
@@ -357,6 +376,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         }
         if status.phase == "finished" {
             if !actors_stopped {
+                sample_all(&mut profile, &replay, &learner, &actors);
                 // The budget is spent: the replay server no longer holds the actors' last
                 // flushes (the learner has drawn its sample budget), so they stop within seconds.
                 stop_actors(&mut actors, Duration::from_secs(15));
@@ -374,11 +394,18 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     drop(rt);
     // Stopped mid-run, actors flush what they stepped (the learner still samples, so the rate
     // limiter lets it in); they get the writer's own flush bound and a margin.
+    sample_all(&mut profile, &replay, &learner, &actors);
     if !actors_stopped {
         stop_actors(&mut actors, Duration::from_secs(40));
     }
     learner.terminate(Duration::from_secs(60));
     replay.terminate(Duration::from_secs(60));
+    let report = profile.report(std::thread::available_parallelism().map_or(1, usize::from));
+    sim::files::write_atomic(&run_dir.join("profile.json"), serde_json::to_string_pretty(&report)?.as_bytes()).with_context(|| format!("writing {}", run_dir.join("profile.json").display()))?;
+    eprintln!("td3fd: {:.2} of {} cores busy on average this session (`profile.json`; `--profile` prints where)", report["busy_cores"].as_f64().unwrap_or(0.0), report["cores"]);
+    if args.profile {
+        eprintln!("{}", crate::profile::table(&report, crate::profile::trainer_time(&run_dir).as_ref()));
+    }
     record.end(match &outcome {
         Ok(true) => "finished",
         Ok(false) => "stopped",

@@ -12,6 +12,7 @@
 
 mod cluster;
 mod plot;
+mod profile;
 mod reproduce;
 
 use std::path::{Path, PathBuf};

@@ -12,7 +12,8 @@
 //! final policy), `policies/` (each policy evaluated during training, `best.safetensors`,
 //! `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
 //! of the final and the best policy: `eval.md`, `eval.json`, `eval-best.json`,
-//! `trajectories.png`, `trajectories-best.png`.
+//! `trajectories.png`, `trajectories-best.png`; and `profile.json`, the CPU time of every thread
+//! of every process of the session ([`crate::profile`]), beside the learner's `trainer-time.json`.
 //!
 //! At the end the actors are stopped first (the replay server no longer holds their last
 //! flush: the rate limiter counts only inserts the learner takes batches for), the learner

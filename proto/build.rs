@@ -13,8 +13,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Depth frames decode as `Bytes` slices of the request buffer instead of fresh Vecs.
     config.bytes(["."]);
 
-    tonic_prost_build::configure()
-        .file_descriptor_set_path(out_dir.join("td3fd_descriptor.bin"))
-        .compile_with_config(config, &[proto], &["proto"])?;
+    tonic_prost_build::configure().file_descriptor_set_path(out_dir.join("td3fd_descriptor.bin")).compile_with_config(config, &[proto], &["proto"])?;
     Ok(())
 }

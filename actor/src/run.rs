@@ -130,7 +130,9 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
 
     while !*stop.borrow() && options.max_env_steps.is_none_or(|m| summary.env_steps < m) {
         // Inference holds the lock for one forward pass; the policy task swaps versions between.
-        let decided = policy.lock().expect("policy lock").as_ref().map(|p| (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| s.pending.observation().expect("every episode is begun")).collect::<Vec<_>>())));
+        let decided = policy.lock().expect("policy lock").as_ref().map(|p| {
+            (p.version, p.is_random(), p.act_batch(&slots.iter().map(|s| s.pending.observation().expect("every episode is begun")).collect::<Vec<_>>()))
+        });
         let Some((version, random, actions)) = decided else {
             tokio::select! {
                 _ = tokio::time::sleep(Duration::from_millis(100)) => {}
@@ -143,10 +145,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
         }
         summary.policy_version = summary.policy_version.max(version);
         let actions: Vec<[f32; 3]> = match actions {
-            Some(actions) => actions
-                .into_iter()
-                .map(|a| sim::policy::add_exploration_noise(a, options.action_noise_sigma, &mut rng))
-                .collect(),
+            Some(actions) => actions.into_iter().map(|a| sim::policy::add_exploration_noise(a, options.action_noise_sigma, &mut rng)).collect(),
             None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {

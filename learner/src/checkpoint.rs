@@ -80,7 +80,9 @@ pub fn tensor_from(st: &SafeTensors<'_>, name: &str) -> Result<Tensor> {
     let data = view.data();
     Ok(match view.dtype() {
         Dtype::F32 => Tensor::from_slice(&data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<f32>>()).reshape(&shape),
-        Dtype::I64 => Tensor::from_slice(&data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect::<Vec<i64>>()).reshape(&shape),
+        Dtype::I64 => {
+            Tensor::from_slice(&data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect::<Vec<i64>>()).reshape(&shape)
+        }
         other => bail!("tensor {name} is {other:?}, expected F32 or I64"),
     })
 }

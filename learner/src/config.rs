@@ -172,7 +172,8 @@ impl TrainConfig {
         for o in overrides.iter().filter(|o| !o.trim().is_empty()) {
             let (key, value) = o.split_once('=').with_context(|| format!("override {o:?} is not key=value"))?;
             let value = value.trim();
-            let parsed = format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+            let parsed =
+                format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
             table.insert(key.trim().to_string(), parsed);
         }
         let shown = path.map_or("the configuration".to_string(), |p| p.display().to_string());
@@ -183,19 +184,37 @@ impl TrainConfig {
 
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<()> {
-        let positive = [("batch_size", self.batch_size as f64), ("buffer_size", self.buffer_size as f64), ("learning_rate", self.learning_rate), ("gradient_steps", self.gradient_steps), ("policy_broadcast_interval", self.policy_broadcast_interval as f64), ("log_interval", self.log_interval as f64), ("policy_delay", self.policy_delay as f64)];
+        let positive = [
+            ("batch_size", self.batch_size as f64),
+            ("buffer_size", self.buffer_size as f64),
+            ("learning_rate", self.learning_rate),
+            ("gradient_steps", self.gradient_steps),
+            ("policy_broadcast_interval", self.policy_broadcast_interval as f64),
+            ("log_interval", self.log_interval as f64),
+            ("policy_delay", self.policy_delay as f64),
+        ];
         for (key, v) in positive {
             ensure!(v.is_finite() && v > 0.0, "{key} must be positive, got {v}");
         }
         ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
-        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("action_noise_sigma", self.action_noise_sigma), ("bc_weight", self.bc_weight), ("crash_penalty", self.crash_penalty)] {
+        for (key, v) in [
+            ("target_policy_noise", self.target_policy_noise),
+            ("target_noise_clip", self.target_noise_clip),
+            ("action_noise_sigma", self.action_noise_sigma),
+            ("bc_weight", self.bc_weight),
+            ("crash_penalty", self.crash_penalty),
+        ] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
         ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);
         self.world_kind()?;
-        ensure!(self.eval_episodes > 0 && self.eval_episodes <= MAX_EVAL_EPISODES, "eval_episodes must be in 1..={MAX_EVAL_EPISODES}, got {}", self.eval_episodes);
+        ensure!(
+            self.eval_episodes > 0 && self.eval_episodes <= MAX_EVAL_EPISODES,
+            "eval_episodes must be in 1..={MAX_EVAL_EPISODES}, got {}",
+            self.eval_episodes
+        );
         if self.algorithm == Algorithm::Bc {
             ensure!(self.imitation_updates > 0, "imitation_updates must be positive for bc (they are all its updates)");
         }

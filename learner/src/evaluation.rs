@@ -302,7 +302,8 @@ mod tests {
 
     #[test]
     fn the_best_is_the_highest_success_then_reward_the_earliest_of_equals() {
-        let history = [evaluation(0, 0.5, 10.0), evaluation(2500, 0.9, 5.0), evaluation(5000, 0.9, 20.0), evaluation(7500, 0.9, 20.0), evaluation(10_000, 0.1, 99.0)];
+        let history =
+            [evaluation(0, 0.5, 10.0), evaluation(2500, 0.9, 5.0), evaluation(5000, 0.9, 20.0), evaluation(7500, 0.9, 20.0), evaluation(10_000, 0.1, 99.0)];
         assert_eq!(best_of(&history).unwrap().env_steps, 5000);
         assert!(best_of(&[]).is_none());
     }

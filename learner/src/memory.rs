@@ -50,6 +50,9 @@ mod tests {
 
     #[test]
     fn the_environment_form_says_the_same() {
-        assert_eq!(GLIBC_TUNABLES, format!("glibc.malloc.mmap_threshold={MMAP_THRESHOLD}:glibc.malloc.trim_threshold={TRIM_THRESHOLD}:glibc.malloc.top_pad={TOP_PAD}"));
+        assert_eq!(
+            GLIBC_TUNABLES,
+            format!("glibc.malloc.mmap_threshold={MMAP_THRESHOLD}:glibc.malloc.trim_threshold={TRIM_THRESHOLD}:glibc.malloc.top_pad={TOP_PAD}")
+        );
     }
 }

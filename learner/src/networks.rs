@@ -47,9 +47,7 @@ impl DepthEncoder {
 
     /// Builds the encoder's parameters under `p` (`p / "conv1"`, …, `p / "fc"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        let conv = |name: &str, c_in, c_out, k, stride| {
-            nn::conv2d(p / name, c_in, c_out, k, nn::ConvConfig { stride, ..Default::default() })
-        };
+        let conv = |name: &str, c_in, c_out, k, stride| nn::conv2d(p / name, c_in, c_out, k, nn::ConvConfig { stride, ..Default::default() });
         DepthEncoder {
             conv1: conv("conv1", 1, 8, 8, 4),
             conv2: conv("conv2", 8, 8, 4, 2),
@@ -73,8 +71,7 @@ impl DepthEncoder {
     pub fn forward_together(encoders: &[&DepthEncoder], depth: &Tensor, state: &Tensor) -> Vec<Tensor> {
         let k = encoders.len() as i64;
         let weights = |layer: fn(&DepthEncoder) -> (&Tensor, &Option<Tensor>)| {
-            let (ws, bs): (Vec<&Tensor>, Vec<&Tensor>) =
-                encoders.iter().map(|e| layer(e)).map(|(w, b)| (w, b.as_ref().expect("layers have biases"))).unzip();
+            let (ws, bs): (Vec<&Tensor>, Vec<&Tensor>) = encoders.iter().map(|e| layer(e)).map(|(w, b)| (w, b.as_ref().expect("layers have biases"))).unzip();
             (ws, bs)
         };
         let conv = |x: &Tensor, layer: fn(&DepthEncoder) -> (&Tensor, &Option<Tensor>), stride: i64, groups: i64| {
@@ -246,7 +243,11 @@ mod tests {
         }
         // The same loss of all three encoders' features, through the joint and separate passes.
         let loss_of = |features: Vec<Tensor>| {
-            features.iter().zip([1.0, -2.0, 0.5]).map(|(f, w)| f.square().sum(Kind::Float) * w).fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b)
+            features
+                .iter()
+                .zip([1.0, -2.0, 0.5])
+                .map(|(f, w)| f.square().sum(Kind::Float) * w)
+                .fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b)
         };
         let params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
         let inputs: Vec<&Tensor> = params.iter().map(|(_, p)| p).collect();

@@ -2,8 +2,8 @@
 //! during TD3's warm-up, uniform random actions. Actors, `td3fd eval` and the evaluation during
 //! training all load policies here.
 
-use anyhow::{Context, Result};
 use crate::Actor;
+use anyhow::{Context, Result};
 use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
 use tch::{Device, Kind, Tensor, nn};

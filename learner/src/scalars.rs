@@ -163,15 +163,11 @@ impl ScalarLog {
         &self.events_path
     }
 
-
     /// Logs one row at update `step` in `phase`, and flushes both files.
     pub fn log(&mut self, step: u64, phase: &str, row: &Row) -> Result<()> {
         let wall_time = now();
-        let value = COLUMNS
-            .iter()
-            .zip(row)
-            .filter_map(|(name, v)| v.map(|v| SummaryValue { tag: format!("train/{name}"), simple_value: Some(v as f32) }))
-            .collect();
+        let value =
+            COLUMNS.iter().zip(row).filter_map(|(name, v)| v.map(|v| SummaryValue { tag: format!("train/{name}"), simple_value: Some(v as f32) })).collect();
         record(&mut self.events, &Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value }) })?;
         let cells: Vec<String> = row.iter().map(|v| v.map(|v| format!("{v}")).unwrap_or_default()).collect();
         writeln!(self.csv, "{step},{wall_time:.3},{phase},{}", cells.join(","))?;

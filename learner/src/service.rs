@@ -148,7 +148,13 @@ impl EpisodeSummary {
 
 impl Default for Shared {
     fn default() -> Self {
-        Shared { progress: Mutex::new(Progress { phase: "starting".into(), ..Default::default() }), episodes: Mutex::default(), policy: watch::channel(None).0, connected: AtomicU32::new(0), evaluations: Mutex::default() }
+        Shared {
+            progress: Mutex::new(Progress { phase: "starting".into(), ..Default::default() }),
+            episodes: Mutex::default(),
+            policy: watch::channel(None).0,
+            connected: AtomicU32::new(0),
+            evaluations: Mutex::default(),
+        }
     }
 }
 
@@ -225,7 +231,12 @@ impl Shared {
         let mut actors: Vec<v1::ActorInfo> = e
             .actors
             .iter()
-            .map(|(id, a)| v1::ActorInfo { actor_id: id.clone(), policy_version: a.policy_version, episodes: a.episodes, last_seen_unix_ms: a.last_seen_unix_ms })
+            .map(|(id, a)| v1::ActorInfo {
+                actor_id: id.clone(),
+                policy_version: a.policy_version,
+                episodes: a.episodes,
+                last_seen_unix_ms: a.last_seen_unix_ms,
+            })
             .collect();
         actors.sort_by(|a, b| a.actor_id.cmp(&b.actor_id));
         let evaluations = self.evaluations.lock().expect("evaluations lock").clone();

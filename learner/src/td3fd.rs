@@ -300,7 +300,9 @@ impl Agent {
         let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
         let mut mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         if self.q_filter && lambda > 0.0 {
-            let better = tch::no_grad(|| q_filter(&self.critic1.forward(&batch.depth, &batch.state, &batch.action), &self.critic1.forward(&batch.depth, &batch.state, &pi.detach())));
+            let better = tch::no_grad(|| {
+                q_filter(&self.critic1.forward(&batch.depth, &batch.state, &batch.action), &self.critic1.forward(&batch.depth, &batch.state, &pi.detach()))
+            });
             mask = mask * better;
         }
         let bc = bc_loss(&pi, &batch.action, &mask);
@@ -513,7 +515,12 @@ mod tests {
             tch::manual_seed(7);
             restored.update(&b, 0.5);
         }
-        for (a, r) in [(&original.actor_vs, &restored.actor_vs), (&original.critic_vs, &restored.critic_vs), (&original.actor_target_vs, &restored.actor_target_vs), (&original.critic_target_vs, &restored.critic_target_vs)] {
+        for (a, r) in [
+            (&original.actor_vs, &restored.actor_vs),
+            (&original.critic_vs, &restored.critic_vs),
+            (&original.actor_target_vs, &restored.actor_target_vs),
+            (&original.critic_target_vs, &restored.critic_target_vs),
+        ] {
             assert!(same(&snapshot(a), &snapshot(r)), "parameters diverged after the restore");
         }
         // A checkpoint without the optimiser moments is refused, naming what is missing.
@@ -551,9 +558,7 @@ mod tests {
         let actor_after = snapshot(&agent.actor_vs);
         assert!(!same(&actor_after, &actor_before), "actor updated at step 2");
         // θ_targ ← τ θ + (1 − τ) θ_targ, with θ the actor after its step.
-        for ((name, targ_old), ((_, src), (_, targ_new))) in
-            target_before.iter().zip(actor_after.iter().zip(snapshot(&agent.actor_target_vs).iter()))
-        {
+        for ((name, targ_old), ((_, src), (_, targ_new))) in target_before.iter().zip(actor_after.iter().zip(snapshot(&agent.actor_target_vs).iter())) {
             let expected = src * 0.25 + targ_old * 0.75;
             assert!(targ_new.allclose(&expected, 1e-6, 1e-6, false), "{name}");
         }

@@ -337,7 +337,15 @@ struct Trainer {
 }
 
 impl Trainer {
-    fn new(options: &LearnerOptions, paths: RunPaths, device: Device, shared: Arc<Shared>, view: Arc<ReplayView>, mode: watch::Sender<Option<bool>>, batches: mpsc::Receiver<Sampled>) -> Result<Trainer> {
+    fn new(
+        options: &LearnerOptions,
+        paths: RunPaths,
+        device: Device,
+        shared: Arc<Shared>,
+        view: Arc<ReplayView>,
+        mode: watch::Sender<Option<bool>>,
+        batches: mpsc::Receiver<Sampled>,
+    ) -> Result<Trainer> {
         let config = options.config.clone();
         tch::manual_seed(config.seed as i64);
         let mut agent = Agent::new(config.update_config(), device)?;
@@ -556,7 +564,13 @@ impl Trainer {
                 self.skipped_updates += u64::from(l.skipped);
                 // The first few, then one in a hundred: a diverging run must not flood the log.
                 if self.skipped_updates <= 10 || self.skipped_updates.is_multiple_of(100) {
-                    warn!(update_step = self.agent.updates(), critic_loss = l.critic, actor_loss = l.actor, skipped_total = self.skipped_updates, "non-finite loss or gradient: gradient step skipped, networks unchanged");
+                    warn!(
+                        update_step = self.agent.updates(),
+                        critic_loss = l.critic,
+                        actor_loss = l.actor,
+                        skipped_total = self.skipped_updates,
+                        "non-finite loss or gradient: gradient step skipped, networks unchanged"
+                    );
                 }
             }
             self.last = Losses { critic: l.critic, mean_q: l.mean_q, actor: l.actor.or(self.last.actor), bc: l.bc.or(self.last.bc), skipped: 0 };

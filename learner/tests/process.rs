@@ -130,7 +130,8 @@ async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::ones
 fn feed(replay: Arc<Replay>) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         for sequence in 1u64.. {
-            let batch = InsertBatch { actor_id: "fake-actor".into(), incarnation: 7, sequence, policy_version: 1, transitions: transitions(1, false, sequence as u8) };
+            let batch =
+                InsertBatch { actor_id: "fake-actor".into(), incarnation: 7, sequence, policy_version: 1, transitions: transitions(1, false, sequence as u8) };
             if replay.insert(&batch, Some(Duration::from_secs(5))).await.is_err() {
                 return;
             }
@@ -148,7 +149,18 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     let (replay_addr, replay, _stop_replay) = start_replay().await;
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
-    let overrides = ["imitation_updates=200", "bc_decay_steps=400", "batch_size=16", "checkpoint_interval=20", "log_interval=10", "policy_broadcast_interval=10", "total_timesteps=100000", "threads=1", "eval_interval=40", "eval_episodes=2"];
+    let overrides = [
+        "imitation_updates=200",
+        "bc_decay_steps=400",
+        "batch_size=16",
+        "checkpoint_interval=20",
+        "log_interval=10",
+        "policy_broadcast_interval=10",
+        "total_timesteps=100000",
+        "threads=1",
+        "eval_interval=40",
+        "eval_episodes=2",
+    ];
 
     // Imitation runs with no actor connected; the first policy comes when it ends.
     let first = Learner::spawn(replay_addr, &run_dir, &overrides);
@@ -168,7 +180,9 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
 
     // Reinforcement updates are paced by actor inserts (samples-per-insert 1).
     let actor = feed(replay.clone());
-    let s = first.wait_for("reinforcement updates and a later evaluation", |s| s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0 && s.evaluations >= 2).await;
+    let s = first
+        .wait_for("reinforcement updates and a later evaluation", |s| s.update_step >= 200 + 45 && s.env_steps > 0 && s.bc_lambda < 1.0 && s.evaluations >= 2)
+        .await;
     let e = s.last_evaluation.clone().unwrap();
     assert!(e.env_steps > 0 && e.env_steps.is_multiple_of(40) && e.actual_env_steps >= e.env_steps, "{e:?}");
     let evaluated_before_the_kill = learner::evaluation::read_log(&run_dir).unwrap();
@@ -229,7 +243,8 @@ print(json.dumps(out))
     let scalars: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let critic = scalars["train/critic_loss"].as_array().expect("train/critic_loss in the event files");
     let csv = std::fs::read_to_string(tb_dir.join("scalars.csv")).unwrap();
-    let (rows, evaluation_rows): (Vec<Vec<&str>>, Vec<Vec<&str>>) = csv.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).partition(|row| row[2] != "evaluation");
+    let (rows, evaluation_rows): (Vec<Vec<&str>>, Vec<Vec<&str>>) =
+        csv.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).partition(|row| row[2] != "evaluation");
     let eval_success = scalars["eval/success_rate"].as_array().expect("eval/success_rate in the event files");
     assert_eq!(eval_success.len(), evaluation_rows.len(), "one eval event per evaluation row");
     let logged = learner::evaluation::read_log(&run_dir).unwrap();

@@ -36,20 +36,14 @@ impl RequireBearer {
 impl Interceptor for RequireBearer {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         let Some(expected) = &self.expected else { return Ok(request) };
-        let header = request
-            .metadata()
-            .get("authorization")
-            .ok_or_else(|| Status::unauthenticated("missing authorization header (expected \"Bearer <token>\")"))?;
+        let header =
+            request.metadata().get("authorization").ok_or_else(|| Status::unauthenticated("missing authorization header (expected \"Bearer <token>\")"))?;
         let presented = header
             .to_str()
             .ok()
             .and_then(|v| v.strip_prefix("Bearer "))
             .ok_or_else(|| Status::unauthenticated("authorization header is not \"Bearer <token>\""))?;
-        if constant_time_eq(presented.as_bytes(), expected.as_bytes()) {
-            Ok(request)
-        } else {
-            Err(Status::unauthenticated("wrong bearer token"))
-        }
+        if constant_time_eq(presented.as_bytes(), expected.as_bytes()) { Ok(request) } else { Err(Status::unauthenticated("wrong bearer token")) }
     }
 }
 
@@ -62,11 +56,8 @@ pub struct AttachBearer {
 impl AttachBearer {
     /// Attaches `token` when it is `Some`; fails if the token is not a valid header value.
     pub fn new(token: Option<&str>) -> Result<Self, Status> {
-        let header = token
-            .map(|t| {
-                format!("Bearer {t}").parse().map_err(|_| Status::invalid_argument("token has characters a header cannot carry"))
-            })
-            .transpose()?;
+        let header =
+            token.map(|t| format!("Bearer {t}").parse().map_err(|_| Status::invalid_argument("token has characters a header cannot carry"))).transpose()?;
         Ok(AttachBearer { header })
     }
 }

@@ -8,14 +8,11 @@
 use std::time::Duration;
 
 use bytes::Bytes;
-use sim::{
-    ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM,
-    SampleBatch, Transition,
-};
+use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition};
 
 use crate::domain::{
-    EpisodeReport, InsertAck, InsertBatch, MAX_ACTOR_ID_LEN, MAX_PREFETCH, MAX_SAMPLE_BATCH,
-    MAX_TRANSITIONS_PER_INSERT, PolicyWeights, SampleSpec, SampleStreamSpec,
+    EpisodeReport, InsertAck, InsertBatch, MAX_ACTOR_ID_LEN, MAX_PREFETCH, MAX_SAMPLE_BATCH, MAX_TRANSITIONS_PER_INSERT, PolicyWeights, SampleSpec,
+    SampleStreamSpec,
 };
 use crate::v1;
 
@@ -44,10 +41,7 @@ impl From<&Observation> for v1::Observation {
 fn check_observation<'a>(o: Option<&'a v1::Observation>, field: &str) -> Result<(&'a [u8], [f32; STATE_DIM]), InvalidField> {
     let o = o.ok_or_else(|| InvalidField::new(field, "missing"))?;
     if o.width as usize != DEPTH_WIDTH || o.height as usize != DEPTH_HEIGHT {
-        return Err(InvalidField::new(
-            format!("{field}.width"),
-            format!("camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}", o.width, o.height),
-        ));
+        return Err(InvalidField::new(format!("{field}.width"), format!("camera is {}x{}, this cluster uses {DEPTH_WIDTH}x{DEPTH_HEIGHT}", o.width, o.height)));
     }
     if o.depth.len() != DEPTH_FRAME_BYTES {
         return Err(InvalidField::new(
@@ -116,7 +110,17 @@ fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&CheckedTransiti
     let action = fixed::<ACTION_DIM>(&t.action, "action")?;
     let (next_depth, next_state) = check_observation(t.next_observation.as_ref(), "next_observation")?;
     sim::validate_fields(&state, &action, t.reward, &next_state, t.terminated, t.truncated)?;
-    Ok(CheckedTransition { depth, state, action, reward: t.reward, next_depth, next_state, terminated: t.terminated, truncated: t.truncated, is_demo: t.is_demo })
+    Ok(CheckedTransition {
+        depth,
+        state,
+        action,
+        reward: t.reward,
+        next_depth,
+        next_state,
+        terminated: t.terminated,
+        truncated: t.truncated,
+        is_demo: t.is_demo,
+    })
 }
 
 /// Checks an insert request — actor id, batch size, every transition — without copying a frame.
@@ -127,10 +131,7 @@ pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<CheckedTransiti
         return Err(InvalidField::new("transitions", "empty batch"));
     }
     if r.transitions.len() > MAX_TRANSITIONS_PER_INSERT {
-        return Err(InvalidField::new(
-            "transitions",
-            format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len()),
-        ));
+        return Err(InvalidField::new("transitions", format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len())));
     }
     let mut checked: Vec<CheckedTransition<'_>> = Vec::with_capacity(r.transitions.len());
     for (i, t) in r.transitions.iter().enumerate() {
@@ -196,7 +197,10 @@ impl From<InsertBatch> for v1::InsertRequest {
     fn from(b: InsertBatch) -> Self {
         let mut transitions: Vec<v1::Transition> = Vec::with_capacity(b.transitions.len());
         for t in b.transitions {
-            let chained = transitions.last().and_then(|p| p.next_observation.as_ref()).is_some_and(|p| *p.depth == *t.observation.depth && p.state == t.observation.state);
+            let chained = transitions
+                .last()
+                .and_then(|p| p.next_observation.as_ref())
+                .is_some_and(|p| *p.depth == *t.observation.depth && p.state == t.observation.state);
             transitions.push(transition_to_wire(t, chained));
         }
         v1::InsertRequest { actor_id: b.actor_id, sequence: b.sequence, transitions, policy_version: b.policy_version, incarnation: b.incarnation }
@@ -227,12 +231,7 @@ impl TryFrom<v1::InsertRequest> for InsertBatch {
 
 /// The wire form of an acknowledgement for `actor_id`.
 pub fn insert_ack_to_wire(actor_id: &str, ack: InsertAck) -> v1::InsertAck {
-    v1::InsertAck {
-        actor_id: actor_id.to_owned(),
-        acked_sequence: ack.acked_sequence,
-        stored: ack.stored,
-        duplicate: ack.duplicate,
-    }
+    v1::InsertAck { actor_id: actor_id.to_owned(), acked_sequence: ack.acked_sequence, stored: ack.stored, duplicate: ack.duplicate }
 }
 
 impl From<v1::InsertAck> for InsertAck {
@@ -403,10 +402,7 @@ impl TryFrom<v1::PolicyUpdate> for PolicyWeights {
             return Err(InvalidField::new("version", "must be at least 1"));
         }
         if !ALGORITHMS.contains(&p.algorithm.as_str()) {
-            return Err(InvalidField::new(
-                "algorithm",
-                format!("unknown algorithm {:?} (expected one of {})", p.algorithm, ALGORITHMS.join(", ")),
-            ));
+            return Err(InvalidField::new("algorithm", format!("unknown algorithm {:?} (expected one of {})", p.algorithm, ALGORITHMS.join(", "))));
         }
         if p.explore_randomly {
             if !p.safetensors.is_empty() {
@@ -486,11 +482,7 @@ impl TryFrom<v1::EpisodeReport> for EpisodeReport {
 
 /// Decodes a list of episode reports; errors name the entry (`episodes[2].outcome`).
 pub fn episode_reports_from_wire(r: v1::ReportEpisodesRequest) -> Result<Vec<EpisodeReport>, InvalidField> {
-    r.episodes
-        .into_iter()
-        .enumerate()
-        .map(|(i, e)| EpisodeReport::try_from(e).map_err(|err| err.within(&format!("episodes[{i}]"))))
-        .collect()
+    r.episodes.into_iter().enumerate().map(|(i, e)| EpisodeReport::try_from(e).map_err(|err| err.within(&format!("episodes[{i}]")))).collect()
 }
 
 fn fixed<const N: usize>(v: &[f32], field: &str) -> Result<[f32; N], InvalidField> {
@@ -605,15 +597,7 @@ mod tests {
     #[test]
     fn episode_report_round_trip() {
         for outcome in [EpisodeOutcome::Success, EpisodeOutcome::Crash, EpisodeOutcome::Timeout] {
-            let e = EpisodeReport {
-                actor_id: "actor-0".into(),
-                policy_version: 2,
-                seed: 77,
-                outcome,
-                total_reward: 31.5,
-                steps: 120,
-                path_length: 44.0,
-            };
+            let e = EpisodeReport { actor_id: "actor-0".into(), policy_version: 2, seed: 77, outcome, total_reward: 31.5, steps: 120, path_length: 44.0 };
             let request = v1::ReportEpisodesRequest { episodes: vec![(&e).into()] };
             assert_eq!(episode_reports_from_wire(through_wire(request)).unwrap(), vec![e]);
         }
@@ -661,23 +645,35 @@ mod tests {
             ("actor_id", Box::new(|r| r.actor_id = "x".repeat(MAX_ACTOR_ID_LEN + 1))),
             ("actor_id", Box::new(|r| r.actor_id = "actor 1".into())),
             ("transitions", Box::new(|r| r.transitions.clear())),
-            ("transitions", Box::new(|r| {
-                let t = r.transitions[0].clone();
-                r.transitions = vec![t; MAX_TRANSITIONS_PER_INSERT + 1];
-            })),
+            (
+                "transitions",
+                Box::new(|r| {
+                    let t = r.transitions[0].clone();
+                    r.transitions = vec![t; MAX_TRANSITIONS_PER_INSERT + 1];
+                }),
+            ),
             ("transitions[2].observation", Box::new(|r| r.transitions[2].observation = None)),
-            ("transitions[0].observation_is_previous_next", Box::new(|r| {
-                r.transitions[0].observation = None;
-                r.transitions[0].observation_is_previous_next = true;
-            })),
+            (
+                "transitions[0].observation_is_previous_next",
+                Box::new(|r| {
+                    r.transitions[0].observation = None;
+                    r.transitions[0].observation_is_previous_next = true;
+                }),
+            ),
             ("transitions[1].observation", Box::new(|r| r.transitions[1].observation_is_previous_next = true)),
-            ("transitions[1].observation.depth", Box::new(|r| {
-                r.transitions[1].observation.as_mut().unwrap().depth = Bytes::from(vec![0u8; 10]);
-            })),
+            (
+                "transitions[1].observation.depth",
+                Box::new(|r| {
+                    r.transitions[1].observation.as_mut().unwrap().depth = Bytes::from(vec![0u8; 10]);
+                }),
+            ),
             ("transitions[0].observation.width", Box::new(|r| r.transitions[0].observation.as_mut().unwrap().width = 64)),
-            ("transitions[3].next_observation.depth", Box::new(|r| {
-                r.transitions[3].next_observation.as_mut().unwrap().depth = Bytes::new();
-            })),
+            (
+                "transitions[3].next_observation.depth",
+                Box::new(|r| {
+                    r.transitions[3].next_observation.as_mut().unwrap().depth = Bytes::new();
+                }),
+            ),
             ("transitions[0].observation.state", Box::new(|r| r.transitions[0].observation.as_mut().unwrap().state.pop().map(drop).unwrap())),
             ("transitions[4].observation.state", Box::new(|r| r.transitions[4].observation.as_mut().unwrap().state[0] = f32::NAN)),
             ("transitions[1].next_observation.state", Box::new(|r| r.transitions[1].next_observation.as_mut().unwrap().state[5] = f32::INFINITY)),
@@ -685,10 +681,13 @@ mod tests {
             ("transitions[2].action", Box::new(|r| r.transitions[2].action[1] = -1.01)),
             ("transitions[2].action", Box::new(|r| r.transitions[2].action[0] = f32::NAN)),
             ("transitions[3].reward", Box::new(|r| r.transitions[3].reward = f32::NAN)),
-            ("transitions[0].truncated", Box::new(|r| {
-                r.transitions[0].terminated = true;
-                r.transitions[0].truncated = true;
-            })),
+            (
+                "transitions[0].truncated",
+                Box::new(|r| {
+                    r.transitions[0].terminated = true;
+                    r.transitions[0].truncated = true;
+                }),
+            ),
         ];
         for (field, break_it) in cases {
             let mut r = wire_insert();
@@ -717,9 +716,12 @@ mod tests {
             ("depth_width", Box::new(|w| w.depth_height = 60)),
             ("reward", Box::new(|w| w.batch_size = 4)),
             ("depth", Box::new(|w| w.depth = w.depth.slice(1..))),
-            ("next_state", Box::new(|w| {
-                w.next_state.pop();
-            })),
+            (
+                "next_state",
+                Box::new(|w| {
+                    w.next_state.pop();
+                }),
+            ),
             ("action", Box::new(|w| w.action[4] = 2.0)),
             ("terminated", Box::new(|w| w.terminated = Bytes::from_static(&[0, 2, 0]))),
             ("is_demo", Box::new(|w| w.is_demo = Bytes::from_static(&[0, 1]))),
@@ -747,13 +749,8 @@ mod tests {
 
     #[test]
     fn malformed_episode_reports_name_the_field() {
-        let good = v1::EpisodeReport {
-            actor_id: "a".into(),
-            outcome: v1::EpisodeOutcome::Crash as i32,
-            total_reward: -3.0,
-            path_length: 2.0,
-            ..Default::default()
-        };
+        let good =
+            v1::EpisodeReport { actor_id: "a".into(), outcome: v1::EpisodeOutcome::Crash as i32, total_reward: -3.0, path_length: 2.0, ..Default::default() };
         let cases: Vec<(&str, v1::EpisodeReport)> = vec![
             ("episodes[1].outcome", v1::EpisodeReport { outcome: 0, ..good.clone() }),
             ("episodes[1].outcome", v1::EpisodeReport { outcome: 9, ..good.clone() }),

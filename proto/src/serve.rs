@@ -39,8 +39,7 @@ pub fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transpor
 }
 
 /// The reflection service for everything a td3fd server exposes.
-pub fn reflection_service()
--> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
+pub fn reflection_service() -> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
     tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -120,13 +119,13 @@ mod tests {
     use tokio_stream::StreamExt;
     use tokio_stream::wrappers::TcpListenerStream;
     use tonic::transport::{Channel, Server};
+    use tonic_health::pb::HealthCheckRequest;
     use tonic_health::pb::health_check_response::ServingStatus;
     use tonic_health::pb::health_client::HealthClient;
-    use tonic_health::pb::HealthCheckRequest;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
 
     use super::*;
 
@@ -137,33 +136,21 @@ mod tests {
         let (reporter, health) = health_reporter();
         reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(
-            Server::builder()
-                .add_service(health)
-                .add_service(reflection_service())
-                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async { stopped.await.ok(); }),
-        );
+        let server = tokio::spawn(Server::builder().add_service(health).add_service(reflection_service()).serve_with_incoming_shutdown(
+            TcpListenerStream::new(listener),
+            async {
+                stopped.await.ok();
+            },
+        ));
 
         let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
-        let status = HealthClient::new(channel.clone())
-            .check(HealthCheckRequest { service: "td3fd.v1.ReplayService".into() })
-            .await
-            .unwrap()
-            .into_inner()
-            .status;
+        let status =
+            HealthClient::new(channel.clone()).check(HealthCheckRequest { service: "td3fd.v1.ReplayService".into() }).await.unwrap().into_inner().status;
         assert_eq!(status, ServingStatus::Serving as i32);
 
-        let request = ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(MessageRequest::ListServices(String::new())),
-        };
-        let mut responses = ServerReflectionClient::new(channel)
-            .server_reflection_info(tokio_stream::iter([request]))
-            .await
-            .unwrap()
-            .into_inner();
-        let Some(MessageResponse::ListServicesResponse(list)) = responses.next().await.unwrap().unwrap().message_response
-        else {
+        let request = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+        let mut responses = ServerReflectionClient::new(channel).server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
+        let Some(MessageResponse::ListServicesResponse(list)) = responses.next().await.unwrap().unwrap().message_response else {
             panic!("expected a service list")
         };
         let names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();

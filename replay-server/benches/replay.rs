@@ -92,13 +92,7 @@ fn client(url: &str, id: &str) {
 fn insert_rate(url: &str, processes: usize) -> f64 {
     let me = std::env::current_exe().unwrap();
     let children: Vec<_> = (0..processes)
-        .map(|k| {
-            Command::new(&me)
-                .env("REPLAY_BENCH_CLIENT", format!("{url} bench-{processes}-{k}"))
-                .stdout(Stdio::piped())
-                .spawn()
-                .unwrap()
-        })
+        .map(|k| Command::new(&me).env("REPLAY_BENCH_CLIENT", format!("{url} bench-{processes}-{k}")).stdout(Stdio::piped()).spawn().unwrap())
         .collect();
     let mut total = 0.0;
     let mut longest: f64 = 0.0;
@@ -175,11 +169,7 @@ fn measure(durability: &str, dir: &std::path::Path, with_sampling: bool) -> serd
         if !with_sampling {
             return (None, stats);
         }
-        let mut stream = c
-            .sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true })
-            .await
-            .unwrap()
-            .into_inner();
+        let mut stream = c.sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true }).await.unwrap().into_inner();
         let _ = stream.next().await;
         let start = Instant::now();
         let mut n = 0u64;
@@ -246,9 +236,7 @@ fn main() {
         eprintln!("no .venv-peers: run scripts/setup-peers.sh for the Reverb comparison");
         None
     };
-    let ratio = |ours: f64, key: &str| {
-        reverb.as_ref().and_then(|r| r[key].as_f64()).map(|theirs| (ours / theirs * 100.0).round() / 100.0)
-    };
+    let ratio = |ours: f64, key: &str| reverb.as_ref().and_then(|r| r[key].as_f64()).map(|theirs| (ours / theirs * 100.0).round() / 100.0);
     println!(
         "{}",
         serde_json::json!({

@@ -167,7 +167,13 @@ impl ClientArena {
         // prefix always has its owner's lock while the owner lives.
         let partial = dir.join(format!(".partial-{name}"));
         let len = file_len(slots as usize);
-        let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).mode(0o600).open(&partial).with_context(|| format!("creating frame arena {}", partial.display()))?;
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&partial)
+            .with_context(|| format!("creating frame arena {}", partial.display()))?;
         let made = (|| -> Result<Mapping> {
             lock(&file, libc::LOCK_SH).with_context(|| format!("locking frame arena {}", partial.display()))?;
             file.set_len(len as u64).with_context(|| format!("sizing frame arena {} to {len} bytes", partial.display()))?;

@@ -19,9 +19,9 @@
 //! Everything here is synchronous; the service holds it behind a mutex and never across an await.
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use proto::convert::CheckedTransition;
 use rand::Rng;
@@ -630,7 +630,8 @@ pub(crate) mod tests {
         let frames = buffer.frame_maker();
         let mut steps = episode(4, 3, false);
         steps[2].observation.depth[0] ^= 1; // s of step 2 differs from s' of step 1
-        let mut chained = v1::InsertRequest::from(InsertBatch { actor_id: "a".into(), incarnation: 7, sequence: 1, policy_version: 0, transitions: steps.clone() });
+        let mut chained =
+            v1::InsertRequest::from(InsertBatch { actor_id: "a".into(), incarnation: 7, sequence: 1, policy_version: 0, transitions: steps.clone() });
         assert!(chained.transitions[1].observation_is_previous_next && !chained.transitions[2].observation_is_previous_next);
         let records = frames.records(&proto::convert::check_insert_request(&chained).unwrap());
         assert!(Arc::ptr_eq(&records[0].next_depth, &records[1].depth), "chained on the wire");

@@ -78,7 +78,6 @@ pub fn main(args: Args) -> Result<()> {
 }
 
 async fn serve_args(args: Args) -> Result<()> {
-
     let config = ReplayConfig {
         buffer_size: args.buffer_size,
         pin_demos: args.pin_demos,

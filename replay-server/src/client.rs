@@ -173,7 +173,8 @@ impl ReplayWriter {
         self.next_sequence += 1;
         let count = transitions.len() as u64;
         let digests = if self.ack_log.is_some() { transitions.iter().map(Transition::digest).collect() } else { Vec::new() };
-        let request = v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), incarnation: self.incarnation, sequence, policy_version, transitions });
+        let request =
+            v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), incarnation: self.incarnation, sequence, policy_version, transitions });
         self.unacked.push_back(Pending { sequence, transitions: count, request, digests });
         self.pump(self.max_in_flight).await;
     }

@@ -255,7 +255,9 @@ impl Admission {
     pub async fn acked(self) -> Result<InsertAck, ReplayError> {
         match self {
             Admission::Acked(a) => Ok(a),
-            Admission::Logged(rx) => rx.await.unwrap_or_else(|_| Err(ReplayError::Unavailable("the write-ahead log stopped before the batch was synced; retry".into()))),
+            Admission::Logged(rx) => {
+                rx.await.unwrap_or_else(|_| Err(ReplayError::Unavailable("the write-ahead log stopped before the batch was synced; retry".into())))
+            }
         }
     }
 }
@@ -327,7 +329,8 @@ impl Replay {
                 let frames = s.buffer.frame_maker();
                 let (mut batches, mut transitions) = (0u64, 0u64);
                 for (lsn, body) in recovered.records {
-                    let batch = wal::decode_batch(&body, &frames).map_err(|message| WalError::Corrupt { path: dir.clone(), message: format!("record LSN {lsn}: {message}") })?;
+                    let batch = wal::decode_batch(&body, &frames)
+                        .map_err(|message| WalError::Corrupt { path: dir.clone(), message: format!("record LSN {lsn}: {message}") })?;
                     let r = s.buffer.insert_prepared(&batch.writer, batch.sequence, batch.records);
                     if !r.duplicate {
                         s.limiter.record_inserts(u64::from(r.stored));
@@ -434,7 +437,9 @@ impl Replay {
                 let admitted = s.admitted.get(writer).copied().unwrap_or(0).max(stored);
                 if sequence > admitted + 1 {
                     return Err(ReplayError::OutOfSequence(if admitted == 0 {
-                        format!("batch {sequence} of {writer}, which has stored nothing here: an incarnation starts at sequence 1 (a writer the server forgot starts a new incarnation)")
+                        format!(
+                            "batch {sequence} of {writer}, which has stored nothing here: an incarnation starts at sequence 1 (a writer the server forgot starts a new incarnation)"
+                        )
                     } else {
                         format!("batch {sequence} of {writer}: the next is {} (sequences have no gaps)", admitted + 1)
                     }));
@@ -463,9 +468,7 @@ impl Replay {
                 }
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
-                return Err(ReplayError::DeadlineExceeded(
-                    "insert: the rate limiter held the batch past its deadline (the learner is behind); retry".into(),
-                ));
+                return Err(ReplayError::DeadlineExceeded("insert: the rate limiter held the batch past its deadline (the learner is behind); retry".into()));
             }
         }
     }
@@ -574,11 +577,7 @@ impl Replay {
 
     /// Writes a snapshot to the configured path (atomically, off the async threads).
     pub async fn snapshot(&self) -> Result<v1::SnapshotResponse, ReplayError> {
-        let path = self
-            .config
-            .snapshot_path
-            .clone()
-            .ok_or_else(|| ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into()))?;
+        let path = self.config.snapshot_path.clone().ok_or_else(|| ReplayError::FailedPrecondition("no snapshot path configured (--snapshot)".into()))?;
         let _one_at_a_time = self.snapshotting.lock().await;
         let started = Instant::now();
         // A new log segment first: every record before it is then stored, and the segments

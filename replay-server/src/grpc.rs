@@ -143,7 +143,9 @@ impl ReplayService for ReplayGrpc {
                 match admitted {
                     Ok(admission) => {
                         let actor_id = wire.actor_id;
-                        waiting.push_back(Box::pin(async move { admission.acked().await.map(|ack| proto::convert::insert_ack_to_wire(&actor_id, ack)).map_err(Status::from) }));
+                        waiting.push_back(Box::pin(async move {
+                            admission.acked().await.map(|ack| proto::convert::insert_ack_to_wire(&actor_id, ack)).map_err(Status::from)
+                        }));
                     }
                     Err(status) => {
                         // Acks of what was admitted before come first, then the refusal.

@@ -99,9 +99,7 @@ impl RateLimiter {
 
     /// Whether a batch may be drawn from a buffer of `size` transitions now.
     pub fn can_sample(&self, size: usize, imitation: bool) -> bool {
-        size > 0
-            && size >= self.config.min_size_to_sample
-            && (imitation || !self.ratio_on() || self.diff() - 1.0 >= -self.config.error_buffer)
+        size > 0 && size >= self.config.min_size_to_sample && (imitation || !self.ratio_on() || self.diff() - 1.0 >= -self.config.error_buffer)
     }
 
     /// Whether an insert is admitted now.
@@ -164,7 +162,8 @@ mod tests {
     #[test]
     fn a_warm_up_and_the_end_of_the_budget_hold_no_insert() {
         // TD3: 1 000 warm-up steps the learner takes no batch for, then 1 000 batches.
-        let config = RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 1.0, error_buffer: 2.0, uncounted_inserts: 1000, sample_budget: Some(1000) };
+        let config =
+            RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 1.0, error_buffer: 2.0, uncounted_inserts: 1000, sample_budget: Some(1000) };
         let mut l = RateLimiter::new(config);
         for _ in 0..1000 {
             assert!(l.can_insert(), "the warm-up is never held (inserts {})", l.inserts());

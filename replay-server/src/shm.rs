@@ -132,7 +132,10 @@ fn plan<'a>(transitions: &[ShmTransition], arena: Option<&'a Arc<ClientArena>>) 
 fn encoded_len(actor_id: &str, plan: &Plan<'_>) -> usize {
     let frame = |slot: Option<u32>| if slot.is_some() { SLOT_REF } else { DEPTH_FRAME_BYTES };
     let arena_len = plan.arena.map_or(0, |a| a.name().len());
-    HEADER + padded(actor_id.len()) + padded(arena_len) + plan.records.iter().map(|&(chained, next, depth)| META + frame(next) + if chained { 0 } else { frame(depth) }).sum::<usize>()
+    HEADER
+        + padded(actor_id.len())
+        + padded(arena_len)
+        + plan.records.iter().map(|&(chained, next, depth)| META + frame(next) + if chained { 0 } else { frame(depth) }).sum::<usize>()
 }
 
 /// Writes the batch into `out` (exactly [`encoded_len`] bytes), straight into the loaned
@@ -285,7 +288,10 @@ pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArena
         };
         let next_depth = frame(flags & NEXT_IN_SLOT != 0, "next_depth")?;
         let depth = if flags & CHAINED != 0 {
-            records.last().map(|p| p.next_depth.clone()).ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
+            records
+                .last()
+                .map(|p| p.next_depth.clone())
+                .ok_or_else(|| field(InvalidField::new("flags", "chained to a previous transition, but this is the first")))?
         } else {
             frame(flags & DEPTH_IN_SLOT != 0, "depth")?
         };
@@ -319,7 +325,11 @@ fn open_service(node: &Node<ipc::Service>, name: &str) -> Result<IntakeService> 
 pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, stop: Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
     let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
     let service = open_service(&node, name)?;
-    let server = service.server_builder().backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
+    let server = service
+        .server_builder()
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(|e| anyhow::anyhow!("creating iceoryx2 server on {name:?}: {e:?}"))?;
     let generation = crate::arena::new_generation();
     let mut arenas = ServerArenas::new(crate::arena::arena_dir(), generation);
     info!(service = name, generation, "iceoryx2 intake listening");
@@ -486,7 +496,12 @@ pub struct ShmWriter {
 
 impl std::fmt::Debug for ShmWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ShmWriter").field("writer", &self.writer).field("service", &self.name).field("arena", &self.arena.as_ref().map(|a| a.name())).field("unacked", &self.in_flight.len()).finish()
+        f.debug_struct("ShmWriter")
+            .field("writer", &self.writer)
+            .field("service", &self.name)
+            .field("arena", &self.arena.as_ref().map(|a| a.name()))
+            .field("unacked", &self.in_flight.len())
+            .finish()
     }
 }
 
@@ -504,10 +519,23 @@ impl ShmWriter {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
         let arena = match slots {
             0 => None,
-            _ => ClientArena::create(actor_id, slots).map_err(|e| warn!(actor = actor_id, error = %format!("{e:#}"), "no frame arena; frames go inline (one copy more)")).ok(),
+            _ => ClientArena::create(actor_id, slots)
+                .map_err(|e| warn!(actor = actor_id, error = %format!("{e:#}"), "no frame arena; frames go inline (one copy more)"))
+                .ok(),
         };
         let writer = WriterKey::new(actor_id, crate::client::new_incarnation());
-        Ok(ShmWriter { node, name: name.to_string(), client: None, service: None, arena, writer, next_sequence: 1, in_flight: Default::default(), acked_transitions: 0, ack_log: None })
+        Ok(ShmWriter {
+            node,
+            name: name.to_string(),
+            client: None,
+            service: None,
+            arena,
+            writer,
+            next_sequence: 1,
+            in_flight: Default::default(),
+            acked_transitions: 0,
+            ack_log: None,
+        })
     }
 
     /// Transitions the server has acknowledged.
@@ -550,7 +578,22 @@ impl ShmWriter {
             return;
         }
         let digests = if self.ack_log.is_some() {
-            transitions.iter().map(|t| sim::transition_digest(t.depth.bytes(), &t.state, &t.action, t.reward, t.next_depth.bytes(), &t.next_state, t.terminated, t.truncated, t.is_demo)).collect()
+            transitions
+                .iter()
+                .map(|t| {
+                    sim::transition_digest(
+                        t.depth.bytes(),
+                        &t.state,
+                        &t.action,
+                        t.reward,
+                        t.next_depth.bytes(),
+                        &t.next_state,
+                        t.terminated,
+                        t.truncated,
+                        t.is_demo,
+                    )
+                })
+                .collect()
         } else {
             Vec::new()
         };
@@ -710,7 +753,15 @@ mod tests {
 
     fn transitions() -> Vec<Transition> {
         let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
-        let t = |k: u8| Transition { observation: obs(k), action: [0.5, -0.5, 0.0], reward: -0.1, next_observation: obs(k + 1), terminated: k == 2, truncated: false, is_demo: false };
+        let t = |k: u8| Transition {
+            observation: obs(k),
+            action: [0.5, -0.5, 0.0],
+            reward: -0.1,
+            next_observation: obs(k + 1),
+            terminated: k == 2,
+            truncated: false,
+            is_demo: false,
+        };
         vec![t(0), t(1), t(2)]
     }
 

@@ -128,7 +128,10 @@ fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
                 Ok(None) => break,
                 Ok(Some((record_lsn, body, size))) => {
                     if record_lsn != lsn {
-                        return Err(WalError::Corrupt { path: path.clone(), message: format!("record at offset {offset} has LSN {record_lsn}, expected {lsn}") });
+                        return Err(WalError::Corrupt {
+                            path: path.clone(),
+                            message: format!("record at offset {offset} has LSN {record_lsn}, expected {lsn}"),
+                        });
                     }
                     if lsn > covered_lsn {
                         recovered.records.push((lsn, body));
@@ -145,7 +148,10 @@ fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
                     break;
                 }
                 Err(damage) => {
-                    return Err(WalError::Corrupt { path: path.clone(), message: format!("record at offset {offset}: {damage} (not the last segment, so not a torn tail)") });
+                    return Err(WalError::Corrupt {
+                        path: path.clone(),
+                        message: format!("record at offset {offset}: {damage} (not the last segment, so not a torn tail)"),
+                    });
                 }
             }
         }
@@ -155,7 +161,13 @@ fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
     if let Some((first, path)) = segments.first()
         && *first > covered_lsn + 1
     {
-        return Err(WalError::Corrupt { path: path.clone(), message: format!("the log starts at LSN {first}, but the snapshot covers only up to {covered_lsn}: records {}..{first} are missing", covered_lsn + 1) });
+        return Err(WalError::Corrupt {
+            path: path.clone(),
+            message: format!(
+                "the log starts at LSN {first}, but the snapshot covers only up to {covered_lsn}: records {}..{first} are missing",
+                covered_lsn + 1
+            ),
+        });
     }
     Ok(recovered)
 }
@@ -249,11 +261,9 @@ impl<T: Send + 'static> Wal<T> {
         let (commands, rx) = mpsc::channel();
         let stats = Arc::new(Mutex::new(WalStats::default()));
         let failed = Arc::new(Mutex::new(None));
-        let mut writer = LogWriter { dir: dir.to_owned(), file, path, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
-        let thread = std::thread::Builder::new()
-            .name("replay-wal".into())
-            .spawn(move || writer.run(&rx))
-            .map_err(|e| io_error(dir, &e))?;
+        let mut writer =
+            LogWriter { dir: dir.to_owned(), file, path, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
+        let thread = std::thread::Builder::new().name("replay-wal".into()).spawn(move || writer.run(&rx)).map_err(|e| io_error(dir, &e))?;
         info!(dir = %dir.display(), replayed = recovered.records.len(), next_lsn, "write-ahead log open");
         Ok((Wal { dir: dir.to_owned(), commands, thread: Some(thread), stats, failed }, recovered))
     }
@@ -268,7 +278,9 @@ impl<T: Send + 'static> Wal<T> {
         if let Some(e) = self.failure() {
             return Err(e);
         }
-        self.commands.send(Command::Append(Append { body, item })).map_err(|_| WalError::Io { path: self.dir.clone(), message: "the log thread has stopped".into() })
+        self.commands
+            .send(Command::Append(Append { body, item }))
+            .map_err(|_| WalError::Io { path: self.dir.clone(), message: "the log thread has stopped".into() })
     }
 
     /// The error that stopped the log, if one did (every append fails after it).

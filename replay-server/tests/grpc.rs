@@ -121,9 +121,7 @@ async fn insert_all(client: &mut Client, requests: Vec<v1::InsertRequest>) -> Re
 async fn acks_in_order_and_retries_are_stored_once() {
     let server = Server::start(open_config()).await;
     let mut c = server.client(Some(TOKEN)).await;
-    let acks = insert_all(&mut c, vec![request("actor-1", 1, 1, 10), request("actor-1", 2, 2, 5), request("actor-1", 2, 2, 5)])
-        .await
-        .unwrap();
+    let acks = insert_all(&mut c, vec![request("actor-1", 1, 1, 10), request("actor-1", 2, 2, 5), request("actor-1", 2, 2, 5)]).await.unwrap();
     assert_eq!(acks.iter().map(|a| (a.acked_sequence, a.stored, a.duplicate)).collect::<Vec<_>>(), vec![(1, 10, false), (2, 5, false), (2, 0, true)]);
     // A reconnecting actor resends its unacknowledged tail, overlapping what was stored.
     let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, 5), request("actor-1", 3, 3, 4)]).await.unwrap();
@@ -202,11 +200,7 @@ async fn unary_and_streaming_sampling() {
     let batch = c.sample(v1::SampleRequest { batch_size: 128, ..Default::default() }).await.unwrap().into_inner();
     let batch = sim::SampleBatch::try_from(batch).unwrap();
     assert_eq!(batch.len(), 128);
-    let mut stream = c
-        .sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true })
-        .await
-        .unwrap()
-        .into_inner();
+    let mut stream = c.sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true }).await.unwrap().into_inner();
     let mut n = 0;
     while let Some(b) = stream.next().await {
         assert_eq!(sim::SampleBatch::try_from(b.unwrap()).unwrap().len(), 64);

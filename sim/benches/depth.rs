@@ -79,8 +79,7 @@ fn main() {
         .output()
         .unwrap_or_else(|e| panic!("running {} (run scripts/setup.sh first): {e}", python.display()));
     assert!(peer.status.success(), "embree peer failed:\n{}", String::from_utf8_lossy(&peer.stderr));
-    let peer_json: serde_json::Value =
-        serde_json::from_slice(peer.stdout.trim_ascii()).expect("peer prints one JSON line");
+    let peer_json: serde_json::Value = serde_json::from_slice(peer.stdout.trim_ascii()).expect("peer prints one JSON line");
     let embree_fps = peer_json["frames_per_second"].as_f64().expect("frames_per_second");
 
     let theirs = read_npy_f32(&embree_depth);

@@ -205,12 +205,7 @@ mod tests {
     use crate::shapes::ObstacleSpec;
 
     fn wall(x: Real, thickness: Real) -> Obstacle {
-        Obstacle::new(ObstacleSpec::Box {
-            center: [x + thickness / 2.0, 0.0, 10.0],
-            half_extents: [thickness / 2.0, 60.0, 10.0],
-            yaw_deg: 0.0,
-        })
-        .unwrap()
+        Obstacle::new(ObstacleSpec::Box { center: [x + thickness / 2.0, 0.0, 10.0], half_extents: [thickness / 2.0, 60.0, 10.0], yaw_deg: 0.0 }).unwrap()
     }
 
     /// A wall facing the camera at distance D reads D in every pixel (planar depth).
@@ -243,9 +238,7 @@ mod tests {
     #[test]
     fn yaw_rotates_the_view() {
         let mut cam = DepthCamera::new(CameraConfig::default());
-        let left_wall =
-            Obstacle::new(ObstacleSpec::Box { center: [0.0, 6.1, 5.0], half_extents: [60.0, 0.1, 10.0], yaw_deg: 0.0 })
-                .unwrap();
+        let left_wall = Obstacle::new(ObstacleSpec::Box { center: [0.0, 6.1, 5.0], half_extents: [60.0, 0.1, 10.0], yaw_deg: 0.0 }).unwrap();
         let mut depth = vec![0.0; 8000];
         cam.render(std::slice::from_ref(&left_wall), &Vec3::new(0.0, 0.0, 5.0), std::f32::consts::FRAC_PI_2, &mut depth);
         assert_relative_eq!(depth[40 * 100 + 50], 6.0, max_relative = 1e-4);

@@ -70,12 +70,7 @@ pub enum DemoError {
 impl Demonstrations {
     /// Flies `policy` (normally the [`crate::Expert`]) for one episode per seed and keeps every
     /// transition; `on_episode` is called after each episode (progress display).
-    pub fn record(
-        env: &mut Env,
-        policy: &mut dyn Policy,
-        seeds: &[u64],
-        mut on_episode: impl FnMut(&EpisodeRecord),
-    ) -> Demonstrations {
+    pub fn record(env: &mut Env, policy: &mut dyn Policy, seeds: &[u64], mut on_episode: impl FnMut(&EpisodeRecord)) -> Demonstrations {
         let mut transitions = Vec::new();
         let mut episode = Vec::new();
         let mut successes = 0;
@@ -141,8 +136,7 @@ impl Demonstrations {
         let shown = path.display().to_string();
         let invalid = |message: String| DemoError::Invalid { path: shown.clone(), message };
         let bytes = std::fs::read(path).map_err(|source| DemoError::Io { path: shown.clone(), source })?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
         let metadata = header.metadata().clone().unwrap_or_default();
         match metadata.get("format") {
             Some(f) if f == FORMAT => {}
@@ -153,21 +147,11 @@ impl Demonstrations {
             other => return Err(invalid(format!("format_version {other:?} is not supported (this build reads {FORMAT_VERSION})"))),
         }
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| invalid(format!("not a safetensors file ({e:?})")))?;
-        let n = st
-            .tensor("reward")
-            .map_err(|_| invalid("tensor reward is missing".into()))?
-            .shape()
-            .first()
-            .copied()
-            .unwrap_or(0);
+        let n = st.tensor("reward").map_err(|_| invalid("tensor reward is missing".into()))?.shape().first().copied().unwrap_or(0);
         let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, DemoError> {
             let t = st.tensor(name).map_err(|_| invalid(format!("tensor {name} is missing")))?;
             if t.dtype() != dtype || t.shape() != shape {
-                return Err(invalid(format!(
-                    "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
-                    t.dtype(),
-                    t.shape()
-                )));
+                return Err(invalid(format!("tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}", t.dtype(), t.shape())));
             }
             Ok(t.data().to_vec())
         };
@@ -180,10 +164,8 @@ impl Demonstrations {
         let reward = f32s(tensor("reward", Dtype::F32, &[n])?);
         let terminated = tensor("terminated", Dtype::U8, &[n])?;
         let truncated = tensor("truncated", Dtype::U8, &[n])?;
-        let episode: Vec<u32> = tensor("episode", Dtype::I32, &[n])?
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]).max(0) as u32)
-            .collect();
+        let episode: Vec<u32> =
+            tensor("episode", Dtype::I32, &[n])?.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]).max(0) as u32).collect();
         let flag = |v: u8, name: &str, k: usize| match v {
             0 => Ok(false),
             1 => Ok(true),
@@ -223,11 +205,7 @@ mod tests {
             truncated: false,
             is_demo: true,
         };
-        Demonstrations {
-            transitions: vec![t(0), t(1), t(2)],
-            episode: vec![0, 0, 0],
-            metadata: HashMap::from([("world".to_string(), "world1".to_string())]),
-        }
+        Demonstrations { transitions: vec![t(0), t(1), t(2)], episode: vec![0, 0, 0], metadata: HashMap::from([("world".to_string(), "world1".to_string())]) }
     }
 
     #[test]

@@ -221,12 +221,7 @@ impl Env {
         let to_goal = self.goal - start;
         let spread = self.config.initial_heading_spread_deg.to_radians();
         let heading_offset = if spread > 0.0 { rng.gen_range(-spread..=spread) } else { 0.0 };
-        self.vehicle = VehicleState {
-            position: start,
-            velocity: Vec3::zeros(),
-            yaw: wrap_angle(to_goal.y.atan2(to_goal.x) + heading_offset),
-            yaw_rate: 0.0,
-        };
+        self.vehicle = VehicleState { position: start, velocity: Vec3::zeros(), yaw: wrap_angle(to_goal.y.atan2(to_goal.x) + heading_offset), yaw_rate: 0.0 };
         self.goal_distance = to_goal.xy().norm().max(1.0);
         self.previous_distance = to_goal.norm();
         self.steps = 0;
@@ -402,11 +397,7 @@ impl Env {
     /// The action that commands `forward` m/s, `climb` m/s and `yaw_rate` rad/s (clamped).
     pub fn action_for(&self, forward: Real, climb: Real, yaw_rate: Real) -> Action {
         let c = &self.config;
-        let a: Action = [
-            forward / c.max_forward_speed * 2.0 - 1.0,
-            climb / c.max_climb_rate,
-            yaw_rate / c.max_yaw_rate_deg.to_radians(),
-        ];
+        let a: Action = [forward / c.max_forward_speed * 2.0 - 1.0, climb / c.max_climb_rate, yaw_rate / c.max_yaw_rate_deg.to_radians()];
         let mut out = [0.0; ACTION_DIM];
         for (o, x) in out.iter_mut().zip(a) {
             *o = x.clamp(-1.0, 1.0);

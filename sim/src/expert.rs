@@ -283,9 +283,8 @@ impl Expert {
         let mut near: Vec<Vec3> = Vec::new();
         let mut scored: Vec<(Real, usize)> = Vec::new();
         for _ in 0..c.tree_expansions {
-            let Some(index) = (0..self.nodes.len())
-                .filter(|&i| !self.nodes[i].expanded)
-                .min_by(|&a, &b| self.nodes[a].priority.total_cmp(&self.nodes[b].priority))
+            let Some(index) =
+                (0..self.nodes.len()).filter(|&i| !self.nodes[i].expanded).min_by(|&a, &b| self.nodes[a].priority.total_cmp(&self.nodes[b].priority))
             else {
                 break;
             };

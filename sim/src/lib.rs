@@ -31,7 +31,7 @@ pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
 pub use expert::{Expert, ExpertConfig};
 pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
 pub use transition::{
-    ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField,
-    Observation, STATE_DIM, SampleBatch, Transition, transition_digest, validate_fields,
+    ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition,
+    transition_digest, validate_fields,
 };
 pub use world::{World, WorldKind};

@@ -134,12 +134,7 @@ pub struct EpisodeRecord {
 }
 
 /// Flies one episode of `policy` from `seed`; `on_step` sees every transition (s, a, result).
-pub fn run_episode(
-    env: &mut Env,
-    policy: &mut dyn Policy,
-    seed: u64,
-    mut on_step: impl FnMut(&Observation, &Action, &StepResult),
-) -> EpisodeRecord {
+pub fn run_episode(env: &mut Env, policy: &mut dyn Policy, seed: u64, mut on_step: impl FnMut(&Observation, &Action, &StepResult)) -> EpisodeRecord {
     let mut observation = env.reset(seed);
     policy.reset(env);
     let mut trajectory = vec![env.vehicle().position];
@@ -207,7 +202,8 @@ impl EvalReport {
     }
 
     /// Header of the markdown table that [`EvalReport::markdown_row`] fills.
-    pub const MARKDOWN_HEADER: &'static str = "| world | policy | episodes | average reward | success | crash | timeout | mean path (m) |\n|---|---|---|---|---|---|---|---|";
+    pub const MARKDOWN_HEADER: &'static str =
+        "| world | policy | episodes | average reward | success | crash | timeout | mean path (m) |\n|---|---|---|---|---|---|---|---|";
 
     /// One markdown table row.
     pub fn markdown_row(&self) -> String {
@@ -253,10 +249,7 @@ mod tests {
             climb_success.insert(kind, climb.success_rate);
         }
         // At least 5 of the 50 episodes more fail in world2 (the building is in the way).
-        assert!(
-            climb_success[&WorldKind::World2] <= climb_success[&WorldKind::World1] - 0.099,
-            "climb-then-straight: {climb_success:?}"
-        );
+        assert!(climb_success[&WorldKind::World2] <= climb_success[&WorldKind::World1] - 0.099, "climb-then-straight: {climb_success:?}");
     }
 
     #[test]

@@ -120,11 +120,7 @@ impl Obstacle {
                 let pose = Isometry3::from_parts(Translation3::from(c), rotation);
                 let corners: Vec<Point3<Real>> = (0..8)
                     .map(|i| {
-                        let local = Vec3::new(
-                            if i & 1 == 0 { -h.x } else { h.x },
-                            if i & 2 == 0 { -h.y } else { h.y },
-                            if i & 4 == 0 { -h.z } else { h.z },
-                        );
+                        let local = Vec3::new(if i & 1 == 0 { -h.x } else { h.x }, if i & 2 == 0 { -h.y } else { h.y }, if i & 4 == 0 { -h.z } else { h.z });
                         pose * Point3::from(local)
                     })
                     .collect();
@@ -143,9 +139,7 @@ impl Obstacle {
                     return Err(ShapeError("cylinder: every number must be finite".into()));
                 }
                 if *radius <= 0.0 || z_max <= z_min {
-                    return Err(ShapeError(format!(
-                        "cylinder: needs radius > 0 and z_max > z_min, got radius {radius}, z {z_min}..{z_max}"
-                    )));
+                    return Err(ShapeError(format!("cylinder: needs radius > 0 and z_max > z_min, got radius {radius}, z {z_min}..{z_max}")));
                 }
                 let half_height = (z_max - z_min) / 2.0;
                 // parry's cylinder stands on its local y axis: turn y onto z.
@@ -200,8 +194,7 @@ impl Obstacle {
                 let pts: Vec<Point3<Real>> = points.iter().map(|p| Point3::from(*p)).collect();
                 let (vertices, triangles) = hull_mesh(&pts)?;
                 let planes = hull_planes(&vertices, &triangles);
-                let shape = SharedShape::convex_hull(&pts)
-                    .ok_or_else(|| ShapeError("convex: the points span no volume (all in one plane?)".into()))?;
+                let shape = SharedShape::convex_hull(&pts).ok_or_else(|| ShapeError("convex: the points span no volume (all in one plane?)".into()))?;
                 let (mut cx, mut cy) = (0.0, 0.0);
                 for v in &vertices {
                     cx += v.x;
@@ -405,9 +398,7 @@ mod tests {
             ObstacleSpec::Box { center: [5.0, 1.0, 2.0], half_extents: [1.0, 2.0, 2.0], yaw_deg: 30.0 },
             ObstacleSpec::Cylinder { center: [6.0, -2.0], radius: 0.8, z_min: 0.0, z_max: 4.0 },
             ObstacleSpec::Ball { center: [7.0, 0.0, 3.0], radius: 1.5 },
-            ObstacleSpec::Convex {
-                points: vec![[6.0, 0.0, 0.0], [8.0, 0.0, 0.0], [7.0, 2.0, 0.0], [7.0, 0.7, 3.0], [6.5, 0.5, 1.5]],
-            },
+            ObstacleSpec::Convex { points: vec![[6.0, 0.0, 0.0], [8.0, 0.0, 0.0], [7.0, 2.0, 0.0], [7.0, 0.7, 3.0], [6.5, 0.5, 1.5]] },
         ]
         .into_iter()
         .map(|s| Obstacle::new(s).unwrap())
@@ -452,8 +443,7 @@ mod tests {
 
     #[test]
     fn bad_dimensions_are_named() {
-        let err = Obstacle::new(ObstacleSpec::Cylinder { center: [0.0, 0.0], radius: -1.0, z_min: 0.0, z_max: 1.0 })
-            .unwrap_err();
+        let err = Obstacle::new(ObstacleSpec::Cylinder { center: [0.0, 0.0], radius: -1.0, z_min: 0.0, z_max: 1.0 }).unwrap_err();
         assert!(err.0.contains("radius"), "{err}");
         let flat = ObstacleSpec::Convex { points: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]] };
         assert!(Obstacle::new(flat).unwrap_err().0.contains("volume"));

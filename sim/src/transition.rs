@@ -88,7 +88,17 @@ impl Transition {
 impl Transition {
     /// A 64-bit fingerprint of the transition's content (see [`transition_digest`]).
     pub fn digest(&self) -> u64 {
-        transition_digest(&self.observation.depth, &self.observation.state, &self.action, self.reward, &self.next_observation.depth, &self.next_observation.state, self.terminated, self.truncated, self.is_demo)
+        transition_digest(
+            &self.observation.depth,
+            &self.observation.state,
+            &self.action,
+            self.reward,
+            &self.next_observation.depth,
+            &self.next_observation.state,
+            self.terminated,
+            self.truncated,
+            self.is_demo,
+        )
     }
 }
 

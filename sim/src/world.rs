@@ -133,10 +133,7 @@ impl World {
     /// Builds a world from its parts, validating every obstacle and goal.
     pub fn from_scene(scene: SceneFile) -> Result<Self, WorldError> {
         if scene.format_version != SCENE_FORMAT_VERSION {
-            return Err(WorldError::Invalid(format!(
-                "format_version {} is not supported (this build reads {SCENE_FORMAT_VERSION})",
-                scene.format_version
-            )));
+            return Err(WorldError::Invalid(format!("format_version {} is not supported (this build reads {SCENE_FORMAT_VERSION})", scene.format_version)));
         }
         match &scene.goals {
             GoalSpec::Circle { radius } if !(radius.is_finite() && *radius > 2.0) => {
@@ -267,11 +264,13 @@ impl World {
             GoalSpec::Circle { radius } => *radius,
             GoalSpec::Fixed { points } => points.iter().map(|p| p[0].hypot(p[1])).fold(0.0, Real::max),
         };
-        self.obstacles.iter().map(|o| {
-            let (x, y, r) = o.footprint();
-            x.hypot(y) + r
-        })
-        .fold(goals, Real::max)
+        self.obstacles
+            .iter()
+            .map(|o| {
+                let (x, y, r) = o.footprint();
+                x.hypot(y) + r
+            })
+            .fold(goals, Real::max)
     }
 }
 
@@ -290,12 +289,7 @@ fn point_in_annulus(rng: &mut ChaCha8Rng, r_min: Real, r_max: Real) -> (Real, Re
 }
 
 /// Places obstacles made by `make` until `count` fit without overlapping (or attempts run out).
-fn scatter(
-    rng: &mut ChaCha8Rng,
-    count: usize,
-    gap: Real,
-    mut make: impl FnMut(&mut ChaCha8Rng) -> Obstacle,
-) -> Vec<Obstacle> {
+fn scatter(rng: &mut ChaCha8Rng, count: usize, gap: Real, mut make: impl FnMut(&mut ChaCha8Rng) -> Obstacle) -> Vec<Obstacle> {
     let mut placed: Vec<Obstacle> = Vec::with_capacity(count);
     let mut attempts = 0;
     while placed.len() < count && attempts < count * 50 {
@@ -333,12 +327,8 @@ fn field_of_blocks(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
 fn tall_building(rng: &mut ChaCha8Rng) -> Obstacle {
     let bearing: Real = rng.gen_range(0.0..360.0);
     let (s, c) = bearing.to_radians().sin_cos();
-    Obstacle::new(ObstacleSpec::Box {
-        center: [20.0 * c, 20.0 * s, 11.0],
-        half_extents: [5.0, 25.0, 11.0],
-        yaw_deg: bearing,
-    })
-    .expect("building dimensions are valid")
+    Obstacle::new(ObstacleSpec::Box { center: [20.0 * c, 20.0 * s, 11.0], half_extents: [5.0, 25.0, 11.0], yaw_deg: bearing })
+        .expect("building dimensions are valid")
 }
 
 /// rocks: convex hulls of jittered points on an ellipsoid, half of them taller than flight altitude.
@@ -396,10 +386,14 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
                             continue;
                         }
                         let roof = vec![
-                            [hx - w, hy - d, wall], [hx + w, hy - d, wall], [hx - w, hy + d, wall], [hx + w, hy + d, wall],
-                            [hx - w, hy, ridge], [hx + w, hy, ridge],
+                            [hx - w, hy - d, wall],
+                            [hx + w, hy - d, wall],
+                            [hx - w, hy + d, wall],
+                            [hx + w, hy + d, wall],
+                            [hx - w, hy, ridge],
+                            [hx + w, hy, ridge],
                         ];
-                                // The roof sits on its house: add it without the overlap check.
+                        // The roof sits on its house: add it without the overlap check.
                         obstacles.push(Obstacle::new(ObstacleSpec::Convex { points: roof }).expect("roof spans a volume"));
                     }
                     7..=8 => {
@@ -410,10 +404,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
                         if !push(&mut obstacles, trunk_spec) {
                             continue;
                         }
-                        obstacles.push(
-                            Obstacle::new(ObstacleSpec::Ball { center: [tx, ty, trunk + crown * 0.8], radius: crown })
-                                .expect("crown is valid"),
-                        );
+                        obstacles.push(Obstacle::new(ObstacleSpec::Ball { center: [tx, ty, trunk + crown * 0.8], radius: crown }).expect("crown is valid"));
                     }
                     _ => {}
                 }
@@ -422,8 +413,7 @@ fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
             if rng.gen_bool(0.6) {
                 let along_x = rng.gen_bool(0.5);
                 let offset = if rng.gen_bool(0.5) { 0.45 } else { -0.45 } * BLOCK;
-                let (cx, cy, hx, hy) =
-                    if along_x { (lx, ly + offset, BLOCK * 0.4, 0.08) } else { (lx + offset, ly, 0.08, BLOCK * 0.4) };
+                let (cx, cy, hx, hy) = if along_x { (lx, ly + offset, BLOCK * 0.4, 0.08) } else { (lx + offset, ly, 0.08, BLOCK * 0.4) };
                 push(&mut obstacles, ObstacleSpec::Box { center: [cx, cy, 0.75], half_extents: [hx, hy, 0.75], yaw_deg: 0.0 });
             }
         }
@@ -513,9 +503,17 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let cases = [
             ("unknown.toml", "format_version = 1\nname = \"x\"\ncolour = 3\ngoals = { type = \"circle\", radius = 40.0 }\nobstacles = []\n", "colour"),
-            ("typo.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"cylinder\"\ncenter = [1.0, 2.0]\nradius = 1.0\nz_min = 0.0\n", "z_max"),
+            (
+                "typo.toml",
+                "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"cylinder\"\ncenter = [1.0, 2.0]\nradius = 1.0\nz_min = 0.0\n",
+                "z_max",
+            ),
             ("shape.toml", "format_version = 1\nname = \"x\"\ngoals = { type = \"circle\", radius = 40.0 }\n[[obstacles]]\ntype = \"pyramid\"\n", "pyramid"),
-            ("negative.json", r#"{"format_version":1,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[{"type":"ball","center":[0,0,0],"radius":1.0},{"type":"cylinder","center":[9,0],"radius":-2.0,"z_min":0,"z_max":3}]}"#, "obstacles[1]: cylinder: needs radius > 0"),
+            (
+                "negative.json",
+                r#"{"format_version":1,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[{"type":"ball","center":[0,0,0],"radius":1.0},{"type":"cylinder","center":[9,0],"radius":-2.0,"z_min":0,"z_max":3}]}"#,
+                "obstacles[1]: cylinder: needs radius > 0",
+            ),
             ("version.json", r#"{"format_version":7,"name":"x","goals":{"type":"circle","radius":40.0},"obstacles":[]}"#, "format_version 7"),
             ("goals.json", r#"{"format_version":1,"name":"x","goals":{"type":"fixed","points":[]},"obstacles":[]}"#, "goals.points is empty"),
             ("syntax.json", r#"{"format_version":1,"name":"x""#, "line 1"),

@@ -36,7 +36,8 @@ use crate::profile::CpuProfile;
 
 /// Budgets of `--quick`: every phase in a few minutes on a laptop CPU. λ decays over the whole
 /// short reinforcement phase, so the policy keeps what imitation taught it.
-const QUICK: [&str; 6] = ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
+const QUICK: [&str; 6] =
+    ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
 
 #[derive(Debug, Args)]
 pub(crate) struct Train {
@@ -181,7 +182,16 @@ fn status_line(s: &v1::LearnerStatus) -> String {
     let eval = s.last_evaluation.as_ref().map_or(String::new(), |e| format!("  eval {:.0} % @{}", 100.0 * e.success_rate, e.env_steps));
     format!(
         "{:<13} update {}/{}  λ {:.2}  env steps {}  success {}{eval}  {:.1} upd/s  {:.0} steps/s  policy v{}  actors {}",
-        s.phase, s.update_step, s.total_updates_planned, s.bc_lambda, s.env_steps, success, s.updates_per_second, s.env_steps_per_second, s.policy_version, s.connected_actors
+        s.phase,
+        s.update_step,
+        s.total_updates_planned,
+        s.bc_lambda,
+        s.env_steps,
+        success,
+        s.updates_per_second,
+        s.env_steps_per_second,
+        s.policy_version,
+        s.connected_actors
     )
 }
 
@@ -201,7 +211,10 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         config.threads = local_learner_threads(std::thread::available_parallelism().map_or(1, usize::from));
         info!(threads = config.threads, "learner intra-op threads (set `threads` to choose)");
     }
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let config_path = run_dir.join("config.toml");
@@ -402,8 +415,13 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     learner.terminate(Duration::from_secs(60));
     replay.terminate(Duration::from_secs(60));
     let report = profile.report(std::thread::available_parallelism().map_or(1, usize::from));
-    sim::files::write_atomic(&run_dir.join("profile.json"), serde_json::to_string_pretty(&report)?.as_bytes()).with_context(|| format!("writing {}", run_dir.join("profile.json").display()))?;
-    eprintln!("td3fd: {:.2} of {} cores busy on average this session (`profile.json`; `--profile` prints where)", report["busy_cores"].as_f64().unwrap_or(0.0), report["cores"]);
+    sim::files::write_atomic(&run_dir.join("profile.json"), serde_json::to_string_pretty(&report)?.as_bytes())
+        .with_context(|| format!("writing {}", run_dir.join("profile.json").display()))?;
+    eprintln!(
+        "td3fd: {:.2} of {} cores busy on average this session (`profile.json`; `--profile` prints where)",
+        report["busy_cores"].as_f64().unwrap_or(0.0),
+        report["cores"]
+    );
     if args.profile {
         eprintln!("{}", crate::profile::table(&report, crate::profile::trainer_time(&run_dir).as_ref()));
     }
@@ -469,8 +487,14 @@ struct RunSession {
 
 /// CPU model and memory of this machine, as Linux reports them.
 fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string())).unwrap_or_else(|| "unknown CPU".into());
-    let memory = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())).map_or(String::new(), |kb| format!(", {:.0} GiB", kb / 1024.0 / 1024.0));
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let memory = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(String::new(), |kb| format!(", {:.0} GiB", kb / 1024.0 / 1024.0));
     format!("{cpu}{memory}")
 }
 
@@ -483,8 +507,17 @@ impl RunRecord {
     fn start(run_dir: &Path, config: &TrainConfig) -> Result<RunRecord> {
         let path = run_dir.join("run.json");
         let mut record = match std::fs::read(&path) {
-            Ok(bytes) => serde_json::from_slice::<RunRecord>(&bytes).with_context(|| format!("{} is not a run record (move it away to start afresh)", path.display()))?,
-            Err(_) => RunRecord { seed: config.seed, algorithm: config.algorithm.name().into(), world: config.world.clone(), sessions: Vec::new(), wall_clock_s: 0.0, path: PathBuf::new() },
+            Ok(bytes) => {
+                serde_json::from_slice::<RunRecord>(&bytes).with_context(|| format!("{} is not a run record (move it away to start afresh)", path.display()))?
+            }
+            Err(_) => RunRecord {
+                seed: config.seed,
+                algorithm: config.algorithm.name().into(),
+                world: config.world.clone(),
+                sessions: Vec::new(),
+                wall_clock_s: 0.0,
+                path: PathBuf::new(),
+            },
         };
         record.path = path;
         // A session that never wrote its end was killed: it ran until its last write at most.
@@ -636,8 +669,14 @@ pub(crate) fn status(args: &Status) -> Result<()> {
         Some(Err(e)) => println!("replay           does not answer at {} ({e:#})", args.replay),
         Some(Ok(r)) => {
             let pinned = if r.demos_pinned { ", pinned" } else { "" };
-            println!("replay           {} of {} transitions ({} demonstrations{pinned}), {:.0} bytes each", r.size, r.capacity, r.demos_held, r.bytes_per_transition);
-            println!("  intake         {:.1} inserts/s from {} writers, {} from actors in all, {} duplicates dropped", r.insert_rate, r.connected_writers, r.actor_inserts_total, r.duplicates_total);
+            println!(
+                "replay           {} of {} transitions ({} demonstrations{pinned}), {:.0} bytes each",
+                r.size, r.capacity, r.demos_held, r.bytes_per_transition
+            );
+            println!(
+                "  intake         {:.1} inserts/s from {} writers, {} from actors in all, {} duplicates dropped",
+                r.insert_rate, r.connected_writers, r.actor_inserts_total, r.duplicates_total
+            );
             println!("  sampling       {:.1} batches/s, {} in all", r.sample_rate, r.samples_total);
             let durability = match r.durability.as_str() {
                 "wal" => format!("acks once in the synced write-ahead log (record {}, {} batches in {} syncs)", r.wal_lsn, r.wal_records, r.wal_syncs),
@@ -647,7 +686,11 @@ pub(crate) fn status(args: &Status) -> Result<()> {
             };
             println!("  durability     {durability}; {} writer incarnations known", r.writers);
             if let Some(l) = &r.rate_limiter {
-                let ratio = if l.samples_per_insert > 0.0 { format!("{} samples per insert ± {}", l.samples_per_insert, l.error_buffer) } else { "ratio off".to_string() };
+                let ratio = if l.samples_per_insert > 0.0 {
+                    format!("{} samples per insert ± {}", l.samples_per_insert, l.error_buffer)
+                } else {
+                    "ratio off".to_string()
+                };
                 println!("  rate limiter   min size {}, {ratio}, can sample {}, can insert {}", l.min_size_to_sample, l.can_sample, l.can_insert);
             }
             if !r.rejects.is_empty() {

@@ -248,7 +248,10 @@ pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, epi
 fn eval(args: &Eval) -> Result<()> {
     let world = Arc::new(args.world.load()?);
     let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
-        (Some(path), _) => Box::new(learner::policy::NetworkPolicy::new(learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, args.label.clone().unwrap_or_else(|| format!("learned ({})", path.display())))),
+        (Some(path), _) => Box::new(learner::policy::NetworkPolicy::new(
+            learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?,
+            args.label.clone().unwrap_or_else(|| format!("learned ({})", path.display())),
+        )),
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),
         (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),

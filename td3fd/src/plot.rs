@@ -42,11 +42,12 @@ fn footprint_polygon(spec: &ObstacleSpec) -> Vec<(f64, f64)> {
 }
 
 fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
-    (0..24).map(|i| {
-        let a = i as f64 / 24.0 * std::f64::consts::TAU;
-        (x + r * a.cos(), y + r * a.sin())
-    })
-    .collect()
+    (0..24)
+        .map(|i| {
+            let a = i as f64 / 24.0 * std::f64::consts::TAU;
+            (x + r * a.cos(), y + r * a.sin())
+        })
+        .collect()
 }
 
 /// Andrew's monotone chain.
@@ -130,10 +131,7 @@ pub(crate) fn trajectories(world: &World, episodes: &[EpisodeRecord], title: &st
         };
         let mut labelled = false;
         for e in episodes.iter().filter(|e| e.outcome == outcome) {
-            let series = chart.draw_series(LineSeries::new(
-                e.trajectory.iter().map(|p| (p.x as f64, p.y as f64)),
-                color.stroke_width(2),
-            ))?;
+            let series = chart.draw_series(LineSeries::new(e.trajectory.iter().map(|p| (p.x as f64, p.y as f64)), color.stroke_width(2)))?;
             if !labelled {
                 let n = episodes.iter().filter(|x| x.outcome == outcome).count();
                 series.label(format!("{outcome} ({n})")).legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(3)));
@@ -172,7 +170,13 @@ impl CurvePoint for crate::reproduce::Spread {
 /// panel, points of (env steps, spread over seeds)) the mean as a line and min–max as a band.
 /// A series with one point at 0 env steps (BC: it never interacts) is drawn as a dashed level
 /// line; `reference` (the expert's value per panel) as a dotted one.
-pub(crate) fn learning_curves<P: CurvePoint>(path: &Path, title: &str, panels: &[&str], series: &[(String, Vec<Vec<(u64, P)>>)], reference: Option<(&str, [f64; 2])>) -> Result<()> {
+pub(crate) fn learning_curves<P: CurvePoint>(
+    path: &Path,
+    title: &str,
+    panels: &[&str],
+    series: &[(String, Vec<Vec<(u64, P)>>)],
+    reference: Option<(&str, [f64; 2])>,
+) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (1400, 560)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -181,22 +185,36 @@ pub(crate) fn learning_curves<P: CurvePoint>(path: &Path, title: &str, panels: &
     let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
     let x_max = series.iter().flat_map(|(_, p)| p.iter().flatten().map(|(x, _)| *x)).max().unwrap_or(1).max(1) as f64;
     for (k, (area, name)) in areas.iter().zip(panels).enumerate() {
-        let values = series.iter().flat_map(|(_, p)| p.get(k).into_iter().flatten().flat_map(|(_, s)| { let (m, lo, hi) = s.band(); [m, lo, hi] })).chain(reference.map(|(_, r)| r[k]));
+        let values = series
+            .iter()
+            .flat_map(|(_, p)| {
+                p.get(k).into_iter().flatten().flat_map(|(_, s)| {
+                    let (m, lo, hi) = s.band();
+                    [m, lo, hi]
+                })
+            })
+            .chain(reference.map(|(_, r)| r[k]));
         let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
         let pad = ((hi - lo) * 0.08).max(1.0);
-        let mut chart = ChartBuilder::on(area)
-            .margin(14)
-            .x_label_area_size(40)
-            .y_label_area_size(56)
-            .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))?;
-        chart.configure_mesh().x_desc("env steps").y_desc(*name).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| format!("{y:.0}")).label_style(("sans-serif", 15)).draw()?;
+        let mut chart = ChartBuilder::on(area).margin(14).x_label_area_size(40).y_label_area_size(56).build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))?;
+        chart
+            .configure_mesh()
+            .x_desc("env steps")
+            .y_desc(*name)
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style(("sans-serif", 15))
+            .draw()?;
         for (i, (label, points)) in series.iter().enumerate() {
             let Some(points) = points.get(k).filter(|p| !p.is_empty()) else { continue };
             let color = colors[i % colors.len()];
             if points.len() == 1 && points[0].0 == 0 {
                 let (m, _, _) = points[0].1.band();
-                chart.draw_series(DashedLineSeries::new([(0.0, m), (x_max, m)], 8, 6, color.stroke_width(2)))?.label(label.as_str()).legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(3)));
+                chart
+                    .draw_series(DashedLineSeries::new([(0.0, m), (x_max, m)], 8, 6, color.stroke_width(2)))?
+                    .label(label.as_str())
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(3)));
                 continue;
             }
             let mut band: Vec<(f64, f64)> = points.iter().map(|(x, s)| (*x as f64, s.band().2)).collect();
@@ -209,9 +227,18 @@ pub(crate) fn learning_curves<P: CurvePoint>(path: &Path, title: &str, panels: &
             chart.draw_series(points.iter().map(|(x, s)| Circle::new((*x as f64, s.band().0), 3, color.filled())))?;
         }
         if let Some((label, r)) = reference {
-            chart.draw_series(DottedLineSeries::new([(0.0, r[k]), (x_max, r[k])], 0, 6, |c| Circle::new(c, 1, BLACK.filled())))?.label(label).legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLACK.stroke_width(1)));
+            chart
+                .draw_series(DottedLineSeries::new([(0.0, r[k]), (x_max, r[k])], 0, 6, |c| Circle::new(c, 1, BLACK.filled())))?
+                .label(label)
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLACK.stroke_width(1)));
         }
-        chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 15)).draw()?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 15))
+            .draw()?;
     }
     root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())

@@ -126,7 +126,12 @@ pub(crate) fn table(report: &serde_json::Value, trainer_time: Option<&serde_json
         };
         out.push_str(&format!("| **{label}** | all | {:.1} | {} |\n", p["cpu_s"].as_f64().unwrap_or(0.0), pct(&p["share_of_machine"])));
         for t in p["threads"].as_array().into_iter().flatten().filter(|t| t["cpu_s"].as_f64().unwrap_or(0.0) >= 0.5) {
-            out.push_str(&format!("| | {} | {:.1} | {} |\n", t["name"].as_str().unwrap_or(""), t["cpu_s"].as_f64().unwrap_or(0.0), pct(&t["share_of_machine"])));
+            out.push_str(&format!(
+                "| | {} | {:.1} | {} |\n",
+                t["name"].as_str().unwrap_or(""),
+                t["cpu_s"].as_f64().unwrap_or(0.0),
+                pct(&t["share_of_machine"])
+            ));
         }
     }
     if let Some(t) = trainer_time.and_then(|t| t.as_object()) {

@@ -200,7 +200,13 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     let mut jobs: Vec<EvalJob> = Vec::new();
     for world in &args.worlds {
         for name in BASELINES {
-            jobs.push(EvalJob { policy: PolicySource::Baseline(name), label: name.into(), world: *world, out: raw.join("baselines").join(format!("{name}-{}.json", world.name())), trajectories: false });
+            jobs.push(EvalJob {
+                policy: PolicySource::Baseline(name),
+                label: name.into(),
+                world: *world,
+                out: raw.join("baselines").join(format!("{name}-{}.json", world.name())),
+                trajectories: false,
+            });
         }
     }
     run_evaluations(jobs, args.eval_episodes, &stop)?;
@@ -229,7 +235,13 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         for (which, path) in policies {
             for world in &args.worlds {
                 let trajectories = algorithm.as_str() == "td3fd" && which == "final" && args.trajectory_worlds.contains(world);
-                jobs.push(EvalJob { policy: PolicySource::Weights(path.clone()), label: format!("{algorithm} ({which})"), world: *world, out: eval_dir.join(format!("{which}-{}.json", world.name())), trajectories });
+                jobs.push(EvalJob {
+                    policy: PolicySource::Weights(path.clone()),
+                    label: format!("{algorithm} ({which})"),
+                    world: *world,
+                    out: eval_dir.join(format!("{which}-{}.json", world.name())),
+                    trajectories,
+                });
             }
         }
         run_evaluations(jobs, args.eval_episodes, &stop)?;
@@ -244,7 +256,16 @@ fn train(args: &Reproduce, world: WorldKind, algorithm: &str, seed: u64, run_dir
     let mut command = Command::new(std::env::current_exe().context("locating the td3fd executable")?);
     command.args(["train", "--run-dir"]).arg(run_dir).arg("--demos").arg(demos);
     command.args(["--world", world.name(), "--demo-episodes", &args.demo_episodes.to_string(), "--eval-episodes", &args.eval_episodes.to_string()]);
-    command.args(["--actors", &args.actors.to_string(), "--envs", &args.envs.to_string(), "--replay-port", &args.replay_port.to_string(), "--learner-port", &args.learner_port.to_string()]);
+    command.args([
+        "--actors",
+        &args.actors.to_string(),
+        "--envs",
+        &args.envs.to_string(),
+        "--replay-port",
+        &args.replay_port.to_string(),
+        "--learner-port",
+        &args.learner_port.to_string(),
+    ]);
     // An experiment is watched with `td3fd status` and its results; no Prometheus ports to clash.
     command.args(["--replay-metrics-port", "0", "--learner-metrics-port", "0"]);
     let settings = [
@@ -353,7 +374,9 @@ fn evaluate_job(job: &EvalJob, episodes: usize) -> Result<()> {
         PolicySource::Baseline("expert") => Box::new(Expert::default()),
         PolicySource::Baseline("straight-line") => Box::new(StraightLine),
         PolicySource::Baseline(_) => Box::new(ClimbThenStraight::default()),
-        PolicySource::Weights(path) => Box::new(learner::policy::NetworkPolicy::new(learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone())),
+        PolicySource::Weights(path) => {
+            Box::new(learner::policy::NetworkPolicy::new(learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone()))
+        }
     };
     let mut env = sim::Env::new(world, sim::EnvConfig::default());
     let report = sim::evaluate(&mut env, policy.as_mut(), crate::EVAL_FIRST_SEED, episodes);
@@ -385,7 +408,9 @@ fn read_trajectories(path: &Path, records: &mut [EpisodeRecord]) -> Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     for (n, line) in text.lines().enumerate().skip(1) {
         let cells: Vec<&str> = line.split(',').collect();
-        let parsed = (|| -> Option<(usize, [f32; 3])> { Some((cells.first()?.parse().ok()?, [cells.get(1)?.parse().ok()?, cells.get(2)?.parse().ok()?, cells.get(3)?.parse().ok()?])) })();
+        let parsed = (|| -> Option<(usize, [f32; 3])> {
+            Some((cells.first()?.parse().ok()?, [cells.get(1)?.parse().ok()?, cells.get(2)?.parse().ok()?, cells.get(3)?.parse().ok()?]))
+        })();
         let Some((k, [x, y, z])) = parsed else { bail!("{} line {}: not `episode,x,y,z`", path.display(), n + 1) };
         let Some(r) = records.get_mut(k) else { bail!("{} line {}: episode {k} is not in the evaluation", path.display(), n + 1) };
         r.trajectory.push(sim::math::Vec3::new(x, y, z));
@@ -552,14 +577,19 @@ pub(crate) fn report(out: &Path) -> Result<()> {
         for v in &raw.variants {
             for algorithm in algorithms_of(v) {
                 for which in ["final", "best"] {
-                    let evals: Vec<&EvalSummary> = v.runs.iter().filter(|r| r.algorithm == algorithm).filter_map(|r| r.evals.get(&(which.to_string(), world.clone()))).collect();
+                    let evals: Vec<&EvalSummary> =
+                        v.runs.iter().filter(|r| r.algorithm == algorithm).filter_map(|r| r.evals.get(&(which.to_string(), world.clone()))).collect();
                     if evals.is_empty() || (algorithm == "bc" && which == "best") {
                         continue;
                     }
                     let s = |f: fn(&EvalSummary) -> f64| Spread::of(&evals.iter().map(|e| f(e)).collect::<Vec<_>>()).expect("evaluations");
                     let success = s(|e| e.success_rate);
                     let (pr, ps) = if v.experiment.variant == "paper" && which == "final" { paper(world, &algorithm) } else { ("–".into(), "–".into()) };
-                    let label = if v.experiment.variant == "paper" { format!("{algorithm} ({which})") } else { format!("{algorithm} ({which}), {}", v.experiment.variant) };
+                    let label = if v.experiment.variant == "paper" {
+                        format!("{algorithm} ({which})")
+                    } else {
+                        format!("{algorithm} ({which}), {}", v.experiment.variant)
+                    };
                     md.push_str(&format!(
                         "| {world} | {label} | {} | {pr} | {ps} | {} | {} | {:.0} % | {} | {} |\n",
                         success.n,
@@ -593,7 +623,12 @@ pub(crate) fn report(out: &Path) -> Result<()> {
         let file = format!("fig3-{}.png", v.experiment.variant);
         let title = format!("ablation {}: {}", v.experiment.variant, v.experiment.overrides.join(", "));
         if curves(&lines, &raw, &title, &out.join(&file))? {
-            md.push_str(&format!("\n### Ablation `{}` ({})\n\n![{} against the paper's recipe]({file})\n", v.experiment.variant, v.experiment.overrides.join(", "), v.experiment.variant));
+            md.push_str(&format!(
+                "\n### Ablation `{}` ({})\n\n![{} against the paper's recipe]({file})\n",
+                v.experiment.variant,
+                v.experiment.overrides.join(", "),
+                v.experiment.variant
+            ));
         }
     }
     let mut plots = Vec::new();
@@ -608,7 +643,8 @@ pub(crate) fn report(out: &Path) -> Result<()> {
                 read_trajectories(&csv, &mut records)?;
                 let file = format!("trajectories-{}-{}-{world}.png", v.experiment.variant, r.name);
                 let kind: WorldKind = world.parse()?;
-                let title = format!("{} {which}, {}: {world}, {:.0} % success over {} episodes", r.name, v.experiment.variant, 100.0 * e.success_rate, e.episodes);
+                let title =
+                    format!("{} {which}, {}: {world}, {:.0} % success over {} episodes", r.name, v.experiment.variant, 100.0 * e.success_rate, e.episodes);
                 crate::plot::trajectories(&World::generate(kind, 0), &records, &title, &out.join(&file))?;
                 plots.push(file);
             }
@@ -637,14 +673,26 @@ fn algorithms_of(v: &VariantData) -> Vec<String> {
 }
 
 fn paper(world: &str, policy: &str) -> (String, String) {
-    PAPER_TABLE.iter().find(|(w, p, _, _)| *w == world && *p == policy).map_or(("–".into(), "–".into()), |(_, _, r, s)| (format!("{r:.2}"), format!("{:.0} %", 100.0 * s)))
+    PAPER_TABLE
+        .iter()
+        .find(|(w, p, _, _)| *w == world && *p == policy)
+        .map_or(("–".into(), "–".into()), |(_, _, r, s)| (format!("{r:.2}"), format!("{:.0} %", 100.0 * s)))
 }
 
 /// The targets, each checked against the data ("met" / "missed", mean and worst seed).
 fn targets(raw: &Raw, worlds: &[String]) -> String {
     let mut md = String::from("\n## Targets\n\n| target | measured | |\n|---|---|---|\n");
     let Some(v) = raw.variants.iter().find(|v| v.experiment.variant == "paper") else { return String::new() };
-    let success = |algorithm: &str, which: &str, world: &str| Spread::of(&v.runs.iter().filter(|r| r.algorithm == algorithm).filter_map(|r| r.evals.get(&(which.to_string(), world.to_string()))).map(|e| e.success_rate).collect::<Vec<_>>());
+    let success = |algorithm: &str, which: &str, world: &str| {
+        Spread::of(
+            &v.runs
+                .iter()
+                .filter(|r| r.algorithm == algorithm)
+                .filter_map(|r| r.evals.get(&(which.to_string(), world.to_string())))
+                .map(|e| e.success_rate)
+                .collect::<Vec<_>>(),
+        )
+    };
     let verdict = |ok: bool| if ok { "met" } else { "**missed**" };
     for (world, target) in TD3FD_TARGETS.iter().filter(|(w, _)| worlds.iter().any(|x| x == w)) {
         for which in ["final", "best"] {
@@ -661,13 +709,24 @@ fn targets(raw: &Raw, worlds: &[String]) -> String {
         }
     }
     if let (Some(s), Some(c)) = (success("td3fd", "final", "world2"), raw.baselines.get(&("climb-then-straight".to_string(), "world2".to_string()))) {
-        md.push_str(&format!("| TD3fD (final) above climb-then-straight in world2 | {:.0} % (worst {:.0} %) vs {:.0} % | {} |\n", 100.0 * s.mean, 100.0 * s.min, 100.0 * c.success_rate, verdict(s.min > c.success_rate)));
+        md.push_str(&format!(
+            "| TD3fD (final) above climb-then-straight in world2 | {:.0} % (worst {:.0} %) vs {:.0} % | {} |\n",
+            100.0 * s.mean,
+            100.0 * s.min,
+            100.0 * c.success_rate,
+            verdict(s.min > c.success_rate)
+        ));
     }
     if let (Some(t), Some(b)) = (success("td3fd", "final", "world1"), success("bc", "final", "world1")) {
         md.push_str(&format!("| BC below TD3fD (world1) | BC {:.0} % vs TD3fD {:.0} % | {} |\n", 100.0 * b.mean, 100.0 * t.mean, verdict(b.mean < t.mean)));
     }
     if let Some(s) = success("td3fd", "final", "world1") {
-        md.push_str(&format!("| TD3fD (final) worst seed within 5 points of its best (world1) | {:.0}–{:.0} % | {} |\n", 100.0 * s.min, 100.0 * s.max, verdict(s.max - s.min <= 0.05 + 1e-9)));
+        md.push_str(&format!(
+            "| TD3fD (final) worst seed within 5 points of its best (world1) | {:.0}–{:.0} % | {} |\n",
+            100.0 * s.min,
+            100.0 * s.max,
+            verdict(s.max - s.min <= 0.05 + 1e-9)
+        ));
     }
     let (fd, td3) = (curve(v, "td3fd", |e| e.success_rate), curve(v, "td3", |e| e.success_rate));
     let shared: Vec<(u64, f64, f64)> = fd.iter().filter_map(|(x, a)| td3.iter().find(|(y, _)| y == x).map(|(_, b)| (*x, a.mean, b.mean))).collect();
@@ -693,7 +752,8 @@ fn curve(v: &VariantData, algorithm: &str, value: fn(&learner::evaluation::Evalu
 /// Fig. 3: success rate and mean reward of the evaluations during training of each
 /// `(variant, algorithm)` in `lines`; `false` when there is nothing to draw yet.
 fn curves(lines: &[(&VariantData, &str)], raw: &Raw, title: &str, path: &Path) -> Result<bool> {
-    let panels: [(&str, fn(&learner::evaluation::Evaluation) -> f64); 2] = [("success rate (%)", |e| 100.0 * e.success_rate), ("mean episode reward", |e| e.mean_reward)];
+    let panels: [(&str, fn(&learner::evaluation::Evaluation) -> f64); 2] =
+        [("success rate (%)", |e| 100.0 * e.success_rate), ("mean episode reward", |e| e.mean_reward)];
     let series: Vec<(String, Vec<Vec<(u64, Spread)>>)> = lines
         .iter()
         .map(|(v, a)| {
@@ -706,7 +766,8 @@ fn curves(lines: &[(&VariantData, &str)], raw: &Raw, title: &str, path: &Path) -
         return Ok(false);
     }
     let world = lines.first().map_or(String::new(), |(v, _)| v.experiment.train_world.clone());
-    let expert = raw.baselines.get(&("expert".to_string(), world)).map(|e| (format!("expert ({} episodes)", e.episodes), [100.0 * e.success_rate, e.average_reward]));
+    let expert =
+        raw.baselines.get(&("expert".to_string(), world)).map(|e| (format!("expert ({} episodes)", e.episodes), [100.0 * e.success_rate, e.average_reward]));
     crate::plot::learning_curves(path, title, &panels.map(|(name, _)| name), &series, expert.as_ref().map(|(l, r)| (l.as_str(), *r)))?;
     Ok(true)
 }
@@ -729,7 +790,13 @@ fn runs_table(raw: &Raw) -> String {
                 last["cores"].as_u64().unwrap_or(0)
             ));
         }
-        md.push_str(&format!("\nVariant `{}`: `{}`; seeds {} (runs are seeded 0…{}; `seed` reaches the learner, the actors, the replay sampler and the evaluation seeds).\n", v.experiment.variant, v.experiment.command.join(" "), v.experiment.seeds, v.experiment.seeds.saturating_sub(1)));
+        md.push_str(&format!(
+            "\nVariant `{}`: `{}`; seeds {} (runs are seeded 0…{}; `seed` reaches the learner, the actors, the replay sampler and the evaluation seeds).\n",
+            v.experiment.variant,
+            v.experiment.command.join(" "),
+            v.experiment.seeds,
+            v.experiment.seeds.saturating_sub(1)
+        ));
         if !v.experiment.overrides.is_empty() {
             md.push_str(&format!("Its settings beyond the paper's: `{}`.\n", v.experiment.overrides.join("`, `")));
         }
@@ -737,7 +804,8 @@ fn runs_table(raw: &Raw) -> String {
     let machines: Vec<String> = {
         let mut m: Vec<String> = Vec::new();
         for s in raw.variants.iter().flat_map(|v| &v.runs).flat_map(|r| r.record["sessions"].as_array().cloned().unwrap_or_default()) {
-            let line = format!("{} ({} logical cores, {})", s["host"].as_str().unwrap_or("?"), s["cores"].as_u64().unwrap_or(0), s["machine"].as_str().unwrap_or("?"));
+            let line =
+                format!("{} ({} logical cores, {})", s["host"].as_str().unwrap_or("?"), s["cores"].as_u64().unwrap_or(0), s["machine"].as_str().unwrap_or("?"));
             if !m.contains(&line) {
                 m.push(line);
             }

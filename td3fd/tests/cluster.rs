@@ -89,19 +89,56 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     let shm = format!("td3fd-test/{}/intake", std::process::id());
     let replay_addr = format!("127.0.0.1:{replay_port}");
     let _replay = spawn(
-        &["replay-server", "--addr", &replay_addr, "--metrics-addr", "", "--demos", &d("demos.safetensors"), "--iceoryx2", &shm, "--min-size-to-sample", "32", "--snapshot-interval-s", "0",
-          // The limiter would pace the actors to the learner (one update per env step): off here,
-          // so that shutdown flushes are not held back by a learner sharing two cores with four
-          // processes.
-          "--samples-per-insert", "0"],
+        &[
+            "replay-server",
+            "--addr",
+            &replay_addr,
+            "--metrics-addr",
+            "",
+            "--demos",
+            &d("demos.safetensors"),
+            "--iceoryx2",
+            &shm,
+            "--min-size-to-sample",
+            "32",
+            "--snapshot-interval-s",
+            "0",
+            // The limiter would pace the actors to the learner (one update per env step): off here,
+            // so that shutdown flushes are not held back by a learner sharing two cores with four
+            // processes.
+            "--samples-per-insert",
+            "0",
+        ],
         &dir.path().join("replay.log"),
     );
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
     let learner_args = [
-        "learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir,
-        "--set", "imitation_updates=40", "--set", "batch_size=32", "--set", "policy_broadcast_interval=5",
-        "--set", "bc_decay_steps=300", "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10", "--set", "eval_interval=0",
+        "learner",
+        "--addr",
+        &learner_addr,
+        "--metrics-addr",
+        "",
+        "--replay",
+        &replay_url,
+        "--run-dir",
+        &run_dir,
+        "--set",
+        "imitation_updates=40",
+        "--set",
+        "batch_size=32",
+        "--set",
+        "policy_broadcast_interval=5",
+        "--set",
+        "bc_decay_steps=300",
+        "--set",
+        "total_timesteps=1000000",
+        "--set",
+        "threads=1",
+        "--set",
+        "log_interval=10",
+        "--set",
+        "eval_interval=0",
     ];
     let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
 
@@ -111,7 +148,23 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
 
     let actor = |id: &str, transport: &str| -> Proc {
         spawn(
-            &["actor", "--id", id, "--replay", &replay_url, "--learner", &learner_url, "--transport", transport, "--iceoryx2-service", &shm, "--envs", "2", "--batch-transitions", "16"],
+            &[
+                "actor",
+                "--id",
+                id,
+                "--replay",
+                &replay_url,
+                "--learner",
+                &learner_url,
+                "--transport",
+                transport,
+                "--iceoryx2-service",
+                &shm,
+                "--envs",
+                "2",
+                "--batch-transitions",
+                "16",
+            ],
             &dir.path().join(format!("{id}.log")),
         )
     };
@@ -187,16 +240,53 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
     let replay_addr = format!("127.0.0.1:{replay_port}");
     let (demos, snapshot) = (d("demos.safetensors"), d("replay.snap"));
     let replay_args = [
-        "replay-server", "--addr", &replay_addr, "--metrics-addr", "", "--demos", &demos, "--iceoryx2", &shm, "--min-size-to-sample", "32",
-        "--snapshot", &snapshot, "--snapshot-interval-s", "2", "--samples-per-insert", "0", "--buffer-size", "1000000",
+        "replay-server",
+        "--addr",
+        &replay_addr,
+        "--metrics-addr",
+        "",
+        "--demos",
+        &demos,
+        "--iceoryx2",
+        &shm,
+        "--min-size-to-sample",
+        "32",
+        "--snapshot",
+        &snapshot,
+        "--snapshot-interval-s",
+        "2",
+        "--samples-per-insert",
+        "0",
+        "--buffer-size",
+        "1000000",
     ];
     let mut replay = spawn(&replay_args, &dir.path().join("replay-0.log"));
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
     let learner_args = [
-        "learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir,
-        "--set", "imitation_updates=20", "--set", "batch_size=32", "--set", "policy_broadcast_interval=5",
-        "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10", "--set", "eval_interval=0",
+        "learner",
+        "--addr",
+        &learner_addr,
+        "--metrics-addr",
+        "",
+        "--replay",
+        &replay_url,
+        "--run-dir",
+        &run_dir,
+        "--set",
+        "imitation_updates=20",
+        "--set",
+        "batch_size=32",
+        "--set",
+        "policy_broadcast_interval=5",
+        "--set",
+        "total_timesteps=1000000",
+        "--set",
+        "threads=1",
+        "--set",
+        "log_interval=10",
+        "--set",
+        "eval_interval=0",
     ];
     let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
     wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
@@ -207,8 +297,25 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
             let transport = if id.starts_with("shm") { "iceoryx2" } else { "grpc" };
             let acked_log = d(&format!("{id}.acked"));
             spawn(
-                &["actor", "--id", id, "--replay", &replay_url, "--learner", &learner_url, "--transport", transport, "--iceoryx2-service", &shm,
-                  "--envs", "1", "--batch-transitions", "8", "--acked-log", &acked_log],
+                &[
+                    "actor",
+                    "--id",
+                    id,
+                    "--replay",
+                    &replay_url,
+                    "--learner",
+                    &learner_url,
+                    "--transport",
+                    transport,
+                    "--iceoryx2-service",
+                    &shm,
+                    "--envs",
+                    "1",
+                    "--batch-transitions",
+                    "8",
+                    "--acked-log",
+                    &acked_log,
+                ],
                 &dir.path().join(format!("{id}.log")),
             )
         })
@@ -223,7 +330,8 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
         replay.0.kill().unwrap(); // SIGKILL
         replay.0.wait().unwrap();
         replay = spawn(&replay_args, &dir.path().join(format!("replay-{kill}.log")));
-        wait_for(&learner_url, &format!("training to go on after kill {kill}"), |s| s.update_step > before.update_step + 20 && s.env_steps > before.env_steps).await;
+        wait_for(&learner_url, &format!("training to go on after kill {kill}"), |s| s.update_step > before.update_step + 20 && s.env_steps > before.env_steps)
+            .await;
     }
 
     for (a, id) in actors.iter_mut().zip(ids) {
@@ -248,8 +356,13 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
     let missing = acked.iter().filter(|d| stored.binary_search(d).is_err()).count();
     assert_eq!(missing, 0, "{missing} of {} acknowledged transitions are not in the buffer", acked.len());
     assert_eq!(stored.len(), acked.len(), "the buffer holds only what was acknowledged");
-    let recovered: usize = (1..=10).map(|k| std::fs::read_to_string(dir.path().join(format!("replay-{k}.log"))).unwrap().contains("replayed the write-ahead log") as usize).sum();
-    eprintln!("{} transitions acknowledged to 5 actors across 10 kills, each stored once; {} batches acked as duplicates; {recovered} restarts replayed the log", acked.len(), stats.duplicates_total);
+    let recovered: usize =
+        (1..=10).map(|k| std::fs::read_to_string(dir.path().join(format!("replay-{k}.log"))).unwrap().contains("replayed the write-ahead log") as usize).sum();
+    eprintln!(
+        "{} transitions acknowledged to 5 actors across 10 kills, each stored once; {} batches acked as duplicates; {recovered} restarts replayed the log",
+        acked.len(),
+        stats.duplicates_total
+    );
 }
 
 /// A learner as an actor sees it, played by the test: it streams the policy versions the test
@@ -338,7 +451,21 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     let replay_addr = format!("127.0.0.1:{replay_port}");
     let demos = d("demos.safetensors");
     let mut replay = spawn(
-        &["replay-server", "--addr", &replay_addr, "--metrics-addr", "", "--demos", &demos, "--min-size-to-sample", "32", "--snapshot-interval-s", "0", "--samples-per-insert", "0"],
+        &[
+            "replay-server",
+            "--addr",
+            &replay_addr,
+            "--metrics-addr",
+            "",
+            "--demos",
+            &demos,
+            "--min-size-to-sample",
+            "32",
+            "--snapshot-interval-s",
+            "0",
+            "--samples-per-insert",
+            "0",
+        ],
         &dir.path().join("replay.log"),
     );
 
@@ -382,7 +509,11 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     let summary: serde_json::Value = serde_json::from_str(sigterm(&mut actor).trim()).unwrap();
     assert_eq!(summary["policy_version"], 1, "the actor flew only version 1: {summary}");
     let reported = reports.lock().unwrap().clone();
-    assert!(!reported.is_empty() && reported.iter().all(|r| r.policy_version == 1), "episodes reported with versions {:?}", reported.iter().map(|r| r.policy_version).collect::<Vec<_>>());
+    assert!(
+        !reported.is_empty() && reported.iter().all(|r| r.policy_version == 1),
+        "episodes reported with versions {:?}",
+        reported.iter().map(|r| r.policy_version).collect::<Vec<_>>()
+    );
 
     // Insert: each poisoned batch is refused by name and stores nothing.
     let before = replay_stats(&replay_url).await;
@@ -406,7 +537,8 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     for (k, (field, poison)) in poisons.iter().enumerate() {
         let mut bad = good();
         poison(&mut bad);
-        let batch = proto::domain::InsertBatch { actor_id: format!("hostile-{k}"), incarnation: 1, sequence: 1, policy_version: 1, transitions: vec![good(), bad] };
+        let batch =
+            proto::domain::InsertBatch { actor_id: format!("hostile-{k}"), incarnation: 1, sequence: 1, policy_version: 1, transitions: vec![good(), bad] };
         let mut client = proto::clients::replay(&replay_url, None).await.unwrap();
         let result = client.insert(tokio_stream::iter([v1::InsertRequest::from(batch)])).await;
         let status = match result {
@@ -425,9 +557,33 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
     let _learner = spawn(
-        &["learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir,
-          "--set", "learning_rate=1e30", "--set", "imitation_updates=40", "--set", "batch_size=32", "--set", "policy_broadcast_interval=5",
-          "--set", "total_timesteps=1000000", "--set", "threads=1", "--set", "log_interval=10", "--set", "eval_interval=0"],
+        &[
+            "learner",
+            "--addr",
+            &learner_addr,
+            "--metrics-addr",
+            "",
+            "--replay",
+            &replay_url,
+            "--run-dir",
+            &run_dir,
+            "--set",
+            "learning_rate=1e30",
+            "--set",
+            "imitation_updates=40",
+            "--set",
+            "batch_size=32",
+            "--set",
+            "policy_broadcast_interval=5",
+            "--set",
+            "total_timesteps=1000000",
+            "--set",
+            "threads=1",
+            "--set",
+            "log_interval=10",
+            "--set",
+            "eval_interval=0",
+        ],
         &dir.path().join("learner.log"),
     );
     let mut stream = loop {
@@ -450,7 +606,8 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     {
         let weights = proto::domain::PolicyWeights::try_from(update).unwrap();
         if !weights.explore_randomly {
-            learner::policy::LoadedPolicy::from_weights(&weights, tch::Device::Cpu).unwrap_or_else(|e| panic!("version {} broadcast non-finite weights: {e:#}", weights.version));
+            learner::policy::LoadedPolicy::from_weights(&weights, tch::Device::Cpu)
+                .unwrap_or_else(|e| panic!("version {} broadcast non-finite weights: {e:#}", weights.version));
         }
         versions += 1;
     }

@@ -22,37 +22,22 @@ const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 const TOKEN: &str = "compose-test-token";
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 fn deploy_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .join("deploy")
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("deploy")
 }
 
 /// Runs `command` to completion within `limit`, killing it past that.
 fn run_bounded(mut command: Command, limit: Duration, what: &str) -> Output {
-    let mut child = command
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{what}: {e}"));
+    let mut child = command.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("{what}: {e}"));
     let deadline = Instant::now() + limit;
     while child.try_wait().unwrap().is_none() {
         if Instant::now() > deadline {
             let _ = child.kill();
             let out = child.wait_with_output().unwrap();
-            panic!(
-                "{what}: still running after {limit:?}\n{}{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            );
+            panic!("{what}: still running after {limit:?}\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
         }
         std::thread::sleep(Duration::from_millis(200));
     }
@@ -72,10 +57,7 @@ struct Cluster {
 impl Cluster {
     fn command(&self, args: &[&str]) -> Command {
         let mut c = Command::new(&self.compose[0]);
-        c.args(&self.compose[1..])
-            .args(["--project-name", &self.project])
-            .args(args)
-            .current_dir(deploy_dir());
+        c.args(&self.compose[1..]).args(["--project-name", &self.project]).args(args).current_dir(deploy_dir());
         c.envs(self.env.iter().map(|(k, v)| (*k, v.as_str())));
         c
     }
@@ -84,35 +66,17 @@ impl Cluster {
     fn compose(&self, args: &[&str], limit: Duration) -> String {
         let what = format!("{} {}", self.compose.join(" "), args.join(" "));
         let out = run_bounded(self.command(args), limit, &what);
-        assert!(
-            out.status.success(),
-            "{what} failed:\n{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert!(out.status.success(), "{what} failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
     fn container_ids(&self, service: &str) -> Vec<String> {
-        self.compose(&["ps", "-q", service], Duration::from_secs(60))
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .map(String::from)
-            .collect()
+        self.compose(&["ps", "-q", service], Duration::from_secs(60)).lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect()
     }
 
     fn logs(&self, service: &str) -> String {
-        let out = run_bounded(
-            self.command(&["logs", "--no-color", service]),
-            Duration::from_secs(60),
-            "compose logs",
-        );
-        format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        )
+        let out = run_bounded(self.command(&["logs", "--no-color", service]), Duration::from_secs(60), "compose logs");
+        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
     }
 
     /// The last lines of every service's log, for a failure message.
@@ -122,10 +86,7 @@ impl Cluster {
             .map(|s| {
                 let log = self.logs(s);
                 let tail: Vec<&str> = log.lines().rev().take(25).collect();
-                format!(
-                    "--- {s} ---\n{}",
-                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
-                )
+                format!("--- {s} ---\n{}", tail.into_iter().rev().collect::<Vec<_>>().join("\n"))
             })
             .collect::<Vec<_>>()
             .join("\n")
@@ -138,38 +99,19 @@ impl Drop for Cluster {
             eprintln!("{}", self.all_logs());
         }
         let _ = run_bounded(
-            self.command(&[
-                "--profile",
-                "iceoryx2",
-                "down",
-                "--volumes",
-                "--remove-orphans",
-                "--timeout",
-                "20",
-            ]),
+            self.command(&["--profile", "iceoryx2", "down", "--volumes", "--remove-orphans", "--timeout", "20"]),
             Duration::from_secs(300),
             "compose down",
         );
         for image in ["td3fd", "td3fd-replay-server"] {
-            let _ = Command::new("docker")
-                .args(["rmi", &format!("{image}:{}", self.tag)])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .status();
+            let _ = Command::new("docker").args(["rmi", &format!("{image}:{}", self.tag)]).stdout(Stdio::null()).stderr(Stdio::null()).status();
         }
     }
 }
 
 /// `docker compose` where the plugin is installed, else `docker-compose`; None without either.
 fn compose_program() -> Option<Vec<String>> {
-    let works = |args: &[&str]| {
-        Command::new(args[0])
-            .args(&args[1..])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success())
-    };
+    let works = |args: &[&str]| Command::new(args[0]).args(&args[1..]).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
     if works(&["docker", "compose", "version"]) {
         Some(vec!["docker".into(), "compose".into()])
     } else if works(&["docker-compose", "version"]) {
@@ -181,18 +123,12 @@ fn compose_program() -> Option<Vec<String>> {
 
 async fn learner_status(url: &str) -> Option<v1::LearnerStatus> {
     let mut c = proto::clients::learner(url, Some(TOKEN)).await.ok()?;
-    c.status(v1::StatusRequest {})
-        .await
-        .ok()
-        .map(|r| r.into_inner())
+    c.status(v1::StatusRequest {}).await.ok().map(|r| r.into_inner())
 }
 
 async fn replay_stats(url: &str) -> Option<v1::ReplayStats> {
     let mut c = proto::clients::replay(url, Some(TOKEN)).await.ok()?;
-    c.stats(v1::StatsRequest {})
-        .await
-        .ok()
-        .map(|r| r.into_inner())
+    c.stats(v1::StatsRequest {}).await.ok().map(|r| r.into_inner())
 }
 
 async fn wait_for<T: std::fmt::Debug, F: std::future::Future<Output = Option<T>>>(
@@ -221,8 +157,7 @@ async fn insert_rate(replay_url: &str, window: Duration) -> f64 {
     let started = Instant::now();
     tokio::time::sleep(window).await;
     let after = replay_stats(replay_url).await.expect("replay stats");
-    (after.actor_inserts_total - before.actor_inserts_total) as f64
-        / started.elapsed().as_secs_f64()
+    (after.actor_inserts_total - before.actor_inserts_total) as f64 / started.elapsed().as_secs_f64()
 }
 
 /// Waits until the learner has made 50 more updates and the actors 50 more env steps.
@@ -281,150 +216,58 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     let replay = || replay_stats(&replay_url);
 
     // Two actors: imitation on the recorded demonstrations, then reinforcement with rising env steps.
-    cluster.compose(
-        &["up", "-d", "--scale", "actor=2"],
-        Duration::from_secs(600),
-    );
-    let s = wait_for(
-        Duration::from_secs(300),
-        "the reinforcement phase with env steps",
-        learner,
-        |s| s.phase == "reinforcement" && s.env_steps > 0,
-    )
-    .await;
-    wait_for(
-        Duration::from_secs(120),
-        "env steps to rise",
-        learner,
-        |t| t.env_steps > s.env_steps + 50,
-    )
-    .await;
+    cluster.compose(&["up", "-d", "--scale", "actor=2"], Duration::from_secs(600));
+    let s = wait_for(Duration::from_secs(300), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
+    wait_for(Duration::from_secs(120), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
 
     // Status from the host, through the published ports.
-    let out = Command::new(TD3FD)
-        .args(["status", "--learner", &learner_url, "--replay", &replay_url])
-        .env("TD3FD_TOKEN", TOKEN)
-        .output()
-        .unwrap();
+    let out = Command::new(TD3FD).args(["status", "--learner", &learner_url, "--replay", &replay_url]).env("TD3FD_TOKEN", TOKEN).output().unwrap();
     let shown = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success() && shown.contains("reinforcement") && shown.contains("inserts/s"),
         "td3fd status:\n{shown}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let out = Command::new(TD3FD)
-        .args(["status", "--learner", &learner_url, "--replay", &replay_url])
-        .output()
-        .unwrap();
-    assert!(
-        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("token"),
-        "status without the token must be refused"
-    );
+    let out = Command::new(TD3FD).args(["status", "--learner", &learner_url, "--replay", &replay_url]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("token"), "status without the token must be refused");
 
     let rate_with_two = insert_rate(&replay_url, Duration::from_secs(30)).await;
 
     // Four actors: four distinct identities report episodes; the insert rate rises.
-    cluster.compose(
-        &["up", "-d", "--no-recreate", "--scale", "actor=4"],
-        Duration::from_secs(300),
-    );
-    let s = wait_for(
-        Duration::from_secs(300),
-        "four actors reporting episodes",
-        learner,
-        |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4,
-    )
-    .await;
+    cluster.compose(&["up", "-d", "--no-recreate", "--scale", "actor=4"], Duration::from_secs(300));
+    let s = wait_for(Duration::from_secs(300), "four actors reporting episodes", learner, |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4).await;
     let ids: HashSet<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
-    assert_eq!(
-        ids.len(),
-        s.actors.len(),
-        "actor identities are distinct: {ids:?}"
-    );
+    assert_eq!(ids.len(), s.actors.len(), "actor identities are distinct: {ids:?}");
     let rate_with_four = insert_rate(&replay_url, Duration::from_secs(30)).await;
     eprintln!("insert rate: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
-    assert!(
-        rate_with_four > rate_with_two,
-        "insert rate {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4"
-    );
+    assert!(rate_with_four > rate_with_two, "insert rate {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
 
     // One actor on the replay server's host inserts over iceoryx2 shared memory.
     let before = replay().await.expect("replay stats");
-    cluster.compose(
-        &[
-            "--profile",
-            "iceoryx2",
-            "up",
-            "-d",
-            "--no-recreate",
-            "--scale",
-            "actor=4",
-            "--scale",
-            "actor-shm=1",
-        ],
-        Duration::from_secs(300),
-    );
+    cluster.compose(&["--profile", "iceoryx2", "up", "-d", "--no-recreate", "--scale", "actor=4", "--scale", "actor-shm=1"], Duration::from_secs(300));
     let shm_ids = cluster.container_ids("actor-shm");
     assert_eq!(shm_ids.len(), 1);
     let known: HashSet<String> = ids.iter().map(|s| s.to_string()).collect();
-    wait_for(
-        Duration::from_secs(240),
-        "the iceoryx2 actor reporting episodes",
-        learner,
-        |s| {
-            s.actors
-                .iter()
-                .any(|a| !known.contains(&a.actor_id) && a.episodes > 0)
-        },
-    )
+    wait_for(Duration::from_secs(240), "the iceoryx2 actor reporting episodes", learner, |s| {
+        s.actors.iter().any(|a| !known.contains(&a.actor_id) && a.episodes > 0)
+    })
     .await;
     let shm_log = cluster.logs("actor-shm");
-    assert!(
-        shm_log.to_lowercase().contains("iceoryx2"),
-        "the shm actor says its transport:\n{shm_log}"
-    );
-    wait_for(
-        Duration::from_secs(60),
-        "inserts after the shm actor joined",
-        replay,
-        |r| r.actor_inserts_total > before.actor_inserts_total,
-    )
-    .await;
+    assert!(shm_log.to_lowercase().contains("iceoryx2"), "the shm actor says its transport:\n{shm_log}");
+    wait_for(Duration::from_secs(60), "inserts after the shm actor joined", replay, |r| r.actor_inserts_total > before.actor_inserts_total).await;
 
     // Kill one gRPC actor container: updates and env steps go on.
-    let victim = cluster
-        .container_ids("actor")
-        .pop()
-        .expect("an actor container");
-    assert!(
-        Command::new("docker")
-            .args(["kill", &victim])
-            .stdout(Stdio::null())
-            .status()
-            .unwrap()
-            .success()
-    );
+    let victim = cluster.container_ids("actor").pop().expect("an actor container");
+    assert!(Command::new("docker").args(["kill", &victim]).stdout(Stdio::null()).status().unwrap().success());
     training_goes_on(&learner_url, "after an actor was killed").await;
 
     // Restart the replay server: it writes its snapshot on SIGTERM and comes back from it.
     let before = replay().await.expect("replay stats");
     cluster.compose(&["restart", "replay-server"], Duration::from_secs(300));
-    let after = wait_for(
-        Duration::from_secs(180),
-        "the replay server back",
-        replay,
-        |_| true,
-    )
-    .await;
+    let after = wait_for(Duration::from_secs(180), "the replay server back", replay, |_| true).await;
     let log = cluster.logs("replay-server");
-    assert!(
-        log.contains("restored replay snapshot"),
-        "replay-server log:\n{log}"
-    );
-    assert!(
-        after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total,
-        "before {before:?}\nafter {after:?}"
-    );
+    assert!(log.contains("restored replay snapshot"), "replay-server log:\n{log}");
+    assert!(after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total, "before {before:?}\nafter {after:?}");
     training_goes_on(&learner_url, "after the replay restart").await;
     drop(cluster);
 }

@@ -30,13 +30,33 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
     let (replay_port, learner_port) = (port(()), port(()));
     let log = |name: &str| std::fs::File::create(dir.path().join(name)).unwrap();
     let mut replay = Command::new(TD3FD)
-        .args(["replay-server", "--addr", &format!("127.0.0.1:{replay_port}"), "--metrics-addr", "", "--demos", &d("demos.safetensors"), "--snapshot-interval-s", "0"])
+        .args([
+            "replay-server",
+            "--addr",
+            &format!("127.0.0.1:{replay_port}"),
+            "--metrics-addr",
+            "",
+            "--demos",
+            &d("demos.safetensors"),
+            "--snapshot-interval-s",
+            "0",
+        ])
         .stderr(log("replay.log"))
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
     let mut learner = Command::new(TD3FD)
-        .args(["learner", "--addr", &format!("127.0.0.1:{learner_port}"), "--metrics-addr", "", "--replay", &format!("http://127.0.0.1:{replay_port}"), "--run-dir", &d("run")])
+        .args([
+            "learner",
+            "--addr",
+            &format!("127.0.0.1:{learner_port}"),
+            "--metrics-addr",
+            "",
+            "--replay",
+            &format!("http://127.0.0.1:{replay_port}"),
+            "--run-dir",
+            &d("run"),
+        ])
         .args(["--set", "imitation_updates=1500", "--set", "total_timesteps=0", "--set", "threads=2", "--set", "eval_interval=0"])
         .stderr(log("learner.log"))
         .stdout(Stdio::null())
@@ -63,7 +83,8 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
     }
 
     let eval = |extra: &[&str], out: &str| {
-        let status = Command::new(TD3FD).args(["eval", "--world", "world1", "--episodes", "20", "--json", &d(out)]).args(extra).stdout(Stdio::null()).status().unwrap();
+        let status =
+            Command::new(TD3FD).args(["eval", "--world", "world1", "--episodes", "20", "--json", &d(out)]).args(extra).stdout(Stdio::null()).status().unwrap();
         assert!(status.success());
         success_rate(&dir.path().join(out))
     };

@@ -38,8 +38,32 @@ fn td3_warms_up_then_trains_to_its_budget_and_stops_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let (replay_port, learner_port) = (free_port().to_string(), free_port().to_string());
-    let settings = ["algorithm=td3", "learning_starts=200", "total_timesteps=600", "eval_interval=200", "eval_episodes=2", "policy_broadcast_interval=25", "log_interval=20", "checkpoint_interval=100", "seed=3"];
-    let mut args = vec!["train", "--run-dir", run_dir.to_str().unwrap(), "--eval-episodes", "2", "--replay-port", &replay_port, "--learner-port", &learner_port, "--replay-metrics-port", "0", "--learner-metrics-port", "0"];
+    let settings = [
+        "algorithm=td3",
+        "learning_starts=200",
+        "total_timesteps=600",
+        "eval_interval=200",
+        "eval_episodes=2",
+        "policy_broadcast_interval=25",
+        "log_interval=20",
+        "checkpoint_interval=100",
+        "seed=3",
+    ];
+    let mut args = vec![
+        "train",
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--eval-episodes",
+        "2",
+        "--replay-port",
+        &replay_port,
+        "--learner-port",
+        &learner_port,
+        "--replay-metrics-port",
+        "0",
+        "--learner-metrics-port",
+        "0",
+    ];
     for s in &settings {
         args.extend(["--set", s]);
     }
@@ -90,9 +114,35 @@ fn reproduce_trains_evaluates_reports_and_resumes() {
     let work = dir.path().join("work");
     let (replay_port, learner_port) = (free_port().to_string(), free_port().to_string());
     let args = [
-        "reproduce", "--seeds", "1", "--imitation-updates", "60", "--total-timesteps", "300", "--learning-starts", "100", "--bc-decay-steps", "150",
-        "--eval-interval", "150", "--eval-episodes-during-training", "2", "--eval-episodes", "2", "--demo-episodes", "2", "--worlds", "world1,world2",
-        "--out", out.to_str().unwrap(), "--work", work.to_str().unwrap(), "--replay-port", &replay_port, "--learner-port", &learner_port,
+        "reproduce",
+        "--seeds",
+        "1",
+        "--imitation-updates",
+        "60",
+        "--total-timesteps",
+        "300",
+        "--learning-starts",
+        "100",
+        "--bc-decay-steps",
+        "150",
+        "--eval-interval",
+        "150",
+        "--eval-episodes-during-training",
+        "2",
+        "--eval-episodes",
+        "2",
+        "--demo-episodes",
+        "2",
+        "--worlds",
+        "world1,world2",
+        "--out",
+        out.to_str().unwrap(),
+        "--work",
+        work.to_str().unwrap(),
+        "--replay-port",
+        &replay_port,
+        "--learner-port",
+        &learner_port,
     ];
     run(&args, dir.path());
 
@@ -113,7 +163,8 @@ fn reproduce_trains_evaluates_reports_and_resumes() {
         assert!(raw.join(format!("baselines/{baseline}-world2.json")).exists(), "{baseline}");
     }
     let readme = std::fs::read_to_string(out.join("README.md")).unwrap();
-    for row in ["| world1 | expert |", "| world1 | bc (final) | 1 | 10.08 | 22 % |", "| world2 | td3fd (final) | 1 | 28.98 | 72 % |", "| world1 | td3 (best) |"] {
+    for row in ["| world1 | expert |", "| world1 | bc (final) | 1 | 10.08 | 22 % |", "| world2 | td3fd (final) | 1 | 28.98 | 72 % |", "| world1 | td3 (best) |"]
+    {
         assert!(readme.contains(row), "{row} missing from\n{readme}");
     }
     assert!(readme.contains("## Targets") && readme.contains("fig3.png"), "{readme}");

@@ -15,16 +15,8 @@ fn k8s_dir() -> PathBuf {
 
 fn validate(files: &[PathBuf]) -> Output {
     let validator = tests::repo_root().join(".venv/bin/kubernetes-validate");
-    assert!(
-        validator.exists(),
-        "{} is missing: run scripts/setup.sh",
-        validator.display()
-    );
-    Command::new(&validator)
-        .args(["--strict", "--kubernetes-version", KUBERNETES_VERSION])
-        .args(files)
-        .output()
-        .unwrap()
+    assert!(validator.exists(), "{} is missing: run scripts/setup.sh", validator.display());
+    Command::new(&validator).args(["--strict", "--kubernetes-version", KUBERNETES_VERSION]).args(files).output().unwrap()
 }
 
 /// The `resources:` entries of kustomization.yaml.
@@ -58,21 +50,11 @@ fn manifests_validate_and_are_all_in_the_kustomization() {
     manifests.sort();
     let mut listed = resources.clone();
     listed.sort();
-    assert_eq!(
-        manifests, listed,
-        "every manifest in deploy/k8s is a kustomization resource, and only those"
-    );
+    assert_eq!(manifests, listed, "every manifest in deploy/k8s is a kustomization resource, and only those");
 
     let out = validate(&resources.iter().map(|r| dir.join(r)).collect::<Vec<_>>());
-    let report = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(
-        out.status.success(),
-        "kubernetes-validate failed:\n{report}"
-    );
+    let report = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "kubernetes-validate failed:\n{report}");
     for kind in [
         "namespace/td3fd",
         "configmap/td3fd-config",
@@ -82,10 +64,7 @@ fn manifests_validate_and_are_all_in_the_kustomization() {
         "service/replay-server",
         "service/learner",
     ] {
-        assert!(
-            report.contains(&format!("passed for resource {kind}")),
-            "{kind} was not validated:\n{report}"
-        );
+        assert!(report.contains(&format!("passed for resource {kind}")), "{kind} was not validated:\n{report}");
     }
 }
 
@@ -94,19 +73,9 @@ fn the_validator_rejects_a_broken_manifest() {
     let broken = tempfile_path("broken-actor.yaml");
     let actor = std::fs::read_to_string(k8s_dir().join("actor.yaml")).unwrap();
     // A misspelt field and a replica count that is not a number.
-    std::fs::write(
-        &broken,
-        actor
-            .replace("replicas: 2", "replicas: two")
-            .replace("terminationGracePeriodSeconds", "terminationGraceSeconds"),
-    )
-    .unwrap();
+    std::fs::write(&broken, actor.replace("replicas: 2", "replicas: two").replace("terminationGracePeriodSeconds", "terminationGraceSeconds")).unwrap();
     let out = validate(std::slice::from_ref(&broken));
-    assert!(
-        !out.status.success(),
-        "a broken manifest passed:\n{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    assert!(!out.status.success(), "a broken manifest passed:\n{}", String::from_utf8_lossy(&out.stdout));
     let _ = std::fs::remove_file(&broken);
 }
 

@@ -25,20 +25,14 @@ struct Probe {
 }
 
 fn parse(mut args: impl Iterator<Item = String>) -> Result<Probe, String> {
-    let mut probe = Probe {
-        url: "http://127.0.0.1:50051".into(),
-        service: String::new(),
-        timeout: Duration::from_secs(3),
-    };
+    let mut probe = Probe { url: "http://127.0.0.1:50051".into(), service: String::new(), timeout: Duration::from_secs(3) };
     let mut url_seen = false;
     while let Some(arg) = args.next() {
         match arg.as_str() {
             "--service" => probe.service = args.next().ok_or("--service needs a name")?,
             "--timeout-s" => {
                 let value = args.next().ok_or("--timeout-s needs a number of seconds")?;
-                let seconds: f64 = value
-                    .parse()
-                    .map_err(|_| format!("--timeout-s: {value:?} is not a number"))?;
+                let seconds: f64 = value.parse().map_err(|_| format!("--timeout-s: {value:?} is not a number"))?;
                 if !(seconds > 0.0 && seconds.is_finite()) {
                     return Err(format!("--timeout-s must be positive, got {value}"));
                 }
@@ -63,9 +57,7 @@ async fn check(probe: &Probe) -> Result<ServingStatus, String> {
         .await
         .map_err(|e| format!("cannot connect to {}: {e}", probe.url))?;
     let response = HealthClient::new(channel)
-        .check(HealthCheckRequest {
-            service: probe.service.clone(),
-        })
+        .check(HealthCheckRequest { service: probe.service.clone() })
         .await
         .map_err(|status| format!("health check failed: {}", status.message()))?;
     Ok(response.into_inner().status())
@@ -82,23 +74,15 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let runtime = match tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-    {
+    let runtime = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
         Ok(runtime) => runtime,
         Err(e) => {
             eprintln!("td3fd-health: {e}");
             return ExitCode::FAILURE;
         }
     };
-    let answer =
-        runtime.block_on(async { tokio::time::timeout(probe.timeout, check(&probe)).await });
-    let name = if probe.service.is_empty() {
-        "server"
-    } else {
-        probe.service.as_str()
-    };
+    let answer = runtime.block_on(async { tokio::time::timeout(probe.timeout, check(&probe)).await });
+    let name = if probe.service.is_empty() { "server" } else { probe.service.as_str() };
     match answer {
         Ok(Ok(ServingStatus::Serving)) => {
             println!("{} {name}: SERVING", probe.url);
@@ -113,10 +97,7 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
         Err(_) => {
-            eprintln!(
-                "td3fd-health: no answer from {} within {:?}",
-                probe.url, probe.timeout
-            );
+            eprintln!("td3fd-health: no answer from {} within {:?}", probe.url, probe.timeout);
             ExitCode::FAILURE
         }
     }

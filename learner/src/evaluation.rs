@@ -171,10 +171,10 @@ impl Evaluator {
 
     /// Queues a policy for evaluation.
     pub fn submit(&mut self, job: EvaluationJob) {
-        if let Some(jobs) = &self.jobs {
-            if jobs.send(job).is_ok() {
-                self.pending += 1;
-            }
+        if let Some(jobs) = &self.jobs
+            && jobs.send(job).is_ok()
+        {
+            self.pending += 1;
         }
     }
 

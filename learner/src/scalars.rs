@@ -142,11 +142,11 @@ impl ScalarLog {
         let (eval_events, _) = event_file(&dir.join("eval"))?;
         let csv_path = dir.join("scalars.csv");
         let header = format!("step,wall_time,phase,{}", COLUMNS.join(","));
-        if let Ok(text) = std::fs::read_to_string(&csv_path) {
-            if text.lines().next().is_some_and(|first| first != header) {
-                let aside = dir.join(format!("scalars.{}.csv", now() as u64));
-                std::fs::rename(&csv_path, &aside).with_context(|| format!("moving {} aside", csv_path.display()))?;
-            }
+        if let Ok(text) = std::fs::read_to_string(&csv_path)
+            && text.lines().next().is_some_and(|first| first != header)
+        {
+            let aside = dir.join(format!("scalars.{}.csv", now() as u64));
+            std::fs::rename(&csv_path, &aside).with_context(|| format!("moving {} aside", csv_path.display()))?;
         }
         let new_csv = !csv_path.exists() || std::fs::metadata(&csv_path).map(|m| m.len() == 0).unwrap_or(true);
         let csv = File::options().create(true).append(true).open(&csv_path).with_context(|| format!("opening {}", csv_path.display()))?;

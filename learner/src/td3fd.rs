@@ -298,13 +298,16 @@ impl Agent {
         self.critic_vs.freeze();
         let pi = self.actor.forward(&batch.depth, &batch.state);
         let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
-        let mut mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
-        if self.q_filter && lambda > 0.0 {
+        let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
+        // A new tensor, never in place: `mask` may share the batch's `is_demo` storage.
+        let mask = if self.q_filter && lambda > 0.0 {
             let better = tch::no_grad(|| {
                 q_filter(&self.critic1.forward(&batch.depth, &batch.state, &batch.action), &self.critic1.forward(&batch.depth, &batch.state, &pi.detach()))
             });
-            mask = mask * better;
-        }
+            mask * better
+        } else {
+            mask
+        };
         let bc = bc_loss(&pi, &batch.action, &mask);
         let actor_loss = -q + &bc * (lambda * c.bc_weight);
         let stepped = self.actor_opt.backward_step(&actor_loss);

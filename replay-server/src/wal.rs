@@ -493,7 +493,8 @@ pub(crate) fn encode_batch(writer: &WriterKey, sequence: u64, records: &[Stored]
     let mut previous: Option<&Stored> = None;
     for s in records {
         let chained = previous.is_some_and(|p| Arc::ptr_eq(&p.next_depth, &s.depth));
-        let flags = u8::from(s.terminated) * F_TERMINATED | u8::from(s.truncated) * F_TRUNCATED | u8::from(s.is_demo) * F_DEMO | u8::from(chained) * F_CHAINED;
+        let flags =
+            (u8::from(s.terminated) * F_TERMINATED) | (u8::from(s.truncated) * F_TRUNCATED) | (u8::from(s.is_demo) * F_DEMO) | (u8::from(chained) * F_CHAINED);
         out.push(flags);
         for x in s.state.iter().chain(&s.action).chain(std::iter::once(&s.reward)).chain(&s.next_state) {
             out.extend_from_slice(&x.to_le_bytes());

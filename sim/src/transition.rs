@@ -127,13 +127,10 @@ pub fn transition_digest(
             h = (h ^ u64::from(b)).wrapping_mul(PRIME);
         }
     };
-    let floats = |xs: &[f32]| xs.iter().flat_map(|x| x.to_bits().to_le_bytes()).collect::<Vec<u8>>();
     eat(depth);
-    eat(&floats(state));
-    eat(&floats(action));
-    eat(&reward.to_bits().to_le_bytes());
+    state.iter().chain(action).chain([&reward]).for_each(|x| eat(&x.to_bits().to_le_bytes()));
     eat(next_depth);
-    eat(&floats(next_state));
+    next_state.iter().for_each(|x| eat(&x.to_bits().to_le_bytes()));
     eat(&[u8::from(terminated), u8::from(truncated), u8::from(is_demo)]);
     h
 }

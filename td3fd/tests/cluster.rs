@@ -31,6 +31,16 @@ fn spawn(args: &[&str], log: &Path) -> Proc {
     Proc(Command::new(TD3FD).args(args).env("RUST_LOG", "info").stdout(Stdio::piped()).stderr(file).spawn().unwrap())
 }
 
+/// An actor process `id` of the cluster at `[replay URL, learner URL, iceoryx2 service]` over
+/// `transport` (`grpc` or `iceoryx2`) with `[envs, batch transitions]` and `extra` flags, logging
+/// to `<dir>/<id>.log`.
+fn spawn_actor(dir: &Path, [replay_url, learner_url, shm]: [&str; 3], id: &str, transport: &str, [envs, batch]: [&str; 2], extra: &[&str]) -> Proc {
+    let mut args = vec!["actor", "--id", id, "--replay", replay_url, "--learner", learner_url, "--transport", transport, "--iceoryx2-service", shm];
+    args.extend(["--envs", envs, "--batch-transitions", batch]);
+    args.extend(extra);
+    spawn(&args, &dir.join(format!("{id}.log")))
+}
+
 fn sigterm(p: &mut Proc) -> String {
     assert!(Command::new("kill").args(["-TERM", &p.0.id().to_string()]).status().unwrap().success());
     let mut out = String::new();
@@ -146,28 +156,7 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     let s = wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
     assert!(s.update_step >= 40 && s.policy_version >= 1 && s.env_steps == 0, "{s:?}");
 
-    let actor = |id: &str, transport: &str| -> Proc {
-        spawn(
-            &[
-                "actor",
-                "--id",
-                id,
-                "--replay",
-                &replay_url,
-                "--learner",
-                &learner_url,
-                "--transport",
-                transport,
-                "--iceoryx2-service",
-                &shm,
-                "--envs",
-                "2",
-                "--batch-transitions",
-                "16",
-            ],
-            &dir.path().join(format!("{id}.log")),
-        )
-    };
+    let actor = |id: &str, transport: &str| spawn_actor(dir.path(), [&replay_url, &learner_url, &shm], id, transport, ["2", "16"], &[]);
     let mut actors = vec![actor("grpc-a", "grpc"), actor("grpc-b", "grpc"), actor("shm-a", "iceoryx2")];
 
     // Every actor reports episodes, then episodes flown with a newer version than those.
@@ -296,28 +285,8 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
         .map(|id| {
             let transport = if id.starts_with("shm") { "iceoryx2" } else { "grpc" };
             let acked_log = d(&format!("{id}.acked"));
-            spawn(
-                &[
-                    "actor",
-                    "--id",
-                    id,
-                    "--replay",
-                    &replay_url,
-                    "--learner",
-                    &learner_url,
-                    "--transport",
-                    transport,
-                    "--iceoryx2-service",
-                    &shm,
-                    "--envs",
-                    "1",
-                    "--batch-transitions",
-                    "8",
-                    "--acked-log",
-                    &acked_log,
-                ],
-                &dir.path().join(format!("{id}.log")),
-            )
+            // Batches of 8 from one environment: more acks to lose.
+            spawn_actor(dir.path(), [&replay_url, &learner_url, &shm], id, transport, ["1", "8"], &["--acked-log", &acked_log])
         })
         .collect();
     wait_for(&learner_url, "env steps from every actor", |s| s.actors.len() == ids.len() && s.env_steps > 100).await;

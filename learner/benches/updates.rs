@@ -60,12 +60,17 @@ fn filled_buffer() -> ReplayBuffer {
     buffer
 }
 
-fn ours(updates: usize, threads: i32, device: tch::Device) -> Split {
-    tch::set_num_threads(threads);
+/// Ours with `threads` as the learner runs them (`Agent::set_threads`: on the CPU the batch in
+/// that many parts), or, with `intra_op`, one part on libtorch's `threads` intra-op threads.
+fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Split {
     tch::manual_seed(0);
     let buffer = filled_buffer();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut agent = Agent::new(Td3fdConfig::default(), device).unwrap();
+    agent.set_threads(if intra_op { 1 } else { threads as usize }).unwrap();
+    if intra_op {
+        tch::set_num_threads(threads);
+    }
     let warmup = 20;
     let (mut sample, mut critic, mut actor, mut actor_steps) = (0.0, 0.0, 0.0, 0usize);
     let start = Instant::now();
@@ -136,11 +141,15 @@ fn main() {
     let cpu = device == tch::Device::Cpu;
     let peer = if cpu { sb3(updates, threads, false) } else { None };
     let peer_tuned = if cpu { sb3(updates, threads, true) } else { None };
-    let us = ours(updates, threads, device);
+    let us = ours(updates, threads, device, false);
+    let intra_op = (cpu && threads > 1).then(|| ours(updates, threads, device, true));
     println!("| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |");
     println!("|---|---|---|---|---|");
     let row = |name: &str, s: &Split| println!("| {name} | {:.1} | {:.2} | {:.2} | {:.2} |", s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms);
     row("td3fd (tch)", &us);
+    if let Some(i) = &intra_op {
+        row("td3fd (tch), the batch in one part on libtorch's intra-op threads", i);
+    }
     if let Some(p) = &peer {
         row("Stable-Baselines3 TD3", p);
     }
@@ -158,6 +167,7 @@ fn main() {
         serde_json::json!({
             "updates": updates, "threads": threads, "device": format!("{device:?}"),
             "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms},
+            "ours_intra_op": intra_op.map(|i| serde_json::json!({"updates_per_second": i.updates_per_second, "sample_ms": i.sample_ms, "critic_ms": i.critic_ms, "actor_ms": i.actor_ms})),
             "sb3": peer.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
             "sb3_allocator_settings": peer_tuned.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
             "ratio": peer.map(|p| us.updates_per_second / p.updates_per_second),

@@ -41,8 +41,12 @@ impl std::fmt::Debug for Adam {
 impl Adam {
     /// An optimiser for every variable of `vs`, with zero moments. Packs the store's variables
     /// into one buffer ([`FlatParameters::pack`]).
-    pub fn new(vs: &nn::VarStore, learning_rate: f64) -> Adam {
-        let parameters = FlatParameters::pack(vs);
+    pub fn for_store(vs: &nn::VarStore, learning_rate: f64) -> Adam {
+        Adam::new(FlatParameters::pack(vs), learning_rate)
+    }
+
+    /// An optimiser for `parameters`, with zero moments.
+    pub fn new(parameters: FlatParameters, learning_rate: f64) -> Adam {
         let exp_avg = parameters.buffer().zeros_like();
         let exp_avg_sq = parameters.buffer().zeros_like();
         Adam { learning_rate, step: 0, parameters, exp_avg, exp_avg_sq }
@@ -69,11 +73,17 @@ impl Adam {
         if !loss.double_value(&[]).is_finite() {
             return false;
         }
-        let gradient = self.parameters.gradient(loss);
+        self.step_if_finite(&self.parameters.gradient(loss))
+    }
+
+    /// One step with `gradient` (laid out like the parameter buffer) if every entry is finite;
+    /// returns whether it was taken.
+    #[must_use = "a skipped step must be counted"]
+    pub fn step_if_finite(&mut self, gradient: &Tensor) -> bool {
         if !tch::no_grad(|| gradient.isfinite().all().int64_value(&[]) != 0) {
             return false;
         }
-        self.step(&gradient);
+        self.step(gradient);
         true
     }
 
@@ -146,7 +156,7 @@ mod tests {
         let (vs_a, lin_a) = make();
         let (mut vs_b, lin_b) = make();
         vs_b.copy(&vs_a).unwrap();
-        let mut ours = Adam::new(&vs_a, 1e-2);
+        let mut ours = Adam::for_store(&vs_a, 1e-2);
         let mut theirs = nn::Adam::default().build(&vs_b, 1e-2).unwrap();
         let x = Tensor::randn([8, 4], (Kind::Float, Device::Cpu));
         for _ in 0..20 {

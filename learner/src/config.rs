@@ -115,8 +115,9 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// `cpu`, `cuda` or `cuda:N`.
     pub device: String,
-    /// libtorch intra-op threads (0: libtorch's default, one per core; `td3fd train`, whose
-    /// replay server and actors share the machine, makes 0 the cores less one).
+    /// CPU threads an update runs on (0: one per core): on the CPU each batch is cut into this
+    /// many parts, computed side by side with one libtorch thread each (`Agent::set_threads`);
+    /// with a GPU, libtorch's intra-op threads.
     pub threads: usize,
 }
 

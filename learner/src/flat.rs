@@ -42,6 +42,36 @@ impl FlatParameters {
         FlatParameters { names, parameters, buffer }
     }
 
+    /// The same parameters for the variables of `vs`, a store with the same names (e.g. the same
+    /// networks built again): each of its variables is made a view into this buffer, so both
+    /// stores read what either writes (a replica for another thread, which never writes).
+    pub fn share_into(&self, vs: &nn::VarStore) -> FlatParameters {
+        let variables = vs.variables();
+        assert_eq!(variables.len(), self.names.len(), "a store with the same variables");
+        let parameters = tch::no_grad(|| {
+            self.names
+                .iter()
+                .zip(&self.parameters)
+                .map(|(name, shared)| {
+                    let mut variable = variables.get(name).unwrap_or_else(|| panic!("{name} in both stores")).shallow_clone();
+                    assert_eq!(variable.size(), shared.size(), "{name} has the same shape in both stores");
+                    variable.set_data(shared);
+                    variable
+                })
+                .collect()
+        });
+        FlatParameters { names: self.names.clone(), parameters, buffer: self.buffer.shallow_clone() }
+    }
+
+    /// The same parameters, buffer and views (handles to the same tensors).
+    pub fn shallow_clone(&self) -> FlatParameters {
+        FlatParameters {
+            names: self.names.clone(),
+            parameters: self.parameters.iter().map(Tensor::shallow_clone).collect(),
+            buffer: self.buffer.shallow_clone(),
+        }
+    }
+
     /// The buffer every parameter is a view into; writing it (under `no_grad`) writes them.
     pub fn buffer(&self) -> &Tensor {
         &self.buffer

@@ -58,7 +58,8 @@ impl DepthEncoder {
 
     /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1]; `state`: `[B, STATE_DIM]` float.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
-        let x = normalised(depth).apply(&self.conv1).relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
+        let conv1 = first_conv(&normalised(depth), &self.conv1.ws, self.conv1.bs.as_ref().expect("layers have biases"));
+        let x = conv1.relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
         let x = x.flatten(1, -1).apply(&self.fc).relu();
         Tensor::cat(&[x, state.shallow_clone()], 1)
     }
@@ -78,7 +79,8 @@ impl DepthEncoder {
             let (ws, bs) = weights(layer);
             x.conv2d(&Tensor::cat(&ws, 0), Some(Tensor::cat(&bs, 0)), [stride, stride], [0, 0], [1, 1], groups).relu()
         };
-        let x = conv(&normalised(depth), |e| (&e.conv1.ws, &e.conv1.bs), 4, 1);
+        let (ws, bs) = weights(|e| (&e.conv1.ws, &e.conv1.bs));
+        let x = first_conv(&normalised(depth), &Tensor::cat(&ws, 0), &Tensor::cat(&bs, 0)).relu();
         let x = conv(&x, |e| (&e.conv2.ws, &e.conv2.bs), 2, k);
         let x = conv(&x, |e| (&e.conv3.ws, &e.conv3.bs), 1, k);
         // [B, k·16, 6, 9] → [k, B, 864]: encoder i's flattened maps, in `forward`'s order.
@@ -87,6 +89,26 @@ impl DepthEncoder {
         let (ws, bs) = weights(|e| (&e.fc.ws, &e.fc.bs));
         let features = Tensor::stack(&bs, 0).unsqueeze(1).baddbmm(&x, &Tensor::stack(&ws, 0).transpose(1, 2), 1, 1).relu();
         features.unbind(0).into_iter().map(|f| Tensor::cat(&[f, state.shallow_clone()], 1)).collect()
+    }
+}
+
+/// The first convolution (8×8, stride 4, one input channel), in whichever of two equal forms
+/// suits the pass. Its weight gradient is costly in the plain form: one input channel makes
+/// oneDNN's backward kernel slow. Split into 4×4 pixel blocks (`pixel_unshuffle`: 16 channels of
+/// 20×25), the same convolution is a 2×2 one with stride 1 over the blocks, with the weight
+/// rearranged, `w'[o, 4·dy + dx, ky, kx] = w[o, 0, 4·ky + dy, 4·kx + dx]`: the same products and
+/// sums (in another order), the same gradient for `w`, and a backward pass several times faster.
+/// Its forward is slower (the input is rearranged first), so passes that need no gradient for
+/// the weight (targets, frozen critics, inference) use the plain form.
+fn first_conv(depth: &Tensor, weight: &Tensor, bias: &Tensor) -> Tensor {
+    const BLOCK: i64 = 4;
+    const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK as usize) && DEPTH_WIDTH.is_multiple_of(BLOCK as usize), "frames split into whole blocks");
+    if weight.requires_grad() {
+        let filters = weight.size()[0];
+        let blocked = weight.reshape([filters, 2, BLOCK, 2, BLOCK]).permute([0, 2, 4, 1, 3]).reshape([filters, BLOCK * BLOCK, 2, 2]);
+        depth.pixel_unshuffle(BLOCK).conv2d(&blocked, Some(bias), [1, 1], [0, 0], [1, 1], 1)
+    } else {
+        depth.conv2d(weight, Some(bias), [BLOCK, BLOCK], [0, 0], [1, 1], 1)
     }
 }
 
@@ -226,6 +248,24 @@ mod tests {
             .collect();
         assert_eq!(names, expected);
         assert_eq!(vs.variables()["actor.encoder.fc.weight"].size(), [DEPTH_FEATURES as i64, CONV_FLAT as i64]);
+    }
+
+    /// The first convolution's block form gives the plain form's output and weight gradient.
+    #[test]
+    fn first_conv_block_form_equals_the_plain_convolution() {
+        tch::manual_seed(9);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let encoder = DepthEncoder::new(&(vs.root() / "e"));
+        let (w, b) = (&encoder.conv1.ws, encoder.conv1.bs.as_ref().unwrap());
+        let depth = normalised(&random_inputs(3).0);
+        let plain = depth.conv2d(w, Some(b), [4, 4], [0, 0], [1, 1], 1);
+        let blocks = first_conv(&depth, w, b);
+        assert_eq!(blocks.size(), plain.size());
+        assert!((&blocks - &plain).abs().max().double_value(&[]) < 1e-5, "same output");
+        let grad = |y: &Tensor| Tensor::run_backward(&[(y * y).sum(Kind::Float)], &[w], false, false).remove(0);
+        let (g_plain, g_blocks) = (grad(&plain), grad(&blocks));
+        let scale = g_plain.abs().max().double_value(&[]);
+        assert!(scale > 0.0 && (&g_blocks - &g_plain).abs().max().double_value(&[]) < 1e-5 * scale, "same weight gradient");
     }
 
     /// One pass through several encoders gives each one's own features and gradients.

@@ -72,9 +72,11 @@ impl LoadedPolicy {
 }
 
 fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
-    let vs = nn::VarStore::new(device);
+    let mut vs = nn::VarStore::new(device);
     let actor = Actor::new(&(vs.root() / "actor"));
     crate::td3fd::load_safetensors(&vs, bytes)?;
+    // Inference only: untracked parameters also pick the inference form of the first convolution.
+    vs.freeze();
     // One NaN or infinite weight makes every action NaN: refuse the file, naming the tensor.
     let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     variables.sort_by(|a, b| a.0.cmp(&b.0));
@@ -120,11 +122,11 @@ mod tests {
         tch::manual_seed(1);
         let agent = crate::td3fd::Agent::new(crate::td3fd::Td3fdConfig::default(), Device::Cpu).unwrap();
         assert!(LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).is_ok());
-        let mut names: Vec<String> = agent.actor_vs.variables().into_keys().collect();
+        let mut names: Vec<String> = agent.actor_vs().variables().into_keys().collect();
         names.sort();
         let poisoned = &names[names.len() / 2];
         tch::no_grad(|| {
-            let t = agent.actor_vs.variables()[poisoned].shallow_clone();
+            let t = agent.actor_vs().variables()[poisoned].shallow_clone();
             let _ = t.narrow(0, 0, 1).fill_(f64::NAN);
         });
         assert!(!agent.policy_is_finite());

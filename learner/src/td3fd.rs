@@ -78,8 +78,13 @@ pub fn td_target(reward: &Tensor, terminated: &Tensor, q1: &Tensor, q2: &Tensor,
 /// Mean behaviour-cloning loss `(a − π(s))²` over the rows selected by `mask` (`[B, 1]`, 0/1);
 /// 0 when no row is selected.
 pub fn bc_loss(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor {
-    let per_row = (policy_action - action).square().sum_dim_intlist(1, true, Kind::Float);
-    (per_row * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
+    bc_loss_sum(policy_action, action, mask) / mask.sum(Kind::Float).clamp_min(1.0)
+}
+
+/// `Σ (a − π(s))²` over the rows selected by `mask`: [`bc_loss`] before the division by the
+/// selected rows, so that parts of a batch add up to the whole's.
+fn bc_loss_sum(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor {
+    ((policy_action - action).square().sum_dim_intlist(1, true, Kind::Float) * mask).sum(Kind::Float)
 }
 
 /// The Q-filter's mask: 1 where the recorded action's value beats the policy's, `[B, 1]`.
@@ -110,6 +115,26 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// Rows (transitions) in the batch.
+    pub fn rows(&self) -> i64 {
+        self.reward.size()[0]
+    }
+
+    /// Rows `start..start + len` (views, no copy).
+    pub fn rows_range(&self, start: i64, len: i64) -> Batch {
+        let cut = |t: &Tensor| t.narrow(0, start, len);
+        Batch {
+            depth: cut(&self.depth),
+            state: cut(&self.state),
+            action: cut(&self.action),
+            reward: cut(&self.reward),
+            next_depth: cut(&self.next_depth),
+            next_state: cut(&self.next_state),
+            terminated: cut(&self.terminated),
+            is_demo: cut(&self.is_demo),
+        }
+    }
+
     /// Tensors from a sampled batch.
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
@@ -146,43 +171,59 @@ pub struct Losses {
     pub skipped: u32,
 }
 
-/// Networks, targets and optimisers.
-pub struct Agent {
+/// The six networks with their parameters packed per store ([`FlatParameters`]): the agent's
+/// own, or a replica on a helper thread ([`Agent::set_threads`]) whose parameters are
+/// views into the agent's buffers, so that it always computes with the current networks.
+struct Networks {
     config: Td3fdConfig,
-    /// Actor parameters (`actor.*`).
-    pub actor_vs: nn::VarStore,
-    /// Critic parameters (`critic1.*`, `critic2.*`).
-    pub critic_vs: nn::VarStore,
-    /// Target actor (`actor.*`, same names as the actor).
-    pub actor_target_vs: nn::VarStore,
-    /// Target critics.
-    pub critic_target_vs: nn::VarStore,
+    actor_vs: nn::VarStore,
+    critic_vs: nn::VarStore,
+    actor_target_vs: nn::VarStore,
+    critic_target_vs: nn::VarStore,
     actor: Actor,
     actor_target: Actor,
     critic1: Critic,
     critic2: Critic,
     critic1_target: Critic,
     critic2_target: Critic,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    /// The targets' parameters packed like the optimisers' (same names, same order), so
-    /// Polyak averaging is one operation per store.
+    /// Packed alike (same names, same order) online and target: Polyak averaging is one
+    /// operation per store, and gradients come back as one tensor per store.
+    actor_params: FlatParameters,
+    critic_params: FlatParameters,
     actor_target_params: FlatParameters,
     critic_target_params: FlatParameters,
-    updates: u64,
-    /// Whether L_BC is Q-filtered ([`Agent::set_q_filter`]).
-    q_filter: bool,
 }
 
-impl std::fmt::Debug for Agent {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Agent").field("config", &self.config).field("updates", &self.updates).finish()
+/// One part of a batch's share in a gradient step (the part's rows over the whole batch's):
+/// the gradient of its share of the loss (absent when that share is not finite), the share itself, and its share of one statistic (mean Q₁ or L_BC).
+struct Contribution {
+    gradient: Option<Tensor>,
+    loss: f64,
+    statistic: f64,
+}
+
+impl Contribution {
+    fn of(parameters: &FlatParameters, loss: &Tensor, statistic: f64) -> Contribution {
+        let value = loss.double_value(&[]);
+        // The optimiser checks the summed gradient's entries; a non-finite loss needs no gradient.
+        let gradient = value.is_finite().then(|| parameters.gradient(loss));
+        Contribution { gradient, loss: value, statistic }
+    }
+
+    /// The whole batch's: shares summed, the gradient absent if any part's is.
+    fn total(parts: Vec<Contribution>) -> Contribution {
+        let loss = parts.iter().map(|p| p.loss).sum();
+        let statistic = parts.iter().map(|p| p.statistic).sum();
+        let gradients: Option<Vec<Tensor>> = parts.into_iter().map(|p| p.gradient).collect();
+        let gradient = gradients.and_then(|g| tch::no_grad(|| g.into_iter().reduce(|a, b| a + b)));
+        Contribution { gradient, loss, statistic }
     }
 }
 
-impl Agent {
-    /// Fresh networks on `device`; targets start as copies (Algorithm 1, line 2).
-    pub fn new(config: Td3fdConfig, device: Device) -> Result<Agent, tch::TchError> {
+impl Networks {
+    /// The six networks built on `device`, each store's parameters packed by `pack` (called
+    /// for the actor, critic, target actor and target critic stores, in that order).
+    fn build(config: Td3fdConfig, device: Device, pack: impl Fn(usize, &nn::VarStore) -> FlatParameters) -> Networks {
         let actor_vs = nn::VarStore::new(device);
         let critic_vs = nn::VarStore::new(device);
         let mut actor_target_vs = nn::VarStore::new(device);
@@ -193,35 +234,194 @@ impl Agent {
         let actor_target = Actor::new(&(actor_target_vs.root() / "actor"));
         let critic1_target = Critic::new(&(critic_target_vs.root() / "critic1"));
         let critic2_target = Critic::new(&(critic_target_vs.root() / "critic2"));
-        actor_target_vs.copy(&actor_vs)?;
-        critic_target_vs.copy(&critic_vs)?;
         actor_target_vs.freeze();
         critic_target_vs.freeze();
-        let actor_opt = Adam::new(&actor_vs, config.learning_rate);
-        let critic_opt = Adam::new(&critic_vs, config.learning_rate);
-        let actor_target_params = FlatParameters::pack(&actor_target_vs);
-        let critic_target_params = FlatParameters::pack(&critic_target_vs);
-        debug_assert_eq!(actor_target_params.names(), actor_opt.parameters().names());
-        debug_assert_eq!(critic_target_params.names(), critic_opt.parameters().names());
-        Ok(Agent {
-            config,
-            actor_vs,
-            critic_vs,
-            actor_target_vs,
-            critic_target_vs,
-            actor,
-            actor_target,
-            critic1,
-            critic2,
-            critic1_target,
-            critic2_target,
-            actor_opt,
-            critic_opt,
-            actor_target_params,
-            critic_target_params,
-            updates: 0,
-            q_filter: false,
+        let actor_params = pack(0, &actor_vs);
+        let critic_params = pack(1, &critic_vs);
+        let actor_target_params = pack(2, &actor_target_vs);
+        let critic_target_params = pack(3, &critic_target_vs);
+        debug_assert_eq!(actor_target_params.names(), actor_params.names());
+        debug_assert_eq!(critic_target_params.names(), critic_params.names());
+        #[rustfmt::skip]
+        let networks = Networks { config, actor_vs, critic_vs, actor_target_vs, critic_target_vs, actor, actor_target, critic1, critic2, critic1_target, critic2_target, actor_params, critic_params, actor_target_params, critic_target_params };
+        networks
+    }
+
+    /// Fresh networks; targets start as copies (Algorithm 1, line 2).
+    fn new(config: Td3fdConfig, device: Device) -> Result<Networks, tch::TchError> {
+        let mut networks = Networks::build(config, device, |_, vs| FlatParameters::pack(vs));
+        networks.actor_target_vs.copy(&networks.actor_vs)?;
+        networks.critic_target_vs.copy(&networks.critic_vs)?;
+        Ok(networks)
+    }
+
+    /// The same networks again, their parameters views into this one's buffers.
+    fn replica(&self) -> Networks {
+        let shared = [&self.actor_params, &self.critic_params, &self.actor_target_params, &self.critic_target_params];
+        Networks::build(self.config, self.actor_vs.device(), |i, vs| shared[i].share_into(vs))
+    }
+
+    /// Eq. (1)–(3) on a part of a batch of `rows`: its share of `Σᵢ mean (Qᵢ(s, a) − y)²`, and
+    /// of mean Q₁(s, a).
+    fn critic_contribution(&self, part: &Batch, rows: f64) -> Contribution {
+        let c = self.config;
+        // The three target networks see the same s', and the two critics the same s: each
+        // group's encoders run as one pass (`DepthEncoder::forward_together`).
+        let y = tch::no_grad(|| {
+            let encoders = [self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
+            let [pi_features, q1_features, q2_features]: [Tensor; 3] =
+                DepthEncoder::forward_together(&encoders, &part.next_depth, &part.next_state).try_into().expect("three encoders");
+            let pi = self.actor_target.action_from_features(&pi_features);
+            let noise = pi.randn_like() * c.target_policy_noise;
+            let next_action = smoothed_target_action(&pi, &noise, c.target_noise_clip);
+            let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
+            let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
+            td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma)
+        });
+        let [q1_features, q2_features]: [Tensor; 2] =
+            DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &part.depth, &part.state).try_into().expect("two encoders");
+        let q1 = self.critic1.q_from_features(&q1_features, &part.action);
+        let q2 = self.critic2.q_from_features(&q2_features, &part.action);
+        let loss = ((&q1 - &y).square() + (&q2 - &y).square()).sum(Kind::Float) / rows;
+        let mean_q = tch::no_grad(|| q1.sum(Kind::Float).double_value(&[])) / rows;
+        Contribution::of(&self.critic_params, &loss, mean_q)
+    }
+
+    /// Eq. (6)/(7) on a part of a batch of `rows`: its share of `−mean Q₁(s, π(s)) + λw·L_BC`,
+    /// with L_BC over the `mask`ed rows of the whole batch (`bc_rows` of them, at least 1), and
+    /// of L_BC.
+    fn actor_contribution(&mut self, part: &Batch, mask: &Tensor, lambda_w: f64, rows: f64, bc_rows: f64) -> Contribution {
+        // The actor step must not move the critics. With their parameters untracked for this
+        // pass, autograd also skips the critic encoder's backward (its input is data).
+        self.critic_vs.freeze();
+        let pi = self.actor.forward(&part.depth, &part.state);
+        let q = self.critic1.forward(&part.depth, &part.state, &pi).sum(Kind::Float) / rows;
+        let bc = bc_loss_sum(&pi, &part.action, mask) / bc_rows;
+        let loss = -q + &bc * lambda_w;
+        let contribution = Contribution::of(&self.actor_params, &loss, bc.double_value(&[]));
+        self.critic_vs.unfreeze();
+        contribution
+    }
+
+    /// The Q-filter's mask on a whole batch (`q_filter`): the critic is evaluated on the
+    /// recorded actions and on the policy's, its encoder once.
+    fn q_filter_mask(&self, batch: &Batch) -> Tensor {
+        tch::no_grad(|| {
+            let features = DepthEncoder::forward_together(&[self.critic1.encoder()], &batch.depth, &batch.state).remove(0);
+            let pi = self.actor.forward(&batch.depth, &batch.state);
+            q_filter(&self.critic1.q_from_features(&features, &batch.action), &self.critic1.q_from_features(&features, &pi))
         })
+    }
+}
+
+/// Work for a helper thread: one part of a batch.
+enum Job {
+    Critic { part: Batch, rows: f64 },
+    Actor { part: Batch, mask: Tensor, lambda_w: f64, rows: f64, bc_rows: f64 },
+}
+
+/// A thread that computes one part of every update's gradients on a replica of the networks
+/// ([`Agent::set_threads`]). It works only between a job and its answer, while the
+/// agent's own thread works on another part and writes no parameter.
+struct Helper {
+    jobs: Option<std::sync::mpsc::Sender<Job>>,
+    answers: std::sync::mpsc::Receiver<Contribution>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Helper {
+    fn spawn(index: usize, mut replica: Networks) -> std::io::Result<Helper> {
+        let (jobs, inbox) = std::sync::mpsc::channel::<Job>();
+        let (outbox, answers) = std::sync::mpsc::channel();
+        let thread = std::thread::Builder::new().name(format!("update-{index}")).spawn(move || {
+            // One intra-op thread: the parts are the parallelism.
+            tch::set_num_threads(1);
+            while let Ok(job) = inbox.recv() {
+                let contribution = match job {
+                    Job::Critic { part, rows } => replica.critic_contribution(&part, rows),
+                    Job::Actor { part, mask, lambda_w, rows, bc_rows } => replica.actor_contribution(&part, &mask, lambda_w, rows, bc_rows),
+                };
+                if outbox.send(contribution).is_err() {
+                    break;
+                }
+            }
+        })?;
+        Ok(Helper { jobs: Some(jobs), answers, thread: Some(thread) })
+    }
+
+    fn send(&self, job: Job) {
+        self.jobs.as_ref().expect("jobs open until drop").send(job).expect("an update helper thread stopped (it panicked; see above)");
+    }
+
+    fn answer(&self) -> Contribution {
+        self.answers.recv().expect("an update helper thread stopped (it panicked; see above)")
+    }
+}
+
+impl Drop for Helper {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// Networks, targets and optimisers.
+pub struct Agent {
+    config: Td3fdConfig,
+    networks: Networks,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    updates: u64,
+    /// Whether L_BC is Q-filtered ([`Agent::set_q_filter`]).
+    q_filter: bool,
+    /// Threads computing the other parts of each batch on the CPU ([`Agent::set_threads`]).
+    helpers: Vec<Helper>,
+}
+
+impl std::fmt::Debug for Agent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Agent").field("config", &self.config).field("updates", &self.updates).field("update_threads", &(1 + self.helpers.len())).finish()
+    }
+}
+
+impl Agent {
+    /// Fresh networks on `device`; targets start as copies (Algorithm 1, line 2).
+    pub fn new(config: Td3fdConfig, device: Device) -> Result<Agent, tch::TchError> {
+        let networks = Networks::new(config, device)?;
+        let actor_opt = Adam::new(networks.actor_params.shallow_clone(), config.learning_rate);
+        let critic_opt = Adam::new(networks.critic_params.shallow_clone(), config.learning_rate);
+        Ok(Agent { config, networks, actor_opt, critic_opt, updates: 0, q_filter: false, helpers: Vec::new() })
+    }
+
+    /// Runs every update on `threads` CPU threads (0: one per core). On the CPU, each batch is
+    /// cut into that many parts of consecutive rows; this thread and `threads − 1` helper
+    /// threads each compute one part's share of the losses and their gradients, with one
+    /// libtorch thread each, and the shares' sum — the whole batch's gradient — makes the one
+    /// Adam step here. The update is the same (up to the order of floating-point sums; the
+    /// target noise is drawn per part). Every operation of an update runs on all threads this
+    /// way, where libtorch's own intra-op threads leave its many small operations on one core
+    /// (2-core VM: 1.07× libtorch's two threads alone, and more beside the rest of a cluster;
+    /// BENCHMARKS.md). On a GPU, `threads` is libtorch's intra-op thread count for what runs on
+    /// the CPU, and an update is one part. libtorch's thread count is per process: this sets it.
+    pub fn set_threads(&mut self, threads: usize) -> std::io::Result<()> {
+        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, usize::from) } else { threads };
+        self.helpers.clear();
+        if self.networks.actor_vs.device() != Device::Cpu {
+            tch::set_num_threads(threads as i32);
+            return Ok(());
+        }
+        tch::set_num_threads(1);
+        for index in 1..threads {
+            self.helpers.push(Helper::spawn(index, self.networks.replica())?);
+        }
+        Ok(())
+    }
+
+    /// Threads each update runs on.
+    pub fn update_threads(&self) -> usize {
+        1 + self.helpers.len()
     }
 
     /// Q-filter L_BC from now on (Nair et al., 2018: clone a row's action only where the critic
@@ -239,7 +439,27 @@ impl Agent {
 
     /// The policy network.
     pub fn actor(&self) -> &Actor {
-        &self.actor
+        &self.networks.actor
+    }
+
+    /// Actor parameters (`actor.*`).
+    pub fn actor_vs(&self) -> &nn::VarStore {
+        &self.networks.actor_vs
+    }
+
+    /// Critic parameters (`critic1.*`, `critic2.*`).
+    pub fn critic_vs(&self) -> &nn::VarStore {
+        &self.networks.critic_vs
+    }
+
+    /// Target actor parameters (`actor.*`, the actor's names).
+    pub fn actor_target_vs(&self) -> &nn::VarStore {
+        &self.networks.actor_target_vs
+    }
+
+    /// Target critic parameters.
+    pub fn critic_target_vs(&self) -> &nn::VarStore {
+        &self.networks.critic_target_vs
     }
 
     /// One TD3fD update with BC weight factor `lambda` (1 in the imitation phase; eq. (7)'s λ
@@ -256,31 +476,35 @@ impl Agent {
         losses
     }
 
+    /// `batch` cut into one part per update thread (fewer if it has fewer rows), with `mask`
+    /// cut alike.
+    fn parts(&self, batch: &Batch, mask: Option<&Tensor>) -> Vec<(Batch, Option<Tensor>)> {
+        let rows = batch.rows();
+        let count = (1 + self.helpers.len() as i64).min(rows).max(1);
+        (0..count)
+            .map(|i| {
+                let (start, end) = (rows * i / count, rows * (i + 1) / count);
+                (batch.rows_range(start, end - start), mask.map(|m| m.narrow(0, start, end - start)))
+            })
+            .collect()
+    }
+
     /// Eq. (1)–(3): one gradient step of both critics towards the clipped double-Q target.
     /// Counts as an update.
     pub fn critic_step(&mut self, batch: &Batch) -> Losses {
-        let c = self.config;
-        // The three target networks see the same s', and the two critics the same s: each
-        // group's encoders run as one pass (`DepthEncoder::forward_together`).
-        let y = tch::no_grad(|| {
-            let encoders = [self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
-            let [pi_features, q1_features, q2_features]: [Tensor; 3] =
-                DepthEncoder::forward_together(&encoders, &batch.next_depth, &batch.next_state).try_into().expect("three encoders");
-            let pi = self.actor_target.action_from_features(&pi_features);
-            let noise = pi.randn_like() * c.target_policy_noise;
-            let next_action = smoothed_target_action(&pi, &noise, c.target_noise_clip);
-            let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
-            let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
-            td_target(&batch.reward, &batch.terminated, &q1, &q2, c.gamma)
-        });
-        let [q1_features, q2_features]: [Tensor; 2] =
-            DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &batch.depth, &batch.state).try_into().expect("two encoders");
-        let q1 = self.critic1.q_from_features(&q1_features, &batch.action);
-        let q2 = self.critic2.q_from_features(&q2_features, &batch.action);
-        let critic_loss = (&q1 - &y).square().mean(Kind::Float) + (&q2 - &y).square().mean(Kind::Float);
-        let stepped = self.critic_opt.backward_step(&critic_loss);
+        let rows = batch.rows() as f64;
+        let mut parts = self.parts(batch, None).into_iter();
+        let (own, _) = parts.next().expect("a batch has a part");
+        let helpers = parts.len();
+        for ((part, _), helper) in parts.zip(&self.helpers) {
+            helper.send(Job::Critic { part, rows });
+        }
+        let mut contributions = vec![self.networks.critic_contribution(&own, rows)];
+        contributions.extend(self.helpers[..helpers].iter().map(Helper::answer));
+        let total = Contribution::total(contributions);
+        let stepped = total.gradient.as_ref().is_some_and(|g| self.critic_opt.step_if_finite(g));
         self.updates += 1;
-        Losses { critic: critic_loss.double_value(&[]), mean_q: q1.mean(Kind::Float).double_value(&[]), skipped: u32::from(!stepped), ..Default::default() }
+        Losses { critic: total.loss, mean_q: total.statistic, skipped: u32::from(!stepped), ..Default::default() }
     }
 
     /// Whether the update just counted is one that also moves the actor (policy delay).
@@ -293,34 +517,30 @@ impl Agent {
     /// gradient was non-finite; the targets do not move then either).
     pub fn actor_step(&mut self, batch: &Batch, lambda: f64) -> (f64, f64, bool) {
         let c = self.config;
-        // The actor step must not move the critics. With their parameters untracked for this
-        // pass, autograd also skips the critic encoder's backward (its input is data).
-        self.critic_vs.freeze();
-        let pi = self.actor.forward(&batch.depth, &batch.state);
-        let q = self.critic1.forward(&batch.depth, &batch.state, &pi).mean(Kind::Float);
         let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         // A new tensor, never in place: `mask` may share the batch's `is_demo` storage.
-        let mask = if self.q_filter && lambda > 0.0 {
-            let better = tch::no_grad(|| {
-                q_filter(&self.critic1.forward(&batch.depth, &batch.state, &batch.action), &self.critic1.forward(&batch.depth, &batch.state, &pi.detach()))
-            });
-            mask * better
-        } else {
-            mask
-        };
-        let bc = bc_loss(&pi, &batch.action, &mask);
-        let actor_loss = -q + &bc * (lambda * c.bc_weight);
-        let stepped = self.actor_opt.backward_step(&actor_loss);
-        self.critic_vs.unfreeze();
+        let mask = if self.q_filter && lambda > 0.0 { mask * self.networks.q_filter_mask(batch) } else { mask };
+        let bc_rows = mask.sum(Kind::Float).double_value(&[]).max(1.0);
+        let (rows, lambda_w) = (batch.rows() as f64, lambda * c.bc_weight);
+        let mut parts = self.parts(batch, Some(&mask)).into_iter();
+        let (own, own_mask) = parts.next().expect("a batch has a part");
+        let helpers = parts.len();
+        for ((part, mask), helper) in parts.zip(&self.helpers) {
+            helper.send(Job::Actor { part, mask: mask.expect("cut alike"), lambda_w, rows, bc_rows });
+        }
+        let mut contributions = vec![self.networks.actor_contribution(&own, &own_mask.expect("cut alike"), lambda_w, rows, bc_rows)];
+        contributions.extend(self.helpers[..helpers].iter().map(Helper::answer));
+        let total = Contribution::total(contributions);
+        let stepped = total.gradient.as_ref().is_some_and(|g| self.actor_opt.step_if_finite(g));
         if stepped {
             self.soft_update();
         }
-        (actor_loss.double_value(&[]), bc.double_value(&[]), stepped)
+        (total.loss, total.statistic, stepped)
     }
 
     /// Pure behaviour cloning on `batch` (the `bc` baseline): one actor step on L_BC.
     pub fn bc_update(&mut self, batch: &Batch) -> f64 {
-        let pi = self.actor.forward(&batch.depth, &batch.state);
+        let pi = self.networks.actor.forward(&batch.depth, &batch.state);
         let mask = if self.config.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
         let loss = bc_loss(&pi, &batch.action, &mask);
         let stepped = self.actor_opt.backward_step(&loss);
@@ -333,12 +553,17 @@ impl Agent {
 
     /// Whether every actor parameter is finite (checked before a broadcast).
     pub fn policy_is_finite(&self) -> bool {
-        tch::no_grad(|| self.actor_vs.variables().values().all(|t| t.isfinite().all().int64_value(&[]) != 0))
+        tch::no_grad(|| self.networks.actor_vs.variables().values().all(|t| t.isfinite().all().int64_value(&[]) != 0))
     }
 
     /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
     pub fn policy_safetensors(&self) -> anyhow::Result<Vec<u8>> {
-        export_safetensors(&self.actor_vs)
+        export_safetensors(&self.networks.actor_vs)
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+        let n = &self.networks;
+        [("", &n.actor_vs), ("", &n.critic_vs), ("target.", &n.actor_target_vs), ("target.", &n.critic_target_vs)]
     }
 
     /// Everything a resumed learner needs, as named tensors: the networks (`actor.*`,
@@ -346,7 +571,7 @@ impl Agent {
     /// (`adam.actor.…`, `adam.critic.…`) and the update counter (`updates`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![("updates".to_string(), Tensor::from_slice(&[self.updates as i64]))];
-        for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
+        for (prefix, vs) in self.stores() {
             out.extend(vs.variables().into_iter().map(|(name, t)| (format!("{prefix}{name}"), t)));
         }
         out.extend(self.actor_opt.state("adam.actor"));
@@ -359,7 +584,7 @@ impl Agent {
         let updates = get("updates")?.to_kind(Kind::Int64).int64_value(&[0]);
         self.updates = u64::try_from(updates).map_err(|_| anyhow::anyhow!("updates is negative"))?;
         tch::no_grad(|| {
-            for (prefix, vs) in [("", &self.actor_vs), ("", &self.critic_vs), ("target.", &self.actor_target_vs), ("target.", &self.critic_target_vs)] {
+            for (prefix, vs) in self.stores() {
                 for (name, mut var) in vs.variables() {
                     let full = format!("{prefix}{name}");
                     let value = get(&full)?;
@@ -377,8 +602,9 @@ impl Agent {
     /// θ_targ + τ (θ − θ_targ), on each packed store at once.
     pub fn soft_update(&mut self) {
         let tau = self.config.tau;
+        let n = &self.networks;
         tch::no_grad(|| {
-            for (online, target) in [(self.actor_opt.parameters(), &self.actor_target_params), (self.critic_opt.parameters(), &self.critic_target_params)] {
+            for (online, target) in [(&n.actor_params, &n.actor_target_params), (&n.critic_params, &n.critic_target_params)] {
                 let _ = target.buffer().shallow_clone().lerp_(online.buffer(), tau);
             }
         });
@@ -499,7 +725,9 @@ mod tests {
     #[test]
     fn restored_state_continues_with_identical_updates() {
         tch::manual_seed(0);
-        let config = Td3fdConfig::default();
+        // No target noise: the update then draws no random number, and tests running beside
+        // this one cannot change what it draws (libtorch's generator is one per process).
+        let config = Td3fdConfig { target_policy_noise: 0.0, ..Td3fdConfig::default() };
         let mut original = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
         for _ in 0..5 {
@@ -508,21 +736,19 @@ mod tests {
         let bytes = crate::checkpoint::to_safetensors(&original.state(), None).unwrap();
         tch::manual_seed(99);
         let mut restored = Agent::new(config, Device::Cpu).unwrap();
-        assert!(!same(&snapshot(&restored.actor_vs), &snapshot(&original.actor_vs)));
+        assert!(!same(&snapshot(restored.actor_vs()), &snapshot(original.actor_vs())));
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         restored.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap();
         assert_eq!(restored.updates(), 5);
         for _ in 0..2 {
-            tch::manual_seed(7);
             original.update(&b, 0.5);
-            tch::manual_seed(7);
             restored.update(&b, 0.5);
         }
         for (a, r) in [
-            (&original.actor_vs, &restored.actor_vs),
-            (&original.critic_vs, &restored.critic_vs),
-            (&original.actor_target_vs, &restored.actor_target_vs),
-            (&original.critic_target_vs, &restored.critic_target_vs),
+            (original.actor_vs(), restored.actor_vs()),
+            (original.critic_vs(), restored.critic_vs()),
+            (original.actor_target_vs(), restored.actor_target_vs()),
+            (original.critic_target_vs(), restored.critic_target_vs()),
         ] {
             assert!(same(&snapshot(a), &snapshot(r)), "parameters diverged after the restore");
         }
@@ -542,30 +768,75 @@ mod tests {
         let config = Td3fdConfig { tau: 0.25, ..Default::default() };
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
-        let actor0 = snapshot(&agent.actor_vs);
-        let critic0 = snapshot(&agent.critic_vs);
-        let target0 = snapshot(&agent.actor_target_vs);
+        let actor0 = snapshot(agent.actor_vs());
+        let critic0 = snapshot(agent.critic_vs());
+        let target0 = snapshot(agent.actor_target_vs());
         assert!(same(&actor0, &target0), "targets start as copies");
 
         let first = agent.update(&b, 1.0);
         assert!(first.actor.is_none());
-        assert!(same(&snapshot(&agent.actor_vs), &actor0), "actor waits for the policy delay");
-        assert!(same(&snapshot(&agent.actor_target_vs), &target0), "targets wait too");
-        assert!(!same(&snapshot(&agent.critic_vs), &critic0), "critics learn every update");
+        assert!(same(&snapshot(agent.actor_vs()), &actor0), "actor waits for the policy delay");
+        assert!(same(&snapshot(agent.actor_target_vs()), &target0), "targets wait too");
+        assert!(!same(&snapshot(agent.critic_vs()), &critic0), "critics learn every update");
 
-        let critic_before_actor_step = snapshot(&agent.critic_vs);
-        let actor_before = snapshot(&agent.actor_vs);
-        let target_before = snapshot(&agent.actor_target_vs);
+        let critic_before_actor_step = snapshot(agent.critic_vs());
+        let actor_before = snapshot(agent.actor_vs());
+        let target_before = snapshot(agent.actor_target_vs());
         let second = agent.update(&b, 1.0);
         assert!(second.actor.is_some() && second.bc.is_some());
-        let actor_after = snapshot(&agent.actor_vs);
+        let actor_after = snapshot(agent.actor_vs());
         assert!(!same(&actor_after, &actor_before), "actor updated at step 2");
         // θ_targ ← τ θ + (1 − τ) θ_targ, with θ the actor after its step.
-        for ((name, targ_old), ((_, src), (_, targ_new))) in target_before.iter().zip(actor_after.iter().zip(snapshot(&agent.actor_target_vs).iter())) {
+        for ((name, targ_old), ((_, src), (_, targ_new))) in target_before.iter().zip(actor_after.iter().zip(snapshot(agent.actor_target_vs()).iter())) {
             let expected = src * 0.25 + targ_old * 0.75;
             assert!(targ_new.allclose(&expected, 1e-6, 1e-6, false), "{name}");
         }
-        assert!(!same(&snapshot(&agent.critic_vs), &critic_before_actor_step), "critic step of update 2");
+        assert!(!same(&snapshot(agent.critic_vs()), &critic_before_actor_step), "critic step of update 2");
+    }
+
+    /// An update on two threads (the batch in two parts) moves every network as the same update
+    /// on one thread does, to float rounding: with the target noise off, nothing else differs.
+    #[test]
+    fn the_batch_in_parts_gives_the_same_update() {
+        let config = Td3fdConfig { target_policy_noise: 0.0, ..Td3fdConfig::default() };
+        tch::manual_seed(6);
+        let b = batch(16);
+        let _ = b.is_demo.narrow(0, 0, 5).fill_(0.0);
+        tch::manual_seed(11);
+        let start = crate::checkpoint::to_safetensors(&Agent::new(config, Device::Cpu).unwrap().state(), None).unwrap();
+        let start = safetensors::SafeTensors::deserialize(&start).unwrap();
+        let run = |threads: usize, q_filter: bool| {
+            let mut agent = Agent::new(config, Device::Cpu).unwrap();
+            agent.load_state(&|name| crate::checkpoint::tensor_from(&start, name)).unwrap();
+            agent.set_threads(threads).unwrap();
+            agent.set_q_filter(q_filter);
+            let losses: Vec<Losses> = (0..4).map(|_| agent.update(&b, 0.5)).collect();
+            let stores = [agent.actor_vs(), agent.critic_vs(), agent.actor_target_vs(), agent.critic_target_vs()].map(snapshot);
+            (agent.update_threads(), losses, stores)
+        };
+        for q_filter in [false, true] {
+            let (one, losses1, stores1) = run(1, q_filter);
+            let (two, losses2, stores2) = run(2, q_filter);
+            assert_eq!((one, two), (1, 2));
+            for (a, b) in losses1.iter().zip(&losses2) {
+                assert_relative_eq!(a.critic, b.critic, max_relative = 1e-5);
+                assert_relative_eq!(a.mean_q, b.mean_q, max_relative = 1e-5, epsilon = 1e-7);
+                assert_eq!(a.actor.is_some(), b.actor.is_some());
+                if let (Some(x), Some(y)) = (a.actor, b.actor) {
+                    assert_relative_eq!(x, y, max_relative = 1e-5, epsilon = 1e-7);
+                    assert_relative_eq!(a.bc.unwrap(), b.bc.unwrap(), max_relative = 1e-5, epsilon = 1e-7);
+                }
+            }
+            for (s1, s2) in stores1.iter().zip(&stores2) {
+                for ((name, x), (_, y)) in s1.iter().zip(s2) {
+                    assert!(x.allclose(y, 1e-5, 1e-6, false), "{name} differs (q_filter {q_filter})");
+                }
+            }
+            // And the updates did move them.
+            let mut fresh = Agent::new(config, Device::Cpu).unwrap();
+            fresh.load_state(&|name| crate::checkpoint::tensor_from(&start, name)).unwrap();
+            assert!(!same(&stores1[0], &snapshot(fresh.actor_vs())));
+        }
     }
 
     #[test]
@@ -588,14 +859,14 @@ mod tests {
         tch::manual_seed(5);
         let mut agent = Agent::new(Td3fdConfig { policy_delay: 1, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
         let before = agent.policy_safetensors().unwrap();
-        let critics = snapshot(&agent.critic_vs);
+        let critics = snapshot(agent.critic_vs());
         // A NaN reward poisons the critics' loss only.
         let mut poisoned = batch(8);
         let _ = poisoned.reward.fill_(f64::NAN);
         let l = agent.update(&poisoned, 0.5);
         assert_eq!(l.skipped, 1, "the critic step is skipped");
         assert!(!l.critic.is_finite());
-        assert!(snapshot(&agent.critic_vs).iter().zip(&critics).all(|((_, a), (_, b))| a.equal(b)), "the critics are unchanged");
+        assert!(snapshot(agent.critic_vs()).iter().zip(&critics).all(|((_, a), (_, b))| a.equal(b)), "the critics are unchanged");
         // A NaN state poisons both.
         let before_actor = agent.policy_safetensors().unwrap();
         assert_ne!(before_actor, before, "the actor stepped on the finite actor loss");

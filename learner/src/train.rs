@@ -132,9 +132,6 @@ pub async fn run(
     std::fs::create_dir_all(&paths.dir).with_context(|| format!("creating run directory {}", paths.dir.display()))?;
     checkpoint::write_atomic(&paths.config(), options.config.to_toml().as_bytes())?;
     let device = device(&options.config.device)?;
-    if options.config.threads > 0 {
-        tch::set_num_threads(options.config.threads as i32);
-    }
     let shared = Arc::new(Shared::default());
     let view = Arc::new(ReplayView::default());
     let stop = Arc::new(AtomicBool::new(false));
@@ -349,6 +346,7 @@ impl Trainer {
         let config = options.config.clone();
         tch::manual_seed(config.seed as i64);
         let mut agent = Agent::new(config.update_config(), device)?;
+        agent.set_threads(config.threads).context("starting the update threads")?;
         let mut reinforcement_updates = 0;
         let mut policy_version = 0;
         let path = paths.checkpoint();

@@ -171,11 +171,6 @@ fn wait_for_port(port: u16, proc: &mut Proc) -> Result<()> {
     bail!("{} did not listen on port {port} within 120 s; see {}", proc.name, proc.log.display())
 }
 
-/// The local cluster's learner threads on a machine with `cores`: all but one, at least one.
-fn local_learner_threads(cores: usize) -> usize {
-    cores.saturating_sub(1).max(1)
-}
-
 fn status_line(s: &v1::LearnerStatus) -> String {
     let e = s.episodes.unwrap_or_default();
     let success = if e.episodes > 0 { format!("{:.0} % of {}", 100.0 * e.success_rate, e.episodes) } else { "–".into() };
@@ -201,16 +196,8 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         overrides.push(format!("world={}", world.name()));
     }
     overrides.extend(args.overrides.iter().cloned());
-    let mut config = TrainConfig::load(args.config.as_deref(), &overrides)?;
+    let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
     let world_kind = config.world_kind()?;
-    if config.threads == 0 && config.device == "cpu" {
-        // The replay server and the actors share this machine with the learner: libtorch's
-        // default (every core) leaves its two-thread convolutions waiting at each barrier for a
-        // core another process holds (2-core VM, imitation phase: 27–28 updates/s on 2 threads,
-        // 34–35 on 1). The learner gets the cores less one.
-        config.threads = local_learner_threads(std::thread::available_parallelism().map_or(1, usize::from));
-        info!(threads = config.threads, "learner intra-op threads (set `threads` to choose)");
-    }
     let run_dir = args
         .run_dir
         .clone()
@@ -753,10 +740,5 @@ mod tests {
         assert_eq!(metrics_addr(None, 9151, 40000, 50051), "", "below the range: off, not another cluster's port");
         assert_eq!(metrics_addr(Some(0), 9151, 50051, 50051), "");
         assert_eq!(metrics_addr(Some(9999), 9151, 50051, 50051), "127.0.0.1:9999");
-    }
-
-    #[test]
-    fn the_local_learner_leaves_a_core_to_the_others() {
-        assert_eq!([1, 2, 4, 16].map(local_learner_threads), [1, 1, 3, 15]);
     }
 }

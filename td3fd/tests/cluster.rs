@@ -384,10 +384,10 @@ fn policy_update(version: u64, poison: Option<f64>) -> v1::PolicyUpdate {
     tch::manual_seed(version as i64);
     let agent = learner::td3fd::Agent::new(learner::td3fd::Td3fdConfig::default(), tch::Device::Cpu).unwrap();
     if let Some(value) = poison {
-        let mut names: Vec<String> = agent.actor_vs.variables().into_keys().collect();
+        let mut names: Vec<String> = agent.actor_vs().variables().into_keys().collect();
         names.sort();
         tch::no_grad(|| {
-            let t = agent.actor_vs.variables()[&names[0]].shallow_clone();
+            let t = agent.actor_vs().variables()[&names[0]].shallow_clone();
             let _ = t.narrow(0, 0, 1).fill_(value);
         });
     }

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# The full TD3fD schedule (the paper's budgets: 5 000 imitation updates, 50 000 env steps with
+# one update each, evaluations every 2 500 steps) as `td3fd train` runs it, for two builds side
+# by side: wall-clock, updates/s, CPU utilisation of the whole run (`profile.json`) and the
+# final policy's noiseless success in world1 (50 episodes, the evaluation `td3fd train` ends with).
+#
+# Usage: bench/full_schedule.sh <work dir> <label>=<td3fd binary>... [-- seeds, default "0 1"]
+#   e.g. bench/full_schedule.sh runs/full before=/tmp/bin/td3fd-before after=/tmp/bin/td3fd-after -- 0 1
+# Copy each binary out of target/ first (a rebuild must not change a run under way). Runs go
+# one after another, labels in the order given for each seed, and never two at once; a run
+# whose run.json says finished is kept (the script resumes; with every run finished it only
+# prints the table). Run nothing else meanwhile:
+# each run takes the whole 2-core machine for 15–60 minutes.
+set -euo pipefail
+work=${1:?a work directory}; shift
+builds=(); seeds=(0 1)
+while [ $# -gt 0 ]; do
+  if [ "$1" = "--" ]; then shift; seeds=("$@"); break; fi
+  builds+=("$1"); shift
+done
+[ ${#builds[@]} -gt 0 ] || { echo "give at least one <label>=<binary>" >&2; exit 2; }
+mkdir -p "$work"
+demos="$work/world1-10.safetensors"
+for seed in "${seeds[@]}"; do
+  for build in "${builds[@]}"; do
+    label=${build%%=*}; bin=${build#*=}
+    dir="$work/$label-td3fd-seed$seed"
+    if python3 -c "import json,sys; r=json.load(open('$dir/run.json')); sys.exit(0 if r['sessions'][-1].get('outcome')=='finished' else 1)" 2>/dev/null; then
+      echo "[full_schedule] $label seed $seed: finished before, kept" >&2; continue
+    fi
+    echo "[full_schedule] $label seed $seed: training ($(date -u +%H:%M:%S))" >&2
+    "$bin" train --run-dir "$dir" --demos "$demos" --world world1 --demo-episodes 10 --eval-episodes 50 \
+      --actors 2 --envs 4 --replay-port 50061 --learner-port 50062 \
+      --set algorithm=td3fd --set seed="$seed" --set imitation_updates=5000 --set total_timesteps=50000 \
+      --set learning_starts=1000 --set bc_decay_steps=5000 --set eval_interval=2500 --set eval_episodes=20 \
+      >"$dir.out" 2>"$dir.err" || { echo "[full_schedule] $label seed $seed failed; see $dir.err" >&2; exit 1; }
+  done
+done
+python3 - "$work" "${seeds[*]}" "${builds[@]}" <<'PY'
+import json, sys, pathlib
+work, seeds, builds = pathlib.Path(sys.argv[1]), sys.argv[2].split(), [b.split("=", 1)[0] for b in sys.argv[3:]]
+print("| build | seed | wall-clock | updates | updates/s | cores busy (of 2) | final success, world1 (50 episodes) |")
+print("|---|---|---|---|---|---|---|")
+walls = {}
+for seed in seeds:
+    for label in builds:
+        d = work / f"{label}-td3fd-seed{seed}"
+        if not (d / "eval.json").exists():
+            print(f"| {label} | {seed} | not run (or not finished) | | | | |")
+            continue
+        run = json.loads((d / "run.json").read_text())
+        profile = json.loads((d / "profile.json").read_text())
+        final = json.loads((d / "eval.json").read_text())
+        final = final[0] if isinstance(final, list) else final
+        scalars = (d / "scalars.csv").read_text().splitlines()
+        header = scalars[0].split(",")
+        updates = int(float(scalars[-1].split(",")[header.index("step")])) if "step" in header else None
+        wall = run["wall_clock_s"]
+        walls.setdefault(label, []).append(wall)
+        ups = f"{updates / wall:.1f}" if updates else "–"
+        print(f"| {label} | {seed} | {int(wall // 60)} min {wall % 60:.0f} s | {updates or '–'} | {ups} | {profile['busy_cores']:.2f} | {100 * final['success_rate']:.0f} % |")
+if len(builds) > 1:
+    base = builds[0]
+    for label in builds[1:]:
+        pairs = [(a, b) for a, b in zip(walls.get(base, []), walls.get(label, []))]
+        print(f"\nwall-clock {base} / {label}: " + ", ".join(f"{a / b:.2f}x" for a, b in pairs) + " (same seeds, this run)")
+PY

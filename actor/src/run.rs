@@ -22,7 +22,7 @@ use tch::Device;
 use tokio::sync::watch;
 use tracing::{info, warn};
 
-use learner::policy::LoadedPolicy;
+use policy::LoadedPolicy;
 
 /// Which transport the actor writes transitions over.
 #[derive(Debug, Clone, PartialEq, Eq)]

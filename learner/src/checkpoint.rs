@@ -12,10 +12,11 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::{Context, Result, bail, ensure};
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use anyhow::{Context, Result, ensure};
+use policy::weights::{tensor_from, to_safetensors};
+use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor};
+use tch::Tensor;
 
 /// `format` of every checkpoint this crate writes.
 pub const FORMAT: &str = "td3fd-checkpoint";
@@ -47,44 +48,6 @@ pub struct CheckpointMeta {
     pub config: String,
     /// Wall-clock time of writing, ms since the Unix epoch.
     pub written_unix_ms: u64,
-}
-
-/// Serialises named tensors (f32 or i64) and `metadata` into safetensors bytes, sorted by name.
-pub fn to_safetensors(tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
-    let mut sorted: Vec<&(String, Tensor)> = tensors.iter().collect();
-    sorted.sort_by(|a, b| a.0.cmp(&b.0));
-    let data = sorted
-        .iter()
-        .map(|(name, t)| {
-            let t = t.to_device(Device::Cpu).contiguous();
-            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-            let (dtype, bytes) = match t.kind() {
-                Kind::Int64 => (Dtype::I64, Vec::<i64>::try_from(t.flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()),
-                _ => (Dtype::F32, Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
-            };
-            Ok((name.as_str(), dtype, shape, bytes))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let views = data
-        .iter()
-        .map(|(name, dtype, shape, bytes)| Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?)))
-        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    safetensors::serialize(views, &metadata).map_err(|e| anyhow::anyhow!("{e:?}"))
-}
-
-/// One tensor of a parsed safetensors file as a CPU tensor (f32 or i64).
-pub fn tensor_from(st: &SafeTensors<'_>, name: &str) -> Result<Tensor> {
-    let view = st.tensor(name).map_err(|_| anyhow::anyhow!("tensor {name} is missing"))?;
-    let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-    let data = view.data();
-    Ok(match view.dtype() {
-        Dtype::F32 => Tensor::from_slice(&data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<f32>>()).reshape(&shape),
-        Dtype::I64 => {
-            Tensor::from_slice(&data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect::<Vec<i64>>()).reshape(&shape)
-        }
-        other => bail!("tensor {name} is {other:?}, expected F32 or I64"),
-    })
 }
 
 /// Writes `path` atomically ([`sim::files::write_atomic`]); the error names the file.

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use sim::{Env, EnvConfig, EpisodeOutcome, World};
 use tracing::{info, warn};
 
-use crate::policy::{LoadedPolicy, NetworkPolicy};
+use policy::{LoadedPolicy, NetworkPolicy};
 
 /// One evaluation's result (a line of `evaluations.jsonl`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,6 +1,5 @@
-//! `learner`: TD3fD on libtorch (tch).
+//! `learner`: TD3fD on libtorch (tch), training the networks of the `policy` crate.
 //!
-//! - [`networks`]: the actor and twin-critic networks of SPEC §4 with stable parameter names.
 //! - [`td3fd`]: the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
 //!   term, Polyak targets), and the BC baseline's update.
 //! - [`adam`]: Adam with readable state (checkpoints hold the moments).
@@ -8,7 +7,6 @@
 //! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
 //! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
 //! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
-//! - [`policy`]: a policy version loaded for inference (actors, `td3fd eval`, evaluations).
 //! - [`evaluation`]: the noiseless evaluation during training, the kept policies and the best.
 //! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
 //! - [`memory`]: allocator settings that keep freed tensor memory for the next update.
@@ -22,11 +20,7 @@ pub mod config;
 pub mod evaluation;
 pub mod flat;
 pub mod memory;
-pub mod networks;
-pub mod policy;
 pub mod scalars;
 pub mod service;
 pub mod td3fd;
 pub mod train;
-
-pub use networks::{Actor, Critic, DepthEncoder};

@@ -1,4 +1,4 @@
-//! The TD3fD update (He et al., §IV-B, Algorithm 1), on the networks of [`crate::networks`].
+//! The TD3fD update (He et al., §IV-B, Algorithm 1), on the networks of [`policy::networks`].
 //!
 //! One call to [`Agent::update`] is one line of Algorithm 1's loops:
 //! - **Critics** (both phases): target action with smoothing, eq. (1)
@@ -16,7 +16,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::flat::FlatParameters;
-use crate::networks::{Actor, Critic, DepthEncoder};
+use policy::{Actor, Critic, DepthEncoder};
 
 /// Hyper-parameters, named as Stable-Baselines3 users know them (paper's values by default).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -558,7 +558,7 @@ impl Agent {
 
     /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
     pub fn policy_safetensors(&self) -> anyhow::Result<Vec<u8>> {
-        export_safetensors(&self.networks.actor_vs)
+        policy::weights::export_safetensors(&self.networks.actor_vs)
     }
 
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
@@ -609,26 +609,6 @@ impl Agent {
             }
         });
     }
-}
-
-/// Every variable of `vs` as f32 safetensors bytes, sorted by name.
-pub fn export_safetensors(vs: &nn::VarStore) -> anyhow::Result<Vec<u8>> {
-    let variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    crate::checkpoint::to_safetensors(&variables, None)
-}
-
-/// Loads safetensors bytes into `vs`: every variable of `vs` must be present with its shape.
-pub fn load_safetensors(vs: &nn::VarStore, bytes: &[u8]) -> anyhow::Result<()> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
-    tch::no_grad(|| {
-        for (name, mut var) in vs.variables() {
-            let value = crate::checkpoint::tensor_from(&st, &name)?;
-            anyhow::ensure!(value.kind() == Kind::Float, "tensor {name} is {:?}, expected F32", value.kind());
-            anyhow::ensure!(value.size() == var.size(), "tensor {name} has shape {:?}, expected {:?}", value.size(), var.size());
-            var.copy_(&value.to_device(var.device()));
-        }
-        Ok(())
-    })
 }
 
 #[cfg(test)]
@@ -733,12 +713,12 @@ mod tests {
         for _ in 0..5 {
             original.update(&b, 0.5);
         }
-        let bytes = crate::checkpoint::to_safetensors(&original.state(), None).unwrap();
+        let bytes = policy::weights::to_safetensors(&original.state(), None).unwrap();
         tch::manual_seed(99);
         let mut restored = Agent::new(config, Device::Cpu).unwrap();
         assert!(!same(&snapshot(restored.actor_vs()), &snapshot(original.actor_vs())));
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        restored.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap();
+        restored.load_state(&|name| policy::weights::tensor_from(&st, name)).unwrap();
         assert_eq!(restored.updates(), 5);
         for _ in 0..2 {
             original.update(&b, 0.5);
@@ -757,9 +737,9 @@ mod tests {
         let mut fresh_moments = Agent::new(config, Device::Cpu).unwrap();
         let mut state = original.state();
         state.retain(|(name, _)| !name.starts_with("adam."));
-        let partial = crate::checkpoint::to_safetensors(&state, None).unwrap();
+        let partial = policy::weights::to_safetensors(&state, None).unwrap();
         let st = safetensors::SafeTensors::deserialize(&partial).unwrap();
-        assert!(fresh_moments.load_state(&|name| crate::checkpoint::tensor_from(&st, name)).unwrap_err().to_string().contains("adam."));
+        assert!(fresh_moments.load_state(&|name| policy::weights::tensor_from(&st, name)).unwrap_err().to_string().contains("adam."));
     }
 
     #[test]
@@ -803,11 +783,11 @@ mod tests {
         let b = batch(16);
         let _ = b.is_demo.narrow(0, 0, 5).fill_(0.0);
         tch::manual_seed(11);
-        let start = crate::checkpoint::to_safetensors(&Agent::new(config, Device::Cpu).unwrap().state(), None).unwrap();
+        let start = policy::weights::to_safetensors(&Agent::new(config, Device::Cpu).unwrap().state(), None).unwrap();
         let start = safetensors::SafeTensors::deserialize(&start).unwrap();
         let run = |threads: usize, q_filter: bool| {
             let mut agent = Agent::new(config, Device::Cpu).unwrap();
-            agent.load_state(&|name| crate::checkpoint::tensor_from(&start, name)).unwrap();
+            agent.load_state(&|name| policy::weights::tensor_from(&start, name)).unwrap();
             agent.set_threads(threads).unwrap();
             agent.set_q_filter(q_filter);
             let losses: Vec<Losses> = (0..4).map(|_| agent.update(&b, 0.5)).collect();
@@ -834,7 +814,7 @@ mod tests {
             }
             // And the updates did move them.
             let mut fresh = Agent::new(config, Device::Cpu).unwrap();
-            fresh.load_state(&|name| crate::checkpoint::tensor_from(&start, name)).unwrap();
+            fresh.load_state(&|name| policy::weights::tensor_from(&start, name)).unwrap();
             assert!(!same(&stores1[0], &snapshot(fresh.actor_vs())));
         }
     }
@@ -891,12 +871,12 @@ mod tests {
         let bytes = agent.policy_safetensors().unwrap();
         let other = nn::VarStore::new(Device::Cpu);
         let actor = Actor::new(&(other.root() / "actor"));
-        load_safetensors(&other, &bytes).unwrap();
+        policy::weights::load_safetensors(&other, &bytes).unwrap();
         let b = batch(4);
         assert!(actor.forward(&b.depth, &b.state).equal(&agent.actor().forward(&b.depth, &b.state)));
         let wrong = nn::VarStore::new(Device::Cpu);
         let _critic = Critic::new(&(wrong.root() / "critic1"));
-        assert!(load_safetensors(&wrong, &bytes).unwrap_err().to_string().contains("missing"));
+        assert!(policy::weights::load_safetensors(&wrong, &bytes).unwrap_err().to_string().contains("missing"));
     }
 
     #[test]

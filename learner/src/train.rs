@@ -347,6 +347,7 @@ impl Trainer {
         tch::manual_seed(config.seed as i64);
         let mut agent = Agent::new(config.update_config(), device)?;
         agent.set_threads(config.threads).context("starting the update threads")?;
+        info!(update_threads = agent.update_threads(), "each batch is computed in this many parts, one thread each (`threads` to choose)");
         let mut reinforcement_updates = 0;
         let mut policy_version = 0;
         let path = paths.checkpoint();

@@ -241,15 +241,15 @@ pub(crate) fn evaluate_policy(world: &Arc<World>, policy: &mut dyn Policy, episo
 
 /// [`evaluate_policy`] for a learned policy file, shown as `label`.
 pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, episodes: usize, first_seed: u64) -> Result<EvalReport> {
-    let policy = learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
-    Ok(evaluate_policy(world, &mut learner::policy::NetworkPolicy::new(policy, label), episodes, first_seed))
+    let policy = policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+    Ok(evaluate_policy(world, &mut policy::NetworkPolicy::new(policy, label), episodes, first_seed))
 }
 
 fn eval(args: &Eval) -> Result<()> {
     let world = Arc::new(args.world.load()?);
     let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
-        (Some(path), _) => Box::new(learner::policy::NetworkPolicy::new(
-            learner::policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?,
+        (Some(path), _) => Box::new(policy::NetworkPolicy::new(
+            policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?,
             args.label.clone().unwrap_or_else(|| format!("learned ({})", path.display())),
         )),
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),

@@ -575,7 +575,7 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     {
         let weights = proto::domain::PolicyWeights::try_from(update).unwrap();
         if !weights.explore_randomly {
-            learner::policy::LoadedPolicy::from_weights(&weights, tch::Device::Cpu)
+            policy::LoadedPolicy::from_weights(&weights, tch::Device::Cpu)
                 .unwrap_or_else(|e| panic!("version {} broadcast non-finite weights: {e:#}", weights.version));
         }
         versions += 1;

@@ -1,4 +1,4 @@
-//! A policy version ready to fly: the learner's actor network (batched, no_grad inference) or,
+//! A policy version ready to fly: the actor network (batched, no_grad inference) or,
 //! during TD3's warm-up, uniform random actions. Actors, `td3fd eval` and the evaluation during
 //! training all load policies here.
 
@@ -74,7 +74,7 @@ impl LoadedPolicy {
 fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
     let mut vs = nn::VarStore::new(device);
     let actor = Actor::new(&(vs.root() / "actor"));
-    crate::td3fd::load_safetensors(&vs, bytes)?;
+    crate::weights::load_safetensors(&vs, bytes)?;
     // Inference only: untracked parameters also pick the inference form of the first convolution.
     vs.freeze();
     // One NaN or infinite weight makes every action NaN: refuse the file, naming the tensor.
@@ -120,17 +120,18 @@ mod tests {
     #[test]
     fn a_policy_with_a_non_finite_tensor_is_refused_by_name() {
         tch::manual_seed(1);
-        let agent = crate::td3fd::Agent::new(crate::td3fd::Td3fdConfig::default(), Device::Cpu).unwrap();
-        assert!(LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).is_ok());
-        let mut names: Vec<String> = agent.actor_vs().variables().into_keys().collect();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _actor = Actor::new(&(vs.root() / "actor"));
+        let weights = || crate::weights::export_safetensors(&vs).unwrap();
+        assert!(LoadedPolicy::from_bytes(&weights(), Device::Cpu).is_ok());
+        let mut names: Vec<String> = vs.variables().into_keys().collect();
         names.sort();
         let poisoned = &names[names.len() / 2];
         tch::no_grad(|| {
-            let t = agent.actor_vs().variables()[poisoned].shallow_clone();
+            let t = vs.variables()[poisoned].shallow_clone();
             let _ = t.narrow(0, 0, 1).fill_(f64::NAN);
         });
-        assert!(!agent.policy_is_finite());
-        let e = LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).unwrap_err();
+        let e = LoadedPolicy::from_bytes(&weights(), Device::Cpu).unwrap_err();
         assert!(format!("{e:#}").contains(poisoned.as_str()) && format!("{e:#}").contains("non-finite"), "{e:#}");
     }
 }

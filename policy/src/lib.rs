@@ -1,0 +1,19 @@
+//! `policy`: the networks of TD3fD and their weight format, the one contract between the learner
+//! (which trains and broadcasts them) and the actors and evaluations (which fly them).
+//!
+//! - [`networks`]: the depth encoder, the actor and the twin critics of SPEC §4, with stable
+//!   parameter names (`actor.encoder.conv1.weight`, …).
+//! - [`weights`]: named tensors as safetensors bytes and back (policy broadcasts, policy files,
+//!   the learner's checkpoints).
+//! - [`LoadedPolicy`] / [`NetworkPolicy`]: a policy version ready to fly (batched inference, or
+//!   TD3's uniform random warm-up), and the same as a [`sim::Policy`].
+//!
+//! Depends on `sim` (the observation and action types) and `proto` (the broadcast's domain
+//! type), never on a service crate.
+
+mod inference;
+pub mod networks;
+pub mod weights;
+
+pub use inference::{LoadedPolicy, NetworkPolicy};
+pub use networks::{Actor, Critic, DepthEncoder};

@@ -5,10 +5,11 @@
 # measures updates/s and env steps/s over a window, stops the run and prints the profile table
 # (every thread of every process, and the learner's trainer thread by part).
 # Usage: bench/cluster_profile.sh <label> [window seconds, 60] [td3fd train flags...]
-# Needs `cargo build --release -p td3fd`; run nothing else meanwhile (`ps` first).
+# Needs `cargo build --release -p td3fd` (or TD3FD_BIN=<a td3fd binary>, e.g. an older build to
+# compare with); run nothing else meanwhile (`ps` first).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-td3fd="$root/target/release/td3fd"
+td3fd=${TD3FD_BIN:-$root/target/release/td3fd}
 label=${1:?a label}; window=${2:-60}; shift 2 || shift $#
 dir=$(mktemp -d)
 "$td3fd" train --quick --run-dir "$dir/run" --set total_timesteps=10000000 --replay-port 50071 --learner-port 50072 --profile "$@" >"$dir/train.out" 2>"$dir/train.err" &

@@ -52,7 +52,7 @@ for seed in seeds:
         profile = json.loads((d / "profile.json").read_text())
         final = json.loads((d / "eval.json").read_text())
         final = final[0] if isinstance(final, list) else final
-        scalars = (d / "scalars.csv").read_text().splitlines()
+        scalars = (d / "tensorboard" / "scalars.csv").read_text().splitlines()
         header = scalars[0].split(",")
         updates = int(float(scalars[-1].split(",")[header.index("step")])) if "step" in header else None
         wall = run["wall_clock_s"]

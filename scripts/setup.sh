@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
-# One-time (and idempotent) set-up of a checkout:
+# One-time (and idempotent) set-up of a checkout, everything the tests and the images need:
 #   1. a project-local virtual environment .venv with torch==2.15.0 (libtorch for tch) and the
 #      Python packages the tests use (scripts/requirements.txt);
 #   2. .cargo/config.toml pointing the build at that libtorch and giving every binary an rpath to
-#      it, so plain `cargo build`, `cargo test` and the built binaries work with no variables set.
-# Rerunning it changes nothing unless requirements.txt changed or the venv is missing.
+#      it, so plain `cargo build`, `cargo test` and the built binaries work with no variables set;
+#   3. the Debian packages the image build needs where they are missing (debootstrap: with no
+#      image registry, deploy/build.sh makes the base image from Debian packages), installed
+#      with apt-get when run as root, else named with the command that installs them.
+# Rerunning it changes nothing unless requirements.txt changed or something is missing.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -54,5 +57,21 @@ if [ "$(cat "$config" 2>/dev/null || true)" != "$new_config" ]; then
   say "wrote $config"
 else
   say "$config is up to date"
+fi
+# Debian packages for the container images (deploy/build.sh, td3fd/tests/compose.rs).
+missing=()
+command -v debootstrap >/dev/null 2>&1 || missing+=(debootstrap)
+if [ ${#missing[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    say "installing ${missing[*]} (apt-get)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+  else
+    echo "[setup] warning: ${missing[*]} missing; the image build and the compose test need it: sudo apt-get install ${missing[*]}" >&2
+  fi
+else
+  say "Debian packages for the images already installed"
+fi
+if ! docker info >/dev/null 2>&1; then
+  echo "[setup] warning: no Docker engine answers; the compose test needs one (or TD3FD_SKIP_DOCKER_TESTS=1)" >&2
 fi
 say "done: cargo build / cargo test now work in $root"

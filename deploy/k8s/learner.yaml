@@ -62,7 +62,7 @@ spec:
             - {name: data, mountPath: /data/learner}
             - {name: config, mountPath: /etc/td3fd, readOnly: true}
           resources:
-            # libtorch uses the threads it is given (`threads` in learner.toml); for CUDA set
+            # an update runs on `threads` (learner.toml; 0: one per core) CPU threads; for CUDA set
             # device = "cuda" there and add a GPU limit (nvidia.com/gpu: 1) here.
             requests: {cpu: "2", memory: 2Gi}
             limits: {memory: 6Gi}

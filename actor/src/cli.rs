@@ -6,6 +6,15 @@ use std::sync::Arc;
 use anyhow::Result;
 use sim::{World, WorldKind};
 
+/// How an actor sends its transitions to the replay server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TransportKind {
+    /// gRPC (`--replay` URL), from anywhere.
+    Grpc,
+    /// iceoryx2 shared memory (`--iceoryx2-service`), on the replay server's host.
+    Iceoryx2,
+}
+
 /// TD3fD actor: flies simulated UAVs with the learner's latest policy and sends transitions to
 /// the replay server.
 #[derive(Debug, Clone, clap::Args)]
@@ -20,8 +29,8 @@ pub struct Args {
     #[arg(long, env = "TD3FD_LEARNER_URL", default_value = "http://127.0.0.1:50052")]
     pub learner: String,
     /// Transport for transitions: grpc, or iceoryx2 (same host as the replay server).
-    #[arg(long, env = "TD3FD_TRANSPORT", default_value = "grpc", value_parser = ["grpc", "iceoryx2"])]
-    pub transport: String,
+    #[arg(long, env = "TD3FD_TRANSPORT", value_enum, default_value_t = TransportKind::Grpc)]
+    pub transport: TransportKind,
     /// iceoryx2 service name of the replay server's intake.
     #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", default_value = replay_server::shm::SERVICE_NAME)]
     pub iceoryx2_service: String,
@@ -68,9 +77,9 @@ pub fn main(args: Args) -> Result<()> {
         actor_id.hash(&mut h);
         h.finish()
     });
-    let transport = match args.transport.as_str() {
-        "iceoryx2" => crate::Transport::Iceoryx2(args.iceoryx2_service),
-        _ => crate::Transport::Grpc(args.replay),
+    let transport = match args.transport {
+        TransportKind::Iceoryx2 => crate::Transport::Iceoryx2(args.iceoryx2_service),
+        TransportKind::Grpc => crate::Transport::Grpc(args.replay),
     };
     let options = crate::ActorOptions {
         actor_id,

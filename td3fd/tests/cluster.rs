@@ -41,6 +41,20 @@ fn spawn_actor(dir: &Path, [replay_url, learner_url, shm]: [&str; 3], id: &str, 
     spawn(&args, &dir.join(format!("{id}.log")))
 }
 
+/// A learner process serving at `addr`, sampling from `replay_url`, in `run_dir`, with the small
+/// budgets every test here shares (batch 32, a broadcast every 5 updates, one update thread, no
+/// evaluations, an endless reinforcement phase) and `settings` (`key=value`) on top, logging to
+/// `<dir>/learner.log`.
+fn spawn_learner(dir: &Path, addr: &str, replay_url: &str, run_dir: &str, settings: &[&str]) -> Proc {
+    let mut args = vec!["learner", "--addr", addr, "--metrics-addr", "", "--replay", replay_url, "--run-dir", run_dir];
+    for setting in
+        ["batch_size=32", "policy_broadcast_interval=5", "total_timesteps=1000000", "threads=1", "log_interval=10", "eval_interval=0"].iter().chain(settings)
+    {
+        args.extend(["--set", setting]);
+    }
+    spawn(&args, &dir.join("learner.log"))
+}
+
 fn sigterm(p: &mut Proc) -> String {
     assert!(Command::new("kill").args(["-TERM", &p.0.id().to_string()]).status().unwrap().success());
     let mut out = String::new();
@@ -123,34 +137,7 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     );
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
-    let learner_args = [
-        "learner",
-        "--addr",
-        &learner_addr,
-        "--metrics-addr",
-        "",
-        "--replay",
-        &replay_url,
-        "--run-dir",
-        &run_dir,
-        "--set",
-        "imitation_updates=40",
-        "--set",
-        "batch_size=32",
-        "--set",
-        "policy_broadcast_interval=5",
-        "--set",
-        "bc_decay_steps=300",
-        "--set",
-        "total_timesteps=1000000",
-        "--set",
-        "threads=1",
-        "--set",
-        "log_interval=10",
-        "--set",
-        "eval_interval=0",
-    ];
-    let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
+    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["imitation_updates=40", "bc_decay_steps=300"]);
 
     // Imitation runs with no actor; reinforcement starts with the first broadcast.
     let s = wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
@@ -252,32 +239,7 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
     let mut replay = spawn(&replay_args, &dir.path().join("replay-0.log"));
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
-    let learner_args = [
-        "learner",
-        "--addr",
-        &learner_addr,
-        "--metrics-addr",
-        "",
-        "--replay",
-        &replay_url,
-        "--run-dir",
-        &run_dir,
-        "--set",
-        "imitation_updates=20",
-        "--set",
-        "batch_size=32",
-        "--set",
-        "policy_broadcast_interval=5",
-        "--set",
-        "total_timesteps=1000000",
-        "--set",
-        "threads=1",
-        "--set",
-        "log_interval=10",
-        "--set",
-        "eval_interval=0",
-    ];
-    let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
+    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["imitation_updates=20"]);
     wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
     let ids = ["grpc-a", "grpc-b", "grpc-c", "grpc-d", "shm-a"];
     let mut actors: Vec<Proc> = ids
@@ -525,36 +487,7 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     let learner_url = format!("http://127.0.0.1:{learner_port}");
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
-    let _learner = spawn(
-        &[
-            "learner",
-            "--addr",
-            &learner_addr,
-            "--metrics-addr",
-            "",
-            "--replay",
-            &replay_url,
-            "--run-dir",
-            &run_dir,
-            "--set",
-            "learning_rate=1e30",
-            "--set",
-            "imitation_updates=40",
-            "--set",
-            "batch_size=32",
-            "--set",
-            "policy_broadcast_interval=5",
-            "--set",
-            "total_timesteps=1000000",
-            "--set",
-            "threads=1",
-            "--set",
-            "log_interval=10",
-            "--set",
-            "eval_interval=0",
-        ],
-        &dir.path().join("learner.log"),
-    );
+    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["learning_rate=1e30", "imitation_updates=40"]);
     let mut stream = loop {
         if let Ok(mut c) = proto::clients::learner(&learner_url, None).await
             && let Ok(s) = c.stream_policy(v1::PolicyRequest { actor_id: "auditor".into(), have_version: 0 }).await

@@ -242,9 +242,23 @@ impl Networks {
         let critic_target_params = pack(3, &critic_target_vs);
         debug_assert_eq!(actor_target_params.names(), actor_params.names());
         debug_assert_eq!(critic_target_params.names(), critic_params.names());
-        #[rustfmt::skip]
-        let networks = Networks { config, actor_vs, critic_vs, actor_target_vs, critic_target_vs, actor, actor_target, critic1, critic2, critic1_target, critic2_target, actor_params, critic_params, actor_target_params, critic_target_params };
-        networks
+        Networks {
+            config,
+            actor_vs,
+            critic_vs,
+            actor_target_vs,
+            critic_target_vs,
+            actor,
+            actor_target,
+            critic1,
+            critic2,
+            critic1_target,
+            critic2_target,
+            actor_params,
+            critic_params,
+            actor_target_params,
+            critic_target_params,
+        }
     }
 
     /// Fresh networks; targets start as copies (Algorithm 1, line 2).

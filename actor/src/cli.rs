@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long, env = "TD3FD_TRANSPORT", value_enum, default_value_t = TransportKind::Grpc)]
     pub transport: TransportKind,
     /// iceoryx2 service name of the replay server's intake.
-    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", default_value = replay_server::shm::SERVICE_NAME)]
+    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", default_value = replay_client::shm::SERVICE_NAME)]
     pub iceoryx2_service: String,
     /// Built-in world to fly in.
     #[arg(long, env = "TD3FD_WORLD", default_value = "world1")]
@@ -102,7 +102,7 @@ pub fn main(args: Args) -> Result<()> {
     let summary = runtime.block_on(async {
         let (stop_tx, stop) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            proto::serve::shutdown_signal().await;
+            service_runtime::shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
         crate::run::run(world, options, stop).await

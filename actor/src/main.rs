@@ -16,6 +16,6 @@ struct Cli {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    proto::serve::init_logging(cli.log_json);
+    service_runtime::init_logging(cli.log_json);
     actor::cli::main(cli.args)
 }

@@ -16,7 +16,7 @@ use proto::domain::{EpisodeReport, PolicyWeights};
 use proto::v1;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use replay_server::client::{PendingSteps, Writer};
+use replay_client::{PendingSteps, Writer};
 use sim::{Env, EnvConfig, World};
 use tch::Device;
 use tokio::sync::watch;
@@ -58,7 +58,7 @@ pub struct ActorOptions {
     pub max_env_steps: Option<u64>,
     /// The environments' settings (the training reward among them).
     pub env: EnvConfig,
-    /// Where to record every acknowledged batch ([`AckLog`](replay_server::client::AckLog)), if anywhere.
+    /// Where to record every acknowledged batch ([`AckLog`](replay_client::AckLog)), if anywhere.
     pub acked_log: Option<std::path::PathBuf>,
 }
 
@@ -102,11 +102,11 @@ struct Slot {
 /// Runs the actor until `stop` turns true (or `max_env_steps`).
 pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
     let mut writer = match &options.transport {
-        Transport::Grpc(url) => Writer::Grpc(replay_server::client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
-        Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, &options.actor_id)?),
+        Transport::Grpc(url) => Writer::Grpc(replay_client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
+        Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_client::ShmWriter::new(name, &options.actor_id)?),
     };
     if let Some(path) = &options.acked_log {
-        writer.set_ack_log(replay_server::client::AckLog::open(path)?);
+        writer.set_ack_log(replay_client::AckLog::open(path)?);
     }
     let policy: Arc<Mutex<Option<LoadedPolicy>>> = Arc::default();
     tokio::spawn(policy_loop(options.clone(), policy.clone(), stop.clone()));

@@ -49,5 +49,5 @@ async fn serve_args(args: Args) -> Result<()> {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
     let options = LearnerOptions { config, replay_url: args.replay, token: proto::auth::token_from_env(), run_dir: args.run_dir };
-    crate::train::run(listener, metrics, options, proto::serve::shutdown_signal()).await
+    crate::train::run(listener, metrics, options, service_runtime::shutdown_signal()).await
 }

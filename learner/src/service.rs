@@ -278,7 +278,7 @@ impl Shared {
         let s = self.status();
         let e = s.episodes.unwrap_or_default();
         let mut out = String::new();
-        let m = proto::serve::prometheus_metric;
+        let m = service_runtime::prometheus_metric;
         m(&mut out, "td3fd_learner_update_step", "counter", "Updates done.", s.update_step as f64);
         m(&mut out, "td3fd_learner_env_steps", "counter", "Env steps the replay server counted.", s.env_steps as f64);
         m(&mut out, "td3fd_learner_bc_lambda", "gauge", "λ of eq. (7).", s.bc_lambda);

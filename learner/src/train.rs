@@ -150,7 +150,7 @@ pub async fn run(
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let s = shared.clone();
         let mut c = closing.clone();
-        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || s.metrics()), async move {
+        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || s.metrics()), async move {
             let _ = c.wait_for(|v| *v).await;
         }));
     }

@@ -8,7 +8,9 @@
 use std::time::Duration;
 
 use bytes::Bytes;
-use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition};
+use sim::{
+    ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition, TransitionView,
+};
 
 use crate::domain::{
     EpisodeReport, InsertAck, InsertBatch, MAX_ACTOR_ID_LEN, MAX_PREFETCH, MAX_SAMPLE_BATCH, MAX_TRANSITIONS_PER_INSERT, PolicyWeights, SampleSpec,
@@ -52,51 +54,9 @@ fn check_observation<'a>(o: Option<&'a v1::Observation>, field: &str) -> Result<
     Ok((&o.depth, fixed::<STATE_DIM>(&o.state, &format!("{field}.state"))?))
 }
 
-/// One wire transition, every field checked (SPEC §7), its frames still in the message: what
-/// an intake needs to store it with one copy per frame.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CheckedTransition<'a> {
-    /// s's frame; `None` when the wire left it out (`observation_is_previous_next`): s is then
-    /// the previous transition's s', frame and state.
-    pub depth: Option<&'a [u8]>,
-    /// s's state.
-    pub state: [f32; STATE_DIM],
-    /// a.
-    pub action: [f32; ACTION_DIM],
-    /// r.
-    pub reward: f32,
-    /// s''s frame.
-    pub next_depth: &'a [u8],
-    /// s''s state.
-    pub next_state: [f32; STATE_DIM],
-    /// Gymnasium's `terminated`.
-    pub terminated: bool,
-    /// Gymnasium's `truncated`.
-    pub truncated: bool,
-    /// A demonstration step.
-    pub is_demo: bool,
-}
-
-impl<'a> CheckedTransition<'a> {
-    /// The view of an already validated domain transition (s sent in full).
-    pub fn of(t: &'a Transition) -> Self {
-        CheckedTransition {
-            depth: Some(&t.observation.depth),
-            state: t.observation.state,
-            action: t.action,
-            reward: t.reward,
-            next_depth: &t.next_observation.depth,
-            next_state: t.next_observation.state,
-            terminated: t.terminated,
-            truncated: t.truncated,
-            is_demo: t.is_demo,
-        }
-    }
-}
-
 /// Checks one wire transition; `previous` is the checked transition before it in its request
 /// (`None` for the first or a lone one), whose s' a chained transition takes as its s.
-fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&CheckedTransition<'a>>) -> Result<CheckedTransition<'a>, InvalidField> {
+fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&TransitionView<'a>>) -> Result<TransitionView<'a>, InvalidField> {
     let (depth, state) = if t.observation_is_previous_next {
         if t.observation.is_some() {
             return Err(InvalidField::new("observation", "must be left out when observation_is_previous_next is set"));
@@ -110,22 +70,12 @@ fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&CheckedTransiti
     let action = fixed::<ACTION_DIM>(&t.action, "action")?;
     let (next_depth, next_state) = check_observation(t.next_observation.as_ref(), "next_observation")?;
     sim::validate_fields(&state, &action, t.reward, &next_state, t.terminated, t.truncated)?;
-    Ok(CheckedTransition {
-        depth,
-        state,
-        action,
-        reward: t.reward,
-        next_depth,
-        next_state,
-        terminated: t.terminated,
-        truncated: t.truncated,
-        is_demo: t.is_demo,
-    })
+    Ok(TransitionView { depth, state, action, reward: t.reward, next_depth, next_state, terminated: t.terminated, truncated: t.truncated, is_demo: t.is_demo })
 }
 
 /// Checks an insert request — actor id, batch size, every transition — without copying a frame.
 /// The error names the first bad field (`transitions[3].next_observation.depth`).
-pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<CheckedTransition<'_>>, InvalidField> {
+pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<TransitionView<'_>>, InvalidField> {
     validate_actor_id(&r.actor_id)?;
     if r.transitions.is_empty() {
         return Err(InvalidField::new("transitions", "empty batch"));
@@ -133,7 +83,7 @@ pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<CheckedTransiti
     if r.transitions.len() > MAX_TRANSITIONS_PER_INSERT {
         return Err(InvalidField::new("transitions", format!("{} transitions, at most {MAX_TRANSITIONS_PER_INSERT} per request", r.transitions.len())));
     }
-    let mut checked: Vec<CheckedTransition<'_>> = Vec::with_capacity(r.transitions.len());
+    let mut checked: Vec<TransitionView<'_>> = Vec::with_capacity(r.transitions.len());
     for (i, t) in r.transitions.iter().enumerate() {
         let c = check_transition(t, checked.last()).map_err(|e| e.within(&format!("transitions[{i}]")))?;
         checked.push(c);
@@ -142,7 +92,7 @@ pub fn check_insert_request(r: &v1::InsertRequest) -> Result<Vec<CheckedTransiti
 }
 
 /// A checked transition as a domain one; `previous` is the transition before it (for a chained s).
-fn transition_from_checked(c: &CheckedTransition<'_>, previous: Option<&Transition>) -> Transition {
+fn transition_from_checked(c: &TransitionView<'_>, previous: Option<&Transition>) -> Transition {
     let observation = match (c.depth, previous) {
         (Some(depth), _) => Observation { depth: depth.to_vec(), state: c.state },
         (None, Some(p)) => p.next_observation.clone(),

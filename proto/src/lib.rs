@@ -9,7 +9,9 @@
 //! - [`auth`]: bearer-token interceptors, server side and client side.
 //! - [`clients`]: connected replay and learner clients (transport settings, limits, token).
 //! - [`serve`]: what every service serves beside its own API (health, reflection), message
-//!   size limits, and the single mapping from a rejected field to `INVALID_ARGUMENT`.
+//!   size limits and transport settings, and the single mapping from a rejected field to
+//!   `INVALID_ARGUMENT`. (Process plumbing — metrics endpoint, logging, signals — is the
+//!   `service_runtime` crate.)
 //!
 //! Nothing outside this crate names a prost type except through these modules.
 

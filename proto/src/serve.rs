@@ -47,71 +47,9 @@ pub fn reflection_service() -> tonic_reflection::server::v1::ServerReflectionSer
         .expect("the embedded descriptor sets are valid")
 }
 
-/// Serves Prometheus text exposition at `GET /metrics` (and a short index at `/`) on `listener`
-/// until `shutdown` resolves. `render` produces the current metrics text.
-pub async fn serve_metrics(
-    listener: tokio::net::TcpListener,
-    render: std::sync::Arc<dyn Fn() -> String + Send + Sync>,
-    shutdown: impl std::future::Future<Output = ()>,
-) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    tokio::pin!(shutdown);
-    loop {
-        let (mut socket, _) = tokio::select! {
-            accepted = listener.accept() => match accepted {
-                Ok(s) => s,
-                Err(e) => { tracing::warn!(error = %e, "metrics accept failed"); continue; }
-            },
-            () = &mut shutdown => return,
-        };
-        let render = render.clone();
-        tokio::spawn(async move {
-            let mut request = [0u8; 2048];
-            let n = match tokio::time::timeout(std::time::Duration::from_secs(5), socket.read(&mut request)).await {
-                Ok(Ok(n)) => n,
-                _ => return,
-            };
-            let line = String::from_utf8_lossy(&request[..n]);
-            let (status, kind, body) = if line.starts_with("GET /metrics") {
-                ("200 OK", "text/plain; version=0.0.4", render())
-            } else if line.starts_with("GET / ") {
-                ("200 OK", "text/plain", "td3fd metrics: GET /metrics\n".to_string())
-            } else {
-                ("404 Not Found", "text/plain", "not found\n".to_string())
-            };
-            let response = format!("HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
-            let _ = socket.write_all(response.as_bytes()).await;
-        });
-    }
-}
-
-/// Appends one Prometheus metric (HELP, TYPE and a sample) to `out`.
-pub fn prometheus_metric(out: &mut String, name: &str, kind: &str, help: &str, value: f64) {
-    use std::fmt::Write;
-    let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
-}
-
 /// `INVALID_ARGUMENT` whose message starts with the offending field's path.
 pub fn invalid_argument(e: &InvalidField) -> Status {
     Status::invalid_argument(e.to_string())
-}
-
-/// Resolves on SIGTERM or Ctrl-C (every td3fd process shuts down on either).
-pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("install SIGTERM handler");
-    tokio::select! {
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-        _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: shutting down"),
-    }
-}
-
-/// Installs the `tracing` subscriber every td3fd process uses: `RUST_LOG` filter (default
-/// `info`), human-readable or JSON lines.
-pub fn init_logging(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
-    if json { logs.json().init() } else { logs.init() }
 }
 
 #[cfg(test)]

@@ -16,7 +16,7 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use replay_server::client::{PendingSteps, Writer};
+use replay_client::{PendingSteps, Writer};
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM};
 
 const SECONDS: f64 = 5.0;
@@ -60,8 +60,8 @@ fn client(url: &str, id: &str) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let mut writer = match url.strip_prefix("iceoryx2:") {
-            Some(name) => Writer::Iceoryx2(replay_server::shm::ShmWriter::new(name, id).unwrap()),
-            None => Writer::Grpc(replay_server::client::ReplayWriter::new(url, None, id).unwrap()),
+            Some(name) => Writer::Iceoryx2(replay_client::ShmWriter::new(name, id).unwrap()),
+            None => Writer::Grpc(replay_client::ReplayWriter::new(url, None, id).unwrap()),
         };
         let frames = rendered_frames(512);
         let mut pending = PendingSteps::default();

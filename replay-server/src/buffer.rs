@@ -23,12 +23,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use proto::convert::CheckedTransition;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition};
+use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition, TransitionView};
 
-use crate::arena::ServerArena;
+use replay_client::arena::ServerArena;
+pub use replay_client::{DEMO_WRITER, WriterKey};
 
 /// A depth frame shared by the transitions that contain it. It counts itself in and out of its
 /// [`FramePool`] (so the buffer knows how many frames are alive) and, when the last transition
@@ -36,7 +36,7 @@ use crate::arena::ServerArena;
 /// insert evicts, and reusing the evicted frame's memory saves an allocation and a free per frame.
 ///
 /// A frame lives on the heap (gRPC, demonstrations, snapshots) or, from the iceoryx2 intake, in
-/// the slot of an actor's shared-memory arena where the actor wrote it ([`crate::arena`]): the
+/// the slot of an actor's shared-memory arena where the actor wrote it ([`replay_client::arena`]): the
 /// buffer keeps that slot, holding it against reuse until the frame goes.
 #[derive(Debug)]
 pub(crate) struct Frame {
@@ -112,7 +112,7 @@ impl FrameMaker {
     /// Records for checked transitions (the gRPC intake; `insert_batch`): each frame copied
     /// once, straight out of the message. An s shares the previous record's s' frame when the
     /// wire chained it, or when a client that does not chain sent the same bytes again.
-    pub(crate) fn records(&self, checked: &[CheckedTransition<'_>]) -> Vec<Stored> {
+    pub(crate) fn records(&self, checked: &[TransitionView<'_>]) -> Vec<Stored> {
         let mut records: Vec<Stored> = Vec::with_capacity(checked.len());
         for c in checked {
             let previous = records.last().map(|p| &p.next_depth);
@@ -184,40 +184,8 @@ impl Stored {
 /// A stored transition with the indices of its two frames in an exported frame list.
 pub(crate) type IndexedTransition = (u32, u32, Stored);
 
-/// Writer identity used for the demonstration preload (incarnation 0, which no network writer
-/// may use).
-pub const DEMO_WRITER: &str = "demonstrations";
-
 /// Most writer incarnations whose dedupe state is kept (least recently used ones go first).
 pub const MAX_WRITERS: usize = 4096;
-
-/// One writer incarnation: the actor's identity and the random non-zero id its process drew at
-/// start (Kafka's producer id and epoch). Sequences count per key.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct WriterKey {
-    /// The actor's identity (`actor-3`).
-    pub actor_id: String,
-    /// The incarnation (0 only for the server's own preloads).
-    pub incarnation: u64,
-}
-
-impl WriterKey {
-    /// A key.
-    pub fn new(actor_id: &str, incarnation: u64) -> Self {
-        WriterKey { actor_id: actor_id.to_owned(), incarnation }
-    }
-
-    /// The demonstration preload's key.
-    pub fn demonstrations() -> Self {
-        WriterKey::new(DEMO_WRITER, 0)
-    }
-}
-
-impl std::fmt::Display for WriterKey {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} (incarnation {:016x})", self.actor_id, self.incarnation)
-    }
-}
 
 /// What the buffer keeps per writer incarnation.
 #[derive(Debug, Clone, Default)]
@@ -357,7 +325,7 @@ impl ReplayBuffer {
         if let Some(duplicate) = self.duplicate(writer, sequence) {
             return duplicate;
         }
-        let views: Vec<CheckedTransition<'_>> = transitions.iter().map(CheckedTransition::of).collect();
+        let views: Vec<TransitionView<'_>> = transitions.iter().map(TransitionView::of).collect();
         let records = self.frame_maker().records(&views);
         self.insert_prepared(writer, sequence, records)
     }

@@ -68,7 +68,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Also accept inserts over iceoryx2 shared memory (same host) under this service name.
-    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", num_args = 0..=1, default_missing_value = crate::shm::SERVICE_NAME)]
+    #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", num_args = 0..=1, default_missing_value = replay_client::shm::SERVICE_NAME)]
     pub iceoryx2: Option<String>,
 }
 
@@ -105,5 +105,5 @@ async fn serve_args(args: Args) -> Result<()> {
     } else {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    crate::run(listener, metrics, config, proto::auth::token_from_env(), proto::serve::shutdown_signal()).await
+    crate::run(listener, metrics, config, proto::auth::token_from_env(), service_runtime::shutdown_signal()).await
 }

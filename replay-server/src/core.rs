@@ -395,7 +395,7 @@ impl Replay {
     /// Stores a validated batch once the rate limiter admits it and (with a log) it is durable;
     /// a retry is acknowledged at once. See [`admit`](Self::admit).
     pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
-        let views: Vec<proto::convert::CheckedTransition<'_>> = batch.transitions.iter().map(proto::convert::CheckedTransition::of).collect();
+        let views: Vec<sim::TransitionView<'_>> = batch.transitions.iter().map(sim::TransitionView::of).collect();
         let records = self.frame_maker().records(&views);
         self.admit(&WriterKey::new(&batch.actor_id, batch.incarnation), batch.sequence, records, timeout).await?.acked().await
     }
@@ -613,7 +613,7 @@ impl Replay {
 
     /// Prometheus text for `/metrics`.
     pub fn metrics(&self) -> String {
-        use proto::serve::prometheus_metric as m;
+        use service_runtime::prometheus_metric as m;
         let st = self.stats();
         let mut out = String::new();
         m(&mut out, "td3fd_replay_size", "gauge", "Transitions held.", st.size as f64);

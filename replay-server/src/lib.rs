@@ -7,18 +7,18 @@
 //! - [`wal`]: the write-ahead log with group commit that makes an ack durable.
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
-//! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, and its writer.
-//! - [`arena`]: the actors' shared-memory frame arenas that `shm` stores frames from in place.
-//! - [`client`]: [`Writer`](client::Writer), the actors' side over either transport: sequence
-//!   numbers, acks, resend after reconnect.
+//! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, frames stored in
+//!   place from the actors' arenas.
+//!
+//! The actors' side (writers over both transports, the shared-memory batch layout and frame
+//! arenas, [`WriterKey`]) is the `replay_client` crate, which this one uses for the contracts
+//! both ends share.
 //!
 //! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
 //! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
 
-pub mod arena;
 pub mod buffer;
 pub mod cli;
-pub mod client;
 pub mod core;
 pub mod grpc;
 pub mod limiter;
@@ -39,9 +39,9 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
-pub use crate::buffer::WriterKey;
 pub use crate::core::{Durability, Replay, ReplayConfig, ReplayError};
 pub use crate::limiter::RateLimiterConfig;
+pub use replay_client::WriterKey;
 
 /// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`
 /// resolves; then stops accepting, lets in-flight calls end, and writes a final snapshot.
@@ -73,7 +73,7 @@ pub async fn serve(
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let r = replay.clone();
         let mut stop = stop_tx.subscribe();
-        tokio::spawn(proto::serve::serve_metrics(metrics, Arc::new(move || r.metrics()), async move {
+        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || r.metrics()), async move {
             let _ = stop.recv().await;
         }));
     }

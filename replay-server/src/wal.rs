@@ -693,7 +693,7 @@ mod tests {
         let mut buffer = crate::buffer::ReplayBuffer::new(100, false);
         let maker = buffer.frame_maker();
         let transitions = crate::buffer::tests::episode(7, 6, false);
-        let views: Vec<_> = transitions.iter().map(proto::convert::CheckedTransition::of).collect();
+        let views: Vec<_> = transitions.iter().map(sim::TransitionView::of).collect();
         let records = maker.records(&views);
         let key = WriterKey { actor_id: "actor-1".into(), incarnation: 0xfeed };
         let body = encode_batch(&key, 9, &records);

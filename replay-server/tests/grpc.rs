@@ -295,7 +295,7 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
     let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
     let server = Server::start(config.clone()).await;
     let addr = server.addr;
-    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), Some(TOKEN.into()), "actor-7").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Some(TOKEN.into()), "actor-7").unwrap();
     for k in 0..20u8 {
         writer.send(episode(k, 5), 1).await;
     }
@@ -329,7 +329,7 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let snap = dir.path().join("replay.snap");
     let (mut child, addr) = spawn_replay_server(&["--samples-per-insert", "0", "--snapshot", snap.to_str().unwrap()], None).await;
-    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
     for k in 0..5u8 {
         writer.send(episode(k, 4), 0).await;
     }
@@ -348,8 +348,8 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
 async fn iceoryx2_and_grpc_feed_one_buffer() {
     let name = format!("td3fd-test/{}/grpc-and-shm", std::process::id());
     let server = Server::start(ReplayConfig { iceoryx2_service: Some(name.clone()), ..open_config() }).await;
-    let mut grpc = replay_server::client::ReplayWriter::new(&format!("http://{}", server.addr), Some(TOKEN.into()), "grpc-actor").unwrap();
-    let mut shm = replay_server::shm::ShmWriter::new(&name, "shm-actor").unwrap();
+    let mut grpc = replay_client::ReplayWriter::new(&format!("http://{}", server.addr), Some(TOKEN.into()), "grpc-actor").unwrap();
+    let mut shm = replay_client::ShmWriter::new(&name, "shm-actor").unwrap();
     for k in 0..5u8 {
         grpc.send(episode(k, 20), 1).await;
         shm.send(episode(100 + k, 30), 1).await;
@@ -366,7 +366,7 @@ async fn iceoryx2_and_grpc_feed_one_buffer() {
 
 /// `batches` in-place batches of `len` steps from `writer`, chained on `previous` (the last s'),
 /// each frame filled with its step number `k` (so s' of a step holds s's byte + 1).
-async fn send_in_place(writer: &mut replay_server::shm::ShmWriter, previous: &mut replay_server::arena::ShmFrame, k: &mut u8, batches: usize, len: usize) {
+async fn send_in_place(writer: &mut replay_client::ShmWriter, previous: &mut replay_client::arena::ShmFrame, k: &mut u8, batches: usize, len: usize) {
     for _ in 0..batches {
         let mut batch = Vec::new();
         for _ in 0..len {
@@ -374,7 +374,7 @@ async fn send_in_place(writer: &mut replay_server::shm::ShmWriter, previous: &mu
             let mut frame = writer.frame();
             frame.fill(*k);
             let next = frame.freeze();
-            batch.push(replay_server::shm::ShmTransition {
+            batch.push(replay_client::shm::ShmTransition {
                 depth: std::mem::replace(previous, next.clone()),
                 state: [0.1; STATE_DIM],
                 action: [0.5, 0.0, -0.5],
@@ -409,7 +409,7 @@ async fn iceoryx2_frames_in_place_survive_a_server_restart() {
     let name = format!("td3fd-test/{}/in-place", std::process::id());
     let config = || ReplayConfig { iceoryx2_service: Some(name.clone()), snapshot_path: Some(dir.path().join("replay.snapshot")), ..open_config() };
     const SLOTS: usize = 256;
-    let mut writer = replay_server::shm::ShmWriter::with_arena_slots(&name, "in-place-actor", SLOTS as u32).unwrap();
+    let mut writer = replay_client::ShmWriter::with_arena_slots(&name, "in-place-actor", SLOTS as u32).unwrap();
     let arena = writer.arena().expect("an arena in /dev/shm").clone();
     let mut previous = {
         let mut first = writer.frame();
@@ -490,7 +490,7 @@ async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
     for w in 0..4u8 {
         let (url, running) = (url.clone(), running.clone());
         grpc_writers.push(tokio::spawn(async move {
-            let mut writer = replay_server::client::ReplayWriter::new(&url, None, &format!("grpc-{w}")).unwrap();
+            let mut writer = replay_client::ReplayWriter::new(&url, None, &format!("grpc-{w}")).unwrap();
             let mut step = 0;
             while running.load(std::sync::atomic::Ordering::Relaxed) {
                 writer.send(tagged_steps(w, step, STEPS), 1).await;
@@ -507,7 +507,7 @@ async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
         std::thread::spawn(move || {
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             rt.block_on(async move {
-                let mut writer = replay_server::shm::ShmWriter::new(&name, "shm-0").unwrap();
+                let mut writer = replay_client::ShmWriter::new(&name, "shm-0").unwrap();
                 let mut step = 0;
                 while running.load(std::sync::atomic::Ordering::Relaxed) {
                     writer.send(tagged_steps(4, step, STEPS), 1).await;
@@ -601,8 +601,8 @@ async fn out_of_sequence_and_zero_ids_are_refused_by_name() {
 async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
     let server = Server::start(open_config()).await;
     let url = format!("http://{}", server.addr);
-    let mut a = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
-    let mut b = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut a = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut b = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
     assert_ne!(a.incarnation(), b.incarnation());
     for k in 0..10 {
         a.send(tagged_steps(1, k * 4, 4), 1).await;
@@ -613,7 +613,7 @@ async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
     drop(a);
     // The same id again, as after a restart with the clock stepped back: numbering starts at 1
     // under a fresh incarnation.
-    let mut again = replay_server::client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut again = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
     for k in 0..5 {
         again.send(tagged_steps(3, k * 4, 4), 1).await;
     }
@@ -633,7 +633,7 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     let snap_arg = snap.to_str().unwrap();
     let args = ["--samples-per-insert", "0", "--snapshot-interval-s", "0", "--snapshot", snap_arg];
     let (mut child, addr) = spawn_replay_server(&args, None).await;
-    let mut writer = replay_server::client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
     for k in 0..30 {
         writer.send(tagged_steps(1, k * 10, 10), 1).await;
     }

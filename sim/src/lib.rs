@@ -32,6 +32,6 @@ pub use expert::{Expert, ExpertConfig};
 pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
 pub use transition::{
     ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition,
-    transition_digest, validate_fields,
+    TransitionView, transition_digest, validate_fields,
 };
 pub use world::{World, WorldKind};

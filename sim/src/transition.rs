@@ -76,6 +76,49 @@ pub struct Transition {
     pub is_demo: bool,
 }
 
+/// A transition whose frames are borrowed (from a wire message, or from a [`Transition`]), its
+/// fields checked: what an intake needs to store it with one copy per frame. Its s may be
+/// left out as the previous transition's s' (a chained batch).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TransitionView<'a> {
+    /// s's frame; `None` when the wire left it out (`observation_is_previous_next`): s is then
+    /// the previous transition's s', frame and state.
+    pub depth: Option<&'a [u8]>,
+    /// s's state.
+    pub state: [f32; STATE_DIM],
+    /// a.
+    pub action: [f32; ACTION_DIM],
+    /// r.
+    pub reward: f32,
+    /// s''s frame.
+    pub next_depth: &'a [u8],
+    /// s''s state.
+    pub next_state: [f32; STATE_DIM],
+    /// Gymnasium's `terminated`.
+    pub terminated: bool,
+    /// Gymnasium's `truncated`.
+    pub truncated: bool,
+    /// A demonstration step.
+    pub is_demo: bool,
+}
+
+impl<'a> TransitionView<'a> {
+    /// The view of an already validated transition (s in full).
+    pub fn of(t: &'a Transition) -> Self {
+        TransitionView {
+            depth: Some(&t.observation.depth),
+            state: t.observation.state,
+            action: t.action,
+            reward: t.reward,
+            next_depth: &t.next_observation.depth,
+            next_state: t.next_observation.state,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            is_demo: t.is_demo,
+        }
+    }
+}
+
 impl Transition {
     /// Checks every invariant a stored transition must hold; the error names the first bad field.
     pub fn validate(&self) -> Result<(), InvalidField> {

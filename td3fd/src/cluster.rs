@@ -226,7 +226,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         let stop = stop.clone();
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         std::thread::spawn(move || {
-            rt.block_on(proto::serve::shutdown_signal());
+            rt.block_on(service_runtime::shutdown_signal());
             stop.store(true, std::sync::atomic::Ordering::SeqCst);
         });
     }

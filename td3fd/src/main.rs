@@ -162,7 +162,7 @@ struct ExportScene {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    proto::serve::init_logging(cli.log_json);
+    service_runtime::init_logging(cli.log_json);
     match cli.command {
         Command::RecordDemos(args) => record_demos(&args),
         Command::Eval(args) => eval(&args),

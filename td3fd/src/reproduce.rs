@@ -191,7 +191,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         let stop = stop.clone();
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         std::thread::spawn(move || {
-            rt.block_on(proto::serve::shutdown_signal());
+            rt.block_on(service_runtime::shutdown_signal());
             stop.store(true, Ordering::SeqCst);
         });
     }

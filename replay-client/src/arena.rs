@@ -156,7 +156,8 @@ impl ClientArena {
         Self::create_in(Path::new(ARENA_DIR), actor_id, slots)
     }
 
-    pub(crate) fn create_in(dir: &Path, actor_id: &str, slots: u32) -> Result<Arc<ClientArena>> {
+    /// [`create`](Self::create) in `dir` (tests use a temporary directory).
+    pub fn create_in(dir: &Path, actor_id: &str, slots: u32) -> Result<Arc<ClientArena>> {
         use std::os::unix::fs::OpenOptionsExt;
         proto::convert::validate_actor_id(actor_id)?;
         remove_abandoned(dir);
@@ -433,7 +434,7 @@ impl ShmFrame {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Server side
+// Server side: what the replay server's iceoryx2 intake and its buffer use.
 // ---------------------------------------------------------------------------------------------
 
 /// An actor's arena as the replay server maps it: frames are read in place, holds counted.
@@ -484,7 +485,7 @@ impl ServerArena {
     }
 
     /// Counts one more stored frame on `slot` (a hold of an earlier server is replaced).
-    pub(crate) fn hold(&self, slot: u32) {
+    pub fn hold(&self, slot: u32) {
         let word = self.map.hold(slot);
         let mut current = word.load(Ordering::Acquire);
         loop {
@@ -497,7 +498,7 @@ impl ServerArena {
     }
 
     /// Counts one stored frame on `slot` gone (left alone if a later server took the slot over).
-    pub(crate) fn release(&self, slot: u32) {
+    pub fn release(&self, slot: u32) {
         let word = self.map.hold(slot);
         let mut current = word.load(Ordering::Acquire);
         while generation(current) == self.generation && count(current) > 0 {
@@ -509,7 +510,7 @@ impl ServerArena {
     }
 
     /// The frame in `slot`.
-    pub(crate) fn frame(&self, slot: u32) -> &[u8] {
+    pub fn frame(&self, slot: u32) -> &[u8] {
         self.map.frame(slot)
     }
 }
@@ -517,7 +518,7 @@ impl ServerArena {
 /// The server's open arenas by name, for the intake thread; arenas unused for a while are let go
 /// (frames still stored keep their mapping).
 #[derive(Debug)]
-pub(crate) struct ServerArenas {
+pub struct ServerArenas {
     dir: PathBuf,
     generation: u32,
     open: std::collections::HashMap<String, (Arc<ServerArena>, std::time::Instant)>,
@@ -525,13 +526,13 @@ pub(crate) struct ServerArenas {
 
 impl ServerArenas {
     /// Arenas in `dir` for the server of `generation` (non-zero).
-    pub(crate) fn new(dir: &Path, generation: u32) -> Self {
+    pub fn new(dir: &Path, generation: u32) -> Self {
         assert_ne!(generation, 0, "generation 0 means no server");
         ServerArenas { dir: dir.to_owned(), generation, open: Default::default() }
     }
 
     /// The arena called `name`, opened on first use.
-    pub(crate) fn get(&mut self, name: &str) -> Result<Arc<ServerArena>, InvalidField> {
+    pub fn get(&mut self, name: &str) -> Result<Arc<ServerArena>, InvalidField> {
         let now = std::time::Instant::now();
         if let Some((arena, used)) = self.open.get_mut(name) {
             *used = now;
@@ -547,13 +548,13 @@ impl ServerArenas {
     }
 
     /// Lets go of arenas no batch named within `idle`.
-    pub(crate) fn forget_idle(&mut self, idle: std::time::Duration) {
+    pub fn forget_idle(&mut self, idle: std::time::Duration) {
         self.open.retain(|_, (_, used)| used.elapsed() < idle);
     }
 }
 
 /// A generation for a server starting now: non-zero, and different from the last server's.
-pub(crate) fn new_generation() -> u32 {
+pub fn new_generation() -> u32 {
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
     let g = (t ^ (t >> 32) ^ u64::from(std::process::id()) << 16) as u32;
     g.max(1)

@@ -7,13 +7,22 @@
 #   docker compose --profile iceoryx2 up -d --scale actor-shm=2   # actors on shared memory
 #   docker compose down --volumes        # stop and forget demonstrations, replay, checkpoints
 #
-# Settings (environment or deploy/.env): TD3FD_TOKEN (required; build.sh writes one),
-# TD3FD_IMAGE_TAG, TD3FD_WORLD, TD3FD_DEMO_EPISODES, TD3FD_SAMPLES_PER_INSERT (0 = limiter off),
-# TD3FD_LEARNER_SET (learner config overrides, "key=value key=value"), TD3FD_ENVS (environments
-# per actor), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT (host ports, on 127.0.0.1 only).
+# Configuration: deploy/td3fd.toml (or the file TD3FD_CONFIG_FILE names), the same file
+# `td3fd train` and Kubernetes use, mounted into every service at /etc/td3fd/td3fd.toml
+# (TD3FD_CONFIG); each service reads its own section. Environment (or deploy/.env): TD3FD_TOKEN
+# (required; build.sh writes one), TD3FD_IMAGE_TAG, TD3FD_WORLD and TD3FD_DEMO_EPISODES (the
+# demonstrations; keep the world equal to the file's [actor] world), TD3FD_LEARNER_SET (learner
+# keys over the file's), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT (host ports, on 127.0.0.1 only).
 
 x-token: &token
   TD3FD_TOKEN: ${TD3FD_TOKEN:?TD3FD_TOKEN is not set; deploy/build.sh writes one into deploy/.env}
+  TD3FD_CONFIG: /etc/td3fd/td3fd.toml
+
+x-config: &config
+  type: bind
+  source: ${TD3FD_CONFIG_FILE:-./td3fd.toml}
+  target: /etc/td3fd/td3fd.toml
+  read_only: true
 
 x-actor: &actor
   image: td3fd:${TD3FD_IMAGE_TAG:-latest}
@@ -47,8 +56,8 @@ services:
       - --iceoryx2
     environment:
       <<: *token
-      TD3FD_SAMPLES_PER_INSERT: ${TD3FD_SAMPLES_PER_INSERT:-1}
     volumes:
+      - *config
       - demos:/data/demos:ro
       - replay:/data/replay
       # iceoryx2 intake for actor-shm containers: both folders shared, same UID on both sides.
@@ -78,9 +87,10 @@ services:
       - --run-dir=/data/learner
     environment:
       <<: *token
-      # The evaluation during training flies in the actors' world; later keys win.
-      TD3FD_LEARNER_SET: world=${TD3FD_WORLD:-world1} ${TD3FD_LEARNER_SET:-}
+      # Learner keys over the file's [learner]: "key=value key=value" (empty: none).
+      TD3FD_LEARNER_SET: ${TD3FD_LEARNER_SET:-}
     volumes:
+      - *config
       - checkpoints:/data/learner/checkpoints
       - tensorboard:/data/learner/tensorboard
       - policies:/data/learner/policies
@@ -109,8 +119,8 @@ services:
       <<: *token
       TD3FD_REPLAY_URL: http://replay-server:50051
       TD3FD_LEARNER_URL: http://learner:50052
-      TD3FD_WORLD: ${TD3FD_WORLD:-world1}
-      TD3FD_ENVS: ${TD3FD_ENVS:-4}
+    volumes:
+      - *config
 
   # Actors on the replay server's host that insert over iceoryx2 shared memory (profile iceoryx2).
   actor-shm:
@@ -120,9 +130,8 @@ services:
       <<: *token
       TD3FD_TRANSPORT: iceoryx2
       TD3FD_LEARNER_URL: http://learner:50052
-      TD3FD_WORLD: ${TD3FD_WORLD:-world1}
-      TD3FD_ENVS: ${TD3FD_ENVS:-4}
     volumes:
+      - *config
       - iceoryx2-shm:/dev/shm
       - iceoryx2-tmp:/tmp/iceoryx2
 

@@ -63,7 +63,14 @@ pub struct Args {
     /// to keep, to check against what it holds.
     #[arg(long, env = "TD3FD_ACKED_LOG")]
     pub acked_log: Option<std::path::PathBuf>,
+    /// The cluster configuration file (td3fd.toml): its `[actor]` section sets these flags by
+    /// their long names (`envs = 4`); flags and their environment variables win.
+    #[arg(long, env = service_runtime::config::CONFIG_ENV)]
+    pub config: Option<std::path::PathBuf>,
 }
+
+/// The section of the cluster file this service reads.
+pub const CONFIG_SECTION: &str = "actor";
 
 /// Runs the actor until SIGTERM, Ctrl-C or `--max-env-steps`; prints its summary as one JSON
 /// line on stdout (logging is the caller's).

@@ -24,12 +24,17 @@ spec:
               value: http://replay-server:50051
             - name: TD3FD_LEARNER_URL
               value: http://learner:50052
-            - name: TD3FD_WORLD
-              valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_WORLD}}
-            - name: TD3FD_ENVS
-              valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_ENVS}}
+            - name: TD3FD_CONFIG
+              value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
+          volumeMounts:
+            - {name: config, mountPath: /etc/td3fd, readOnly: true}
           resources:
             requests: {cpu: "1", memory: 512Mi}
             limits: {memory: 1Gi}
+      volumes:
+        - name: config
+          configMap:
+            name: td3fd-config
+            items: [{key: td3fd.toml, path: td3fd.toml}]

@@ -41,7 +41,7 @@ spec:
       containers:
         - name: learner
           image: td3fd
-          args: ["learner", "--replay=http://replay-server:50051", "--run-dir=/data/learner", "--config=/etc/td3fd/learner.toml"]
+          args: ["learner", "--replay=http://replay-server:50051", "--run-dir=/data/learner", "--config=/etc/td3fd/td3fd.toml"]
           env:
             - name: TD3FD_LEARNER_SET
               valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_LEARNER_SET}}
@@ -62,7 +62,7 @@ spec:
             - {name: data, mountPath: /data/learner}
             - {name: config, mountPath: /etc/td3fd, readOnly: true}
           resources:
-            # an update runs on `threads` (learner.toml; 0: one per core) CPU threads; for CUDA set
+            # an update runs on `threads` (td3fd.toml [learner]; 0: one per core) CPU threads; for CUDA set
             # device = "cuda" there and add a GPU limit (nvidia.com/gpu: 1) here.
             requests: {cpu: "2", memory: 2Gi}
             limits: {memory: 6Gi}
@@ -70,7 +70,7 @@ spec:
         - name: config
           configMap:
             name: td3fd-config
-            items: [{key: learner.toml, path: learner.toml}]
+            items: [{key: td3fd.toml, path: td3fd.toml}]
   volumeClaimTemplates:
     - metadata:
         name: data

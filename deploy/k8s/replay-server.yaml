@@ -55,8 +55,8 @@ spec:
           image: td3fd-replay-server
           args: ["--demos=/data/store/demos.safetensors", "--snapshot=/data/store/replay.snapshot"]
           env:
-            - name: TD3FD_SAMPLES_PER_INSERT
-              valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_SAMPLES_PER_INSERT}}
+            - name: TD3FD_CONFIG
+              value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
           ports:
@@ -74,10 +74,16 @@ spec:
           # One volume for both files (fsGroup makes it the td3fd user's).
           volumeMounts:
             - {name: data, mountPath: /data/store}
+            - {name: config, mountPath: /etc/td3fd, readOnly: true}
           resources:
             # 50 000 transitions of one 100 x 80 frame each, and the snapshot being written.
             requests: {cpu: "1", memory: 2Gi}
             limits: {memory: 4Gi}
+      volumes:
+        - name: config
+          configMap:
+            name: td3fd-config
+            items: [{key: td3fd.toml, path: td3fd.toml}]
   volumeClaimTemplates:
     - metadata:
         name: data

@@ -3,8 +3,8 @@
 //!
 //! `cargo bench -p learner --bench updates` (after `scripts/setup-peers.sh` for the SB3 side)
 //! prints a table and one JSON line. Both sides sample from an in-memory replay of 5 000 random
-//! transitions (ours: the replay server's own buffer type, frames shared; SB3: its
-//! `DictReplayBuffer`) and time each update split into sampling (to tensors), the critic step,
+//! transitions (ours: gathered into a `SampleBatch` as the replay server's buffer does, each
+//! frame copied out once; SB3: its `DictReplayBuffer`) and time each update split into sampling (to tensors), the critic step,
 //! and the actor step with the Polyak update (every `policy_delay` = 2 updates, so its time is
 //! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300) and
 //! `BENCH_THREADS` (default 2); `BENCH_DEVICE=cuda` times ours on a GPU.
@@ -19,8 +19,7 @@ use std::time::Instant;
 use learner::td3fd::{Agent, Batch, Td3fdConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use replay_server::buffer::ReplayBuffer;
-use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, SampleBatch, Transition};
 
 const FILL: usize = 5000;
 const BATCH: usize = 128;
@@ -37,15 +36,19 @@ fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
     std::env::var(key).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
-fn filled_buffer() -> ReplayBuffer {
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut buffer = ReplayBuffer::new(FILL, false);
-    let mut frame = || (0..DEPTH_FRAME_BYTES).map(|_| rng.r#gen::<u8>()).collect::<Vec<u8>>();
-    let episodes = FILL / 100;
-    for e in 0..episodes {
-        let frames: Vec<Vec<u8>> = (0..=100).map(|_| frame()).collect();
-        let transitions: Vec<Transition> = (0..100)
-            .map(|k| Transition {
+/// An in-memory replay of `FILL` random transitions in 100-step episodes (half of them
+/// demonstrations), sampled uniformly with replacement into a [`SampleBatch`] as the replay
+/// server's buffer does (each frame copied out once).
+struct Replay(Vec<Transition>);
+
+impl Replay {
+    fn filled() -> Replay {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut frame = || (0..DEPTH_FRAME_BYTES).map(|_| rng.r#gen::<u8>()).collect::<Vec<u8>>();
+        let mut transitions = Vec::with_capacity(FILL);
+        for e in 0..FILL / 100 {
+            let frames: Vec<Vec<u8>> = (0..=100).map(|_| frame()).collect();
+            transitions.extend((0..100).map(|k| Transition {
                 observation: Observation { depth: frames[k].clone(), state: [0.1; STATE_DIM] },
                 action: [0.2, -0.3, 0.1],
                 reward: -0.05,
@@ -53,18 +56,25 @@ fn filled_buffer() -> ReplayBuffer {
                 terminated: k == 99,
                 truncated: false,
                 is_demo: e % 2 == 0,
-            })
-            .collect();
-        buffer.insert_batch(&replay_server::buffer::WriterKey::new("bench", 1), e as u64 + 1, &transitions);
+            }));
+        }
+        Replay(transitions)
     }
-    buffer
+
+    fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> SampleBatch {
+        let mut batch = SampleBatch::with_capacity(n);
+        for _ in 0..n {
+            batch.push(&self.0[rng.gen_range(0..self.0.len())]);
+        }
+        batch
+    }
 }
 
 /// Ours with `threads` as the learner runs them (`Agent::set_threads`: on the CPU the batch in
 /// that many parts), or, with `intra_op`, one part on libtorch's `threads` intra-op threads.
 fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Split {
     tch::manual_seed(0);
-    let buffer = filled_buffer();
+    let buffer = Replay::filled();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut agent = Agent::new(Td3fdConfig::default(), device).unwrap();
     agent.set_threads(if intra_op { 1 } else { threads as usize }).unwrap();

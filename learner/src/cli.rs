@@ -22,8 +22,9 @@ pub struct Args {
     /// Run directory: checkpoints (resumed at start), TensorBoard logs, config, latest policy.
     #[arg(long, env = "TD3FD_RUN_DIR", default_value = "runs/learner")]
     pub run_dir: PathBuf,
-    /// Training configuration (TOML); missing keys take the paper's defaults.
-    #[arg(long, env = "TD3FD_CONFIG")]
+    /// The cluster configuration file (td3fd.toml): the learner reads its `[learner]` section;
+    /// missing keys take the paper's defaults.
+    #[arg(long, env = service_runtime::config::CONFIG_ENV)]
     pub config: Option<PathBuf>,
     /// Override one configuration key (`--set batch_size=64`); repeatable.
     /// From the environment: `TD3FD_LEARNER_SET="imitation_updates=500 batch_size=64"`.

@@ -1,11 +1,13 @@
-//! The training configuration (one TOML file for all three algorithms) and the schedule it
-//! implies (Algorithm 1's phases and λ).
+//! The training configuration (the `[learner]` section of the cluster file, one for all three
+//! algorithms) and the schedule it implies (Algorithm 1's phases and λ).
 //!
-//! Names follow Stable-Baselines3 where SB3 has the knob (`learning_rate`, `buffer_size`,
-//! `learning_starts`, `batch_size`, `tau`, `gamma`, `gradient_steps`, `policy_delay`,
-//! `target_policy_noise`, `target_noise_clip`, `total_timesteps`, `seed`, `device`); the
-//! demonstration terms take the paper's names. Defaults are the paper's table (SPEC §4).
-//! Unknown keys are errors that name the key; `--set key=value` overrides any key.
+//! Names follow Stable-Baselines3 where SB3 has the knob (`learning_rate`, `learning_starts`,
+//! `batch_size`, `tau`, `gamma`, `gradient_steps`, `policy_delay`, `target_policy_noise`,
+//! `target_noise_clip`, `total_timesteps`, `seed`, `device`); the demonstration terms take the
+//! paper's names. Defaults are the paper's table (SPEC §4). Every key is one the learner reads:
+//! the replay capacity is the replay server's (`[replay] buffer_size`), the exploration noise and
+//! reward shaping the actors' (`[actor] action_noise_sigma`, `crash_penalty`). Unknown keys are
+//! errors that name the key; `--set key=value` overrides any key.
 
 use std::path::Path;
 
@@ -45,6 +47,17 @@ impl Algorithm {
     }
 }
 
+/// Keys the learner's configuration once carried for other services, and where they are now.
+const MOVED_KEYS: [(&str, &str); 3] = [("buffer_size", "replay"), ("action_noise_sigma", "actor"), ("crash_penalty", "actor")];
+
+/// One `key=value` override: the key, and the value in TOML syntax (a bare word is a string).
+pub fn parse_override(o: &str) -> Result<(String, toml::Value)> {
+    let (key, value) = o.split_once('=').with_context(|| format!("override {o:?} is not key=value"))?;
+    let value = value.trim();
+    let parsed = format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+    Ok((key.trim().to_string(), parsed))
+}
+
 /// The whole training configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -53,8 +66,6 @@ pub struct TrainConfig {
     pub algorithm: Algorithm,
     /// Mini-batch size.
     pub batch_size: usize,
-    /// Replay capacity (the replay server's FIFO size).
-    pub buffer_size: usize,
     /// Discount γ.
     pub gamma: f64,
     /// Adam learning rate (actor and critics).
@@ -67,8 +78,6 @@ pub struct TrainConfig {
     pub target_policy_noise: f64,
     /// Clip of that noise.
     pub target_noise_clip: f64,
-    /// σ of the Gaussian exploration noise the actors add.
-    pub action_noise_sigma: f64,
     /// `td3`: env steps of uniform random actions before the first update.
     pub learning_starts: u64,
     /// N_imitation: updates on the demonstrations before interaction (`bc`: all its updates).
@@ -85,10 +94,6 @@ pub struct TrainConfig {
     /// λ never falls below this: the BC term stays at `bc_lambda_min · w` after N_decay. Not in
     /// the paper (0).
     pub bc_lambda_min: f64,
-    /// Subtracted from the training reward of a crashing step (the paper: none, 0). The actors
-    /// compute rewards: `td3fd train` passes it to them. Evaluations always report the paper's
-    /// reward.
-    pub crash_penalty: f64,
     /// Env steps of the reinforcement phase (training ends when the actors have taken them).
     pub total_timesteps: u64,
     /// Updates per env step (the replay server's samples-per-insert ratio).
@@ -127,14 +132,12 @@ impl Default for TrainConfig {
         TrainConfig {
             algorithm: Algorithm::Td3fd,
             batch_size: 128,
-            buffer_size: 50_000,
             gamma: t.gamma,
             learning_rate: t.learning_rate,
             tau: t.tau,
             policy_delay: t.policy_delay,
             target_policy_noise: t.target_policy_noise,
             target_noise_clip: t.target_noise_clip,
-            action_noise_sigma: 0.1,
             learning_starts: 1000,
             imitation_updates: 5000,
             bc_weight: t.bc_weight,
@@ -142,7 +145,6 @@ impl Default for TrainConfig {
             bc_on_all_transitions: t.bc_on_all_transitions,
             bc_q_filter: false,
             bc_lambda_min: 0.0,
-            crash_penalty: 0.0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
             policy_broadcast_interval: 100,
@@ -160,24 +162,30 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// Reads a TOML file (missing keys take their defaults), then applies `overrides`
-    /// (`key=value`, the value in TOML syntax or a bare string).
+    /// The `[learner]` section of the cluster file at `path` (none: every key its default), with
+    /// `overrides` (`key=value`, the value in TOML syntax or a bare string) on top.
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<TrainConfig> {
-        let mut table = match path {
+        let (table, shown) = match path {
             Some(p) => {
-                let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
-                text.parse::<toml::Table>().with_context(|| format!("{} is not valid TOML", p.display()))?
+                let cluster = service_runtime::config::ClusterConfig::read(p)?;
+                (cluster.section("learner"), format!("{} [learner]", cluster.shown()))
             }
-            None => toml::Table::new(),
+            None => (toml::Table::new(), "the configuration".to_string()),
         };
+        TrainConfig::from_section(table, overrides, &shown)
+    }
+
+    /// The configuration of a `[learner]` section (shown as `shown` in errors) with `overrides`.
+    pub fn from_section(mut table: toml::Table, overrides: &[String], shown: &str) -> Result<TrainConfig> {
         for o in overrides.iter().filter(|o| !o.trim().is_empty()) {
-            let (key, value) = o.split_once('=').with_context(|| format!("override {o:?} is not key=value"))?;
-            let value = value.trim();
-            let parsed =
-                format!("v = {value}").parse::<toml::Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
-            table.insert(key.trim().to_string(), parsed);
+            let (key, value) = parse_override(o)?;
+            table.insert(key, value);
         }
-        let shown = path.map_or("the configuration".to_string(), |p| p.display().to_string());
+        for (key, section) in MOVED_KEYS {
+            if table.contains_key(key) {
+                bail!("{shown}: `{key}` is not the learner's: it is [{section}] {key} (`td3fd train --set {section}.{key}=…`)");
+            }
+        }
         let config: TrainConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{shown}: {}", e.message()))?;
         config.validate().with_context(|| format!("{shown} is not usable"))?;
         Ok(config)
@@ -187,7 +195,6 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
         let positive = [
             ("batch_size", self.batch_size as f64),
-            ("buffer_size", self.buffer_size as f64),
             ("learning_rate", self.learning_rate),
             ("gradient_steps", self.gradient_steps),
             ("policy_broadcast_interval", self.policy_broadcast_interval as f64),
@@ -200,13 +207,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
-        for (key, v) in [
-            ("target_policy_noise", self.target_policy_noise),
-            ("target_noise_clip", self.target_noise_clip),
-            ("action_noise_sigma", self.action_noise_sigma),
-            ("bc_weight", self.bc_weight),
-            ("crash_penalty", self.crash_penalty),
-        ] {
+        for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
         ensure!(self.batch_size <= proto::domain::MAX_SAMPLE_BATCH, "batch_size must be ≤ {}, got {}", proto::domain::MAX_SAMPLE_BATCH, self.batch_size);
@@ -344,25 +345,32 @@ mod tests {
     #[test]
     fn defaults_are_the_papers_table() {
         let c = TrainConfig::default();
-        assert_eq!((c.batch_size, c.buffer_size, c.imitation_updates, c.bc_decay_steps, c.total_timesteps), (128, 50_000, 5000, 5000, 50_000));
-        assert_eq!((c.gamma, c.learning_rate, c.tau, c.bc_weight, c.action_noise_sigma), (0.99, 3e-4, 0.005, 20.0, 0.1));
+        assert_eq!((c.batch_size, c.imitation_updates, c.bc_decay_steps, c.total_timesteps), (128, 5000, 5000, 50_000));
+        assert_eq!((c.gamma, c.learning_rate, c.tau, c.bc_weight), (0.99, 3e-4, 0.005, 20.0));
         assert_eq!((c.policy_delay, c.target_policy_noise, c.target_noise_clip, c.learning_starts), (2, 0.2, 0.5, 1000));
     }
 
     #[test]
     fn toml_file_and_overrides() {
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("run.toml");
-        std::fs::write(&path, "algorithm = \"td3\"\nbatch_size = 64\n").unwrap();
+        let path = dir.path().join("td3fd.toml");
+        std::fs::write(&path, "[replay]\nbuffer_size = 10\n[learner]\nalgorithm = \"td3\"\nbatch_size = 64\n").unwrap();
         let c = TrainConfig::load(Some(&path), &["batch_size=32".into(), "device=cpu".into(), "bc_on_all_transitions=true".into()]).unwrap();
         assert_eq!((c.algorithm, c.batch_size, c.bc_on_all_transitions), (Algorithm::Td3, 32, true));
         assert_eq!(c.update_config().bc_weight, 0.0, "td3 has no BC term");
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(back, c);
 
-        std::fs::write(&path, "batch_sise = 64\n").unwrap();
+        std::fs::write(&path, "[learner]\nbatch_sise = 64\n").unwrap();
         let e = format!("{:#}", TrainConfig::load(Some(&path), &[]).unwrap_err());
-        assert!(e.contains("batch_sise") && e.contains("run.toml"), "{e}");
+        assert!(e.contains("batch_sise") && e.contains("td3fd.toml [learner]"), "{e}");
+        for dead in ["buffer_size", "action_noise_sigma", "crash_penalty"] {
+            let e = format!("{:#}", TrainConfig::load(None, &[format!("{dead}=1")]).unwrap_err());
+            assert!(e.contains(dead), "`{dead}` is another service's key, not the learner's: {e}");
+        }
+        std::fs::write(&path, "batch_size = 64\n").unwrap();
+        let e = format!("{:#}", TrainConfig::load(Some(&path), &[]).unwrap_err());
+        assert!(e.contains("`batch_size`"), "a key outside the sections is refused: {e}");
         let e = format!("{:#}", TrainConfig::load(None, &["gamma=1.5".into()]).unwrap_err());
         assert!(e.contains("gamma"), "{e}");
         let e = format!("{:#}", TrainConfig::load(None, &["algorithm=ppo".into()]).unwrap_err());

@@ -70,7 +70,14 @@ pub struct Args {
     /// Also accept inserts over iceoryx2 shared memory (same host) under this service name.
     #[arg(long, env = "TD3FD_ICEORYX2_SERVICE", num_args = 0..=1, default_missing_value = replay_client::shm::SERVICE_NAME)]
     pub iceoryx2: Option<String>,
+    /// The cluster configuration file (td3fd.toml): its `[replay]` section sets these flags by
+    /// their long names (`buffer_size = 50000`); flags and their environment variables win.
+    #[arg(long, env = service_runtime::config::CONFIG_ENV)]
+    pub config: Option<PathBuf>,
 }
+
+/// The section of the cluster file this service reads.
+pub const CONFIG_SECTION: &str = "replay";
 
 /// Runs the replay server until SIGTERM or Ctrl-C (logging is the caller's).
 pub fn main(args: Args) -> Result<()> {

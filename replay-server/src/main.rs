@@ -1,7 +1,7 @@
 //! `replay-server`: the replay service as its own binary (containers); `td3fd replay-server` is
 //! the same command.
 
-use clap::Parser;
+use clap::{CommandFactory, Parser};
 
 /// TD3fD replay server: gRPC and iceoryx2 intake from actors, sampling for the learner, snapshots.
 #[derive(Debug, Parser)]
@@ -15,7 +15,9 @@ struct Cli {
 }
 
 fn main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
+    // The cluster file's section first, as flags the command line and environment override.
+    let args = service_runtime::config::service_args(&Cli::command(), std::env::args_os().collect(), 1, replay_server::cli::CONFIG_SECTION)?;
+    let cli = Cli::parse_from(args);
     service_runtime::init_logging(cli.log_json);
     replay_server::cli::main(cli.args)
 }

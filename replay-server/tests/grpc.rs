@@ -10,6 +10,7 @@ use proto::v1;
 use proto::v1::replay_service_client::ReplayServiceClient;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+use tests::process::{Process, free_addr, wait_until_listening};
 use tokio_stream::StreamExt;
 use tonic::Code;
 use tonic::service::interceptor::InterceptedService;
@@ -76,28 +77,26 @@ impl Server {
 
 /// Starts the `replay-server` binary on a free loopback port with `args` (metrics off) and waits
 /// until it accepts connections.
-async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (std::process::Child, std::net::SocketAddr) {
-    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+async fn spawn_replay_server(args: &[&str], token: Option<&str>) -> (Process, std::net::SocketAddr) {
+    let addr = free_addr();
     (spawn_replay_server_at(addr, args, token).await, addr)
 }
 
-/// [`spawn_replay_server`] on a given address (a restart where the writers expect it).
-async fn spawn_replay_server_at(addr: std::net::SocketAddr, args: &[&str], token: Option<&str>) -> std::process::Child {
+/// The `replay-server` command on `addr` with `args`, logging warnings to the test's stderr.
+fn replay_server_command(addr: std::net::SocketAddr, args: &[&str], token: Option<&str>) -> std::process::Command {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
     command.args(["--addr", &addr.to_string(), "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
     if let Some(token) = token {
         command.env("TD3FD_TOKEN", token);
     }
-    let mut child = command.spawn().unwrap();
-    for _ in 0..200 {
-        if tokio::net::TcpStream::connect(addr).await.is_ok() {
-            return child;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    child.kill().ok();
-    child.wait().ok();
-    panic!("replay-server did not start on {addr}");
+    command
+}
+
+/// [`spawn_replay_server`] on a given address (a restart where the writers expect it).
+async fn spawn_replay_server_at(addr: std::net::SocketAddr, args: &[&str], token: Option<&str>) -> Process {
+    let process = Process::start("replay-server", replay_server_command(addr, args, token));
+    wait_until_listening(addr, Duration::from_secs(10)).await;
+    process
 }
 
 fn open_config() -> ReplayConfig {
@@ -278,8 +277,7 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
             break;
         }
     }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    child.kill_9();
     assert!(killed_mid_write, "never caught the server while it wrote a snapshot");
 
     let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).expect("the snapshot on disk is whole");
@@ -334,9 +332,7 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
         writer.send(episode(k, 4), 0).await;
     }
     writer.flush().await;
-    let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(status.success());
-    let exited = tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap();
+    let exited = tokio::task::spawn_blocking(move || child.sigterm_status()).await.unwrap();
     assert!(exited.success(), "{exited:?}");
     let (buffer, _) = replay_server::snapshot::read(&snap, 50_000, false).unwrap();
     assert_eq!(buffer.len(), 20);
@@ -524,12 +520,8 @@ async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for _kill in 0..10 {
         tokio::time::sleep(Duration::from_millis(rng.gen_range(200..1200))).await;
-        child.kill().unwrap(); // SIGKILL, wherever it is: mid-sync, mid-snapshot, mid-ack
-        child.wait().unwrap();
-        let addr_arg = addr.to_string();
-        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
-        command.args(["--addr", &addr_arg, "--metrics-addr", ""]).args(args).env("RUST_LOG", "warn");
-        child = command.spawn().unwrap();
+        child.kill_9(); // wherever it is: mid-sync, mid-snapshot, mid-ack
+        child = Process::start("replay-server", replay_server_command(addr, &args, None));
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     running.store(false, std::sync::atomic::Ordering::Relaxed);
@@ -545,9 +537,7 @@ async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
     }
 
     // SIGTERM: the final snapshot holds everything.
-    let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(status.success());
-    assert!(tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap().success());
+    assert!(tokio::task::spawn_blocking(move || child.sigterm_status()).await.unwrap().success());
     let mut stored = tags_in_snapshot(&snap);
     stored.sort_unstable();
     let before = stored.len();
@@ -639,8 +629,7 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     }
     writer.flush().await;
     assert_eq!(writer.acked_transitions(), 300);
-    child.kill().unwrap();
-    child.wait().unwrap();
+    child.kill_9();
     assert!(!snap.exists(), "no snapshot was written: only the log has them");
     let mut child = spawn_replay_server_at(addr, &args, None).await;
     let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
@@ -652,6 +641,5 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     writer.flush().await;
     let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
     assert_eq!((stats.size, stats.duplicates_total), (310, 0));
-    child.kill().unwrap();
-    child.wait().unwrap();
+    child.kill_9();
 }

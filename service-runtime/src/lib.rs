@@ -4,7 +4,10 @@
 //! - [`serve_metrics`] and [`prometheus_metric`]: the Prometheus text endpoint (`GET /metrics`)
 //!   each service exposes on its metrics port, and the one way to write a metric into it;
 //! - [`init_logging`]: the `tracing` subscriber (`RUST_LOG`, human-readable or JSON lines);
-//! - [`shutdown_signal`]: SIGTERM or Ctrl-C, which every process answers with a clean shutdown.
+//! - [`shutdown_signal`]: SIGTERM or Ctrl-C, which every process answers with a clean shutdown;
+//! - [`config`]: the cluster's one configuration file, a section per service.
+
+pub mod config;
 
 /// Serves Prometheus text exposition at `GET /metrics` (and a short index at `/`) on `listener`
 /// until `shutdown` resolves. `render` produces the current metrics text.

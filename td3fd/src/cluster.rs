@@ -8,7 +8,8 @@
 //! (final checkpoint), then the replay server (final snapshot).
 //!
 //! Run directory: `run.json` (command, commit, seed, host, wall-clock of each session),
-//! `config.toml`, `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the
+//! `td3fd.toml` (the cluster file every process of the run read: `--config` with the run's
+//! settings applied), `config.toml` (the learner's resolved `[learner]`), `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the
 //! final policy), `policies/` (each policy evaluated during training, `best.safetensors`,
 //! `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
 //! of the final and the best policy: `eval.md`, `eval.json`, `eval-best.json`,
@@ -29,6 +30,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use learner::config::{Algorithm, TrainConfig};
 use proto::v1;
+use service_runtime::config::ClusterConfig;
 use sim::{World, WorldKind};
 use tracing::{info, warn};
 
@@ -41,12 +43,14 @@ const QUICK: [&str; 6] =
 
 #[derive(Debug, Args)]
 pub(crate) struct Train {
-    /// Training configuration (TOML); missing keys take the paper's defaults.
+    /// The cluster configuration file (td3fd.toml, e.g. deploy/td3fd.toml): every process of the
+    /// run reads its section of it; missing keys take their defaults (the paper's).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Override one configuration key (`--set total_timesteps=20000`); repeatable, wins over
-    /// `--quick` and the file.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
+    /// Override one key of the cluster file: `key=value` for the learner
+    /// (`--set total_timesteps=20000`), `replay.key=value` or `actor.key=value` for the others;
+    /// repeatable, wins over `--quick` and the file.
+    #[arg(long = "set", value_name = "[SECTION.]KEY=VALUE")]
     overrides: Vec<String>,
     /// Short budgets for a quick look (1 000 imitation updates, 1 500 env steps, 10 evaluation
     /// episodes) instead of the paper's.
@@ -55,8 +59,8 @@ pub(crate) struct Train {
     /// Run directory (default: runs/<unix time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Training world (the actors fly in it, evaluations during training too); sets the
-    /// configuration's `world` (default world1).
+    /// Training world (the actors fly in it, evaluations during training too); sets `[actor]`
+    /// and `[learner]` `world` (default world1).
     #[arg(long)]
     world: Option<WorldKind>,
     /// Demonstration file; recorded with the expert when missing (default:
@@ -72,9 +76,9 @@ pub(crate) struct Train {
     /// Actors sending over iceoryx2 shared memory.
     #[arg(long, default_value_t = 0)]
     iceoryx2_actors: usize,
-    /// Environments per actor.
-    #[arg(long, default_value_t = 4)]
-    envs: usize,
+    /// Environments per actor (sets `[actor] envs`; default 4).
+    #[arg(long)]
+    envs: Option<usize>,
     /// Episodes of the final evaluation (the paper: 50).
     #[arg(long)]
     eval_episodes: Option<usize>,
@@ -190,24 +194,92 @@ fn status_line(s: &v1::LearnerStatus) -> String {
     )
 }
 
-pub(crate) fn train(args: &Train) -> Result<()> {
-    let mut overrides: Vec<String> = if args.quick { QUICK.iter().map(|s| s.to_string()).collect() } else { Vec::new() };
-    if let Some(world) = args.world {
-        overrides.push(format!("world={}", world.name()));
+/// The cluster file of a run: `--config` (or defaults), then `--quick`, `--world`, `--envs` and
+/// `--set`, and the replay server's keys that follow from the learner's schedule; with the
+/// learner's configuration it gives.
+fn run_configuration(args: &Train) -> Result<(ClusterConfig, TrainConfig)> {
+    let mut cluster = match &args.config {
+        Some(path) => ClusterConfig::read(path)?,
+        None => ClusterConfig::parse("", "the configuration")?,
+    };
+    let set = |cluster: &mut ClusterConfig, o: &str| -> Result<()> {
+        let (key, value) = learner::config::parse_override(o)?;
+        match key.split_once('.') {
+            None => cluster.set("learner", &key, value),
+            Some((section, key)) if service_runtime::config::SECTIONS.contains(&section) => cluster.set(section, key, value),
+            Some((section, _)) => bail!("--set {o}: no section `{section}` (sections: {})", service_runtime::config::SECTIONS.join(", ")),
+        }
+        Ok(())
+    };
+    if args.quick {
+        for o in QUICK {
+            set(&mut cluster, o)?;
+        }
     }
-    overrides.extend(args.overrides.iter().cloned());
-    let config = TrainConfig::load(args.config.as_deref(), &overrides)?;
-    let world_kind = config.world_kind()?;
+    if let Some(world) = args.world {
+        cluster.set("learner", "world", toml::Value::String(world.name().into()));
+        cluster.set("actor", "world", toml::Value::String(world.name().into()));
+    }
+    if let Some(envs) = args.envs {
+        cluster.set("actor", "envs", toml::Value::Integer(envs as i64));
+    }
+    for o in &args.overrides {
+        set(&mut cluster, o)?;
+    }
+    let config = TrainConfig::from_section(cluster.section("learner"), &[], &format!("{} [learner]", cluster.shown()))?;
+    // The rate limiter paces one update per env step of the learner's schedule: these follow it.
+    let (uncounted, budget) = config.rate_limiter_schedule();
+    let derived = [
+        ("samples_per_insert", toml::Value::Float(config.gradient_steps)),
+        ("min_size_to_sample", toml::Value::Integer(config.batch_size as i64)),
+        ("uncounted_inserts", toml::Value::Integer(uncounted as i64)),
+        ("sample_budget", toml::Value::Integer(budget as i64)),
+        ("seed", toml::Value::Integer(config.seed as i64)),
+    ];
+    let replay = cluster.section("replay");
+    for (key, value) in derived {
+        let number = |v: &toml::Value| v.as_float().or_else(|| v.as_integer().map(|i| i as f64));
+        if let Some(given) = replay.get(key)
+            && number(given) != number(&value)
+        {
+            warn!(key, file = %given, run = %value, "[replay] {key} follows the learner's schedule under td3fd train; the file's value is replaced");
+        }
+        cluster.set("replay", key, value);
+    }
+    Ok((cluster, config))
+}
+
+/// The actors' world and its seed (`[actor] world`, `world_seed`; default world1, 0).
+fn actor_world(cluster: &ClusterConfig) -> Result<(WorldKind, u64)> {
+    let actor = cluster.section("actor");
+    let world = match actor.get("world") {
+        Some(v) => v.as_str().with_context(|| format!("{} [actor] world must be a world's name", cluster.shown()))?.parse::<WorldKind>()?,
+        None => WorldKind::World1,
+    };
+    let seed = match actor.get("world_seed") {
+        Some(v) => {
+            v.as_integer().and_then(|i| u64::try_from(i).ok()).with_context(|| format!("{} [actor] world_seed must be a number ≥ 0", cluster.shown()))?
+        }
+        None => 0,
+    };
+    Ok((world, seed))
+}
+
+pub(crate) fn train(args: &Train) -> Result<()> {
+    let (cluster, config) = run_configuration(args)?;
+    let (world_kind, world_seed) = actor_world(&cluster)?;
     let run_dir = args
         .run_dir
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-    let config_path = run_dir.join("config.toml");
-    std::fs::write(&config_path, config.to_toml())?;
+    std::fs::write(run_dir.join("config.toml"), config.to_toml())?;
+    let config_path = run_dir.join("td3fd.toml");
+    std::fs::write(&config_path, cluster.to_toml())?;
+    let config_arg = config_path.display().to_string();
     let mut record = RunRecord::start(&run_dir, &config)?;
-    let world = Arc::new(World::generate(world_kind, config.world_seed));
+    let world = Arc::new(World::generate(world_kind, world_seed));
     let demo_episodes = args.demo_episodes.unwrap_or(10);
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     // `bc` learns from the demonstrations alone: no actor would be used.
@@ -241,18 +313,8 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         format!("127.0.0.1:{}", args.replay_port),
         "--metrics-addr".into(),
         metrics_addr(args.replay_metrics_port, 9151, args.replay_port, 50051),
-        "--buffer-size".into(),
-        config.buffer_size.to_string(),
-        "--samples-per-insert".into(),
-        config.gradient_steps.to_string(),
-        "--min-size-to-sample".into(),
-        config.batch_size.to_string(),
-        "--uncounted-inserts".into(),
-        config.rate_limiter_schedule().0.to_string(),
-        "--sample-budget".into(),
-        config.rate_limiter_schedule().1.to_string(),
-        "--seed".into(),
-        config.seed.to_string(),
+        "--config".into(),
+        config_arg.clone(),
         "--snapshot".into(),
         run_dir.join("replay/snapshot.bin").display().to_string(),
         "--iceoryx2".into(),
@@ -274,7 +336,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         "--run-dir".into(),
         run_dir.display().to_string(),
         "--config".into(),
-        config_path.display().to_string(),
+        config_arg.clone(),
     ];
     let mut learner = Proc::spawn("learner", learner_args, &logs)?;
     if let Err(e) = wait_for_port(args.learner_port, &mut learner) {
@@ -297,18 +359,10 @@ pub(crate) fn train(args: &Train) -> Result<()> {
                 if shm { "iceoryx2".into() } else { "grpc".into() },
                 "--iceoryx2-service".into(),
                 shm_service.clone(),
-                "--world".into(),
-                world_kind.name().into(),
-                "--world-seed".into(),
-                config.world_seed.to_string(),
-                "--envs".into(),
-                args.envs.to_string(),
+                "--config".into(),
+                config_arg.clone(),
                 "--seed".into(),
                 (config.seed.wrapping_mul(1000) + k as u64).to_string(),
-                "--action-noise-sigma".into(),
-                config.action_noise_sigma.to_string(),
-                "--crash-penalty".into(),
-                config.crash_penalty.to_string(),
             ];
             Proc::spawn(&id, actor_args, &logs)
         })

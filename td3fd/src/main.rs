@@ -63,7 +63,7 @@ enum Command {
 struct WorldArgs {
     /// Built-in world: world1, world2, rocks or neighborhood.
     #[arg(long, default_value = "world1", conflicts_with = "scene")]
-    world: String,
+    world: WorldKind,
     /// Seed the built-in world is generated from.
     #[arg(long, default_value_t = 0)]
     world_seed: u64,
@@ -76,7 +76,7 @@ impl WorldArgs {
     fn load(&self) -> Result<World> {
         match &self.scene {
             Some(path) => Ok(World::load(path)?),
-            None => Ok(World::generate(self.world.parse::<WorldKind>()?, self.world_seed)),
+            None => Ok(World::generate(self.world, self.world_seed)),
         }
     }
 }
@@ -161,7 +161,7 @@ struct ExportScene {
 }
 
 fn main() -> Result<()> {
-    let cli = Cli::parse();
+    let cli = Cli::parse_from(with_service_section(std::env::args_os().collect())?);
     service_runtime::init_logging(cli.log_json);
     match cli.command {
         Command::RecordDemos(args) => record_demos(&args),
@@ -174,6 +174,25 @@ fn main() -> Result<()> {
         Command::Learner(args) => learner::cli::main(args),
         Command::Actor(args) => actor::cli::main(args),
     }
+}
+
+/// `argv` of `td3fd replay-server …` or `td3fd actor …` with the service's section of the cluster
+/// file it names put in as flags (`service_runtime::config::service_args`); other commands'
+/// `argv` unchanged (the learner and `train` read the file themselves).
+fn with_service_section(argv: Vec<std::ffi::OsString>) -> Result<Vec<std::ffi::OsString>> {
+    use clap::CommandFactory;
+    let Some(at) = argv.iter().skip(1).position(|a| !a.to_string_lossy().starts_with('-')).map(|i| i + 1) else {
+        return Ok(argv);
+    };
+    let section = match argv[at].to_string_lossy().as_ref() {
+        "replay-server" => replay_server::cli::CONFIG_SECTION,
+        "actor" => actor::cli::CONFIG_SECTION,
+        _ => return Ok(argv),
+    };
+    let name = argv[at].to_string_lossy().into_owned();
+    let command = Cli::command();
+    let sub = command.find_subcommand(&name).expect("a subcommand of td3fd").clone();
+    service_runtime::config::service_args(&sub, argv, at + 1, section)
 }
 
 fn progress(len: u64, what: &str) -> ProgressBar {

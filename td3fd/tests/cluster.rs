@@ -5,182 +5,78 @@
 //! restarted, rejoins.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use proto::v1;
+use tests::process::{Process, free_port, wait_for_learner, wait_for_replay_stats};
+use tests::sandbox::{SMALL_BUDGETS, Sandbox, Transport};
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-/// A child that is killed if the test fails.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn spawn(args: &[&str], log: &Path) -> Proc {
-    let file = std::fs::File::create(log).unwrap();
-    Proc(Command::new(TD3FD).args(args).env("RUST_LOG", "info").stdout(Stdio::piped()).stderr(file).spawn().unwrap())
-}
-
-/// An actor process `id` of the cluster at `[replay URL, learner URL, iceoryx2 service]` over
-/// `transport` (`grpc` or `iceoryx2`) with `[envs, batch transitions]` and `extra` flags, logging
-/// to `<dir>/<id>.log`.
-fn spawn_actor(dir: &Path, [replay_url, learner_url, shm]: [&str; 3], id: &str, transport: &str, [envs, batch]: [&str; 2], extra: &[&str]) -> Proc {
-    let mut args = vec!["actor", "--id", id, "--replay", replay_url, "--learner", learner_url, "--transport", transport, "--iceoryx2-service", shm];
-    args.extend(["--envs", envs, "--batch-transitions", batch]);
-    args.extend(extra);
-    spawn(&args, &dir.join(format!("{id}.log")))
-}
-
-/// A learner process serving at `addr`, sampling from `replay_url`, in `run_dir`, with the small
-/// budgets every test here shares (batch 32, a broadcast every 5 updates, one update thread, no
-/// evaluations, an endless reinforcement phase) and `settings` (`key=value`) on top, logging to
-/// `<dir>/learner.log`.
-fn spawn_learner(dir: &Path, addr: &str, replay_url: &str, run_dir: &str, settings: &[&str]) -> Proc {
-    let mut args = vec!["learner", "--addr", addr, "--metrics-addr", "", "--replay", replay_url, "--run-dir", run_dir];
-    for setting in
-        ["batch_size=32", "policy_broadcast_interval=5", "total_timesteps=1000000", "threads=1", "log_interval=10", "eval_interval=0"].iter().chain(settings)
-    {
-        args.extend(["--set", setting]);
-    }
-    spawn(&args, &dir.join("learner.log"))
-}
-
-fn sigterm(p: &mut Proc) -> String {
-    assert!(Command::new("kill").args(["-TERM", &p.0.id().to_string()]).status().unwrap().success());
-    let mut out = String::new();
-    std::io::Read::read_to_string(p.0.stdout.as_mut().unwrap(), &mut out).unwrap();
-    let status = p.0.wait().unwrap();
-    assert!(status.success(), "exit status {status}");
-    out
-}
-
-async fn learner_status(url: &str) -> Option<v1::LearnerStatus> {
-    let mut c = proto::clients::learner(url, None).await.ok()?;
-    c.status(v1::StatusRequest {}).await.ok().map(|r| r.into_inner())
+/// `td3fd <args>` logging to `log`.
+fn spawn(args: &[&str], log: &Path) -> Process {
+    let mut command = Command::new(TD3FD);
+    command.args(args);
+    Process::spawn(args[0], command, log)
 }
 
 /// The replay server's stats, waiting (bounded) for it to answer.
 async fn replay_stats(url: &str) -> v1::ReplayStats {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let answer = match proto::clients::replay(url, None).await {
-            Ok(mut c) => c.stats(v1::StatsRequest {}).await.map(|r| r.into_inner()).map_err(anyhow::Error::from),
-            Err(e) => Err(e),
-        };
-        match answer {
-            Ok(stats) => return stats,
-            Err(e) if Instant::now() > deadline => panic!("the replay server at {url} does not answer: {e:#}"),
-            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-        }
-    }
+    wait_for_replay_stats(url, None).await
 }
 
+/// Polls the learner at `url` until `done` holds (at most 5 minutes).
 async fn wait_for(url: &str, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let mut last = None;
-    while Instant::now() < deadline {
-        if let Some(s) = learner_status(url).await {
-            if done(&s) {
-                return s;
-            }
-            last = Some(s);
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-    panic!("timed out waiting for {what}; last status {last:?}");
+    wait_for_learner(url, None, what, Duration::from_secs(300), done).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() {
     let dir = tempfile::tempdir().unwrap();
-    let d = |name: &str| dir.path().join(name).display().to_string();
-    let status = Command::new(TD3FD).args(["record-demos", "--episodes", "2", "--out", &d("demos.safetensors")]).status().unwrap();
-    assert!(status.success());
-
-    let (replay_port, learner_port) = (free_port(), free_port());
-    let replay_url = format!("http://127.0.0.1:{replay_port}");
-    let learner_url = format!("http://127.0.0.1:{learner_port}");
-    let shm = format!("td3fd-test/{}/intake", std::process::id());
-    let replay_addr = format!("127.0.0.1:{replay_port}");
-    let _replay = spawn(
-        &[
-            "replay-server",
-            "--addr",
-            &replay_addr,
-            "--metrics-addr",
-            "",
-            "--demos",
-            &d("demos.safetensors"),
-            "--iceoryx2",
-            &shm,
-            "--min-size-to-sample",
-            "32",
-            "--snapshot-interval-s",
-            "0",
-            // The limiter would pace the actors to the learner (one update per env step): off here,
-            // so that shutdown flushes are not held back by a learner sharing two cores with four
-            // processes.
-            "--samples-per-insert",
-            "0",
-        ],
-        &dir.path().join("replay.log"),
-    );
-    let learner_addr = format!("127.0.0.1:{learner_port}");
-    let run_dir = d("run");
-    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["imitation_updates=40", "bc_decay_steps=300"]);
+    let cluster = Sandbox::new(TD3FD, dir.path(), "intake").learner_settings(&["imitation_updates=40", "bc_decay_steps=300"]).start().await;
 
     // Imitation runs with no actor; reinforcement starts with the first broadcast.
-    let s = wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
+    let s = cluster.wait_for_learner("the reinforcement phase", |s| s.phase == "reinforcement").await;
     assert!(s.update_step >= 40 && s.policy_version >= 1 && s.env_steps == 0, "{s:?}");
 
-    let actor = |id: &str, transport: &str| spawn_actor(dir.path(), [&replay_url, &learner_url, &shm], id, transport, ["2", "16"], &[]);
-    let mut actors = vec![actor("grpc-a", "grpc"), actor("grpc-b", "grpc"), actor("shm-a", "iceoryx2")];
+    let actor = |id: &str, transport| cluster.spawn_actor(id, transport, &[]);
+    let mut actors = vec![actor("grpc-a", Transport::Grpc), actor("grpc-b", Transport::Grpc), actor("shm-a", Transport::Iceoryx2)];
 
     // Every actor reports episodes, then episodes flown with a newer version than those.
-    let s = wait_for(&learner_url, "episodes from all three actors", |s| s.actors.len() == 3 && s.actors.iter().all(|a| a.episodes >= 1)).await;
+    let s = cluster.wait_for_learner("episodes from all three actors", |s| s.actors.len() == 3 && s.actors.iter().all(|a| a.episodes >= 1)).await;
     let first: std::collections::HashMap<String, u64> = s.actors.iter().map(|a| (a.actor_id.clone(), a.policy_version)).collect();
-    let s = wait_for(&learner_url, "three actors on new policy versions", |s| s.actors.iter().all(|a| a.policy_version > first[&a.actor_id])).await;
+    let s = cluster.wait_for_learner("three actors on new policy versions", |s| s.actors.iter().all(|a| a.policy_version > first[&a.actor_id])).await;
     assert!(s.env_steps > 0 && s.bc_lambda < 1.0, "{s:?}");
 
     // Every transition an actor counts as acknowledged is counted by the replay server.
     let mut acked = 0;
     let mut warnings = String::new();
     for (a, id) in actors.iter_mut().zip(["grpc-a", "grpc-b", "shm-a"]) {
-        let summary: serde_json::Value = serde_json::from_str(sigterm(a).trim()).unwrap();
-        let log = std::fs::read_to_string(dir.path().join(format!("{id}.log"))).unwrap();
+        let summary: serde_json::Value = serde_json::from_str(a.sigterm().trim()).unwrap();
+        let log = cluster.log(&format!("{id}.log"));
         assert_eq!(summary["unacked_batches"], 0, "{summary}\n{id}.log:\n{}", log.lines().rev().take(15).collect::<Vec<_>>().join("\n"));
         acked += summary["acked_transitions"].as_u64().unwrap();
         warnings.extend(log.lines().filter(|l| l.contains("WARN") || l.contains("ERROR")).map(|l| format!("{id}: {l}\n")));
     }
-    let stats = replay_stats(&replay_url).await;
+    let stats = cluster.replay_stats().await;
     assert!(acked > 0);
     assert_eq!(stats.actor_inserts_total, acked, "replay counts exactly what the actors saw acknowledged");
-    let replay_log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap();
+    let replay_log = cluster.log("replay-0.log");
     warnings.extend(replay_log.lines().filter(|l| l.contains("WARN") || l.contains("ERROR")).map(|l| format!("replay: {l}\n")));
     assert_eq!(stats.duplicates_total, 0, "a batch was resent without a failure to resend after; warnings:\n{warnings}");
     drop(actors);
 
     // SIGKILL of one actor: training goes on; the same actor restarted rejoins.
-    let mut survivor = actor("grpc-c", "grpc");
-    let mut victim = actor("grpc-d", "grpc");
-    let before = wait_for(&learner_url, "both new actors connected", |s| s.connected_actors == 2).await;
-    victim.0.kill().unwrap();
-    victim.0.wait().unwrap();
-    wait_for(&learner_url, "training to continue after the kill", |s| s.update_step > before.update_step + 20 && s.connected_actors == 1).await;
-    let restarted = actor("grpc-d", "grpc");
-    let s = wait_for(&learner_url, "the restarted actor to rejoin", |s| s.connected_actors == 2).await;
+    let mut survivor = actor("grpc-c", Transport::Grpc);
+    let mut victim = actor("grpc-d", Transport::Grpc);
+    let before = cluster.wait_for_learner("both new actors connected", |s| s.connected_actors == 2).await;
+    victim.kill_9();
+    cluster.wait_for_learner("training to continue after the kill", |s| s.update_step > before.update_step + 20 && s.connected_actors == 1).await;
+    let restarted = actor("grpc-d", Transport::Grpc);
+    let s = cluster.wait_for_learner("the restarted actor to rejoin", |s| s.connected_actors == 2).await;
     assert!(s.actors.iter().any(|a| a.actor_id == "grpc-d"));
-    sigterm(&mut survivor);
+    survivor.sigterm();
     drop(restarted);
 }
 
@@ -206,74 +102,47 @@ fn acked_digests(path: &Path) -> Vec<u64> {
 async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() {
     use rand::{Rng, SeedableRng};
     let dir = tempfile::tempdir().unwrap();
-    let d = |name: &str| dir.path().join(name).display().to_string();
-    let status = Command::new(TD3FD).args(["record-demos", "--episodes", "2", "--out", &d("demos.safetensors")]).status().unwrap();
-    assert!(status.success());
-    let (replay_port, learner_port) = (free_port(), free_port());
-    let replay_url = format!("http://127.0.0.1:{replay_port}");
-    let learner_url = format!("http://127.0.0.1:{learner_port}");
-    let shm = format!("td3fd-test/{}/kill-replay", std::process::id());
-    let replay_addr = format!("127.0.0.1:{replay_port}");
-    let (demos, snapshot) = (d("demos.safetensors"), d("replay.snap"));
-    let replay_args = [
-        "replay-server",
-        "--addr",
-        &replay_addr,
-        "--metrics-addr",
-        "",
-        "--demos",
-        &demos,
-        "--iceoryx2",
-        &shm,
-        "--min-size-to-sample",
-        "32",
-        "--snapshot",
-        &snapshot,
-        "--snapshot-interval-s",
-        "2",
-        "--samples-per-insert",
-        "0",
-        "--buffer-size",
-        "1000000",
-    ];
-    let mut replay = spawn(&replay_args, &dir.path().join("replay-0.log"));
-    let learner_addr = format!("127.0.0.1:{learner_port}");
-    let run_dir = d("run");
-    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["imitation_updates=20"]);
-    wait_for(&learner_url, "the reinforcement phase", |s| s.phase == "reinforcement").await;
+    let snapshot = dir.path().join("replay.snap").display().to_string();
+    let mut cluster = Sandbox::new(TD3FD, dir.path(), "kill-replay")
+        .replay_args(&["--snapshot", &snapshot, "--snapshot-interval-s", "2", "--buffer-size", "1000000"])
+        .learner_settings(&["imitation_updates=20"])
+        // Batches of 8 from one environment: more acks to lose.
+        .actor_args(&["--envs", "1", "--batch-transitions", "8"])
+        .start()
+        .await;
+    cluster.wait_for_learner("the reinforcement phase", |s| s.phase == "reinforcement").await;
     let ids = ["grpc-a", "grpc-b", "grpc-c", "grpc-d", "shm-a"];
-    let mut actors: Vec<Proc> = ids
+    let sandbox_dir = dir.path().to_owned();
+    let acked_log = |id: &str| sandbox_dir.join(format!("{id}.acked"));
+    let mut actors: Vec<Process> = ids
         .iter()
         .map(|id| {
-            let transport = if id.starts_with("shm") { "iceoryx2" } else { "grpc" };
-            let acked_log = d(&format!("{id}.acked"));
-            // Batches of 8 from one environment: more acks to lose.
-            spawn_actor(dir.path(), [&replay_url, &learner_url, &shm], id, transport, ["1", "8"], &["--acked-log", &acked_log])
+            let transport = if id.starts_with("shm") { Transport::Iceoryx2 } else { Transport::Grpc };
+            cluster.spawn_actor(id, transport, &["--acked-log", acked_log(id).to_str().unwrap()])
         })
         .collect();
-    wait_for(&learner_url, "env steps from every actor", |s| s.actors.len() == ids.len() && s.env_steps > 100).await;
+    cluster.wait_for_learner("env steps from every actor", |s| s.actors.len() == ids.len() && s.env_steps > 100).await;
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
     for kill in 1..=10 {
-        let before = wait_for(&learner_url, "the learner to train", |_| true).await;
+        let before = cluster.wait_for_learner("the learner to train", |_| true).await;
         // A random moment: mid-sync, mid-snapshot, mid-ack, mid-sample.
         tokio::time::sleep(Duration::from_millis(rng.gen_range(0..1500))).await;
-        replay.0.kill().unwrap(); // SIGKILL
-        replay.0.wait().unwrap();
-        replay = spawn(&replay_args, &dir.path().join(format!("replay-{kill}.log")));
-        wait_for(&learner_url, &format!("training to go on after kill {kill}"), |s| s.update_step > before.update_step + 20 && s.env_steps > before.env_steps)
+        cluster.kill_9_and_restart_replay(); // SIGKILL; its log is replay-{kill}.log
+        cluster
+            .wait_for_learner(&format!("training to go on after kill {kill}"), |s| s.update_step > before.update_step + 20 && s.env_steps > before.env_steps)
             .await;
     }
 
     for (a, id) in actors.iter_mut().zip(ids) {
-        let summary: serde_json::Value = serde_json::from_str(sigterm(a).trim()).unwrap();
+        let summary: serde_json::Value = serde_json::from_str(a.sigterm().trim()).unwrap();
         assert_eq!(summary["unacked_batches"], 0, "{id}: {summary}");
-        let logged = acked_digests(&dir.path().join(format!("{id}.acked"))).len() as u64;
+        let logged = acked_digests(&acked_log(id)).len() as u64;
         assert_eq!(summary["acked_transitions"].as_u64().unwrap(), logged, "{id}: the acked log lists every acknowledged transition");
     }
-    let stats = replay_stats(&replay_url).await;
+    let stats = cluster.replay_stats().await;
     assert_eq!(stats.durability, "wal");
-    sigterm(&mut replay); // the final snapshot holds everything stored
+    cluster.replay().sigterm(); // the final snapshot holds everything stored
 
     let (buffer, _) = replay_server::snapshot::read(Path::new(&snapshot), 10_000_000, false).unwrap();
     let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(sim::Transition::digest).collect();
@@ -281,14 +150,13 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
     let held = stored.len();
     stored.dedup();
     assert_eq!(held, stored.len(), "{} actor transitions are stored twice", held - stored.len());
-    let mut acked: Vec<u64> = ids.iter().flat_map(|id| acked_digests(&dir.path().join(format!("{id}.acked")))).collect();
+    let mut acked: Vec<u64> = ids.iter().flat_map(|id| acked_digests(&acked_log(id))).collect();
     acked.sort_unstable();
     assert!(acked.len() > 500, "only {} transitions acknowledged", acked.len());
     let missing = acked.iter().filter(|d| stored.binary_search(d).is_err()).count();
     assert_eq!(missing, 0, "{missing} of {} acknowledged transitions are not in the buffer", acked.len());
     assert_eq!(stored.len(), acked.len(), "the buffer holds only what was acknowledged");
-    let recovered: usize =
-        (1..=10).map(|k| std::fs::read_to_string(dir.path().join(format!("replay-{k}.log"))).unwrap().contains("replayed the write-ahead log") as usize).sum();
+    let recovered: usize = (1..=10).map(|k| cluster.log(&format!("replay-{k}.log")).contains("replayed the write-ahead log") as usize).sum();
     eprintln!(
         "{} transitions acknowledged to 5 actors across 10 kills, each stored once; {} batches acked as duplicates; {recovered} restarts replayed the log",
         acked.len(),
@@ -436,8 +304,8 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     }
     let after_refusal = replay_stats(&replay_url).await.actor_inserts_total;
     inserted(after_refusal + 32).await;
-    assert!(actor.0.try_wait().unwrap().is_none(), "the actor keeps flying");
-    let summary: serde_json::Value = serde_json::from_str(sigterm(&mut actor).trim()).unwrap();
+    assert!(actor.alive(), "the actor keeps flying");
+    let summary: serde_json::Value = serde_json::from_str(actor.sigterm().trim()).unwrap();
     assert_eq!(summary["policy_version"], 1, "the actor flew only version 1: {summary}");
     let reported = reports.lock().unwrap().clone();
     assert!(
@@ -487,7 +355,11 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     let learner_url = format!("http://127.0.0.1:{learner_port}");
     let learner_addr = format!("127.0.0.1:{learner_port}");
     let run_dir = d("run");
-    let _learner = spawn_learner(dir.path(), &learner_addr, &replay_url, &run_dir, &["learning_rate=1e30", "imitation_updates=40"]);
+    let mut learner_args = vec!["learner", "--addr", &learner_addr, "--metrics-addr", "", "--replay", &replay_url, "--run-dir", &run_dir];
+    for setting in SMALL_BUDGETS.iter().chain(&["learning_rate=1e30", "imitation_updates=40"]) {
+        learner_args.extend(["--set", setting]);
+    }
+    let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
     let mut stream = loop {
         if let Ok(mut c) = proto::clients::learner(&learner_url, None).await
             && let Ok(s) = c.stream_policy(v1::PolicyRequest { actor_id: "auditor".into(), have_version: 0 }).await
@@ -514,6 +386,6 @@ async fn poison_at_every_entry_point_goes_nowhere() {
         versions += 1;
     }
     assert_eq!(versions, 10, "the diverging learner goes on broadcasting (finite) policies");
-    assert!(replay.0.try_wait().unwrap().is_none(), "the replay server runs on");
-    sigterm(&mut replay);
+    assert!(replay.alive(), "the replay server runs on");
+    replay.sigterm();
 }

@@ -5,6 +5,8 @@
 //! (profile `iceoryx2`) → one actor container killed, training goes on → the replay-server
 //! container restarted, back from its snapshot, training goes on → `down --volumes`.
 //! Status is read from the host, through the published ports, with `td3fd status` and its client.
+//! The services read `deploy/td3fd.toml` (the file `td3fd train` takes too), with the test's
+//! small budgets written on top into a copy that compose mounts (`TD3FD_CONFIG_FILE`).
 //!
 //! The images take the workspace's test build of `td3fd`, `replay-server` and `td3fd-health`
 //! (`cargo test --workspace` builds all three). Needs a Docker engine and `docker compose` or
@@ -13,35 +15,17 @@
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use proto::v1;
+use tests::process::{free_port, run_bounded};
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 const TOKEN: &str = "compose-test-token";
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 fn deploy_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("deploy")
-}
-
-/// Runs `command` to completion within `limit`, killing it past that.
-fn run_bounded(mut command: Command, limit: Duration, what: &str) -> Output {
-    let mut child = command.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("{what}: {e}"));
-    let deadline = Instant::now() + limit;
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!("{what}: still running after {limit:?}\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    child.wait_with_output().unwrap()
 }
 
 /// One compose project, torn down with its volumes (and the test's images) when dropped.
@@ -122,33 +106,31 @@ fn compose_program() -> Option<Vec<String>> {
 }
 
 async fn learner_status(url: &str) -> Option<v1::LearnerStatus> {
-    let mut c = proto::clients::learner(url, Some(TOKEN)).await.ok()?;
-    c.status(v1::StatusRequest {}).await.ok().map(|r| r.into_inner())
+    tests::process::learner_status(url, Some(TOKEN)).await.ok()
 }
 
 async fn replay_stats(url: &str) -> Option<v1::ReplayStats> {
-    let mut c = proto::clients::replay(url, Some(TOKEN)).await.ok()?;
-    c.stats(v1::StatsRequest {}).await.ok().map(|r| r.into_inner())
+    tests::process::replay_stats(url, Some(TOKEN)).await.ok()
 }
 
+/// Polls `poll` until its value satisfies `done` (at most `limit`; the harness's bounded wait).
 async fn wait_for<T: std::fmt::Debug, F: std::future::Future<Output = Option<T>>>(
     limit: Duration,
     what: &str,
     mut poll: impl FnMut() -> F,
     done: impl Fn(&T) -> bool,
 ) -> T {
-    let deadline = Instant::now() + limit;
-    let mut last = None;
-    while Instant::now() < deadline {
-        if let Some(value) = poll().await {
-            if done(&value) {
-                return value;
+    let done = &done;
+    tests::process::wait_for(what, limit, || {
+        let value = poll();
+        async move {
+            match value.await {
+                Some(v) if done(&v) => Ok(v),
+                last => Err(format!("{last:?}")),
             }
-            last = Some(value);
         }
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    }
-    panic!("timed out after {limit:?} waiting for {what}; last seen {last:?}");
+    })
+    .await
 }
 
 /// Transitions per second the actors insert, measured on the replay server over `window`.
@@ -190,6 +172,30 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     assert!(out.status.success(), "deploy/build.sh failed:\n{build_log}");
     eprintln!("{build_log}");
 
+    // The deployed cluster file, with this test's small budgets on top.
+    let config_dir = tempfile::tempdir().unwrap();
+    let config_file = config_dir.path().join("td3fd.toml");
+    let mut file: toml::Table = std::fs::read_to_string(deploy_dir().join("td3fd.toml")).unwrap().parse().unwrap();
+    let mut set = |section: &str, key: &str, value: toml::Value| {
+        file.get_mut(section).and_then(toml::Value::as_table_mut).expect("deploy/td3fd.toml has the section").insert(key.into(), value);
+    };
+    // On CPU the learner sets the pace: the limiter off lets more actors insert more.
+    set("replay", "samples_per_insert", toml::Value::Float(0.0));
+    set("actor", "envs", toml::Value::Integer(2));
+    for (key, value) in [
+        ("imitation_updates", 60),
+        ("batch_size", 64),
+        ("bc_decay_steps", 100_000),
+        ("total_timesteps", 10_000_000),
+        ("policy_broadcast_interval", 10),
+        ("threads", 1),
+        ("log_interval", 20),
+        ("eval_interval", 0),
+    ] {
+        set("learner", key, toml::Value::Integer(value));
+    }
+    std::fs::write(&config_file, toml::to_string(&file).unwrap()).unwrap();
+
     let (learner_port, replay_port) = (free_port(), free_port());
     let cluster = Cluster {
         compose,
@@ -203,10 +209,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
             ("TD3FD_LEARNER_METRICS_PORT", free_port().to_string()),
             ("TD3FD_REPLAY_METRICS_PORT", free_port().to_string()),
             ("TD3FD_DEMO_EPISODES", "3".into()),
-            ("TD3FD_ENVS", "2".into()),
-            // On CPU the learner sets the pace: the limiter off lets more actors insert more.
-            ("TD3FD_SAMPLES_PER_INSERT", "0".into()),
-            ("TD3FD_LEARNER_SET", "imitation_updates=60 batch_size=64 bc_decay_steps=100000 total_timesteps=10000000 policy_broadcast_interval=10 threads=1 log_interval=20 eval_interval=0".into()),
+            ("TD3FD_CONFIG_FILE", config_file.display().to_string()),
         ],
         learner_url: format!("http://127.0.0.1:{learner_port}"),
         replay_url: format!("http://127.0.0.1:{replay_port}"),

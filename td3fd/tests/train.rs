@@ -1,6 +1,7 @@
 //! `td3fd train` and `td3fd reproduce` end to end with small budgets, as local processes on
 //! 127.0.0.1:
-//! - TD3 (no demonstrations) explores at random for `learning_starts` env steps without the
+//! - TD3 (no demonstrations), configured by the deployed cluster file (`deploy/td3fd.toml`, the
+//!   one compose and Kubernetes use) with small budgets on top, explores at random for `learning_starts` env steps without the
 //!   rate limiter holding its actors, then makes exactly one update per later env step,
 //!   evaluates its noiseless policy at every point, and the run stops every process cleanly;
 //! - `td3fd reproduce` (1 seed, tiny budgets) trains BC, TD3fD and TD3, evaluates every policy
@@ -11,12 +12,9 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use learner::checkpoint::Checkpoint;
+use tests::process::free_port;
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 fn run(args: &[&str], cwd: &Path) -> Output {
     let out = Command::new(TD3FD).args(args).current_dir(cwd).env("RUST_LOG", "info").output().unwrap();
@@ -49,8 +47,11 @@ fn td3_warms_up_then_trains_to_its_budget_and_stops_cleanly() {
         "checkpoint_interval=100",
         "seed=3",
     ];
+    let cluster_file = tests::repo_root().join("deploy/td3fd.toml");
     let mut args = vec![
         "train",
+        "--config",
+        cluster_file.to_str().unwrap(),
         "--run-dir",
         run_dir.to_str().unwrap(),
         "--eval-episodes",
@@ -101,6 +102,18 @@ fn td3_warms_up_then_trains_to_its_budget_and_stops_cleanly() {
     assert!(!session["commit"].as_str().unwrap().is_empty());
     let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
     assert!(config.contains("seed = 3"), "{config}");
+    // Every process read its section of one file: the deployed one with the run's settings, and
+    // the rate limiter's keys following the learner's schedule.
+    let cluster: toml::Table = std::fs::read_to_string(run_dir.join("td3fd.toml")).unwrap().parse().unwrap();
+    let section = |name: &str| cluster[name].as_table().unwrap().clone();
+    assert_eq!(section("learner")["algorithm"].as_str(), Some("td3"));
+    let replay = section("replay");
+    assert_eq!((replay["uncounted_inserts"].as_integer(), replay["sample_budget"].as_integer(), replay["seed"].as_integer()), (Some(200), Some(400), Some(3)));
+    assert_eq!((replay["buffer_size"].as_integer(), section("actor")["envs"].as_integer()), (Some(50_000), Some(4)), "the deployed file's values");
+    for process in ["replay-server", "learner", "actor-0"] {
+        let log = std::fs::read_to_string(run_dir.join(format!("logs/{process}.log"))).unwrap();
+        assert!(!log.contains("unknown key"), "{process}: {log}");
+    }
     assert_eq!(json(&run_dir.join("eval.json"))["policy"], "td3 (final)");
     assert!(run_dir.join("trajectories.png").exists());
     let replay_log = std::fs::read_to_string(run_dir.join("logs/replay-server.log")).unwrap();

@@ -1,7 +1,14 @@
-//! Helpers for the cross-crate tests in `tests/tests/`.
+//! The shared test harness, and the cross-crate tests in `tests/tests/`.
 //!
+//! - [`process`]: free loopback ports, child processes killed on drop, bounded waits, the
+//!   services' status over gRPC — what every process-level test in the workspace uses.
+//! - [`sandbox`]: [`Sandbox`](sandbox::Sandbox), a local cluster of `td3fd` processes
+//!   (replay server, learner, actors over either transport) for tests.
 //! - [`repo_root`] and [`venv_python`]: where the checkout and its project venv are.
 //! - [`run_python`]: runs a Python snippet with the venv's interpreter and returns its stdout.
+
+pub mod process;
+pub mod sandbox;
 
 use std::path::PathBuf;
 use std::process::Command;

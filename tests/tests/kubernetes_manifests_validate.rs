@@ -82,3 +82,22 @@ fn the_validator_rejects_a_broken_manifest() {
 fn tempfile_path(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("td3fd-{}-{name}", std::process::id()))
 }
+
+/// The ConfigMap's `td3fd.toml` is `deploy/td3fd.toml`, line for line: Kubernetes runs the cluster
+/// on the same file as compose and `td3fd train`.
+#[test]
+fn the_configmap_holds_the_deployed_cluster_file() {
+    let config_map = std::fs::read_to_string(k8s_dir().join("config.yaml")).unwrap();
+    let mut lines = config_map.lines().skip_while(|l| l.trim_end() != "  td3fd.toml: |").skip(1);
+    let mut embedded = String::new();
+    for line in lines.by_ref() {
+        if !line.is_empty() && !line.starts_with("    ") {
+            break;
+        }
+        embedded.push_str(line.strip_prefix("    ").unwrap_or(line));
+        embedded.push('\n');
+    }
+    let deployed = std::fs::read_to_string(tests::repo_root().join("deploy/td3fd.toml")).unwrap();
+    assert!(!embedded.trim().is_empty(), "config.yaml has no td3fd.toml key");
+    assert_eq!(embedded.trim_end(), deployed.trim_end(), "deploy/k8s/config.yaml's td3fd.toml differs from deploy/td3fd.toml");
+}

@@ -1,18 +1,18 @@
-//! The `learner` binary against an in-process replay server on 127.0.0.1: the imitation phase
-//! with no actor, the reinforcement phase fed by a fake actor, status over gRPC, `kill -9` and
-//! resume from the checkpoint, TensorBoard's own reader on the event files.
+//! A learner process (`td3fd learner`) against an in-process replay server on 127.0.0.1: the
+//! imitation phase with no actor, the reinforcement phase fed by a fake actor, status over gRPC,
+//! `kill -9` and resume from the checkpoint, TensorBoard's own reader on the event files.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use learner::checkpoint::Checkpoint;
 use proto::domain::InsertBatch;
 use proto::v1;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
+use tests::process::{Process, free_addr, wait_for_learner};
 
 const TOKEN: &str = "learner-test-token";
 
@@ -33,79 +33,36 @@ fn transitions(n: usize, is_demo: bool, tag: u8) -> Vec<Transition> {
         .collect()
 }
 
+/// A learner process and where it serves and logs.
 struct Learner {
-    child: Child,
+    process: Process,
     addr: std::net::SocketAddr,
-    lines: std::sync::mpsc::Receiver<String>,
-}
-
-fn free_addr() -> std::net::SocketAddr {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap()
+    log: PathBuf,
 }
 
 impl Learner {
-    fn spawn(replay: std::net::SocketAddr, run_dir: &Path, overrides: &[&str]) -> Learner {
+    /// `td3fd learner` on a free port, sampling from `replay`, in `run_dir`, with `overrides`
+    /// (`key=value`), logging to `log`.
+    fn spawn(replay: std::net::SocketAddr, run_dir: &Path, overrides: &[&str], log: PathBuf) -> Learner {
         let addr = free_addr();
-        let mut command = Command::new(env!("CARGO_BIN_EXE_learner"));
+        let mut command = Command::new(env!("CARGO_BIN_EXE_td3fd"));
         command
-            .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--replay", &format!("http://{replay}"), "--run-dir"])
+            .args(["learner", "--addr", &addr.to_string(), "--metrics-addr", "", "--replay", &format!("http://{replay}"), "--run-dir"])
             .arg(run_dir)
-            .env("TD3FD_TOKEN", TOKEN)
-            .env("RUST_LOG", "info")
-            .stderr(Stdio::piped());
+            .env("TD3FD_TOKEN", TOKEN);
         for o in overrides {
             command.args(["--set", o]);
         }
-        let mut child = command.spawn().unwrap();
-        let stderr = child.stderr.take().unwrap();
-        let (tx, lines) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    return;
-                }
-            }
-        });
-        Learner { child, addr, lines }
-    }
-
-    async fn client(&self) -> proto::clients::LearnerClient {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            if let Ok(c) = proto::clients::learner(&format!("http://{}", self.addr), Some(TOKEN)).await {
-                return c;
-            }
-            assert!(Instant::now() < deadline, "learner did not start on {}", self.addr);
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-    }
-
-    async fn status(&self) -> v1::LearnerStatus {
-        self.client().await.status(v1::StatusRequest {}).await.unwrap().into_inner()
+        Learner { process: Process::spawn("learner", command, &log), addr, log }
     }
 
     /// Polls status until `done` holds (bounded).
     async fn wait_for(&self, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
-        let deadline = Instant::now() + Duration::from_secs(240);
-        loop {
-            let s = self.status().await;
-            if done(&s) {
-                return s;
-            }
-            assert!(Instant::now() < deadline, "timed out waiting for {what}; last status {s:?}");
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        wait_for_learner(&format!("http://{}", self.addr), Some(TOKEN), what, Duration::from_secs(240), done).await
     }
 
     fn log_lines(&self) -> Vec<String> {
-        self.lines.try_iter().collect()
-    }
-}
-
-impl Drop for Learner {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        std::fs::read_to_string(&self.log).unwrap_or_default().lines().map(String::from).collect()
     }
 }
 
@@ -163,7 +120,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     ];
 
     // Imitation runs with no actor connected; the first policy comes when it ends.
-    let first = Learner::spawn(replay_addr, &run_dir, &overrides);
+    let first = Learner::spawn(replay_addr, &run_dir, &overrides, dir.path().join("learner-1.log"));
     let s = first.wait_for("the imitation phase", |s| s.phase == "imitation" && s.update_step >= 5).await;
     assert_eq!((s.algorithm.as_str(), s.bc_lambda, s.connected_actors), ("td3fd", 1.0, 0));
     assert_eq!(s.policy_version, 0, "no policy is broadcast during imitation");
@@ -189,8 +146,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
 
     // kill -9: what is on disk is the last checkpoint.
     let mut first = first;
-    first.child.kill().unwrap();
-    first.child.wait().unwrap();
+    first.process.kill_9();
     let meta = Checkpoint::read(&checkpoint_path(&run_dir)).unwrap().meta;
     assert_eq!(meta.phase, "reinforcement");
     assert!(meta.update_step >= 220 && meta.update_step.is_multiple_of(20), "{meta:?}");
@@ -199,7 +155,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
     assert!((meta.bc_lambda - expected_lambda).abs() < 1e-9, "λ of the last update before the checkpoint: {meta:?}");
 
     // The restarted learner continues at that step, phase and λ.
-    let second = Learner::spawn(replay_addr, &run_dir, &overrides);
+    let second = Learner::spawn(replay_addr, &run_dir, &overrides, dir.path().join("learner-2.log"));
     let s = second.wait_for("the resumed learner", |s| s.phase != "starting").await;
     assert!(s.update_step >= meta.update_step, "resumed at {} < checkpoint {}", s.update_step, meta.update_step);
     let resumed = second.log_lines().into_iter().find(|l| l.contains("resumed from checkpoint")).expect("a resume line in the log");
@@ -215,9 +171,7 @@ async fn imitation_then_reinforcement_then_kill_9_and_resume() {
 
     // SIGTERM writes a final checkpoint at the step it stopped.
     let mut second = second;
-    let pid = second.child.id().to_string();
-    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
-    let status = second.child.wait().unwrap();
+    let status = second.process.sigterm_status();
     assert!(status.success(), "learner exit status {status}");
     let last = Checkpoint::read(&checkpoint_path(&run_dir)).unwrap().meta;
     assert!(last.update_step >= s.update_step, "{last:?}");

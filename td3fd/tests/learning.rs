@@ -9,9 +9,9 @@
 //! success (random: 0 %). The thresholds leave a wide margin: ≥ 25 % and ≥ 20 points above random.
 
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use proto::v1;
+use tests::process::{Process, free_port, wait_for_learner};
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 
@@ -26,61 +26,40 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
     let d = |name: &str| dir.path().join(name).display().to_string();
     assert!(Command::new(TD3FD).args(["record-demos", "--episodes", "10", "--out", &d("demos.safetensors")]).status().unwrap().success());
 
-    let port = |_: ()| std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let (replay_port, learner_port) = (port(()), port(()));
-    let log = |name: &str| std::fs::File::create(dir.path().join(name)).unwrap();
-    let mut replay = Command::new(TD3FD)
-        .args([
-            "replay-server",
-            "--addr",
-            &format!("127.0.0.1:{replay_port}"),
-            "--metrics-addr",
-            "",
-            "--demos",
-            &d("demos.safetensors"),
-            "--snapshot-interval-s",
-            "0",
-        ])
-        .stderr(log("replay.log"))
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut learner = Command::new(TD3FD)
-        .args([
+    let (replay_port, learner_port) = (free_port(), free_port());
+    let spawn = |args: &[&str], log: &str| {
+        let mut command = Command::new(TD3FD);
+        command.args(args);
+        Process::spawn(args[0], command, &dir.path().join(log))
+    };
+    let (replay_addr, learner_addr) = (format!("127.0.0.1:{replay_port}"), format!("127.0.0.1:{learner_port}"));
+    let (replay_url, demos, run_dir) = (format!("http://{replay_addr}"), d("demos.safetensors"), d("run"));
+    let mut replay = spawn(&["replay-server", "--addr", &replay_addr, "--metrics-addr", "", "--demos", &demos, "--snapshot-interval-s", "0"], "replay.log");
+    let mut learner = spawn(
+        &[
             "learner",
             "--addr",
-            &format!("127.0.0.1:{learner_port}"),
+            &learner_addr,
             "--metrics-addr",
             "",
             "--replay",
-            &format!("http://127.0.0.1:{replay_port}"),
+            &replay_url,
             "--run-dir",
-            &d("run"),
-        ])
-        .args(["--set", "imitation_updates=1500", "--set", "total_timesteps=0", "--set", "threads=2", "--set", "eval_interval=0"])
-        .stderr(log("learner.log"))
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-
-    let url = format!("http://127.0.0.1:{learner_port}");
-    let deadline = Instant::now() + Duration::from_secs(600);
-    loop {
-        let status = async {
-            let mut c = proto::clients::learner(&url, None).await.ok()?;
-            c.status(v1::StatusRequest {}).await.ok().map(|r| r.into_inner())
-        }
-        .await;
-        if status.as_ref().is_some_and(|s| s.phase == "finished") {
-            break;
-        }
-        assert!(Instant::now() < deadline, "imitation did not finish in time: {status:?}");
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    }
-    for p in [&mut learner, &mut replay] {
-        Command::new("kill").args(["-TERM", &p.id().to_string()]).status().unwrap();
-        assert!(p.wait().unwrap().success());
-    }
+            &run_dir,
+            "--set",
+            "imitation_updates=1500",
+            "--set",
+            "total_timesteps=0",
+            "--set",
+            "threads=2",
+            "--set",
+            "eval_interval=0",
+        ],
+        "learner.log",
+    );
+    wait_for_learner(&format!("http://{learner_addr}"), None, "imitation to finish", Duration::from_secs(600), |s| s.phase == "finished").await;
+    learner.sigterm();
+    replay.sigterm();
 
     let eval = |extra: &[&str], out: &str| {
         let status =

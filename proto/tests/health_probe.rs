@@ -7,8 +7,15 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 const PROBE: &str = env!("CARGO_BIN_EXE_td3fd-health");
 
+/// Runs the probe to completion (at most 30 s): its exit code and output.
 async fn probe(args: Vec<String>) -> (i32, String) {
-    let out = tokio::task::spawn_blocking(move || Command::new(PROBE).args(args).output().unwrap()).await.unwrap();
+    let out = tokio::task::spawn_blocking(move || {
+        let mut command = Command::new(PROBE);
+        command.args(args);
+        tests::process::run_bounded(command, std::time::Duration::from_secs(30), "td3fd-health")
+    })
+    .await
+    .unwrap();
     (out.status.code().unwrap(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
 }
 
@@ -29,7 +36,7 @@ async fn probe_exit_status_follows_the_health_service() {
         assert!(out.contains(shown), "{service}: {out}");
     }
 
-    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let closed = tests::process::free_addr();
     let (code, out) = probe(vec![format!("http://{closed}"), "--timeout-s".into(), "2".into()]).await;
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("cannot connect") || out.contains("no answer"), "{out}");

@@ -242,7 +242,7 @@ fn run_configuration(args: &Train) -> Result<(ClusterConfig, TrainConfig)> {
         if let Some(given) = replay.get(key)
             && number(given) != number(&value)
         {
-            warn!(key, file = %given, run = %value, "[replay] {key} follows the learner's schedule under td3fd train; the file's value is replaced");
+            warn!(key, file = %given, run = %value, "under td3fd train [replay] {key} follows [learner] (the schedule and the run's seed); the file's value is replaced");
         }
         cluster.set("replay", key, value);
     }

@@ -79,12 +79,14 @@ pub struct ShmAck {
     pub server_generation: u32,
 }
 
-/// A transition whose frames are [`ShmFrame`]s: written in place into the actor's arena, and
-/// shared between consecutive steps (s of one step is s' of the step before: the same frame).
+/// A transition as the iceoryx2 intake carries it, its frames of type `F`. The actor's are
+/// [`ShmFrame`]s (the default): written in place into its arena and shared between consecutive
+/// steps (s of one step is s' of the step before: the same frame). [`decode`] gives them with
+/// frames as its caller makes them (for a chained record, s is a clone of the previous s').
 #[derive(Debug, Clone)]
-pub struct ShmTransition {
+pub struct ShmTransition<F = ShmFrame> {
     /// s's depth frame.
-    pub depth: ShmFrame,
+    pub depth: F,
     /// s's state vector.
     pub state: [f32; STATE_DIM],
     /// The action taken.
@@ -92,7 +94,7 @@ pub struct ShmTransition {
     /// The reward received.
     pub reward: f32,
     /// s′'s depth frame.
-    pub next_depth: ShmFrame,
+    pub next_depth: F,
     /// s′'s state vector.
     pub next_state: [f32; STATE_DIM],
     /// The episode ended in a terminal state.
@@ -226,29 +228,6 @@ pub enum FrameSource<'a> {
     Slot(&'a Arc<ServerArena>, u32),
 }
 
-/// One transition of a decoded batch, its frames as the decoder's caller made them.
-#[derive(Debug, Clone)]
-pub struct DecodedTransition<F> {
-    /// s's depth frame (for a chained record, a clone of the previous record's s').
-    pub depth: F,
-    /// s's state vector.
-    pub state: [f32; STATE_DIM],
-    /// The action taken.
-    pub action: Action,
-    /// The reward received.
-    pub reward: f32,
-    /// s′'s depth frame.
-    pub next_depth: F,
-    /// s′'s state vector.
-    pub next_state: [f32; STATE_DIM],
-    /// The episode ended in a terminal state.
-    pub terminated: bool,
-    /// The episode was cut (time limit).
-    pub truncated: bool,
-    /// A demonstration.
-    pub is_demo: bool,
-}
-
 /// One batch read out of shared memory and validated.
 #[derive(Debug)]
 pub struct DecodedBatch<F> {
@@ -259,7 +238,7 @@ pub struct DecodedBatch<F> {
     /// Policy version the batch was collected with.
     pub policy_version: u64,
     /// The transitions, in order.
-    pub transitions: Vec<DecodedTransition<F>>,
+    pub transitions: Vec<ShmTransition<F>>,
 }
 
 /// Reads and validates a batch in the layout above. Each frame is handed to `frame` where it is
@@ -294,7 +273,7 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
     let arena_name = std::str::from_utf8(take(at, arena_len)?).map_err(|_| InvalidField::new("arena", "not UTF-8"))?;
     at += padded(arena_len);
     let mut arena = None;
-    let mut records: Vec<DecodedTransition<F>> = Vec::with_capacity(count);
+    let mut records: Vec<ShmTransition<F>> = Vec::with_capacity(count);
     for i in 0..count {
         let field = |e: InvalidField| e.within(&format!("transitions[{i}]"));
         let meta = take(at, META).map_err(field)?;
@@ -343,7 +322,7 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
         } else {
             read_frame(flags & DEPTH_IN_SLOT != 0, "depth")?
         };
-        records.push(DecodedTransition { depth, state, action, reward, next_depth, next_state, terminated, truncated, is_demo });
+        records.push(ShmTransition { depth, state, action, reward, next_depth, next_state, terminated, truncated, is_demo });
     }
     if at != bytes.len() {
         return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));

@@ -9,9 +9,9 @@
 //!
 //! Run directory: `run.json` (command, commit, seed, host, wall-clock of each session),
 //! `td3fd.toml` (the cluster file every process of the run read: `--config` with the run's
-//! settings applied), `config.toml` (the learner's resolved `[learner]`), `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the
-//! final policy), `policies/` (each policy evaluated during training, `best.safetensors`,
-//! `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
+//! settings applied), `config.toml` (the learner's resolved `[learner]`, written by the learner),
+//! `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the final policy),
+//! `policies/` (each policy evaluated during training, `best.safetensors`, `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
 //! of the final and the best policy: `eval.md`, `eval.json`, `eval-best.json`,
 //! `trajectories.png`, `trajectories-best.png`; and `profile.json`, the CPU time of every thread
 //! of every process of the session ([`crate::profile`]), beside the learner's `trainer-time.json`.
@@ -274,7 +274,6 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()))));
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-    std::fs::write(run_dir.join("config.toml"), config.to_toml())?;
     let config_path = run_dir.join("td3fd.toml");
     std::fs::write(&config_path, cluster.to_toml())?;
     let config_arg = config_path.display().to_string();

@@ -8,13 +8,14 @@
 //! (final checkpoint), then the replay server (final snapshot).
 //!
 //! Run directory: `run.json` (command, commit, seed, host, wall-clock of each session),
-//! `td3fd.toml` (the cluster file every process of the run read: `--config` with the run's
-//! settings applied), `config.toml` (the learner's resolved `[learner]`, written by the learner),
+//! `td3fd.toml` (the cluster file every process of the run read: `--config` with the run's settings
+//! applied), `config.toml` (the learner's resolved `[learner]`, written by the learner),
 //! `checkpoints/`, `tensorboard/` (+ `scalars.csv`), `policy.safetensors` (the final policy),
-//! `policies/` (each policy evaluated during training, `best.safetensors`, `evaluations.jsonl`), `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation
-//! of the final and the best policy: `eval.md`, `eval.json`, `eval-best.json`,
-//! `trajectories.png`, `trajectories-best.png`; and `profile.json`, the CPU time of every thread
-//! of every process of the session ([`crate::profile`]), beside the learner's `trainer-time.json`.
+//! `policies/` (each policy evaluated during training, `best.safetensors`, `evaluations.jsonl`),
+//! `replay/snapshot.bin`, `logs/<process>.log`, and the final evaluation of the final and the best
+//! policy: `eval.md`, `eval.json`, `eval-best.json`, `trajectories.png`, `trajectories-best.png`;
+//! and `profile.json`, the CPU time of every thread of every process of the session
+//! ([`crate::profile`]), beside the learner's `trainer-time.json`.
 //!
 //! At the end the actors are stopped first (the replay server no longer holds their last
 //! flush: the rate limiter counts only inserts the learner takes batches for), the learner

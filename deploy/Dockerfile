@@ -16,7 +16,7 @@ FROM ${BASE_IMAGE} AS runtime
 # that user so that a fresh volume takes the ownership.
 RUN groupadd --gid 10001 td3fd \
  && useradd --uid 10001 --gid 10001 --home-dir /data --no-create-home --shell /usr/sbin/nologin td3fd \
- && mkdir -p /data/demos /data/replay /data/learner/checkpoints /data/learner/tensorboard /data/learner/policies /tmp/iceoryx2 \
+ && mkdir -p /data/demos /data/replay /data/tls /data/learner/checkpoints /data/learner/tensorboard /data/learner/policies /tmp/iceoryx2 \
  && chown -R td3fd:td3fd /data /tmp/iceoryx2
 WORKDIR /data
 

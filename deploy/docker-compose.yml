@@ -3,7 +3,9 @@
 #   deploy/build.sh                      # images (no registry needed) and .env with the token
 #   cd deploy && docker compose up -d    # or docker-compose up -d; two actors
 #   docker compose up -d --scale actor=4
-#   set -a && . ./.env && set +a && td3fd status      # from the host, on 127.0.0.1:50052
+#   docker cp "$(docker compose ps -q certs)":/data/tls ./tls   # the CA and a certificate, for the host
+#   set -a && . ./.env && set +a && TD3FD_TLS_CA=tls/ca.crt TD3FD_TLS_CLIENT_CERT=tls/tls.crt \
+#     TD3FD_TLS_CLIENT_KEY=tls/tls.key td3fd status --learner https://127.0.0.1:50052 --replay https://127.0.0.1:50051
 #   docker compose --profile iceoryx2 up -d --scale actor-shm=2   # actors on shared memory
 #   docker compose down --volumes        # stop and forget demonstrations, replay, checkpoints
 #
@@ -13,10 +15,29 @@
 # (required; build.sh writes one), TD3FD_IMAGE_TAG, TD3FD_WORLD and TD3FD_DEMO_EPISODES (the
 # demonstrations; keep the world equal to the file's [actor] world), TD3FD_LEARNER_SET (learner
 # keys over the file's), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT (host ports, on 127.0.0.1 only).
+#
+# Security: every gRPC and metrics listener speaks mTLS and requires the token. The one-shot
+# `certs` service makes a local CA and one certificate for all services (`td3fd certs`: valid for
+# replay-server, learner, localhost, 127.0.0.1) into the tls volume on first start; reflection and
+# /metrics need the token and a client certificate too (TD3FD_OPEN_METRICS=true opens /metrics to
+# a Prometheus without them). To use your own CA, replace the volume's ca.crt, tls.crt, tls.key.
 
 x-token: &token
   TD3FD_TOKEN: ${TD3FD_TOKEN:?TD3FD_TOKEN is not set; deploy/build.sh writes one into deploy/.env}
   TD3FD_CONFIG: /etc/td3fd/td3fd.toml
+  TD3FD_TLS_CERT: /data/tls/tls.crt
+  TD3FD_TLS_KEY: /data/tls/tls.key
+  TD3FD_TLS_CLIENT_CA: /data/tls/ca.crt
+  TD3FD_TLS_CA: /data/tls/ca.crt
+  TD3FD_TLS_CLIENT_CERT: /data/tls/tls.crt
+  TD3FD_TLS_CLIENT_KEY: /data/tls/tls.key
+  TD3FD_OPEN_METRICS: ${TD3FD_OPEN_METRICS:-false}
+
+x-tls: &tls
+  type: volume
+  source: tls
+  target: /data/tls
+  read_only: true
 
 x-config: &config
   type: bind
@@ -35,6 +56,14 @@ x-actor: &actor
   stop_grace_period: 45s
 
 services:
+  # One-shot: a local CA and the services' certificate in the tls volume, unless they are there.
+  certs:
+    image: td3fd:${TD3FD_IMAGE_TAG:-latest}
+    command: ["certs", "--if-missing", "--out=/data/tls"]
+    volumes:
+      - tls:/data/tls
+    restart: "no"
+
   # One-shot: records the expert's demonstrations into the demos volume unless they are there.
   demos:
     image: td3fd:${TD3FD_IMAGE_TAG:-latest}
@@ -58,6 +87,7 @@ services:
       <<: *token
     volumes:
       - *config
+      - *tls
       - demos:/data/demos:ro
       - replay:/data/replay
       # iceoryx2 intake for actor-shm containers: both folders shared, same UID on both sides.
@@ -67,10 +97,12 @@ services:
       - 127.0.0.1:${TD3FD_REPLAY_PORT:-50051}:50051
       - 127.0.0.1:${TD3FD_REPLAY_METRICS_PORT:-9151}:9151
     depends_on:
+      certs:
+        condition: service_completed_successfully
       demos:
         condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "td3fd-health", "http://127.0.0.1:50051", "--service", "td3fd.v1.ReplayService"]
+      test: ["CMD", "td3fd-health", "https://127.0.0.1:50051", "--service", "td3fd.v1.ReplayService"]
       interval: 5s
       timeout: 5s
       retries: 6
@@ -83,7 +115,7 @@ services:
     image: td3fd:${TD3FD_IMAGE_TAG:-latest}
     command:
       - learner
-      - --replay=http://replay-server:50051
+      - --replay=https://replay-server:50051
       - --run-dir=/data/learner
     environment:
       <<: *token
@@ -91,6 +123,7 @@ services:
       TD3FD_LEARNER_SET: ${TD3FD_LEARNER_SET:-}
     volumes:
       - *config
+      - *tls
       - checkpoints:/data/learner/checkpoints
       - tensorboard:/data/learner/tensorboard
       - policies:/data/learner/policies
@@ -101,7 +134,7 @@ services:
       replay-server:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "td3fd-health", "http://127.0.0.1:50052", "--service", "td3fd.v1.LearnerService"]
+      test: ["CMD", "td3fd-health", "https://127.0.0.1:50052", "--service", "td3fd.v1.LearnerService"]
       interval: 5s
       timeout: 5s
       retries: 6
@@ -117,10 +150,11 @@ services:
     scale: 2
     environment:
       <<: *token
-      TD3FD_REPLAY_URL: http://replay-server:50051
-      TD3FD_LEARNER_URL: http://learner:50052
+      TD3FD_REPLAY_URL: https://replay-server:50051
+      TD3FD_LEARNER_URL: https://learner:50052
     volumes:
       - *config
+      - *tls
 
   # Actors on the replay server's host that insert over iceoryx2 shared memory (profile iceoryx2).
   actor-shm:
@@ -129,13 +163,15 @@ services:
     environment:
       <<: *token
       TD3FD_TRANSPORT: iceoryx2
-      TD3FD_LEARNER_URL: http://learner:50052
+      TD3FD_LEARNER_URL: https://learner:50052
     volumes:
       - *config
+      - *tls
       - iceoryx2-shm:/dev/shm
       - iceoryx2-tmp:/tmp/iceoryx2
 
 volumes:
+  tls:
   demos:
   replay:
   checkpoints:

@@ -92,7 +92,7 @@ pub fn main(args: Args) -> Result<()> {
         actor_id,
         transport,
         learner_url: args.learner,
-        token: proto::auth::token_from_env(),
+        credentials: proto::security::Credentials::from_env()?,
         envs: args.envs,
         seed,
         action_noise_sigma: args.action_noise_sigma,

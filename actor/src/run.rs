@@ -42,8 +42,8 @@ pub struct ActorOptions {
     pub transport: Transport,
     /// Learner URL (policy stream, episode reports).
     pub learner_url: String,
-    /// Bearer token for both services.
-    pub token: Option<String>,
+    /// Token and TLS settings for both services.
+    pub credentials: proto::security::Credentials,
     /// Environments stepped together.
     pub envs: usize,
     /// Seed of this actor's episodes and noise.
@@ -102,7 +102,7 @@ struct Slot {
 /// Runs the actor until `stop` turns true (or `max_env_steps`).
 pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
     let mut writer = match &options.transport {
-        Transport::Grpc(url) => Writer::Grpc(replay_client::ReplayWriter::new(url, options.token.clone(), &options.actor_id)?),
+        Transport::Grpc(url) => Writer::Grpc(replay_client::ReplayWriter::new(url, options.credentials.clone(), &options.actor_id)?),
         Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_client::ShmWriter::new(name, &options.actor_id)?),
     };
     if let Some(path) = &options.acked_log {
@@ -203,7 +203,7 @@ async fn policy_loop(options: ActorOptions, policy: Arc<Mutex<Option<LoadedPolic
             return;
         }
         let opened = async {
-            let mut client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await?;
+            let mut client = proto::clients::learner(&options.learner_url, &options.credentials).await?;
             anyhow::Ok(client.stream_policy(v1::PolicyRequest { actor_id: options.actor_id.clone(), have_version: have }).await?.into_inner())
         };
         let mut stream = match opened.await {
@@ -248,7 +248,7 @@ async fn report_loop(options: ActorOptions, reports: Arc<Mutex<Vec<EpisodeReport
         let batch: Vec<EpisodeReport> = std::mem::take(&mut *reports.lock().expect("reports lock"));
         if !batch.is_empty() {
             if client.is_none() {
-                client = proto::clients::learner(&options.learner_url, options.token.as_deref()).await.ok();
+                client = proto::clients::learner(&options.learner_url, &options.credentials).await.ok();
             }
             let request = v1::ReportEpisodesRequest { episodes: batch.iter().map(v1::EpisodeReport::from).collect() };
             let sent = match client.as_mut() {

@@ -21,15 +21,20 @@ spec:
           args: ["actor"]
           env:
             - name: TD3FD_REPLAY_URL
-              value: http://replay-server:50051
+              value: https://replay-server:50051
             - name: TD3FD_LEARNER_URL
-              value: http://learner:50052
+              value: https://learner:50052
             - name: TD3FD_CONFIG
               value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
+            # mTLS between all pods (the td3fd-tls Secret: kustomization.yaml).
+            - {name: TD3FD_TLS_CA, value: /etc/td3fd-tls/ca.crt}
+            - {name: TD3FD_TLS_CLIENT_CERT, value: /etc/td3fd-tls/tls.crt}
+            - {name: TD3FD_TLS_CLIENT_KEY, value: /etc/td3fd-tls/tls.key}
           volumeMounts:
             - {name: config, mountPath: /etc/td3fd, readOnly: true}
+            - {name: tls, mountPath: /etc/td3fd-tls, readOnly: true}
           resources:
             requests: {cpu: "1", memory: 512Mi}
             limits: {memory: 1Gi}
@@ -38,3 +43,5 @@ spec:
           configMap:
             name: td3fd-config
             items: [{key: td3fd.toml, path: td3fd.toml}]
+        - name: tls
+          secret: {secretName: td3fd-tls, defaultMode: 0400}

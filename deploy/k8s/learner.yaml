@@ -41,26 +41,35 @@ spec:
       containers:
         - name: learner
           image: td3fd
-          args: ["learner", "--replay=http://replay-server:50051", "--run-dir=/data/learner", "--config=/etc/td3fd/td3fd.toml"]
+          args: ["learner", "--replay=https://replay-server:50051", "--run-dir=/data/learner", "--config=/etc/td3fd/td3fd.toml"]
           env:
             - name: TD3FD_LEARNER_SET
               valueFrom: {configMapKeyRef: {name: td3fd-config, key: TD3FD_LEARNER_SET}}
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
+            # mTLS between all pods (the td3fd-tls Secret: kustomization.yaml).
+            - {name: TD3FD_TLS_CERT, value: /etc/td3fd-tls/tls.crt}
+            - {name: TD3FD_TLS_KEY, value: /etc/td3fd-tls/tls.key}
+            - {name: TD3FD_TLS_CLIENT_CA, value: /etc/td3fd-tls/ca.crt}
+            - {name: TD3FD_TLS_CA, value: /etc/td3fd-tls/ca.crt}
+            - {name: TD3FD_TLS_CLIENT_CERT, value: /etc/td3fd-tls/tls.crt}
+            - {name: TD3FD_TLS_CLIENT_KEY, value: /etc/td3fd-tls/tls.key}
           ports:
             - {name: grpc, containerPort: 50052}
             - {name: metrics, containerPort: 9152}
+          # Exec probes: the kubelet's gRPC probe speaks no TLS.
           readinessProbe:
-            grpc: {port: 50052, service: td3fd.v1.LearnerService}
+            exec: {command: ["td3fd-health", "https://127.0.0.1:50052", "--service", "td3fd.v1.LearnerService"]}
             periodSeconds: 5
           livenessProbe:
-            grpc: {port: 50052, service: td3fd.v1.LearnerService}
+            exec: {command: ["td3fd-health", "https://127.0.0.1:50052", "--service", "td3fd.v1.LearnerService"]}
             initialDelaySeconds: 60
             periodSeconds: 10
             failureThreshold: 6
           volumeMounts:
             - {name: data, mountPath: /data/learner}
             - {name: config, mountPath: /etc/td3fd, readOnly: true}
+            - {name: tls, mountPath: /etc/td3fd-tls, readOnly: true}
           resources:
             # an update runs on `threads` (td3fd.toml [learner]; 0: one per core) CPU threads; for CUDA set
             # device = "cuda" there and add a GPU limit (nvidia.com/gpu: 1) here.
@@ -71,6 +80,8 @@ spec:
           configMap:
             name: td3fd-config
             items: [{key: td3fd.toml, path: td3fd.toml}]
+        - name: tls
+          secret: {secretName: td3fd-tls, defaultMode: 0400}
   volumeClaimTemplates:
     - metadata:
         name: data

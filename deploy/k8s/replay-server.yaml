@@ -59,14 +59,22 @@ spec:
               value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
+            # mTLS between all pods (the td3fd-tls Secret: kustomization.yaml).
+            - {name: TD3FD_TLS_CERT, value: /etc/td3fd-tls/tls.crt}
+            - {name: TD3FD_TLS_KEY, value: /etc/td3fd-tls/tls.key}
+            - {name: TD3FD_TLS_CLIENT_CA, value: /etc/td3fd-tls/ca.crt}
+            - {name: TD3FD_TLS_CA, value: /etc/td3fd-tls/ca.crt}
+            - {name: TD3FD_TLS_CLIENT_CERT, value: /etc/td3fd-tls/tls.crt}
+            - {name: TD3FD_TLS_CLIENT_KEY, value: /etc/td3fd-tls/tls.key}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9151}
+          # Exec probes: the kubelet's gRPC probe speaks no TLS.
           readinessProbe:
-            grpc: {port: 50051, service: td3fd.v1.ReplayService}
+            exec: {command: ["td3fd-health", "https://127.0.0.1:50051", "--service", "td3fd.v1.ReplayService"]}
             periodSeconds: 5
           livenessProbe:
-            grpc: {port: 50051, service: td3fd.v1.ReplayService}
+            exec: {command: ["td3fd-health", "https://127.0.0.1:50051", "--service", "td3fd.v1.ReplayService"]}
             # Restoring a large snapshot takes a while.
             initialDelaySeconds: 120
             periodSeconds: 10
@@ -75,6 +83,7 @@ spec:
           volumeMounts:
             - {name: data, mountPath: /data/store}
             - {name: config, mountPath: /etc/td3fd, readOnly: true}
+            - {name: tls, mountPath: /etc/td3fd-tls, readOnly: true}
           resources:
             # 50 000 transitions of one 100 x 80 frame each, and the snapshot being written.
             requests: {cpu: "1", memory: 2Gi}
@@ -84,6 +93,8 @@ spec:
           configMap:
             name: td3fd-config
             items: [{key: td3fd.toml, path: td3fd.toml}]
+        - name: tls
+          secret: {secretName: td3fd-tls, defaultMode: 0400}
   volumeClaimTemplates:
     - metadata:
         name: data

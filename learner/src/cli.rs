@@ -30,6 +30,9 @@ pub struct Args {
     /// From the environment: `TD3FD_LEARNER_SET="imitation_updates=500 batch_size=64"`.
     #[arg(long = "set", value_name = "KEY=VALUE", env = "TD3FD_LEARNER_SET", value_delimiter = ' ')]
     pub overrides: Vec<String>,
+    #[command(flatten)]
+    /// Reflection and metrics without authentication.
+    pub open: proto::security::OpenArgs,
 }
 
 /// Runs the learner until SIGTERM or Ctrl-C (logging is the caller's).
@@ -49,6 +52,12 @@ async fn serve_args(args: Args) -> Result<()> {
     } else {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    let options = LearnerOptions { config, replay_url: args.replay, token: proto::auth::token_from_env(), run_dir: args.run_dir };
+    let options = LearnerOptions {
+        config,
+        replay_url: args.replay,
+        security: proto::security::ServerSecurity::from_env(&args.open)?,
+        credentials: proto::security::Credentials::from_env()?,
+        run_dir: args.run_dir,
+    };
     crate::train::run(listener, metrics, options, service_runtime::shutdown_signal()).await
 }

@@ -76,8 +76,10 @@ pub struct LearnerOptions {
     pub config: TrainConfig,
     /// Replay server URL (`http://127.0.0.1:50051`).
     pub replay_url: String,
-    /// Bearer token for the replay server and for this service's callers.
-    pub token: Option<String>,
+    /// What this service requires of its callers (token, TLS).
+    pub security: proto::security::ServerSecurity,
+    /// What it presents to the replay server.
+    pub credentials: proto::security::Credentials,
     /// Run directory (checkpoints, TensorBoard logs, config, policy).
     pub run_dir: PathBuf,
 }
@@ -150,7 +152,8 @@ pub async fn run(
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let s = shared.clone();
         let mut c = closing.clone();
-        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || s.metrics()), async move {
+        let access = service_runtime::MetricsAccess { tls: options.security.metrics_tls()?, token: options.security.metrics_token() };
+        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || s.metrics()), access, async move {
             let _ = c.wait_for(|v| *v).await;
         }));
     }
@@ -159,18 +162,18 @@ pub async fn run(
         .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
     let mut server_closing = closing.clone();
     let server = tokio::spawn(
-        proto::serve::server_builder()
+        proto::serve::server_builder(&options.security)?
             .add_service(health)
-            .add_service(proto::serve::reflection_service())
-            .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.token.clone())))
+            .add_service(proto::serve::reflection_service(&options.security))
+            .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.security.token.clone())))
             .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
                 let _ = server_closing.wait_for(|v| *v).await;
             }),
     );
-    info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), "learner listening");
+    info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), security = %options.security.describe(), "learner listening");
 
-    tokio::spawn(sample_loop(options.replay_url.clone(), options.token.clone(), options.config.batch_size, mode_rx, batch_tx));
-    tokio::spawn(stats_loop(options.replay_url.clone(), options.token.clone(), view, closing.clone()));
+    tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), options.config.batch_size, mode_rx, batch_tx));
+    tokio::spawn(stats_loop(options.replay_url.clone(), options.credentials.clone(), view, closing.clone()));
 
     let handle = tokio::runtime::Handle::current();
     let stop_trainer = stop.clone();
@@ -235,7 +238,13 @@ impl TrainerTime {
 }
 
 /// Keeps one sample stream open in the mode the trainer asks for.
-async fn sample_loop(url: String, token: Option<String>, batch_size: usize, mut mode: watch::Receiver<Option<bool>>, out: mpsc::Sender<Sampled>) {
+async fn sample_loop(
+    url: String,
+    credentials: proto::security::Credentials,
+    batch_size: usize,
+    mut mode: watch::Receiver<Option<bool>>,
+    out: mpsc::Sender<Sampled>,
+) {
     let mut backoff = Duration::from_millis(100);
     loop {
         let Some(imitation) = *mode.borrow_and_update() else {
@@ -245,7 +254,7 @@ async fn sample_loop(url: String, token: Option<String>, batch_size: usize, mut 
             continue;
         };
         let opened = async {
-            let mut client = proto::clients::replay(&url, token.as_deref()).await?;
+            let mut client = proto::clients::replay(&url, &credentials).await?;
             let spec = SampleStreamSpec { batch_size, prefetch: 4, max_batches: None, imitation };
             anyhow::Ok(client.sample_stream(v1::SampleStreamRequest::from(spec)).await?.into_inner())
         };
@@ -276,7 +285,7 @@ async fn sample_loop(url: String, token: Option<String>, batch_size: usize, mut 
 }
 
 /// Polls the replay server's stats twice a second.
-async fn stats_loop(url: String, token: Option<String>, view: Arc<ReplayView>, mut closing: watch::Receiver<bool>) {
+async fn stats_loop(url: String, credentials: proto::security::Credentials, view: Arc<ReplayView>, mut closing: watch::Receiver<bool>) {
     let mut client = None;
     let mut tick = tokio::time::interval(Duration::from_millis(500));
     loop {
@@ -285,7 +294,7 @@ async fn stats_loop(url: String, token: Option<String>, view: Arc<ReplayView>, m
             _ = closing.wait_for(|v| *v) => return,
         }
         if client.is_none() {
-            client = proto::clients::replay(&url, token.as_deref()).await.ok();
+            client = proto::clients::replay(&url, &credentials).await.ok();
         }
         let Some(c) = client.as_mut() else { continue };
         match c.stats(v1::StatsRequest {}).await {

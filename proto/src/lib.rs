@@ -7,6 +7,8 @@
 //! - [`domain`]: domain types that exist only because of a service boundary (an insert batch,
 //!   policy weights, an episode report, a sample request).
 //! - [`auth`]: bearer-token interceptors, server side and client side.
+//! - [`security`]: TLS (and mTLS) and the token as each process reads them from the
+//!   environment: [`security::ServerSecurity`] for listeners, [`security::Credentials`] for clients.
 //! - [`clients`]: connected replay and learner clients (transport settings, limits, token).
 //! - [`serve`]: what every service serves beside its own API (health, reflection), message
 //!   size limits and transport settings, and the single mapping from a rejected field to
@@ -19,6 +21,7 @@ pub mod auth;
 pub mod clients;
 pub mod convert;
 pub mod domain;
+pub mod security;
 pub mod serve;
 
 /// Generated `td3fd.v1` API.

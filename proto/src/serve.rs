@@ -1,13 +1,18 @@
 //! What every td3fd service serves besides its own API, and the shared server limits.
 //!
 //! - [`reflection_service`]: gRPC server reflection (v1) for `td3fd.v1` and `grpc.health.v1`,
-//!   so `grpcurl -plaintext HOST:PORT list` works without .proto files.
+//!   so `grpcurl -H 'authorization: Bearer …' HOST:PORT list` works without .proto files.
+//! - [`server_builder`]: tonic's server with the td3fd transport settings and TLS.
 //! - [`health_reporter`]: the standard `grpc.health.v1` service; each server marks its own
 //!   service serving once it is ready (docker and Kubernetes probe it).
 //! - [`invalid_argument`]: the one mapping from a rejected field to a gRPC status.
 
 use sim::InvalidField;
 use tonic::Status;
+use tonic::service::interceptor::InterceptedService;
+
+use crate::auth::RequireBearer;
+use crate::security::ServerSecurity;
 
 pub use tonic_health::server::{HealthReporter, health_reporter};
 
@@ -21,16 +26,21 @@ pub const STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// Connection-level window (several streams share a connection).
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
 
-/// A server builder with the td3fd transport settings.
-pub fn server_builder() -> tonic::transport::Server {
-    tonic::transport::Server::builder()
+/// A server builder with the td3fd transport settings and, when `security` has it, TLS.
+pub fn server_builder(security: &ServerSecurity) -> Result<tonic::transport::Server, tonic::transport::Error> {
+    let builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW_BYTES)
         .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
-        .tcp_nodelay(true)
+        .tcp_nodelay(true);
+    match &security.tls {
+        Some(tls) => builder.tls_config(tls.tonic_config()),
+        None => Ok(builder),
+    }
 }
 
-/// A client endpoint with the td3fd transport settings.
-pub fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transport::Error> {
+/// A client endpoint with the td3fd transport settings (TLS and the token:
+/// [`crate::security::Credentials::endpoint`]).
+pub(crate) fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transport::Error> {
     Ok(tonic::transport::Endpoint::from_shared(url.to_owned())?
         .initial_stream_window_size(STREAM_WINDOW_BYTES)
         .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
@@ -38,13 +48,18 @@ pub fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::transpor
         .connect_timeout(std::time::Duration::from_secs(5)))
 }
 
-/// The reflection service for everything a td3fd server exposes.
-pub fn reflection_service() -> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
-    tonic_reflection::server::Builder::configure()
+/// The reflection service for everything a td3fd server exposes, behind the bearer token
+/// unless `security.open_reflection`.
+pub fn reflection_service(
+    security: &ServerSecurity,
+) -> InterceptedService<tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection>, RequireBearer> {
+    let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
-        .expect("the embedded descriptor sets are valid")
+        .expect("the embedded descriptor sets are valid");
+    let token = if security.open_reflection { None } else { security.token.clone() };
+    InterceptedService::new(reflection, RequireBearer::new(token))
 }
 
 /// `INVALID_ARGUMENT` whose message starts with the offending field's path.
@@ -74,7 +89,7 @@ mod tests {
         let (reporter, health) = health_reporter();
         reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(Server::builder().add_service(health).add_service(reflection_service()).serve_with_incoming_shutdown(
+        let server = tokio::spawn(Server::builder().add_service(health).add_service(reflection_service(&ServerSecurity::open())).serve_with_incoming_shutdown(
             TcpListenerStream::new(listener),
             async {
                 stopped.await.ok();

@@ -45,3 +45,50 @@ async fn probe_exit_status_follows_the_health_service() {
     assert_eq!(code, 2, "{out}");
     assert!(out.contains("--timeout-s") && out.contains("usage"), "{out}");
 }
+
+/// Under mTLS the probe connects with the environment's CA and client certificate, also when
+/// given an `http://` URL (the image's default health check); without them it gets no answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_probe_speaks_mtls_with_the_environments_certificates() {
+    let pki = tempfile::tempdir().unwrap();
+    proto::security::local_ca::generate(&["127.0.0.1".into()], 1).unwrap().write_to(pki.path()).unwrap();
+    let file = |name: &str| pki.path().join(name);
+    let tls = proto::security::ServerTls::from_files(&file("tls.crt"), &file("tls.key"), Some(&file("ca.crt"))).unwrap();
+    let security = proto::security::ServerSecurity { tls: Some(tls), ..Default::default() };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (reporter, health) = proto::serve::health_reporter();
+    reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
+    tokio::spawn(proto::serve::server_builder(&security).unwrap().add_service(health).serve_with_incoming(TcpListenerStream::new(listener)));
+
+    let run = |url: String, with_certs: bool| {
+        let env: Vec<(&str, std::path::PathBuf)> = if with_certs {
+            vec![
+                (proto::security::TLS_CA_ENV, file("ca.crt")),
+                (proto::security::TLS_CLIENT_CERT_ENV, file("tls.crt")),
+                (proto::security::TLS_CLIENT_KEY_ENV, file("tls.key")),
+            ]
+        } else {
+            Vec::new()
+        };
+        async move {
+            let out = tokio::task::spawn_blocking(move || {
+                let mut command = Command::new(PROBE);
+                command.args([url.as_str(), "--service", "td3fd.v1.ReplayService", "--timeout-s", "5"]).envs(env);
+                tests::process::run_bounded(command, std::time::Duration::from_secs(30), "td3fd-health")
+            })
+            .await
+            .unwrap();
+            (out.status.code().unwrap(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+        }
+    };
+    for url in [format!("https://{addr}"), format!("http://{addr}")] {
+        let (code, out) = run(url.clone(), true).await;
+        assert_eq!(code, 0, "{url}: {out}");
+    }
+    let (code, out) = run(format!("http://{addr}"), false).await;
+    assert_eq!(code, 1, "plain text to an mTLS server: {out}");
+    let (code, out) = run(format!("https://{addr}"), false).await;
+    assert_eq!(code, 1, "https without a CA: {out}");
+    assert!(out.contains("TD3FD_TLS_CA"), "{out}");
+}

@@ -35,7 +35,7 @@ struct Link {
 /// Writes transitions to a replay server over gRPC, with acks, retries and dedupe.
 pub struct ReplayWriter {
     url: String,
-    token: Option<String>,
+    credentials: proto::security::Credentials,
     actor_id: String,
     incarnation: u64,
     next_sequence: u64,
@@ -55,12 +55,14 @@ impl std::fmt::Debug for ReplayWriter {
 impl ReplayWriter {
     /// A writer for `actor_id` to the server at `url` (e.g. `http://127.0.0.1:50051`). It
     /// connects lazily, on the first send.
-    pub fn new(url: &str, token: Option<String>, actor_id: &str) -> anyhow::Result<Self> {
+    pub fn new(url: &str, credentials: proto::security::Credentials, actor_id: &str) -> anyhow::Result<Self> {
         proto::convert::validate_actor_id(actor_id)?;
-        proto::serve::endpoint(url)?; // a malformed URL is refused here, not at first send
+        // A malformed URL, or one that does not fit the TLS settings, is refused here, not at
+        // the first send.
+        credentials.endpoint(url)?;
         Ok(ReplayWriter {
             url: url.to_owned(),
-            token,
+            credentials,
             actor_id: actor_id.to_owned(),
             incarnation: new_incarnation(),
             next_sequence: 1,
@@ -131,7 +133,7 @@ impl ReplayWriter {
 
     async fn try_pump(&mut self, in_flight: usize) -> anyhow::Result<()> {
         if self.link.is_none() {
-            let mut client = proto::clients::replay(&self.url, self.token.as_deref()).await?;
+            let mut client = proto::clients::replay(&self.url, &self.credentials).await?;
             let (tx, rx) = mpsc::channel(64);
             let acks = client.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
             info!(actor = %self.actor_id, resending = self.unacked.len(), "connected to the replay server");

@@ -61,7 +61,7 @@ fn client(url: &str, id: &str) {
     rt.block_on(async {
         let mut writer = match url.strip_prefix("iceoryx2:") {
             Some(name) => Writer::Iceoryx2(replay_client::ShmWriter::new(name, id).unwrap()),
-            None => Writer::Grpc(replay_client::ReplayWriter::new(url, None, id).unwrap()),
+            None => Writer::Grpc(replay_client::ReplayWriter::new(url, proto::security::Credentials::none(), id).unwrap()),
         };
         let frames = rendered_frames(512);
         let mut pending = PendingSteps::default();
@@ -163,7 +163,7 @@ fn measure(durability: &str, dir: &std::path::Path, with_sampling: bool) -> serd
     let (sample_rate, stats) = rt.block_on(async {
         use proto::v1;
         use tokio_stream::StreamExt;
-        let channel = proto::serve::endpoint(&url).unwrap().connect().await.unwrap();
+        let channel = proto::security::Credentials::none().endpoint(&url).unwrap().connect().await.unwrap();
         let mut c = v1::replay_service_client::ReplayServiceClient::new(channel).max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
         let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
         if !with_sampling {

@@ -74,6 +74,9 @@ pub struct Args {
     /// their long names (`buffer_size = 50000`); flags and their environment variables win.
     #[arg(long, env = service_runtime::config::CONFIG_ENV)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    /// Reflection and metrics without authentication.
+    pub open: proto::security::OpenArgs,
 }
 
 /// The section of the cluster file this service reads.
@@ -112,5 +115,5 @@ async fn serve_args(args: Args) -> Result<()> {
     } else {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    crate::run(listener, metrics, config, proto::auth::token_from_env(), service_runtime::shutdown_signal()).await
+    crate::run(listener, metrics, config, proto::security::ServerSecurity::from_env(&args.open)?, service_runtime::shutdown_signal()).await
 }

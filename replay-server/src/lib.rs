@@ -32,6 +32,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use proto::auth::RequireBearer;
+use proto::security::ServerSecurity;
 use proto::serve::{MAX_MESSAGE_BYTES, health_reporter, reflection_service};
 use proto::v1::replay_service_server::ReplayServiceServer;
 use tokio::net::TcpListener;
@@ -49,11 +50,11 @@ pub async fn run(
     listener: TcpListener,
     metrics: Option<TcpListener>,
     config: ReplayConfig,
-    token: Option<String>,
+    security: ServerSecurity,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let replay = Arc::new(Replay::open(config)?);
-    serve(listener, metrics, replay, token, shutdown).await
+    serve(listener, metrics, replay, security, shutdown).await
 }
 
 /// As [`run`], for an already opened core (tests keep a handle on it).
@@ -61,7 +62,7 @@ pub async fn serve(
     listener: TcpListener,
     metrics: Option<TcpListener>,
     replay: Arc<Replay>,
-    token: Option<String>,
+    security: ServerSecurity,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let addr = listener.local_addr()?;
@@ -73,7 +74,8 @@ pub async fn serve(
         info!(addr = %metrics.local_addr()?, "metrics at /metrics");
         let r = replay.clone();
         let mut stop = stop_tx.subscribe();
-        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || r.metrics()), async move {
+        let access = service_runtime::MetricsAccess { tls: security.metrics_tls()?, token: security.metrics_token() };
+        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || r.metrics()), access, async move {
             let _ = stop.recv().await;
         }));
     }
@@ -123,11 +125,11 @@ pub async fn serve(
     let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    info!(%addr, "replay server listening");
-    proto::serve::server_builder()
+    info!(%addr, security = %security.describe(), "replay server listening");
+    proto::serve::server_builder(&security)?
         .add_service(health)
-        .add_service(reflection_service())
-        .add_service(InterceptedService::new(service, RequireBearer::new(token)))
+        .add_service(reflection_service(&security))
+        .add_service(InterceptedService::new(service, RequireBearer::new(security.token.clone())))
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await?;
     let _ = stop_tx.send(());

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use proto::auth::AttachBearer;
 use proto::domain::InsertBatch;
+use proto::security::{Credentials, ServerSecurity};
 use proto::v1;
 use proto::v1::replay_service_client::ReplayServiceClient;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
@@ -56,7 +57,7 @@ impl Server {
         let addr = listener.local_addr().unwrap();
         let replay = Arc::new(Replay::open(config).unwrap());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+        let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), ServerSecurity::with_token(Some(TOKEN.into())), async {
             stopped.await.ok();
         }));
         Server { addr, replay, stop: Some(stop), task }
@@ -293,7 +294,7 @@ async fn writer_survives_a_server_restart_without_loss_or_duplicates() {
     let config = ReplayConfig { snapshot_path: Some(path.clone()), snapshot_interval: None, ..open_config() };
     let server = Server::start(config.clone()).await;
     let addr = server.addr;
-    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Some(TOKEN.into()), "actor-7").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Credentials::with_token(Some(TOKEN.into())), "actor-7").unwrap();
     for k in 0..20u8 {
         writer.send(episode(k, 5), 1).await;
     }
@@ -327,7 +328,7 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let snap = dir.path().join("replay.snap");
     let (mut child, addr) = spawn_replay_server(&["--samples-per-insert", "0", "--snapshot", snap.to_str().unwrap()], None).await;
-    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Credentials::none(), "actor-1").unwrap();
     for k in 0..5u8 {
         writer.send(episode(k, 4), 0).await;
     }
@@ -344,7 +345,7 @@ async fn sigterm_with_a_connected_writer_snapshots_and_exits_cleanly() {
 async fn iceoryx2_and_grpc_feed_one_buffer() {
     let name = format!("td3fd-test/{}/grpc-and-shm", std::process::id());
     let server = Server::start(ReplayConfig { iceoryx2_service: Some(name.clone()), ..open_config() }).await;
-    let mut grpc = replay_client::ReplayWriter::new(&format!("http://{}", server.addr), Some(TOKEN.into()), "grpc-actor").unwrap();
+    let mut grpc = replay_client::ReplayWriter::new(&format!("http://{}", server.addr), Credentials::with_token(Some(TOKEN.into())), "grpc-actor").unwrap();
     let mut shm = replay_client::ShmWriter::new(&name, "shm-actor").unwrap();
     for k in 0..5u8 {
         grpc.send(episode(k, 20), 1).await;
@@ -486,7 +487,7 @@ async fn nothing_acknowledged_is_lost_or_doubled_across_ten_kill_9s() {
     for w in 0..4u8 {
         let (url, running) = (url.clone(), running.clone());
         grpc_writers.push(tokio::spawn(async move {
-            let mut writer = replay_client::ReplayWriter::new(&url, None, &format!("grpc-{w}")).unwrap();
+            let mut writer = replay_client::ReplayWriter::new(&url, Credentials::none(), &format!("grpc-{w}")).unwrap();
             let mut step = 0;
             while running.load(std::sync::atomic::Ordering::Relaxed) {
                 writer.send(tagged_steps(w, step, STEPS), 1).await;
@@ -591,8 +592,8 @@ async fn out_of_sequence_and_zero_ids_are_refused_by_name() {
 async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
     let server = Server::start(open_config()).await;
     let url = format!("http://{}", server.addr);
-    let mut a = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
-    let mut b = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut a = replay_client::ReplayWriter::new(&url, Credentials::with_token(Some(TOKEN.into())), "copied-id").unwrap();
+    let mut b = replay_client::ReplayWriter::new(&url, Credentials::with_token(Some(TOKEN.into())), "copied-id").unwrap();
     assert_ne!(a.incarnation(), b.incarnation());
     for k in 0..10 {
         a.send(tagged_steps(1, k * 4, 4), 1).await;
@@ -603,7 +604,7 @@ async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
     drop(a);
     // The same id again, as after a restart with the clock stepped back: numbering starts at 1
     // under a fresh incarnation.
-    let mut again = replay_client::ReplayWriter::new(&url, Some(TOKEN.into()), "copied-id").unwrap();
+    let mut again = replay_client::ReplayWriter::new(&url, Credentials::with_token(Some(TOKEN.into())), "copied-id").unwrap();
     for k in 0..5 {
         again.send(tagged_steps(3, k * 4, 4), 1).await;
     }
@@ -623,7 +624,7 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     let snap_arg = snap.to_str().unwrap();
     let args = ["--samples-per-insert", "0", "--snapshot-interval-s", "0", "--snapshot", snap_arg];
     let (mut child, addr) = spawn_replay_server(&args, None).await;
-    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), None, "actor-1").unwrap();
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Credentials::none(), "actor-1").unwrap();
     for k in 0..30 {
         writer.send(tagged_steps(1, k * 10, 10), 1).await;
     }

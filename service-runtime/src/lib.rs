@@ -9,42 +9,103 @@
 
 pub mod config;
 
+/// Who may read `/metrics`: over TLS when `tls` is set (under mTLS its configuration requires a
+/// client certificate), with `Authorization: Bearer <token>` when `token` is set.
+#[derive(Clone, Default)]
+pub struct MetricsAccess {
+    /// TLS for the listener (`None` = plain HTTP).
+    pub tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
+    /// The bearer token a scrape must carry (`None` = open).
+    pub token: Option<String>,
+}
+
+/// Connections the metrics endpoint serves at once; more wait in the listen queue.
+pub const MAX_METRICS_CONNECTIONS: usize = 16;
+/// Longest request head the metrics endpoint reads (a scrape's is a few hundred bytes).
+const MAX_METRICS_REQUEST_BYTES: usize = 8192;
+
 /// Serves Prometheus text exposition at `GET /metrics` (and a short index at `/`) on `listener`
-/// until `shutdown` resolves. `render` produces the current metrics text.
+/// until `shutdown` resolves. `render` produces the current metrics text. At most
+/// [`MAX_METRICS_CONNECTIONS`] connections are served at once, each for at most 5 s.
 pub async fn serve_metrics(
     listener: tokio::net::TcpListener,
     render: std::sync::Arc<dyn Fn() -> String + Send + Sync>,
+    access: MetricsAccess,
     shutdown: impl std::future::Future<Output = ()>,
 ) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
     tokio::pin!(shutdown);
+    let tls = access.tls.map(tokio_rustls::TlsAcceptor::from);
+    let token: Option<std::sync::Arc<str>> = access.token.map(Into::into);
+    let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(MAX_METRICS_CONNECTIONS));
     loop {
-        let (mut socket, _) = tokio::select! {
+        let slot = tokio::select! {
+            slot = slots.clone().acquire_owned() => slot.expect("the semaphore is never closed"),
+            () = &mut shutdown => return,
+        };
+        let (socket, _) = tokio::select! {
             accepted = listener.accept() => match accepted {
                 Ok(s) => s,
                 Err(e) => { tracing::warn!(error = %e, "metrics accept failed"); continue; }
             },
             () = &mut shutdown => return,
         };
-        let render = render.clone();
+        let (render, tls, token) = (render.clone(), tls.clone(), token.clone());
         tokio::spawn(async move {
-            let mut request = [0u8; 2048];
-            let n = match tokio::time::timeout(std::time::Duration::from_secs(5), socket.read(&mut request)).await {
-                Ok(Ok(n)) => n,
-                _ => return,
+            let _slot = slot;
+            let served = async {
+                match tls {
+                    Some(tls) => match tls.accept(socket).await {
+                        Ok(stream) => answer_metrics(stream, &*render, token.as_deref()).await,
+                        Err(e) => tracing::debug!(error = %e, "metrics TLS handshake failed"),
+                    },
+                    None => answer_metrics(socket, &*render, token.as_deref()).await,
+                }
             };
-            let line = String::from_utf8_lossy(&request[..n]);
-            let (status, kind, body) = if line.starts_with("GET /metrics") {
-                ("200 OK", "text/plain; version=0.0.4", render())
-            } else if line.starts_with("GET / ") {
-                ("200 OK", "text/plain", "td3fd metrics: GET /metrics\n".to_string())
-            } else {
-                ("404 Not Found", "text/plain", "not found\n".to_string())
-            };
-            let response = format!("HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
-            let _ = socket.write_all(response.as_bytes()).await;
+            let _ = tokio::time::timeout(std::time::Duration::from_secs(5), served).await;
         });
     }
+}
+
+/// Reads one request head from `stream` and answers it.
+async fn answer_metrics(
+    mut stream: impl tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+    render: &(dyn Fn() -> String + Send + Sync),
+    token: Option<&str>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut head = Vec::with_capacity(1024);
+    let mut chunk = [0u8; 1024];
+    while !head.windows(4).any(|w| w == b"\r\n\r\n") && head.len() < MAX_METRICS_REQUEST_BYTES {
+        match stream.read(&mut chunk).await {
+            Ok(0) | Err(_) => break,
+            Ok(n) => head.extend_from_slice(&chunk[..n]),
+        }
+    }
+    let head = String::from_utf8_lossy(&head);
+    let authorized = token.is_none_or(|expected| {
+        head.lines().skip(1).filter_map(|l| l.split_once(':')).any(|(name, value)| {
+            name.trim().eq_ignore_ascii_case("authorization")
+                && value.trim().strip_prefix("Bearer ").is_some_and(|presented| constant_time_eq(presented.trim().as_bytes(), expected.as_bytes()))
+        })
+    });
+    let (status, kind, body) = if !authorized {
+        ("401 Unauthorized", "text/plain", "missing or wrong bearer token (Authorization: Bearer <token>)\n".to_string())
+    } else if head.starts_with("GET /metrics") {
+        ("200 OK", "text/plain; version=0.0.4", render())
+    } else if head.starts_with("GET / ") {
+        ("200 OK", "text/plain", "td3fd metrics: GET /metrics\n".to_string())
+    } else {
+        ("404 Not Found", "text/plain", "not found\n".to_string())
+    };
+    let challenge = if authorized { "" } else { "WWW-Authenticate: Bearer\r\n" };
+    let response = format!("HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\n{challenge}Connection: close\r\n\r\n{body}", body.len());
+    let _ = stream.write_all(response.as_bytes()).await;
+    let _ = stream.shutdown().await;
+}
+
+/// Compares without an early exit on the first differing byte, so timing reveals only the length.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// Appends one Prometheus metric (HELP, TYPE and a sample) to `out`.
@@ -77,9 +138,10 @@ mod tests {
 
     use super::*;
 
-    async fn get(addr: std::net::SocketAddr, path: &str) -> String {
+    async fn get(addr: std::net::SocketAddr, path: &str, token: Option<&str>) -> String {
         let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
-        socket.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).await.unwrap();
+        let auth = token.map(|t| format!("authorization: Bearer {t}\r\n")).unwrap_or_default();
+        socket.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n{auth}\r\n").as_bytes()).await.unwrap();
         let mut response = String::new();
         socket.read_to_string(&mut response).await.unwrap();
         response
@@ -95,13 +157,32 @@ mod tests {
             prometheus_metric(&mut out, "td3fd_test_total", "counter", "A test counter.", 3.0);
             out
         });
-        let server = tokio::spawn(serve_metrics(listener, render, async {
+        let server = tokio::spawn(serve_metrics(listener, render, MetricsAccess::default(), async {
             stopped.await.ok();
         }));
-        let metrics = get(addr, "/metrics").await;
+        let metrics = get(addr, "/metrics", None).await;
         assert!(metrics.starts_with("HTTP/1.1 200 OK"), "{metrics}");
         assert!(metrics.contains("# TYPE td3fd_test_total counter\ntd3fd_test_total 3"), "{metrics}");
-        assert!(get(addr, "/nothing").await.starts_with("HTTP/1.1 404"));
+        assert!(get(addr, "/nothing", None).await.starts_with("HTTP/1.1 404"));
+        stop.send(()).unwrap();
+        server.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_token_guards_the_metrics() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let render = std::sync::Arc::new(|| "td3fd_up 1\n".to_string());
+        let access = MetricsAccess { tls: None, token: Some("s3cret".into()) };
+        let server = tokio::spawn(serve_metrics(listener, render, access, async {
+            stopped.await.ok();
+        }));
+        for wrong in [None, Some("s3cre"), Some("s3cret2")] {
+            let answer = get(addr, "/metrics", wrong).await;
+            assert!(answer.starts_with("HTTP/1.1 401") && !answer.contains("td3fd_up"), "{wrong:?}: {answer}");
+        }
+        assert!(get(addr, "/metrics", Some("s3cret")).await.contains("td3fd_up 1"));
         stop.send(()).unwrap();
         server.await.unwrap();
     }

@@ -303,8 +303,20 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         });
     }
 
-    let replay_url = format!("http://127.0.0.1:{}", args.replay_port);
-    let learner_url = format!("http://127.0.0.1:{}", args.learner_port);
+    // The children inherit the environment, TLS settings included (`proto::security`): with
+    // them the local cluster speaks TLS on loopback too, so both halves must be there.
+    let credentials = proto::security::Credentials::from_env()?;
+    let server_tls = proto::security::ServerSecurity::from_env(&proto::security::OpenArgs::default())?.tls.is_some();
+    if server_tls != (credentials.scheme() == "https") {
+        bail!(
+            "the local cluster needs both halves of TLS or neither: {} and {} make its servers speak TLS, {} makes its clients expect it",
+            proto::security::TLS_CERT_ENV,
+            proto::security::TLS_KEY_ENV,
+            proto::security::TLS_CA_ENV
+        );
+    }
+    let replay_url = format!("{}://127.0.0.1:{}", credentials.scheme(), args.replay_port);
+    let learner_url = format!("{}://127.0.0.1:{}", credentials.scheme(), args.learner_port);
     // One iceoryx2 service per run, so two runs on one host do not share an intake.
     let shm_service = format!("td3fd/{}/intake", std::process::id());
     let mut replay_args: Vec<String> = vec![
@@ -410,7 +422,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
         }
         let status = rt.block_on(async {
             if client.is_none() {
-                client = proto::clients::learner(&learner_url, proto::auth::token_from_env().as_deref()).await.ok();
+                client = proto::clients::learner(&learner_url, &credentials).await.ok();
             }
             match client.as_mut() {
                 Some(c) => c.status(v1::StatusRequest {}).await.map(|r| r.into_inner()).ok(),
@@ -640,11 +652,11 @@ pub(crate) struct Status {
 
 pub(crate) fn status(args: &Status) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let token = proto::auth::token_from_env();
+    let credentials = proto::security::Credentials::from_env()?;
     let (s, replay) = rt.block_on(async {
-        let mut c = proto::clients::learner(&args.learner, token.as_deref()).await.with_context(|| format!("no learner answers at {}", args.learner))?;
+        let mut c = proto::clients::learner(&args.learner, &credentials).await.with_context(|| format!("no learner answers at {}", args.learner))?;
         let s = c.status(v1::StatusRequest {}).await.with_context(|| format!("status from {}", args.learner))?.into_inner();
-        let replay = if args.replay.is_empty() { None } else { Some(replay_stats(&args.replay, token.as_deref()).await) };
+        let replay = if args.replay.is_empty() { None } else { Some(replay_stats(&args.replay, &credentials).await) };
         anyhow::Ok((s, replay))
     })?;
     if args.json {
@@ -743,8 +755,8 @@ pub(crate) fn status(args: &Status) -> Result<()> {
     Ok(())
 }
 
-async fn replay_stats(url: &str, token: Option<&str>) -> Result<v1::ReplayStats> {
-    let mut c = proto::clients::replay(url, token).await?;
+async fn replay_stats(url: &str, credentials: &proto::security::Credentials) -> Result<v1::ReplayStats> {
+    let mut c = proto::clients::replay(url, credentials).await?;
     Ok(c.stats(v1::StatsRequest {}).await?.into_inner())
 }
 

@@ -6,10 +6,12 @@
 //! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
 //! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
 //! td3fd status            # the learner's status (--json for scripts)
+//! td3fd certs --out tls   # a local CA and a certificate for TLS/mTLS between the services
 //! td3fd reproduce --seeds 3 --out results/   # the paper's experiments, resumable
 //! td3fd replay-server | learner | actor   # one service (what `train` and the containers run)
 //! ```
 
+mod certs;
 mod cluster;
 mod plot;
 mod profile;
@@ -50,6 +52,9 @@ enum Command {
     Reproduce(reproduce::Reproduce),
     /// Show the learner's status (phase, step, λ, losses, rates, episodes, actors).
     Status(cluster::Status),
+    /// Make a local CA and a certificate for TLS/mTLS between all services (ca.crt, tls.crt,
+    /// tls.key: a cert-manager Secret's layout).
+    Certs(certs::Certs),
     /// Run the replay server (the `replay-server` binary's command).
     ReplayServer(replay_server::cli::Args),
     /// Run the learner (the `learner` binary's command).
@@ -169,6 +174,7 @@ fn main() -> Result<()> {
         Command::ExportScene(args) => export_scene(&args),
         Command::Train(args) => cluster::train(&args),
         Command::Status(args) => cluster::status(&args),
+        Command::Certs(args) => certs::certs(&args),
         Command::Reproduce(args) => reproduce::reproduce(&args),
         Command::ReplayServer(args) => replay_server::cli::main(args),
         Command::Learner(args) => learner::cli::main(args),

@@ -8,6 +8,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use proto::security::Credentials;
 use proto::v1;
 use tests::process::{Process, free_port, wait_for_learner, wait_for_replay_stats};
 use tests::sandbox::{SMALL_BUDGETS, Sandbox, Transport};
@@ -23,22 +24,28 @@ fn spawn(args: &[&str], log: &Path) -> Process {
 
 /// The replay server's stats, waiting (bounded) for it to answer.
 async fn replay_stats(url: &str) -> v1::ReplayStats {
-    wait_for_replay_stats(url, None).await
+    wait_for_replay_stats(url, &Credentials::none()).await
 }
 
 /// Polls the learner at `url` until `done` holds (at most 5 minutes).
 async fn wait_for(url: &str, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
-    wait_for_learner(url, None, what, Duration::from_secs(300), done).await
+    wait_for_learner(url, &Credentials::none(), what, Duration::from_secs(300), done).await
 }
 
+/// The whole cluster over mTLS with the token: every process serves and connects with the
+/// sandbox's local CA (`Sandbox::secured`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() {
     let dir = tempfile::tempdir().unwrap();
-    let cluster = Sandbox::new(TD3FD, dir.path(), "intake").learner_settings(&["imitation_updates=40", "bc_decay_steps=300"]).start().await;
+    let cluster = Sandbox::new(TD3FD, dir.path(), "intake").learner_settings(&["imitation_updates=40", "bc_decay_steps=300"]).secured().start().await;
+    assert!(cluster.replay_url.starts_with("https://") && cluster.learner_url.starts_with("https://"));
 
     // Imitation runs with no actor; reinforcement starts with the first broadcast.
     let s = cluster.wait_for_learner("the reinforcement phase", |s| s.phase == "reinforcement").await;
     assert!(s.update_step >= 40 && s.policy_version >= 1 && s.env_steps == 0, "{s:?}");
+    for log in ["replay-0.log", "learner.log"] {
+        assert!(cluster.log(log).contains("mTLS, token required"), "{log} does not say it serves mTLS:\n{}", cluster.log(log));
+    }
 
     let actor = |id: &str, transport| cluster.spawn_actor(id, transport, &[]);
     let mut actors = vec![actor("grpc-a", Transport::Grpc), actor("grpc-b", Transport::Grpc), actor("shm-a", Transport::Iceoryx2)];
@@ -338,7 +345,7 @@ async fn poison_at_every_entry_point_goes_nowhere() {
         poison(&mut bad);
         let batch =
             proto::domain::InsertBatch { actor_id: format!("hostile-{k}"), incarnation: 1, sequence: 1, policy_version: 1, transitions: vec![good(), bad] };
-        let mut client = proto::clients::replay(&replay_url, None).await.unwrap();
+        let mut client = proto::clients::replay(&replay_url, &proto::security::Credentials::none()).await.unwrap();
         let result = client.insert(tokio_stream::iter([v1::InsertRequest::from(batch)])).await;
         let status = match result {
             Ok(response) => tokio_stream::StreamExt::next(&mut response.into_inner()).await.expect("an answer").expect_err("a poisoned batch is refused"),
@@ -361,7 +368,7 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     }
     let _learner = spawn(&learner_args, &dir.path().join("learner.log"));
     let mut stream = loop {
-        if let Ok(mut c) = proto::clients::learner(&learner_url, None).await
+        if let Ok(mut c) = proto::clients::learner(&learner_url, &proto::security::Credentials::none()).await
             && let Ok(s) = c.stream_policy(v1::PolicyRequest { actor_id: "auditor".into(), have_version: 0 }).await
         {
             break s.into_inner();

@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use proto::security::Credentials;
 use proto::v1;
 use tests::process::{free_port, run_bounded};
 
@@ -56,6 +57,14 @@ impl Cluster {
 
     fn container_ids(&self, service: &str) -> Vec<String> {
         self.compose(&["ps", "-q", service], Duration::from_secs(60)).lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect()
+    }
+
+    /// The containers of `service`, exited ones too (a one-shot service's), by the labels both
+    /// compose implementations set.
+    fn container_ids_all(&self, service: &str) -> Vec<String> {
+        let filters = [format!("label=com.docker.compose.project={}", self.project), format!("label=com.docker.compose.service={service}")];
+        let out = Command::new("docker").args(["ps", "-aq", "--filter", &filters[0], "--filter", &filters[1]]).output().expect("docker ps");
+        String::from_utf8_lossy(&out.stdout).lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect()
     }
 
     fn logs(&self, service: &str) -> String {
@@ -105,12 +114,16 @@ fn compose_program() -> Option<Vec<String>> {
     }
 }
 
+/// What the host presents to the cluster: the token and the certificate the `certs` service
+/// made (copied out of its volume once the cluster is up).
+static CREDENTIALS: std::sync::OnceLock<Credentials> = std::sync::OnceLock::new();
+
 async fn learner_status(url: &str) -> Option<v1::LearnerStatus> {
-    tests::process::learner_status(url, Some(TOKEN)).await.ok()
+    tests::process::learner_status(url, CREDENTIALS.get().expect("the cluster's certificates")).await.ok()
 }
 
 async fn replay_stats(url: &str) -> Option<v1::ReplayStats> {
-    tests::process::replay_stats(url, Some(TOKEN)).await.ok()
+    tests::process::replay_stats(url, CREDENTIALS.get().expect("the cluster's certificates")).await.ok()
 }
 
 /// Polls `poll` until its value satisfies `done` (at most `limit`; the harness's bounded wait).
@@ -211,8 +224,8 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
             ("TD3FD_DEMO_EPISODES", "3".into()),
             ("TD3FD_CONFIG_FILE", config_file.display().to_string()),
         ],
-        learner_url: format!("http://127.0.0.1:{learner_port}"),
-        replay_url: format!("http://127.0.0.1:{replay_port}"),
+        learner_url: format!("https://127.0.0.1:{learner_port}"),
+        replay_url: format!("https://127.0.0.1:{replay_port}"),
     };
     let (learner_url, replay_url) = (cluster.learner_url.clone(), cluster.replay_url.clone());
     let learner = || learner_status(&learner_url);
@@ -220,19 +233,39 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
 
     // Two actors: imitation on the recorded demonstrations, then reinforcement with rising env steps.
     cluster.compose(&["up", "-d", "--scale", "actor=2"], Duration::from_secs(600));
+    // The compose file's own recipe: the CA and a certificate out of the `certs` service's volume.
+    let tls = config_dir.path().join("tls");
+    let certs = cluster.container_ids_all("certs").pop().expect("the certs container");
+    let out = Command::new("docker").args(["cp", &format!("{certs}:/data/tls"), &tls.display().to_string()]).output().unwrap();
+    assert!(out.status.success(), "docker cp of the certificates: {}", String::from_utf8_lossy(&out.stderr));
+    let client = proto::security::ClientTls::from_files(&tls.join("ca.crt"), Some((&tls.join("tls.crt"), &tls.join("tls.key"))), None).unwrap();
+    CREDENTIALS.set(Credentials::with_tls(Some(TOKEN.into()), client)).unwrap();
+    let tls_env = [
+        (proto::security::TLS_CA_ENV, tls.join("ca.crt")),
+        (proto::security::TLS_CLIENT_CERT_ENV, tls.join("tls.crt")),
+        (proto::security::TLS_CLIENT_KEY_ENV, tls.join("tls.key")),
+    ];
     let s = wait_for(Duration::from_secs(300), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
     wait_for(Duration::from_secs(120), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
 
     // Status from the host, through the published ports.
-    let out = Command::new(TD3FD).args(["status", "--learner", &learner_url, "--replay", &replay_url]).env("TD3FD_TOKEN", TOKEN).output().unwrap();
+    let status = || {
+        let mut command = Command::new(TD3FD);
+        command.args(["status", "--learner", &learner_url, "--replay", &replay_url]).envs(tls_env.iter().map(|(k, v)| (k, v)));
+        command
+    };
+    let out = status().env("TD3FD_TOKEN", TOKEN).output().unwrap();
     let shown = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success() && shown.contains("reinforcement") && shown.contains("inserts/s"),
         "td3fd status:\n{shown}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let out = Command::new(TD3FD).args(["status", "--learner", &learner_url, "--replay", &replay_url]).output().unwrap();
+    let out = status().output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("token"), "status without the token must be refused");
+    let plain =
+        Command::new(TD3FD).args(["status", "--learner", &learner_url.replace("https", "http"), "--replay", ""]).env("TD3FD_TOKEN", TOKEN).output().unwrap();
+    assert!(!plain.status.success(), "status in plain text must get no answer from the mTLS learner");
 
     let rate_with_two = insert_rate(&replay_url, Duration::from_secs(30)).await;
 

@@ -58,7 +58,8 @@ impl Learner {
 
     /// Polls status until `done` holds (bounded).
     async fn wait_for(&self, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
-        wait_for_learner(&format!("http://{}", self.addr), Some(TOKEN), what, Duration::from_secs(240), done).await
+        wait_for_learner(&format!("http://{}", self.addr), &proto::security::Credentials::with_token(Some(TOKEN.into())), what, Duration::from_secs(240), done)
+            .await
     }
 
     fn log_lines(&self) -> Vec<String> {
@@ -77,7 +78,7 @@ async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::ones
     let replay = Arc::new(Replay::open(config).unwrap());
     replay.preload("demo", &transitions(400, true, 0)).unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(replay_server::serve(listener, None, replay.clone(), Some(TOKEN.into()), async {
+    tokio::spawn(replay_server::serve(listener, None, replay.clone(), proto::security::ServerSecurity::with_token(Some(TOKEN.into())), async {
         stopped.await.ok();
     }));
     (addr, replay, stop)

@@ -57,7 +57,10 @@ async fn imitation_alone_beats_a_random_policy_by_far() {
         ],
         "learner.log",
     );
-    wait_for_learner(&format!("http://{learner_addr}"), None, "imitation to finish", Duration::from_secs(600), |s| s.phase == "finished").await;
+    wait_for_learner(&format!("http://{learner_addr}"), &proto::security::Credentials::none(), "imitation to finish", Duration::from_secs(600), |s| {
+        s.phase == "finished"
+    })
+    .await;
     learner.sigterm();
     replay.sigterm();
 

@@ -7,6 +7,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use proto::security::Credentials;
 use proto::v1;
 
 /// A loopback port free at the time of the call.
@@ -115,21 +116,27 @@ pub async fn wait_until_listening(addr: SocketAddr, limit: Duration) {
 }
 
 /// The learner's status, or why there is none.
-pub async fn learner_status(url: &str, token: Option<&str>) -> Result<v1::LearnerStatus, String> {
-    let mut client = proto::clients::learner(url, token).await.map_err(|e| format!("{e:#}"))?;
+pub async fn learner_status(url: &str, credentials: &Credentials) -> Result<v1::LearnerStatus, String> {
+    let mut client = proto::clients::learner(url, credentials).await.map_err(|e| format!("{e:#}"))?;
     client.status(v1::StatusRequest {}).await.map(|r| r.into_inner()).map_err(|e| e.to_string())
 }
 
 /// The replay server's stats, or why there are none.
-pub async fn replay_stats(url: &str, token: Option<&str>) -> Result<v1::ReplayStats, String> {
-    let mut client = proto::clients::replay(url, token).await.map_err(|e| format!("{e:#}"))?;
+pub async fn replay_stats(url: &str, credentials: &Credentials) -> Result<v1::ReplayStats, String> {
+    let mut client = proto::clients::replay(url, credentials).await.map_err(|e| format!("{e:#}"))?;
     client.stats(v1::StatsRequest {}).await.map(|r| r.into_inner()).map_err(|e| e.to_string())
 }
 
 /// Polls the learner at `url` until its status satisfies `done` (at most `limit`).
-pub async fn wait_for_learner(url: &str, token: Option<&str>, what: &str, limit: Duration, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
+pub async fn wait_for_learner(
+    url: &str,
+    credentials: &Credentials,
+    what: &str,
+    limit: Duration,
+    done: impl Fn(&v1::LearnerStatus) -> bool,
+) -> v1::LearnerStatus {
     wait_for(what, limit, || async {
-        match learner_status(url, token).await {
+        match learner_status(url, credentials).await {
             Ok(s) if done(&s) => Ok(s),
             Ok(s) => Err(format!("{s:?}")),
             Err(e) => Err(e),
@@ -139,8 +146,8 @@ pub async fn wait_for_learner(url: &str, token: Option<&str>, what: &str, limit:
 }
 
 /// The replay server's stats, waiting (at most a minute) for it to answer.
-pub async fn wait_for_replay_stats(url: &str, token: Option<&str>) -> v1::ReplayStats {
-    wait_for(&format!("the replay server at {url} to answer"), Duration::from_secs(60), || replay_stats(url, token)).await
+pub async fn wait_for_replay_stats(url: &str, credentials: &Credentials) -> v1::ReplayStats {
+    wait_for(&format!("the replay server at {url} to answer"), Duration::from_secs(60), || replay_stats(url, credentials)).await
 }
 
 /// Runs `command` to completion within `limit`, killing it past that; panics naming `what`.

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
+use proto::security::{ClientTls, Credentials};
 use proto::v1;
 
 use crate::process::{Process, free_port, wait_for_learner, wait_for_replay_stats, wait_until_listening};
@@ -56,6 +57,8 @@ pub struct Sandbox {
     actor_args: Vec<String>,
     grpc_actors: usize,
     shm_actors: usize,
+    /// Token and mTLS for every process (`secured`), with the client side's credentials.
+    security: Option<(Vec<(String, String)>, Credentials)>,
 }
 
 impl Sandbox {
@@ -72,7 +75,32 @@ impl Sandbox {
             actor_args: vec!["--envs".into(), "2".into(), "--batch-transitions".into(), "16".into()],
             grpc_actors: 0,
             shm_actors: 0,
+            security: None,
         }
+    }
+
+    /// Every process requires and presents a bearer token and speaks mTLS, with a fresh local
+    /// CA in `<dir>/tls` (`td3fd certs`' files and variables).
+    pub fn secured(mut self) -> Sandbox {
+        let tls = self.dir.join("tls");
+        let hosts: Vec<String> = ["localhost", "127.0.0.1"].map(String::from).to_vec();
+        proto::security::local_ca::generate(&hosts, 1).and_then(|b| b.write_to(&tls)).expect("a local CA");
+        let file = |name: &str| tls.join(name).display().to_string();
+        let token = "sandbox-token".to_string();
+        let env = [
+            (proto::auth::TOKEN_ENV, token.clone()),
+            (proto::security::TLS_CERT_ENV, file("tls.crt")),
+            (proto::security::TLS_KEY_ENV, file("tls.key")),
+            (proto::security::TLS_CLIENT_CA_ENV, file("ca.crt")),
+            (proto::security::TLS_CA_ENV, file("ca.crt")),
+            (proto::security::TLS_CLIENT_CERT_ENV, file("tls.crt")),
+            (proto::security::TLS_CLIENT_KEY_ENV, file("tls.key")),
+        ]
+        .map(|(k, v)| (k.to_string(), v))
+        .to_vec();
+        let client = ClientTls::from_files(&tls.join("ca.crt"), Some((&tls.join("tls.crt"), &tls.join("tls.key"))), None).expect("the CA just written");
+        self.security = Some((env, Credentials::with_tls(Some(token), client)));
+        self
     }
 
     /// Replay-server flags besides the sandbox's (demonstrations, its iceoryx2 intake), in place
@@ -106,6 +134,10 @@ impl Sandbox {
         self
     }
 
+    fn credentials(&self) -> Credentials {
+        self.security.as_ref().map(|(_, c)| c.clone()).unwrap_or_default()
+    }
+
     /// Records the demonstrations, starts the replay server and waits until it listens, starts
     /// the learner and the actors.
     pub async fn start(self) -> Cluster {
@@ -128,9 +160,10 @@ impl Sandbox {
             }
         }
         replay_args.extend(self.replay_args.iter().cloned());
+        let scheme = self.credentials().scheme();
         let mut cluster = Cluster {
-            replay_url: format!("http://127.0.0.1:{replay_port}"),
-            learner_url: format!("http://127.0.0.1:{learner_port}"),
+            replay_url: format!("{scheme}://127.0.0.1:{replay_port}"),
+            learner_url: format!("{scheme}://127.0.0.1:{learner_port}"),
             shm_service,
             replay: None,
             learner: None,
@@ -196,9 +229,17 @@ impl Cluster {
         std::fs::read_to_string(self.path(name)).unwrap_or_default()
     }
 
+    /// What a client of this cluster presents (none, or the token and a client certificate).
+    pub fn credentials(&self) -> Credentials {
+        self.sandbox.credentials()
+    }
+
     fn spawn(&self, name: &str, args: &[String], log: &str) -> Process {
         let mut command = Command::new(&self.sandbox.td3fd);
         command.args(args);
+        if let Some((env, _)) = &self.sandbox.security {
+            command.envs(env.iter().map(|(k, v)| (k, v)));
+        }
         Process::spawn(name, command, &self.path(log))
     }
 
@@ -239,11 +280,11 @@ impl Cluster {
 
     /// Polls the learner until its status satisfies `done` (at most 5 minutes).
     pub async fn wait_for_learner(&self, what: &str, done: impl Fn(&v1::LearnerStatus) -> bool) -> v1::LearnerStatus {
-        wait_for_learner(&self.learner_url, None, what, Duration::from_secs(300), done).await
+        wait_for_learner(&self.learner_url, &self.credentials(), what, Duration::from_secs(300), done).await
     }
 
     /// The replay server's stats (waiting at most a minute for it to answer).
     pub async fn replay_stats(&self) -> v1::ReplayStats {
-        wait_for_replay_stats(&self.replay_url, None).await
+        wait_for_replay_stats(&self.replay_url, &self.credentials()).await
     }
 }

@@ -7,7 +7,9 @@
 //!
 //! Exit status 0 when the server answers SERVING for `NAME` (default: the server as a whole),
 //! 1 when it answers anything else or cannot be reached in time, 2 on a usage error. The health
-//! service needs no token, as probes carry none.
+//! service needs no token, as probes carry none. An `https://` URL is checked with the TLS
+//! settings of the environment (`TD3FD_TLS_CA`, and under mTLS `TD3FD_TLS_CLIENT_CERT`/`_KEY`:
+//! `proto::security`); with those set, an `http://` URL is probed over TLS too.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -51,11 +53,14 @@ fn parse(mut args: impl Iterator<Item = String>) -> Result<Probe, String> {
 }
 
 async fn check(probe: &Probe) -> Result<ServingStatus, String> {
-    let channel = proto::serve::endpoint(&probe.url)
-        .map_err(|e| format!("{}: {e}", probe.url))?
-        .connect()
-        .await
-        .map_err(|e| format!("cannot connect to {}: {e}", probe.url))?;
+    let credentials = proto::security::Credentials::from_env().map_err(|e| format!("{e:#}"))?;
+    // With TLS configured an `http://` URL is probed over TLS: the probe carries no token, so
+    // nothing is at stake, and one image health check then fits both kinds of deployment.
+    let url = match probe.url.strip_prefix("http://") {
+        Some(rest) if credentials.scheme() == "https" => format!("https://{rest}"),
+        _ => probe.url.clone(),
+    };
+    let channel = credentials.endpoint(&url).map_err(|e| format!("{e:#}"))?.connect().await.map_err(|e| format!("cannot connect to {url}: {e:?}"))?;
     let response = HealthClient::new(channel)
         .check(HealthCheckRequest { service: probe.service.clone() })
         .await

@@ -30,9 +30,12 @@ pub struct Args {
     /// From the environment: `TD3FD_LEARNER_SET="imitation_updates=500 batch_size=64"`.
     #[arg(long = "set", value_name = "KEY=VALUE", env = "TD3FD_LEARNER_SET", value_delimiter = ' ')]
     pub overrides: Vec<String>,
-    #[command(flatten)]
     /// Reflection and metrics without authentication.
+    #[command(flatten)]
     pub open: proto::security::OpenArgs,
+    /// Connection limits (streams per connection and in all, keepalive).
+    #[command(flatten)]
+    pub limits: proto::limits::ServerLimits,
 }
 
 /// Runs the learner until SIGTERM or Ctrl-C (logging is the caller's).
@@ -57,6 +60,7 @@ async fn serve_args(args: Args) -> Result<()> {
         replay_url: args.replay,
         security: proto::security::ServerSecurity::from_env(&args.open)?,
         credentials: proto::security::Credentials::from_env()?,
+        limits: args.limits,
         run_dir: args.run_dir,
     };
     crate::train::run(listener, metrics, options, service_runtime::shutdown_signal()).await

@@ -89,11 +89,29 @@ struct ActorEntry {
     last_seen_unix_ms: u64,
 }
 
+/// Most actors the status table keeps; past that, the one seen longest ago is forgotten, so
+/// that clients inventing identities cannot grow the learner without bound.
+pub const MAX_TRACKED_ACTORS: usize = 4096;
+
 #[derive(Debug, Default)]
 struct Episodes {
     window: VecDeque<EpisodeReport>,
     total: u64,
     actors: HashMap<String, ActorEntry>,
+}
+
+impl Episodes {
+    /// The table entry of `actor_id`, made (and the oldest forgotten, past
+    /// [`MAX_TRACKED_ACTORS`]) if new.
+    fn actor(&mut self, actor_id: &str) -> &mut ActorEntry {
+        if !self.actors.contains_key(actor_id) && self.actors.len() >= MAX_TRACKED_ACTORS {
+            let oldest = self.actors.iter().min_by_key(|(_, a)| a.last_seen_unix_ms).map(|(id, _)| id.clone());
+            if let Some(oldest) = oldest {
+                self.actors.remove(&oldest);
+            }
+        }
+        self.actors.entry(actor_id.to_string()).or_default()
+    }
 }
 
 /// State shared by the training loop and the gRPC handlers.
@@ -201,7 +219,7 @@ impl Shared {
         let mut e = self.episodes.lock().expect("episodes lock");
         let now = now_ms();
         for r in reports {
-            let entry = e.actors.entry(r.actor_id.clone()).or_default();
+            let entry = e.actor(&r.actor_id);
             entry.episodes += 1;
             entry.policy_version = entry.policy_version.max(r.policy_version);
             entry.last_seen_unix_ms = now;
@@ -220,7 +238,7 @@ impl Shared {
     }
 
     fn seen(&self, actor_id: &str) {
-        self.episodes.lock().expect("episodes lock").actors.entry(actor_id.to_string()).or_default().last_seen_unix_ms = now_ms();
+        self.episodes.lock().expect("episodes lock").actor(actor_id).last_seen_unix_ms = now_ms();
     }
 
     /// The `Status` message.
@@ -307,12 +325,15 @@ impl Shared {
 pub struct LearnerGrpc {
     shared: Arc<Shared>,
     closing: watch::Receiver<bool>,
+    /// Open policy streams, bounded by `--max-streams`.
+    streams: proto::limits::StreamSlots,
 }
 
 impl LearnerGrpc {
-    /// Serves `shared` until `closing` turns true (open policy streams then end).
-    pub fn new(shared: Arc<Shared>, closing: watch::Receiver<bool>) -> Self {
-        LearnerGrpc { shared, closing }
+    /// Serves `shared` until `closing` turns true (open policy streams then end), with at most
+    /// as many policy streams open as `streams` allows.
+    pub fn new(shared: Arc<Shared>, closing: watch::Receiver<bool>, streams: proto::limits::StreamSlots) -> Self {
+        LearnerGrpc { shared, closing, streams }
     }
 }
 
@@ -335,6 +356,7 @@ impl LearnerService for LearnerGrpc {
     async fn stream_policy(&self, request: Request<v1::PolicyRequest>) -> Result<Response<Self::StreamPolicyStream>, Status> {
         let r = request.into_inner();
         proto::convert::validate_actor_id(&r.actor_id).map_err(|e| proto::serve::invalid_argument(&e.within("actor_id")))?;
+        let slot = self.streams.open()?;
         self.shared.connected.fetch_add(1, Ordering::Relaxed);
         self.shared.seen(&r.actor_id);
         info!(actor = %r.actor_id, have = r.have_version, "actor connected for policy updates");
@@ -343,7 +365,7 @@ impl LearnerService for LearnerGrpc {
         let mut closing = self.closing.clone();
         let mut sent = r.have_version;
         let stream = async_stream_from(move |tx| async move {
-            let _guard = guard;
+            let _held = (guard, slot);
             loop {
                 let latest = policy.borrow_and_update().clone();
                 if let Some(p) = latest.filter(|p| p.version > sent) {
@@ -403,5 +425,17 @@ mod tests {
         assert_eq!((s.success_rate, s.crash_rate, s.mean_reward), (1.0, 0.0, 3.0));
         let status = shared.status();
         assert_eq!(status.actors.iter().map(|a| (a.actor_id.as_str(), a.episodes)).collect::<Vec<_>>(), vec![("a", 50), ("b", 100)]);
+    }
+
+    #[test]
+    fn the_actor_table_is_bounded_and_keeps_the_latest() {
+        let shared = Shared::default();
+        shared.record_episodes(vec![report("first", EpisodeOutcome::Success, 1.0)]);
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        shared.record_episodes((0..MAX_TRACKED_ACTORS + 10).map(|k| report(&format!("made-up-{k}"), EpisodeOutcome::Crash, 0.0)).collect());
+        let status = shared.status();
+        assert_eq!(status.actors.len(), MAX_TRACKED_ACTORS);
+        assert!(!status.actors.iter().any(|a| a.actor_id == "first"), "the actor seen longest ago is forgotten first");
+        assert!(status.actors.iter().any(|a| a.actor_id == format!("made-up-{}", MAX_TRACKED_ACTORS + 9)), "the newest is kept");
     }
 }

@@ -80,6 +80,8 @@ pub struct LearnerOptions {
     pub security: proto::security::ServerSecurity,
     /// What it presents to the replay server.
     pub credentials: proto::security::Credentials,
+    /// Connection and stream limits of its service.
+    pub limits: proto::limits::ServerLimits,
     /// Run directory (checkpoints, TensorBoard logs, config, policy).
     pub run_dir: PathBuf,
 }
@@ -157,12 +159,13 @@ pub async fn run(
             let _ = c.wait_for(|v| *v).await;
         }));
     }
-    let service = v1::learner_service_server::LearnerServiceServer::new(crate::service::LearnerGrpc::new(shared.clone(), closing.clone()))
-        .max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+    let service =
+        v1::learner_service_server::LearnerServiceServer::new(crate::service::LearnerGrpc::new(shared.clone(), closing.clone(), options.limits.stream_slots()))
+            .max_decoding_message_size(proto::domain::MAX_LEARNER_REQUEST_BYTES)
+            .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
     let mut server_closing = closing.clone();
     let server = tokio::spawn(
-        proto::serve::server_builder(&options.security)?
+        proto::serve::server_builder(&options.security, &options.limits)?
             .add_service(health)
             .add_service(proto::serve::reflection_service(&options.security))
             .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.security.token.clone())))

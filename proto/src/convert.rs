@@ -432,6 +432,9 @@ impl TryFrom<v1::EpisodeReport> for EpisodeReport {
 
 /// Decodes a list of episode reports; errors name the entry (`episodes[2].outcome`).
 pub fn episode_reports_from_wire(r: v1::ReportEpisodesRequest) -> Result<Vec<EpisodeReport>, InvalidField> {
+    if r.episodes.len() > crate::domain::MAX_EPISODES_PER_REPORT {
+        return Err(InvalidField::new("episodes", format!("{} reports, at most {} per request", r.episodes.len(), crate::domain::MAX_EPISODES_PER_REPORT)));
+    }
     r.episodes.into_iter().enumerate().map(|(i, e)| EpisodeReport::try_from(e).map_err(|err| err.within(&format!("episodes[{i}]")))).collect()
 }
 
@@ -720,5 +723,42 @@ mod tests {
         r.transitions[2].action[1] = 1.5;
         let e = InsertBatch::try_from(r).unwrap_err();
         assert_eq!(e.to_string(), "transitions[2].action: entry 1 is 1.5, outside [-1, 1]");
+    }
+
+    #[test]
+    fn the_largest_valid_requests_fit_the_decoding_limits() {
+        use crate::domain::{MAX_EPISODES_PER_REPORT, MAX_INSERT_REQUEST_BYTES, MAX_LEARNER_REQUEST_BYTES};
+        let observation =
+            || Some(v1::Observation { depth: vec![255; DEPTH_FRAME_BYTES].into(), width: u32::MAX, height: u32::MAX, state: vec![f32::MAX; STATE_DIM] });
+        let transition = v1::Transition {
+            observation: observation(),
+            action: vec![-1.0; ACTION_DIM],
+            reward: f32::MAX,
+            next_observation: observation(),
+            terminated: true,
+            truncated: true,
+            is_demo: true,
+            observation_is_previous_next: true,
+        };
+        let insert = v1::InsertRequest {
+            actor_id: "a".repeat(MAX_ACTOR_ID_LEN),
+            sequence: u64::MAX,
+            transitions: vec![transition; MAX_TRANSITIONS_PER_INSERT],
+            policy_version: u64::MAX,
+            incarnation: u64::MAX,
+        };
+        assert!(insert.encoded_len() <= MAX_INSERT_REQUEST_BYTES, "{} > {MAX_INSERT_REQUEST_BYTES}", insert.encoded_len());
+        let episode = v1::EpisodeReport {
+            actor_id: "a".repeat(MAX_ACTOR_ID_LEN),
+            policy_version: u64::MAX,
+            seed: u64::MAX,
+            outcome: i32::MIN,
+            total_reward: f32::MAX,
+            steps: u32::MAX,
+            path_length: f32::MAX,
+        };
+        let report = v1::ReportEpisodesRequest { episodes: vec![episode; MAX_EPISODES_PER_REPORT] };
+        assert!(report.encoded_len() <= MAX_LEARNER_REQUEST_BYTES, "{} > {MAX_LEARNER_REQUEST_BYTES}", report.encoded_len());
+        assert!(episode_reports_from_wire(v1::ReportEpisodesRequest { episodes: vec![Default::default(); MAX_EPISODES_PER_REPORT + 1] }).is_err());
     }
 }

@@ -16,6 +16,18 @@ pub const MAX_SAMPLE_BATCH: usize = 4096;
 pub const MAX_PREFETCH: usize = 64;
 /// Longest accepted actor identity, in bytes.
 pub const MAX_ACTOR_ID_LEN: usize = 128;
+/// Most episode reports one `ReportEpisodes` call may carry.
+pub const MAX_EPISODES_PER_REPORT: usize = 1024;
+
+/// Largest encoded transition of an insert request: two full observations (no frame shared
+/// with the transition before), the vectors, the flags, and protobuf's tags and lengths.
+pub const MAX_INSERT_TRANSITION_BYTES: usize = 2 * (sim::DEPTH_FRAME_BYTES + 64) + 4 * (sim::STATE_DIM + sim::ACTION_DIM) + 64;
+/// Largest valid `InsertRequest`: the replay server decodes nothing larger (a test encodes the
+/// largest valid request and checks it fits).
+pub const MAX_INSERT_REQUEST_BYTES: usize = MAX_TRANSITIONS_PER_INSERT * (MAX_INSERT_TRANSITION_BYTES + 8) + MAX_ACTOR_ID_LEN + 64;
+/// Largest valid request to the learner (`ReportEpisodes` with [`MAX_EPISODES_PER_REPORT`]
+/// reports of the longest actor identity is ≈ 170 KiB).
+pub const MAX_LEARNER_REQUEST_BYTES: usize = 1024 * 1024;
 
 /// A batch of transitions from one actor, with its place in that actor's sequence.
 #[derive(Debug, Clone, PartialEq)]

@@ -9,6 +9,8 @@
 //! - [`auth`]: bearer-token interceptors, server side and client side.
 //! - [`security`]: TLS (and mTLS) and the token as each process reads them from the
 //!   environment: [`security::ServerSecurity`] for listeners, [`security::Credentials`] for clients.
+//! - [`limits`]: what one caller may hold of a server (streams, keepalive, message sizes), with
+//!   their flags and defaults.
 //! - [`clients`]: connected replay and learner clients (transport settings, limits, token).
 //! - [`serve`]: what every service serves beside its own API (health, reflection), message
 //!   size limits and transport settings, and the single mapping from a rejected field to
@@ -21,6 +23,7 @@ pub mod auth;
 pub mod clients;
 pub mod convert;
 pub mod domain;
+pub mod limits;
 pub mod security;
 pub mod serve;
 

@@ -12,12 +12,15 @@ use tonic::Status;
 use tonic::service::interceptor::InterceptedService;
 
 use crate::auth::RequireBearer;
+use crate::limits::ServerLimits;
 use crate::security::ServerSecurity;
 
 pub use tonic_health::server::{HealthReporter, health_reporter};
 
-/// Largest message a td3fd server or client decodes or encodes: policy weights and large sample
-/// batches exceed tonic's 4 MiB default.
+/// Largest message a td3fd client decodes and a server encodes: policy weights and large sample
+/// batches exceed tonic's 4 MiB default (a batch of `MAX_SAMPLE_BATCH` transitions is ≈ 66 MB).
+/// What a server decodes is bounded tighter, by its largest valid request
+/// (`domain::MAX_INSERT_REQUEST_BYTES`, `domain::MAX_LEARNER_REQUEST_BYTES`).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
 /// HTTP/2 flow-control windows for every td3fd server and client. The 64 KiB default stalls a
@@ -26,12 +29,15 @@ pub const STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// Connection-level window (several streams share a connection).
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
 
-/// A server builder with the td3fd transport settings and, when `security` has it, TLS.
-pub fn server_builder(security: &ServerSecurity) -> Result<tonic::transport::Server, tonic::transport::Error> {
-    let builder = tonic::transport::Server::builder()
-        .initial_stream_window_size(STREAM_WINDOW_BYTES)
-        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
-        .tcp_nodelay(true);
+/// A server builder with the td3fd transport settings, the connection limits of `limits` and,
+/// when `security` has it, TLS.
+pub fn server_builder(security: &ServerSecurity, limits: &ServerLimits) -> Result<tonic::transport::Server, tonic::transport::Error> {
+    let builder = limits.apply(
+        tonic::transport::Server::builder()
+            .initial_stream_window_size(STREAM_WINDOW_BYTES)
+            .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+            .tcp_nodelay(true),
+    );
     match &security.tls {
         Some(tls) => builder.tls_config(tls.tonic_config()),
         None => Ok(builder),

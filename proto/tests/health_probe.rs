@@ -59,7 +59,9 @@ async fn the_probe_speaks_mtls_with_the_environments_certificates() {
     let addr = listener.local_addr().unwrap();
     let (reporter, health) = proto::serve::health_reporter();
     reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
-    tokio::spawn(proto::serve::server_builder(&security).unwrap().add_service(health).serve_with_incoming(TcpListenerStream::new(listener)));
+    tokio::spawn(
+        proto::serve::server_builder(&security, &Default::default()).unwrap().add_service(health).serve_with_incoming(TcpListenerStream::new(listener)),
+    );
 
     let run = |url: String, with_certs: bool| {
         let env: Vec<(&str, std::path::PathBuf)> = if with_certs {

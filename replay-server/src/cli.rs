@@ -74,9 +74,22 @@ pub struct Args {
     /// their long names (`buffer_size = 50000`); flags and their environment variables win.
     #[arg(long, env = service_runtime::config::CONFIG_ENV)]
     pub config: Option<PathBuf>,
-    #[command(flatten)]
     /// Reflection and metrics without authentication.
+    #[command(flatten)]
     pub open: proto::security::OpenArgs,
+    /// Connection limits (streams per connection and in all, keepalive).
+    #[command(flatten)]
+    pub server_limits: proto::limits::ServerLimits,
+    /// Longest a unary Sample may wait for the rate limiter, in seconds (a longer timeout_ms is
+    /// refused with RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_sample_wait_s: u64,
+    /// MiB one SampleStream may hold in flight (batch_size × (prefetch + 1) transitions).
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_sample_stream_mib: u64,
+    /// MiB all sampling calls together may hold in flight.
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_sample_mib: u64,
 }
 
 /// The section of the cluster file this service reads.
@@ -115,5 +128,11 @@ async fn serve_args(args: Args) -> Result<()> {
     } else {
         Some(tokio::net::TcpListener::bind(&args.metrics_addr).await.with_context(|| format!("binding {}", args.metrics_addr))?)
     };
-    crate::run(listener, metrics, config, proto::security::ServerSecurity::from_env(&args.open)?, service_runtime::shutdown_signal()).await
+    let limits = crate::ReplayLimits {
+        server: args.server_limits,
+        max_sample_wait: Duration::from_secs(args.max_sample_wait_s),
+        max_sample_stream_bytes: args.max_sample_stream_mib * 1024 * 1024,
+        max_sample_bytes: args.max_sample_mib * 1024 * 1024,
+    };
+    crate::run(listener, metrics, config, proto::security::ServerSecurity::from_env(&args.open)?, limits, service_runtime::shutdown_signal()).await
 }

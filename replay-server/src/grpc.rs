@@ -16,6 +16,7 @@ use tracing::{debug, warn};
 
 use crate::buffer::WriterKey;
 use crate::core::{Replay, ReplayError};
+use crate::limits::{ReplayLimits, SampleMemory};
 
 /// Batches of one insert stream that may wait for the log's sync at once.
 const PIPELINE: usize = 32;
@@ -41,12 +42,17 @@ pub struct ReplayGrpc {
     /// Becomes true at shutdown: open insert and sample streams end so the server can stop
     /// (graceful shutdown waits for every open stream).
     closing: tokio::sync::watch::Receiver<bool>,
+    /// Open insert and sample streams, bounded by `--max-streams`.
+    streams: proto::limits::StreamSlots,
+    /// Sampling memory in flight, bounded per stream and in total.
+    sample_memory: SampleMemory,
+    max_sample_wait: std::time::Duration,
 }
 
 impl ReplayGrpc {
-    /// Serves `replay` until `closing` turns true.
-    pub fn new(replay: Arc<Replay>, closing: tokio::sync::watch::Receiver<bool>) -> Self {
-        ReplayGrpc { replay, closing }
+    /// Serves `replay` within `limits` until `closing` turns true.
+    pub fn new(replay: Arc<Replay>, closing: tokio::sync::watch::Receiver<bool>, limits: &ReplayLimits) -> Self {
+        ReplayGrpc { replay, closing, streams: limits.server.stream_slots(), sample_memory: SampleMemory::new(limits), max_sample_wait: limits.max_sample_wait }
     }
 
     fn reject(&self, e: sim::InvalidField) -> Status {
@@ -72,6 +78,7 @@ impl ReplayService for ReplayGrpc {
     type SampleStreamStream = BoxStream<v1::SampleBatch>;
 
     async fn insert(&self, request: Request<Streaming<v1::InsertRequest>>) -> Result<Response<Self::InsertStream>, Status> {
+        let slot = self.streams.open()?;
         let mut incoming = request.into_inner();
         let replay = self.replay.clone();
         let this = self.clone();
@@ -80,7 +87,7 @@ impl ReplayService for ReplayGrpc {
         let mut closing = self.closing.clone();
         let frames = replay.frame_maker();
         tokio::spawn(async move {
-            let _guard = WriterGuard(replay.clone());
+            let (_guard, _slot) = (WriterGuard(replay.clone()), slot);
             // Batches are admitted in the order they arrive and their acks sent in that order;
             // up to PIPELINE of them wait for the log's sync at once, so one stream gets the
             // benefit of group commit too.
@@ -119,9 +126,17 @@ impl ReplayService for ReplayGrpc {
                 };
                 let wire = match message {
                     Err(status) => {
-                        debug!(%status, "insert stream ended by the client");
-                        ended = true;
-                        continue;
+                        // The client went away, or a message could not be taken (larger than
+                        // the largest valid request, not protobuf): what was admitted before is
+                        // still acknowledged, then the client hears why the stream ends.
+                        debug!(%status, "insert stream ended by an incoming error");
+                        while let Some(reply) = waiting.next().await {
+                            if tx.send(reply).await.is_err() {
+                                return;
+                            }
+                        }
+                        let _ = tx.send(Err(status)).await;
+                        return;
                     }
                     Ok(wire) => wire,
                 };
@@ -164,17 +179,34 @@ impl ReplayService for ReplayGrpc {
     }
 
     async fn sample(&self, request: Request<v1::SampleRequest>) -> Result<Response<v1::SampleBatch>, Status> {
-        let spec = SampleSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
-        let batch = self.replay.sample(spec).await?;
+        let mut spec = SampleSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
+        if let Some(asked) = spec.timeout.filter(|t| *t > self.max_sample_wait) {
+            return Err(Status::resource_exhausted(format!(
+                "timeout_ms {} is above the {} ms a Sample call may wait (--max-sample-wait-s); use SampleStream to wait longer",
+                asked.as_millis(),
+                self.max_sample_wait.as_millis()
+            )));
+        }
+        spec.timeout = Some(spec.timeout.unwrap_or(self.replay.config().default_timeout).min(self.max_sample_wait));
+        let _memory = self.sample_memory.reserve(spec.batch_size, 1, false)?;
+        let mut closing = self.closing.clone();
+        let batch = tokio::select! {
+            batch = self.replay.sample(spec) => batch?,
+            _ = closing.wait_for(|c| *c) => return Err(Status::unavailable("the replay server is shutting down")),
+        };
         Ok(Response::new(v1::SampleBatch::from(&batch)))
     }
 
     async fn sample_stream(&self, request: Request<v1::SampleStreamRequest>) -> Result<Response<Self::SampleStreamStream>, Status> {
         let spec = SampleStreamSpec::try_from(request.into_inner()).map_err(|e| self.reject(e))?;
+        // The channel holds `prefetch` batches and one more is being built.
+        let memory = self.sample_memory.reserve(spec.batch_size, spec.prefetch + 1, true)?;
+        let slot = self.streams.open()?;
         let (tx, rx) = tokio::sync::mpsc::channel(spec.prefetch);
         let replay = self.replay.clone();
         let mut closing = self.closing.clone();
         tokio::spawn(async move {
+            let _held = (memory, slot);
             let mut sent = 0u64;
             while spec.max_batches.is_none_or(|m| sent < m) {
                 let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };

@@ -3,6 +3,8 @@
 //! - [`cli`]: the command line (the binary and `td3fd replay-server`).
 //! - [`buffer`]: FIFO ring with shared depth frames, demo pinning and per-writer dedupe.
 //! - [`limiter`]: Reverb-style rate limiting (minimum size, samples-per-insert with error buffer).
+//! - [`limits`]: what gRPC callers may hold (sampling memory, unary waits; connection limits are
+//!   `proto::limits`).
 //! - [`snapshot`]: atomic, checksummed, versioned snapshots.
 //! - [`wal`]: the write-ahead log with group commit that makes an ack durable.
 //! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
@@ -22,6 +24,7 @@ pub mod cli;
 pub mod core;
 pub mod grpc;
 pub mod limiter;
+pub mod limits;
 pub mod shm;
 pub mod snapshot;
 pub mod wal;
@@ -42,6 +45,7 @@ use tracing::{info, warn};
 
 pub use crate::core::{Durability, Replay, ReplayConfig, ReplayError};
 pub use crate::limiter::RateLimiterConfig;
+pub use crate::limits::ReplayLimits;
 pub use replay_client::WriterKey;
 
 /// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`
@@ -51,10 +55,11 @@ pub async fn run(
     metrics: Option<TcpListener>,
     config: ReplayConfig,
     security: ServerSecurity,
+    limits: ReplayLimits,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let replay = Arc::new(Replay::open(config)?);
-    serve(listener, metrics, replay, security, shutdown).await
+    serve(listener, metrics, replay, security, limits, shutdown).await
 }
 
 /// As [`run`], for an already opened core (tests keep a handle on it).
@@ -63,6 +68,7 @@ pub async fn serve(
     metrics: Option<TcpListener>,
     replay: Arc<Replay>,
     security: ServerSecurity,
+    limits: ReplayLimits,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let addr = listener.local_addr()?;
@@ -122,11 +128,11 @@ pub async fn serve(
         info!("shutting down: closing open streams");
         let _ = closing_tx.send(true);
     };
-    let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing, &limits))
+        .max_decoding_message_size(proto::domain::MAX_INSERT_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     info!(%addr, security = %security.describe(), "replay server listening");
-    proto::serve::server_builder(&security)?
+    proto::serve::server_builder(&security, &limits.server)?
         .add_service(health)
         .add_service(reflection_service(&security))
         .add_service(InterceptedService::new(service, RequireBearer::new(security.token.clone())))

@@ -57,9 +57,10 @@ impl Server {
         let addr = listener.local_addr().unwrap();
         let replay = Arc::new(Replay::open(config).unwrap());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let task = tokio::spawn(replay_server::serve(listener, None, replay.clone(), ServerSecurity::with_token(Some(TOKEN.into())), async {
-            stopped.await.ok();
-        }));
+        let task =
+            tokio::spawn(replay_server::serve(listener, None, replay.clone(), ServerSecurity::with_token(Some(TOKEN.into())), Default::default(), async {
+                stopped.await.ok();
+            }));
         Server { addr, replay, stop: Some(stop), task }
     }
 

@@ -78,9 +78,16 @@ async fn start_replay() -> (std::net::SocketAddr, Arc<Replay>, tokio::sync::ones
     let replay = Arc::new(Replay::open(config).unwrap());
     replay.preload("demo", &transitions(400, true, 0)).unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(replay_server::serve(listener, None, replay.clone(), proto::security::ServerSecurity::with_token(Some(TOKEN.into())), async {
-        stopped.await.ok();
-    }));
+    tokio::spawn(replay_server::serve(
+        listener,
+        None,
+        replay.clone(),
+        proto::security::ServerSecurity::with_token(Some(TOKEN.into())),
+        Default::default(),
+        async {
+            stopped.await.ok();
+        },
+    ));
     (addr, replay, stop)
 }
 

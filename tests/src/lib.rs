@@ -4,9 +4,12 @@
 //!   services' status over gRPC — what every process-level test in the workspace uses.
 //! - [`sandbox`]: [`Sandbox`](sandbox::Sandbox), a local cluster of `td3fd` processes
 //!   (replay server, learner, actors over either transport) for tests.
+//! - [`load`]: a load run of many writers (gRPC and iceoryx2) and a sampler against one
+//!   replay server, with ack latencies, the server's memory and the loss/duplicate check.
 //! - [`repo_root`] and [`venv_python`]: where the checkout and its project venv are.
 //! - [`run_python`]: runs a Python snippet with the venv's interpreter and returns its stdout.
 
+pub mod load;
 pub mod process;
 pub mod sandbox;
 

@@ -437,6 +437,16 @@ impl ShmFrame {
 // Server side: what the replay server's iceoryx2 intake and its buffer use.
 // ---------------------------------------------------------------------------------------------
 
+/// Whether `name` is the name [`ClientArena::create`] gives an arena of `actor_id`:
+/// `td3fd-frames.<actor_id>.<pid>.<start>`, the last two all digits (so that an actor whose id
+/// is another's followed by `.…` cannot claim the other's arenas).
+pub fn is_arena_of(name: &str, actor_id: &str) -> bool {
+    let Some(rest) = name.strip_prefix(ARENA_PREFIX).and_then(|r| r.strip_prefix(actor_id)).and_then(|r| r.strip_prefix('.')) else { return false };
+    let mut parts = rest.split('.');
+    let digits = |p: Option<&str>| p.is_some_and(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit()));
+    digits(parts.next()) && digits(parts.next()) && parts.next().is_none()
+}
+
 /// An actor's arena as the replay server maps it: frames are read in place, holds counted.
 #[derive(Debug)]
 pub struct ServerArena {
@@ -471,6 +481,9 @@ impl ServerArena {
             return Err(bad(format!("{} has {}-byte slots, frames are {DEPTH_FRAME_BYTES}", path.display(), word(8))));
         }
         let slots = word(12) as usize;
+        if slots > ARENA_SLOTS as usize {
+            return Err(bad(format!("{} declares {slots} slots, at most {ARENA_SLOTS}", path.display())));
+        }
         let len = file_len(slots);
         if slots == 0 || meta.len() != len as u64 {
             return Err(bad(format!("{} is {} bytes, {slots} slots need {len}", path.display(), meta.len())));
@@ -617,6 +630,33 @@ mod tests {
         let e = ServerArena::open(d.path(), "td3fd-frames.junk", 1).unwrap_err();
         assert_eq!(e.field, "arena");
         assert!(e.reason.contains("not a version 1 frame arena"), "{e}");
+    }
+
+    #[test]
+    fn a_header_declaring_more_slots_than_an_arena_has_is_refused_before_mapping() {
+        let d = dir();
+        let slots = ARENA_SLOTS + 1;
+        let mut header = vec![0u8; HEADER_BYTES];
+        header[..4].copy_from_slice(MAGIC);
+        header[4..8].copy_from_slice(&VERSION.to_le_bytes());
+        header[8..12].copy_from_slice(&(DEPTH_FRAME_BYTES as u32).to_le_bytes());
+        header[12..16].copy_from_slice(&slots.to_le_bytes());
+        let path = d.path().join("td3fd-frames.huge.1.2");
+        std::fs::write(&path, &header).unwrap();
+        // A sparse file of exactly the declared size: only the bound stops it.
+        std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(file_len(slots as usize) as u64).unwrap();
+        let e = ServerArena::open(d.path(), "td3fd-frames.huge.1.2", 1).unwrap_err();
+        assert!(e.reason.contains(&format!("at most {ARENA_SLOTS}")), "{e}");
+    }
+
+    #[test]
+    fn arena_names_belong_to_one_writer() {
+        assert!(is_arena_of("td3fd-frames.a.12.34", "a"));
+        assert!(!is_arena_of("td3fd-frames.a.12.34", "b"));
+        assert!(!is_arena_of("td3fd-frames.a.b.12.34", "a"), "the arena of writer a.b");
+        assert!(!is_arena_of("td3fd-frames.a.12", "a"));
+        assert!(!is_arena_of("td3fd-frames.a.12.x4", "a"));
+        assert!(!is_arena_of("td3fd-frames.ab.12.34", "a"));
     }
 
     #[test]

@@ -271,6 +271,9 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
     proto::convert::validate_actor_id(&actor_id)?;
     let mut at = HEADER + padded(id_len);
     let arena_name = std::str::from_utf8(take(at, arena_len)?).map_err(|_| InvalidField::new("arena", "not UTF-8"))?;
+    if !arena_name.is_empty() && !crate::arena::is_arena_of(arena_name, &actor_id) {
+        return Err(InvalidField::new("arena", format!("{arena_name:?} is not an arena of writer {actor_id:?}: a batch may name only its own writer's arena")));
+    }
     at += padded(arena_len);
     let mut arena = None;
     let mut records: Vec<ShmTransition<F>> = Vec::with_capacity(count);
@@ -711,6 +714,26 @@ mod tests {
                 is_demo: t.is_demo,
             })
             .collect()
+    }
+
+    #[test]
+    fn a_batch_may_name_only_its_own_writers_arena() {
+        let f = fixture();
+        // Writer "intruder" names the arena of "shm-actor" (whose frames it could then make the
+        // server store under its own name, and hold).
+        let t = shm_transitions(transitions(), || f.arena.frame().unwrap_or_else(FrameWriter::heap));
+        let bytes = encode_batch(&WriterKey::new("intruder", 5), 1, 0, &t, Some(&f.arena));
+        let e = decode_in(&f, &bytes).unwrap_err();
+        assert_eq!(e.field, "arena", "{e}");
+        assert!(e.reason.contains("only its own writer's arena"), "{e}");
+        // Nor an actor whose name is a prefix of the owner's.
+        let other = ClientArena::create_in(f.dir.path(), "shm-actor.2", 4).unwrap();
+        let t = shm_transitions(transitions(), || other.frame().unwrap_or_else(FrameWriter::heap));
+        let bytes = encode_batch(&WriterKey::new("shm-actor", 5), 1, 0, &t, Some(&other));
+        assert_eq!(decode_in(&f, &bytes).unwrap_err().field, "arena");
+        // Its own arena is fine.
+        let (bytes, _) = encoded(Some(&f.arena));
+        decode_in(&f, &bytes).unwrap();
     }
 
     #[test]

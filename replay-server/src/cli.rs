@@ -101,6 +101,9 @@ pub fn main(args: Args) -> Result<()> {
 }
 
 async fn serve_args(args: Args) -> Result<()> {
+    if let Some(name) = &args.iceoryx2 {
+        anyhow::ensure!(!name.is_empty() && name.len() <= 255, "--iceoryx2: the service name must be 1 to 255 bytes, got {}", name.len());
+    }
     let config = ReplayConfig {
         buffer_size: args.buffer_size,
         pin_demos: args.pin_demos,

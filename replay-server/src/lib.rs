@@ -117,8 +117,26 @@ pub async fn serve(
     let shm_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let shm = match replay.config().iceoryx2_service.clone() {
         Some(name) => {
+            // Health follows the intake: NOT_SERVING until it takes batches and again if its
+            // thread ends (an error, a panic) before shutdown, so that probes see a server
+            // that runs without the intake it was asked for.
+            reporter.set_not_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+            let (state_tx, state) = tokio::sync::watch::channel(false);
+            tokio::spawn(follow_intake(state, reporter.clone(), shm_stop.clone()));
             let (r, stop, handle) = (replay.clone(), shm_stop.clone(), tokio::runtime::Handle::current());
-            Some(std::thread::Builder::new().name("iceoryx2-intake".into()).spawn(move || shm::serve(r, &name, handle, stop))?)
+            Some(std::thread::Builder::new().name("iceoryx2-intake".into()).spawn(move || {
+                /// Reports the intake gone however its thread ends.
+                struct Gone(tokio::sync::watch::Sender<bool>);
+                impl Drop for Gone {
+                    fn drop(&mut self) {
+                        self.0.send_replace(false);
+                    }
+                }
+                let gone = Gone(state_tx);
+                shm::serve(r, &name, handle, stop, || {
+                    gone.0.send_replace(true);
+                })
+            })?)
         }
         None => None,
     };
@@ -153,4 +171,23 @@ pub async fn serve(
     }
     info!("replay server stopped");
     Ok(())
+}
+
+/// Sets the replay service's health from the iceoryx2 intake's state (`true`: taking batches)
+/// until the intake thread is gone.
+async fn follow_intake(mut state: tokio::sync::watch::Receiver<bool>, reporter: proto::serve::HealthReporter, stopping: Arc<std::sync::atomic::AtomicBool>) {
+    loop {
+        if *state.borrow_and_update() {
+            reporter.set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+        } else {
+            reporter.set_not_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+        }
+        if state.changed().await.is_err() {
+            break;
+        }
+    }
+    reporter.set_not_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+    if !stopping.load(std::sync::atomic::Ordering::Relaxed) {
+        warn!("the iceoryx2 intake thread ended before shutdown; health is NOT_SERVING");
+    }
 }

@@ -100,11 +100,19 @@ fn open_until_stopped(node: &Node<ipc::Service>, name: &str, stop: &std::sync::a
 /// Serves the iceoryx2 intake on the calling thread until `stop` is set. Idle, it sleeps between
 /// polls (50 µs doubling to 2 ms), so an idle intake costs next to nothing and a busy one
 /// answers within microseconds.
-pub fn serve(replay: Arc<Replay>, name: &str, runtime: tokio::runtime::Handle, stop: Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
+/// `listening` is called once the intake takes batches.
+pub fn serve(
+    replay: Arc<Replay>,
+    name: &str,
+    runtime: tokio::runtime::Handle,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    listening: impl FnOnce(),
+) -> Result<()> {
     let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
     let Some((_service, server)) = open_until_stopped(&node, name, &stop) else {
         return Ok(());
     };
+    listening();
     let generation = arena::new_generation();
     let mut arenas = ServerArenas::new(arena::arena_dir(), generation);
     info!(service = name, generation, "iceoryx2 intake listening");

@@ -514,6 +514,12 @@ fn put_frame(out: &mut Vec<u8>, frame: &[u8]) {
     out.extend_from_slice(&compressed);
 }
 
+/// Parses a record body as recovery does and drops it: what a damaged log can make of the parser
+/// (the `wal` fuzz target reads log files through [`Wal::open`] and their bodies through this).
+pub fn check_record_body(body: &[u8], frames: &FrameMaker) -> Result<(), String> {
+    decode_batch(body, frames).map(drop)
+}
+
 /// Parses a batch body written by [`encode_batch`]; frames are made with `frames`. Every field is
 /// checked: a body that does not parse whole is an error, never a partial batch.
 pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBatch, String> {

@@ -645,3 +645,30 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     assert_eq!((stats.size, stats.duplicates_total), (310, 0));
     child.kill_9();
 }
+
+/// A server whose iceoryx2 intake cannot open (here: a service name iceoryx2 refuses) keeps
+/// serving gRPC but tells its probes NOT_SERVING; one whose intake opens is SERVING.
+#[tokio::test]
+async fn health_follows_the_iceoryx2_intake() {
+    let health = |addr: std::net::SocketAddr| async move {
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        let request = tonic_health::pb::HealthCheckRequest { service: "td3fd.v1.ReplayService".into() };
+        tonic_health::pb::health_client::HealthClient::new(channel).check(request).await.unwrap().into_inner().status
+    };
+    let (serving, not_serving) =
+        (tonic_health::pb::health_check_response::ServingStatus::Serving as i32, tonic_health::pb::health_check_response::ServingStatus::NotServing as i32);
+
+    let broken = Server::start(ReplayConfig { iceoryx2_service: Some("x".repeat(300)), ..open_config() }).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(health(broken.addr).await, not_serving, "a server without its intake is not healthy");
+    broken.client(Some(TOKEN)).await.stats(v1::StatsRequest {}).await.expect("gRPC is served all the same");
+    broken.stop().await;
+
+    let name = format!("td3fd-test/{}/health", std::process::id());
+    let working = Server::start(ReplayConfig { iceoryx2_service: Some(name), ..open_config() }).await;
+    tests::process::wait_for("the intake to open", Duration::from_secs(20), || async {
+        if health(working.addr).await == serving { Ok(()) } else { Err("NOT_SERVING".to_string()) }
+    })
+    .await;
+    working.stop().await;
+}

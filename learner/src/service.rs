@@ -374,9 +374,12 @@ impl LearnerService for LearnerGrpc {
                         return;
                     }
                 }
+                // An actor that hangs up ends its stream at once (its slot and the connected
+                // count are given back), not at the next broadcast.
                 tokio::select! {
                     changed = policy.changed() => if changed.is_err() { return },
                     _ = closing.wait_for(|c| *c) => return,
+                    () = tx.closed() => return,
                 }
             }
         });

@@ -210,9 +210,12 @@ impl ReplayService for ReplayGrpc {
             let mut sent = 0u64;
             while spec.max_batches.is_none_or(|m| sent < m) {
                 let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };
+                // A client that hangs up ends the stream at once (its memory and slot given back),
+                // not at the next batch or deadline.
                 let sampled = tokio::select! {
                     r = replay.sample(one) => r,
                     _ = closing.wait_for(|c| *c) => break,
+                    () = tx.closed() => break,
                 };
                 let item = match sampled {
                     Ok(batch) => Ok(v1::SampleBatch::from(&batch)),

@@ -226,3 +226,35 @@ print(json.dumps(out))
         assert!(scalars[tag].as_array().is_some_and(|v| !v.is_empty()), "{tag} missing from {scalars}");
     }
 }
+
+/// The learner's stream limit: with `--max-streams 1`, a second actor's policy stream is refused
+/// with RESOURCE_EXHAUSTED naming the flag while the first is open, status is still served, and
+/// the slot is free again once the first stream ends.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn policy_streams_beyond_the_limit_are_refused_by_name() {
+    let (replay_addr, _replay, _stop_replay) = start_replay().await;
+    let dir = tempfile::tempdir().unwrap();
+    let addr = free_addr();
+    let mut command = Command::new(env!("CARGO_BIN_EXE_td3fd"));
+    command
+        .args(["learner", "--addr", &addr.to_string(), "--metrics-addr", "", "--replay", &format!("http://{replay_addr}"), "--max-streams", "1", "--run-dir"])
+        .arg(dir.path().join("run"))
+        .env("TD3FD_TOKEN", TOKEN);
+    let _learner = Process::spawn("learner", command, &dir.path().join("learner.log"));
+    let url = format!("http://{addr}");
+    let credentials = proto::security::Credentials::with_token(Some(TOKEN.into()));
+    wait_for_learner(&url, &credentials, "the learner to answer", Duration::from_secs(120), |_| true).await;
+    let mut client = proto::clients::learner(&url, &credentials).await.unwrap();
+    let request = |id: &str| v1::PolicyRequest { actor_id: id.into(), ..Default::default() };
+    let first = client.stream_policy(request("actor-a")).await.expect("the first stream");
+    let refused = client.stream_policy(request("actor-b")).await.expect_err("a second stream past --max-streams 1");
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted, "{refused:?}");
+    assert!(refused.message().contains("--max-streams"), "{}", refused.message());
+    client.status(v1::StatusRequest {}).await.expect("status is not a stream");
+    drop(first);
+    tests::process::wait_for("the first stream's slot to be given back", Duration::from_secs(10), || {
+        let mut client = client.clone();
+        async move { client.stream_policy(request("actor-b")).await.map(drop).map_err(|e| e.to_string()) }
+    })
+    .await;
+}

@@ -79,9 +79,4 @@ impl StreamSlots {
             .map(StreamSlot)
             .map_err(|_| Status::resource_exhausted(format!("{} streams are open, the most this server allows (--max-streams); retry later", self.limit)))
     }
-
-    /// Streams open now.
-    pub fn open_now(&self) -> u32 {
-        self.limit - self.slots.available_permits() as u32
-    }
 }

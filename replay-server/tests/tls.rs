@@ -35,7 +35,7 @@ impl Pki {
         self.0.path().join(name)
     }
 
-    /// Credentials that trust this CA, with `token` and, if `with_cert`, this CA's certificate.
+    /// Credentials that trust this CA, with `token` and, if given, `client_cert`'s certificate.
     fn credentials(&self, token: Option<&str>, client_cert: Option<&Pki>) -> Credentials {
         let cert = client_cert.map(|p| (p.file("tls.crt"), p.file("tls.key")));
         let tls = ClientTls::from_files(&self.file("ca.crt"), cert.as_ref().map(|(c, k)| (c.as_path(), k.as_path())), None).unwrap();

@@ -177,9 +177,13 @@ pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
         let (url, sampled, stop) = (url.clone(), sampled.clone(), stop.clone());
         rt.spawn(async move {
             while !stop.load(Ordering::Relaxed) {
-                let Ok(mut client) = proto::clients::replay(&url, &Credentials::none()).await else { continue };
                 let request = v1::SampleStreamRequest { batch_size: 128, prefetch: 4, imitation: true, ..Default::default() };
-                let Ok(stream) = client.sample_stream(request).await else { continue };
+                let opened = async { proto::clients::replay(&url, &Credentials::none()).await?.sample_stream(request).await.map_err(anyhow::Error::from) };
+                let Ok(stream) = opened.await else {
+                    // Not a busy loop while the server is unreachable.
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                };
                 let mut stream = stream.into_inner();
                 while let Some(Ok(_)) = tokio_stream::StreamExt::next(&mut stream).await {
                     sampled.fetch_add(1, Ordering::Relaxed);

@@ -42,12 +42,15 @@ data:
     # The sampler's seed.
     seed = 0
     # What one caller may hold (RESOURCE_EXHAUSTED past each, naming it; README "Limits"): streams
-    # open at once, per connection (further calls wait) and in all; HTTP/2 keepalive; a unary
-    # Sample's longest wait; sampling memory in flight per SampleStream and in all.
+    # open at once, per connection (further calls wait) and in all; HTTP/2 keepalive; connections
+    # open at once and how long one may say nothing; a unary Sample's longest wait; sampling memory
+    # in flight per SampleStream and in all.
     max_streams_per_connection = 64
     max_streams = 1024
     keepalive_interval_s = 30
     keepalive_timeout_s = 10
+    max_connections = 1024
+    idle_timeout_s = 300
     max_sample_wait_s = 60
     max_sample_stream_mib = 256
     max_sample_mib = 1024

@@ -10,7 +10,7 @@
 //! θ ← θ − lr / (1 − β₁ᵗ) · m / (√v / √(1 − β₂ᵗ) + ε)
 //! ```
 
-use tch::{Kind, Tensor, nn};
+use tch::{Tensor, nn};
 
 use crate::flat::FlatParameters;
 
@@ -115,8 +115,7 @@ impl Adam {
 
     /// Restores the state written by [`Adam::state`]; `get` looks a tensor up by name.
     pub fn load_state(&mut self, prefix: &str, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
-        let step = get(&format!("{prefix}.step"))?;
-        let step = u64::try_from(step.to_kind(Kind::Int64).int64_value(&[0])).map_err(|_| anyhow::anyhow!("{prefix}.step is negative"))?;
+        let step = crate::checkpoint::counter(&get(&format!("{prefix}.step"))?, &format!("{prefix}.step"))?;
         // Everything is read and checked before anything is written: a bad checkpoint leaves
         // the optimiser as it was.
         let mut values = Vec::new();
@@ -125,6 +124,7 @@ impl Adam {
                 let full = format!("{prefix}.{name}.{suffix}");
                 let value = get(&full)?;
                 anyhow::ensure!(value.size() == target.size(), "{full} has shape {:?}, expected {:?}", value.size(), target.size());
+                crate::checkpoint::ensure_finite(&value, &full)?;
                 values.push((target, value));
             }
         }
@@ -140,7 +140,7 @@ impl Adam {
 
 #[cfg(test)]
 mod tests {
-    use tch::{Device, nn::OptimizerConfig};
+    use tch::{Device, Kind, nn::OptimizerConfig};
 
     use super::*;
 

@@ -95,6 +95,22 @@ impl Checkpoint {
     }
 }
 
+/// A counter of a checkpoint (`updates`, an optimiser's `step`): one non-negative i64, as
+/// [`save`] writes it; anything else is an error naming it.
+pub fn counter(value: &Tensor, name: &str) -> Result<u64> {
+    ensure!(value.kind() == tch::Kind::Int64 && value.numel() == 1, "{name} is {:?} {:?}, expected one Int64", value.kind(), value.size());
+    let v = value.f_int64_value(&[0]).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+    u64::try_from(v).map_err(|_| anyhow::anyhow!("{name} is negative ({v})"))
+}
+
+/// Refuses a tensor with a NaN or infinite entry (a learner resumed from it would train on
+/// garbage and broadcast it), naming it.
+pub fn ensure_finite(value: &Tensor, name: &str) -> Result<()> {
+    let finite = value.f_isfinite().and_then(|f| f.f_all()).and_then(|a| a.f_int64_value(&[])).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+    ensure!(finite != 0, "{name} has a NaN or infinite entry");
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -139,5 +155,23 @@ mod tests {
         future.version = VERSION + 1;
         save(&path, &tensors, &future).unwrap();
         assert!(format!("{:#}", Checkpoint::read(&path).unwrap_err()).contains("cannot be read by this build"));
+    }
+
+    #[test]
+    fn counters_and_values_read_back_are_checked() {
+        assert_eq!(counter(&Tensor::from_slice(&[42i64]), "updates").unwrap(), 42);
+        for (bad, why) in [
+            (Tensor::from_slice::<i64>(&[]), "expected one Int64"),
+            (Tensor::from_slice(&[1i64, 2]), "expected one Int64"),
+            (Tensor::from_slice(&[1.0f32]), "expected one Int64"),
+            (Tensor::from_slice(&[-1i64]), "negative"),
+        ] {
+            let e = counter(&bad, "updates").unwrap_err().to_string();
+            assert!(e.starts_with("updates") && e.contains(why), "{e}");
+        }
+        ensure_finite(&Tensor::from_slice(&[1.0f32, -2.0]), "w").unwrap();
+        for bad in [f32::NAN, f32::INFINITY] {
+            assert!(ensure_finite(&Tensor::from_slice(&[1.0f32, bad]), "w").unwrap_err().to_string().contains("w has a NaN or infinite entry"));
+        }
     }
 }

@@ -595,14 +595,14 @@ impl Agent {
 
     /// Restores what [`Agent::state`] wrote; `get` looks a tensor up by name.
     pub fn load_state(&mut self, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
-        let updates = get("updates")?.to_kind(Kind::Int64).int64_value(&[0]);
-        self.updates = u64::try_from(updates).map_err(|_| anyhow::anyhow!("updates is negative"))?;
+        self.updates = crate::checkpoint::counter(&get("updates")?, "updates")?;
         tch::no_grad(|| {
             for (prefix, vs) in self.stores() {
                 for (name, mut var) in vs.variables() {
                     let full = format!("{prefix}{name}");
                     let value = get(&full)?;
                     anyhow::ensure!(value.size() == var.size(), "{full} has shape {:?}, expected {:?}", value.size(), var.size());
+                    crate::checkpoint::ensure_finite(&value, &full)?;
                     var.copy_(&value.to_device(var.device()));
                 }
             }

@@ -147,6 +147,7 @@ pub async fn run(
     let mut trainer = Trainer::new(&options, paths, device, shared.clone(), view.clone(), mode_tx, batch_rx)?;
 
     let addr = listener.local_addr()?;
+    let incoming = options.limits.incoming(listener).map_err(anyhow::Error::msg)?;
     let (closing_tx, closing) = watch::channel(false);
     let (reporter, health) = proto::serve::health_reporter();
     reporter.set_serving::<v1::learner_service_server::LearnerServiceServer<crate::service::LearnerGrpc>>().await;
@@ -168,8 +169,9 @@ pub async fn run(
         proto::serve::server_builder(&options.security, &options.limits)?
             .add_service(health)
             .add_service(proto::serve::reflection_service(&options.security))
+            .add_service(proto::serve::reflection_service_v1alpha(&options.security))
             .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.security.token.clone())))
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+            .serve_with_incoming_shutdown(incoming, async move {
                 let _ = server_closing.wait_for(|v| *v).await;
             }),
     );

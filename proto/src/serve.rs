@@ -1,7 +1,9 @@
 //! What every td3fd service serves besides its own API, and the shared server limits.
 //!
-//! - [`reflection_service`]: gRPC server reflection (v1) for `td3fd.v1` and `grpc.health.v1`,
-//!   so `grpcurl -H 'authorization: Bearer …' HOST:PORT list` works without .proto files.
+//! - [`reflection_service`] and [`reflection_service_v1alpha`]: gRPC server reflection (v1, and
+//!   the v1alpha that Python's `grpcio-reflection` and Postman speak) for `td3fd.v1` and
+//!   `grpc.health.v1`, so `grpcurl -H 'authorization: Bearer …' HOST:PORT list` works without
+//!   .proto files.
 //! - [`server_builder`]: tonic's server with the td3fd transport settings and TLS.
 //! - [`health_reporter`]: the standard `grpc.health.v1` service; each server marks its own
 //!   service serving once it is ready (docker and Kubernetes probe it).
@@ -29,19 +31,24 @@ pub const STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// Connection-level window (several streams share a connection).
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
 
+/// A td3fd server: tonic's, with [`crate::limits::OversizeLayer`] around every service.
+pub type TdServer = tonic::transport::Server<tower_layer::Stack<crate::limits::OversizeLayer, tower_layer::Identity>>;
+
 /// A server builder with the td3fd transport settings, the connection limits of `limits` and,
-/// when `security` has it, TLS.
-pub fn server_builder(security: &ServerSecurity, limits: &ServerLimits) -> Result<tonic::transport::Server, tonic::transport::Error> {
+/// when `security` has it, TLS (handshakes bounded by [`crate::limits::TLS_HANDSHAKE_TIMEOUT`]).
+/// Serve it on [`ServerLimits::incoming`] for the connection cap and idle timeout.
+pub fn server_builder(security: &ServerSecurity, limits: &ServerLimits) -> Result<TdServer, tonic::transport::Error> {
     let builder = limits.apply(
         tonic::transport::Server::builder()
             .initial_stream_window_size(STREAM_WINDOW_BYTES)
             .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
             .tcp_nodelay(true),
     );
-    match &security.tls {
-        Some(tls) => builder.tls_config(tls.tonic_config()),
-        None => Ok(builder),
-    }
+    let builder = match &security.tls {
+        Some(tls) => builder.tls_config(tls.tonic_config().timeout(crate::limits::TLS_HANDSHAKE_TIMEOUT))?,
+        None => builder,
+    };
+    Ok(builder.layer(crate::limits::OversizeLayer))
 }
 
 /// A client endpoint with the td3fd transport settings (TLS and the token:
@@ -63,6 +70,20 @@ pub fn reflection_service(
         .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
+        .expect("the embedded descriptor sets are valid");
+    let token = if security.open_reflection { None } else { security.token.clone() };
+    InterceptedService::new(reflection, RequireBearer::new(token))
+}
+
+/// [`reflection_service`] in reflection's older `v1alpha` protocol, which Python's
+/// `grpcio-reflection`, Postman and other clients still speak; the same services and access.
+pub fn reflection_service_v1alpha(
+    security: &ServerSecurity,
+) -> InterceptedService<tonic_reflection::server::v1alpha::ServerReflectionServer<impl tonic_reflection::server::v1alpha::ServerReflection>, RequireBearer> {
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
         .expect("the embedded descriptor sets are valid");
     let token = if security.open_reflection { None } else { security.token.clone() };
     InterceptedService::new(reflection, RequireBearer::new(token))
@@ -95,12 +116,15 @@ mod tests {
         let (reporter, health) = health_reporter();
         reporter.set_service_status("td3fd.v1.ReplayService", tonic_health::ServingStatus::Serving).await;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(Server::builder().add_service(health).add_service(reflection_service(&ServerSecurity::open())).serve_with_incoming_shutdown(
-            TcpListenerStream::new(listener),
-            async {
-                stopped.await.ok();
-            },
-        ));
+        let server = tokio::spawn(
+            Server::builder()
+                .add_service(health)
+                .add_service(reflection_service(&ServerSecurity::open()))
+                .add_service(reflection_service_v1alpha(&ServerSecurity::open()))
+                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+                    stopped.await.ok();
+                }),
+        );
 
         let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
         let status =
@@ -115,6 +139,27 @@ mod tests {
         let names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();
         for expected in ["td3fd.v1.ReplayService", "td3fd.v1.LearnerService", "grpc.health.v1.Health"] {
             assert!(names.iter().any(|n| n == expected), "{expected} missing from {names:?}");
+        }
+
+        // The same list in v1alpha.
+        use tonic_reflection::pb::v1alpha as alpha;
+        let request = alpha::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(alpha::server_reflection_request::MessageRequest::ListServices(String::new())),
+        };
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        let mut responses = alpha::server_reflection_client::ServerReflectionClient::new(channel)
+            .server_reflection_info(tokio_stream::iter([request]))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(alpha::server_reflection_response::MessageResponse::ListServicesResponse(list)) = responses.next().await.unwrap().unwrap().message_response
+        else {
+            panic!("expected a v1alpha service list")
+        };
+        let alpha_names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();
+        for expected in ["td3fd.v1.ReplayService", "td3fd.v1.LearnerService", "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"] {
+            assert!(alpha_names.iter().any(|n| n == expected), "{expected} missing from the v1alpha list {alpha_names:?}");
         }
         stop.send(()).unwrap();
         server.await.unwrap().unwrap();

@@ -13,9 +13,18 @@
 //! frame of the *current* server holds it (a count of 0, or a generation of a server that is
 //! gone). So a slot is never written while the buffer holds it, and a server restart frees
 //! every slot its predecessor held. An actor can only ever spoil its own frames: arenas are
-//! per actor, and the server never writes a frame. The server does trust same-host actors not to
-//! shrink their arena file while it is mapped (reading past the end of a shrunk file would fault
-//! the server); [`ClientArena`] sizes it once and never touches the length again.
+//! per actor, and the server never writes a frame.
+//!
+//! A shrunk arena: [`ClientArena`] sizes its file once and never touches the length again, but
+//! any process of the actor's user could truncate it while the server maps it, and reading a
+//! mapped page past the end of a file raises `SIGBUS`. Every mapping is therefore registered
+//! with a `SIGBUS` handler ([`fault`]) that, for a fault inside an arena, maps zero pages over
+//! the rest of that mapping and marks the arena spoiled: the faulting read goes on and reads
+//! zeros, the server drops the arena ([`ServerArenas::get`] reopens it, and the reopen refuses
+//! the shrunk file), and everyone else's frames are untouched. Faults outside arenas go to the
+//! handler that was there before (Rust's stack-overflow handler, or the default: a core dump).
+//! This costs nothing per frame, where copying every frame out of the arena on receive (the
+//! other way to be safe) would cost a copy per frame and the zero-copy intake with it.
 //!
 //! ```text
 //! arena := header (64 bytes: magic "TDFA" · version u32 (1) · slot_bytes u32 · slots u32 · 0…)
@@ -56,12 +65,13 @@ fn file_len(slots: usize) -> usize {
     frames_offset(slots) + slots * DEPTH_FRAME_BYTES
 }
 
-/// A shared mapping of an arena file (either side).
+/// A shared mapping of an arena file (either side), registered with the [`fault`] handler.
 #[derive(Debug)]
 struct Mapping {
     base: *mut u8,
     len: usize,
     slots: usize,
+    guard: fault::Registration,
 }
 
 // SAFETY: the mapping is plain shared memory; frames are written only through a `FrameWriter`
@@ -78,7 +88,19 @@ impl Mapping {
         if base == libc::MAP_FAILED {
             return Err(std::io::Error::last_os_error());
         }
-        Ok(Mapping { base: base.cast(), len, slots })
+        match fault::register(base as usize, len) {
+            Some(guard) => Ok(Mapping { base: base.cast(), len, slots, guard }),
+            None => {
+                // SAFETY: unmaps the mapping made above, which nothing refers to yet.
+                unsafe { libc::munmap(base, len) };
+                Err(std::io::Error::new(std::io::ErrorKind::OutOfMemory, format!("more than {} frame arenas mapped at once", fault::CAPACITY)))
+            }
+        }
+    }
+
+    /// Whether a read of this mapping faulted (its file shrank) and now reads zeros.
+    fn spoiled(&self) -> bool {
+        self.guard.spoiled()
     }
 
     fn hold(&self, slot: u32) -> &AtomicU64 {
@@ -105,9 +127,165 @@ impl Mapping {
 
 impl Drop for Mapping {
     fn drop(&mut self) {
-        // SAFETY: unmaps exactly what `map` mapped; nothing refers to it any more (every user
-        // holds an `Arc` of its arena).
+        // Unregistered first: a fault in this range is no longer this mapping's once it goes.
+        self.guard.release();
+        // SAFETY: unmaps exactly what `map` mapped (zero pages the fault handler put over part
+        // of it included); nothing refers to it any more (every user holds an `Arc` of its arena).
         unsafe { libc::munmap(self.base.cast(), self.len) };
+    }
+}
+
+/// The `SIGBUS` guard of arena mappings (see the module docs): a fixed table of mapped ranges
+/// that the handler searches without locks or allocation, so it is safe to run in a handler.
+pub mod fault {
+    use std::sync::OnceLock;
+    use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+
+    /// Arena mappings one process can hold at once (each holds a few words of this table; a
+    /// server keeps an arena mapped while its buffer holds a frame of it).
+    pub const CAPACITY: usize = 4096;
+    /// `len` of an entry being filled in.
+    const CLAIMED: usize = usize::MAX;
+
+    struct Range {
+        base: AtomicUsize,
+        /// 0: free; [`CLAIMED`]: being filled in; otherwise the mapping's length.
+        len: AtomicUsize,
+        spoiled: AtomicBool,
+    }
+
+    static RANGES: [Range; CAPACITY] = [const { Range { base: AtomicUsize::new(0), len: AtomicUsize::new(0), spoiled: AtomicBool::new(false) } }; CAPACITY];
+    static FAULTS: AtomicU64 = AtomicU64::new(0);
+    static PAGE: AtomicUsize = AtomicUsize::new(4096);
+    /// The `SIGBUS` action before ours, to hand faults outside arenas to.
+    static PREVIOUS: OnceLock<libc::sigaction> = OnceLock::new();
+
+    /// Faults in arena mappings this process has survived (each spoils one arena).
+    pub fn faults() -> u64 {
+        FAULTS.load(Ordering::Relaxed)
+    }
+
+    /// One mapped range in the table; [`release`](Self::release) it before unmapping.
+    #[derive(Debug)]
+    pub(super) struct Registration(usize);
+
+    impl Registration {
+        pub(super) fn spoiled(&self) -> bool {
+            RANGES[self.0].spoiled.load(Ordering::Acquire)
+        }
+
+        pub(super) fn release(&self) {
+            let r = &RANGES[self.0];
+            r.len.store(CLAIMED, Ordering::Release);
+            r.spoiled.store(false, Ordering::Relaxed);
+            r.base.store(0, Ordering::Relaxed);
+            r.len.store(0, Ordering::Release);
+        }
+    }
+
+    /// Registers `len` mapped bytes at `base` (installing the handler on first use); None when
+    /// the table is full.
+    pub(super) fn register(base: usize, len: usize) -> Option<Registration> {
+        install();
+        let index = RANGES.iter().position(|r| r.len.compare_exchange(0, CLAIMED, Ordering::AcqRel, Ordering::Relaxed).is_ok())?;
+        let r = &RANGES[index];
+        r.spoiled.store(false, Ordering::Relaxed);
+        r.base.store(base, Ordering::Relaxed);
+        r.len.store(len, Ordering::Release);
+        Some(Registration(index))
+    }
+
+    fn install() {
+        PREVIOUS.get_or_init(|| {
+            // SAFETY: sysconf has no preconditions.
+            let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+            if page > 0 {
+                PAGE.store(page as usize, Ordering::Relaxed);
+            }
+            // SAFETY: a zeroed sigaction is a valid value to fill in; `on_sigbus` has the
+            // SA_SIGINFO signature; `previous` receives the action it replaces.
+            unsafe {
+                let mut action: libc::sigaction = std::mem::zeroed();
+                action.sa_sigaction = on_sigbus as *const () as libc::sighandler_t;
+                action.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK;
+                libc::sigemptyset(&mut action.sa_mask);
+                let mut previous: libc::sigaction = std::mem::zeroed();
+                if libc::sigaction(libc::SIGBUS, &action, &mut previous) != 0 {
+                    previous.sa_sigaction = libc::SIG_DFL;
+                }
+                previous
+            }
+        });
+    }
+
+    /// The handler: a fault inside a registered arena gets zero pages from the faulting page to
+    /// the end of that mapping (the file ends at or before that page, so nothing after it is
+    /// backed either) and the faulting read is retried; any other `SIGBUS` goes to the previous
+    /// action. Only atomics and `mmap`/`sigaction` system calls: async-signal-safe.
+    extern "C" fn on_sigbus(signal: libc::c_int, info: *mut libc::siginfo_t, context: *mut libc::c_void) {
+        // SAFETY: the kernel passes a valid siginfo to an SA_SIGINFO handler; si_addr is
+        // meaningful for kernel-raised faults (si_code > 0), the only ones looked at.
+        let addr = unsafe { if (*info).si_code > 0 { (*info).si_addr() as usize } else { 0 } };
+        if addr != 0 {
+            for r in &RANGES {
+                let len = r.len.load(Ordering::Acquire);
+                if len == 0 || len == CLAIMED {
+                    continue;
+                }
+                let base = r.base.load(Ordering::Relaxed);
+                if addr < base || addr >= base + len {
+                    continue;
+                }
+                let page = addr & !(PAGE.load(Ordering::Relaxed) - 1);
+                // SAFETY: replaces pages inside this process's own registered arena mapping
+                // (still mapped: its owner unregisters before unmapping) with private zero pages.
+                let zeros = unsafe {
+                    libc::mmap(
+                        page as *mut libc::c_void,
+                        base + len - page,
+                        libc::PROT_READ | libc::PROT_WRITE,
+                        libc::MAP_FIXED | libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                        -1,
+                        0,
+                    )
+                };
+                if zeros != libc::MAP_FAILED {
+                    r.spoiled.store(true, Ordering::Release);
+                    FAULTS.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+                break;
+            }
+        }
+        match PREVIOUS.get() {
+            Some(previous) if previous.sa_sigaction != libc::SIG_DFL && previous.sa_sigaction != libc::SIG_IGN => {
+                // SAFETY: the previous action's handler, called as the kind it was installed as.
+                unsafe {
+                    if previous.sa_flags & libc::SA_SIGINFO != 0 {
+                        let handler: extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void) = std::mem::transmute(previous.sa_sigaction);
+                        handler(signal, info, context);
+                    } else {
+                        let handler: extern "C" fn(libc::c_int) = std::mem::transmute(previous.sa_sigaction);
+                        handler(signal);
+                    }
+                }
+            }
+            _ => {
+                // The default action: on return a fault repeats and ends the process as it
+                // would have without this handler; a signal sent by a process is raised again
+                // (delivered on return, once this handler's mask is lifted).
+                // SAFETY: a zeroed sigaction with SIG_DFL is the default action; raise has no
+                // preconditions.
+                unsafe {
+                    let mut default: libc::sigaction = std::mem::zeroed();
+                    default.sa_sigaction = libc::SIG_DFL;
+                    libc::sigaction(libc::SIGBUS, &default, std::ptr::null_mut());
+                    if addr == 0 {
+                        libc::raise(signal);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -447,6 +625,37 @@ pub fn is_arena_of(name: &str, actor_id: &str) -> bool {
     digits(parts.next()) && digits(parts.next()) && parts.next().is_none()
 }
 
+/// Why the server cannot use an arena a batch names.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArenaError {
+    /// The name or the file is not a usable arena: the batch is refused as malformed.
+    Invalid(InvalidField),
+    /// It cannot be mapped now (out of file descriptors, memory or [`fault::CAPACITY`]): the
+    /// batch is not stored, and its writer resends it.
+    Unavailable(String),
+}
+
+impl ArenaError {
+    /// An I/O error while `doing` something with an arena: transient for a lack of descriptors
+    /// or memory, otherwise (no such file, no permission, …) invalid.
+    fn of_io(doing: &str, e: std::io::Error) -> ArenaError {
+        let transient = matches!(e.raw_os_error(), Some(libc::EMFILE | libc::ENFILE | libc::ENOMEM | libc::EAGAIN | libc::EINTR | libc::ENOBUFS))
+            || e.kind() == std::io::ErrorKind::OutOfMemory;
+        if transient { ArenaError::Unavailable(format!("{doing}: {e}")) } else { ArenaError::Invalid(InvalidField::new("arena", format!("{doing}: {e}"))) }
+    }
+}
+
+impl std::fmt::Display for ArenaError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ArenaError::Invalid(field) => field.fmt(f),
+            ArenaError::Unavailable(why) => write!(f, "arena unavailable for now: {why}"),
+        }
+    }
+}
+
+impl std::error::Error for ArenaError {}
+
 /// An actor's arena as the replay server maps it: frames are read in place, holds counted.
 #[derive(Debug)]
 pub struct ServerArena {
@@ -456,22 +665,25 @@ pub struct ServerArena {
 
 impl ServerArena {
     /// Opens arena file `name` (as a batch names it) in `dir` for the server of `generation`.
-    /// The error names what is wrong with the name or the file.
-    pub fn open(dir: &Path, name: &str, generation: u32) -> Result<Arc<ServerArena>, InvalidField> {
-        let bad = |why: String| InvalidField::new("arena", why);
+    /// The error names what is wrong with the name or the file ([`ArenaError::Invalid`]), or
+    /// says why it cannot be mapped now ([`ArenaError::Unavailable`]: out of descriptors,
+    /// memory or table entries; the batch is worth resending).
+    pub fn open(dir: &Path, name: &str, generation: u32) -> Result<Arc<ServerArena>, ArenaError> {
+        let bad = |why: String| ArenaError::Invalid(InvalidField::new("arena", why));
         if !name.starts_with(ARENA_PREFIX) || name.len() > 255 || !name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._:-".contains(&b)) {
             return Err(bad(format!("{name:?} is not a frame arena name ({ARENA_PREFIX}…, [A-Za-z0-9._:-])")));
         }
         let path = dir.join(name);
-        let file = std::fs::OpenOptions::new().read(true).write(true).open(&path).map_err(|e| bad(format!("opening {}: {e}", path.display())))?;
-        let meta = file.metadata().map_err(|e| bad(format!("{}: {e}", path.display())))?;
+        let io = |doing: &str, e: std::io::Error| ArenaError::of_io(&format!("{doing} {}", path.display()), e);
+        let file = std::fs::OpenOptions::new().read(true).write(true).open(&path).map_err(|e| io("opening", e))?;
+        let meta = file.metadata().map_err(|e| io("reading the size of", e))?;
         if !meta.is_file() || meta.len() < HEADER_BYTES as u64 {
             return Err(bad(format!("{} is not a frame arena ({} bytes)", path.display(), meta.len())));
         }
         let mut header = [0u8; HEADER_BYTES];
         {
             use std::os::unix::fs::FileExt;
-            file.read_exact_at(&mut header, 0).map_err(|e| bad(format!("reading {}: {e}", path.display())))?;
+            file.read_exact_at(&mut header, 0).map_err(|e| io("reading", e))?;
         }
         let word = |at: usize| u32::from_le_bytes(header[at..at + 4].try_into().expect("4 bytes"));
         if &header[..4] != MAGIC || word(4) != VERSION {
@@ -488,8 +700,14 @@ impl ServerArena {
         if slots == 0 || meta.len() != len as u64 {
             return Err(bad(format!("{} is {} bytes, {slots} slots need {len}", path.display(), meta.len())));
         }
-        let map = Mapping::map(&file, len, slots).map_err(|e| bad(format!("mapping {}: {e}", path.display())))?;
+        let map = Mapping::map(&file, len, slots).map_err(|e| io("mapping", e))?;
         Ok(Arc::new(ServerArena { map, generation }))
+    }
+
+    /// Whether reading the arena faulted since it was mapped (its file shrank): its frames now
+    /// read as zeros, and it is not used for new batches.
+    pub fn spoiled(&self) -> bool {
+        self.map.spoiled()
     }
 
     /// Slots in the arena.
@@ -544,12 +762,17 @@ impl ServerArenas {
         ServerArenas { dir: dir.to_owned(), generation, open: Default::default() }
     }
 
-    /// The arena called `name`, opened on first use.
-    pub fn get(&mut self, name: &str) -> Result<Arc<ServerArena>, InvalidField> {
+    /// The arena called `name`, opened on first use. One whose file shrank under its mapping
+    /// ([`ServerArena::spoiled`]) is opened afresh, which refuses the shrunk file.
+    pub fn get(&mut self, name: &str) -> Result<Arc<ServerArena>, ArenaError> {
         let now = std::time::Instant::now();
         if let Some((arena, used)) = self.open.get_mut(name) {
-            *used = now;
-            return Ok(arena.clone());
+            if !arena.spoiled() {
+                *used = now;
+                return Ok(arena.clone());
+            }
+            tracing::warn!(arena = name, "an actor's frame arena shrank while mapped; its frames read as zeros and it is let go");
+            self.open.remove(name);
         }
         let arena = ServerArena::open(&self.dir, name, self.generation)?;
         tracing::info!(arena = name, slots = arena.slots(), "mapped an actor's frame arena");
@@ -621,13 +844,21 @@ mod tests {
         assert!(client.frame().is_some(), "the old server is gone; its hold does not count");
     }
 
+    /// The refusal of an arena that is not usable.
+    fn refused(opened: Result<Arc<ServerArena>, ArenaError>) -> InvalidField {
+        match opened.unwrap_err() {
+            ArenaError::Invalid(field) => field,
+            other => panic!("not a refusal: {other}"),
+        }
+    }
+
     #[test]
     fn bad_names_and_files_are_refused_with_the_reason() {
         let d = dir();
-        assert!(ServerArena::open(d.path(), "../etc/passwd", 1).unwrap_err().reason.contains("not a frame arena name"));
-        assert!(ServerArena::open(d.path(), "td3fd-frames.missing", 1).unwrap_err().reason.contains("opening"));
+        assert!(refused(ServerArena::open(d.path(), "../etc/passwd", 1)).reason.contains("not a frame arena name"));
+        assert!(refused(ServerArena::open(d.path(), "td3fd-frames.missing", 1)).reason.contains("opening"));
         std::fs::write(d.path().join("td3fd-frames.junk"), vec![0u8; 4096]).unwrap();
-        let e = ServerArena::open(d.path(), "td3fd-frames.junk", 1).unwrap_err();
+        let e = refused(ServerArena::open(d.path(), "td3fd-frames.junk", 1));
         assert_eq!(e.field, "arena");
         assert!(e.reason.contains("not a version 1 frame arena"), "{e}");
     }
@@ -645,8 +876,49 @@ mod tests {
         std::fs::write(&path, &header).unwrap();
         // A sparse file of exactly the declared size: only the bound stops it.
         std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(file_len(slots as usize) as u64).unwrap();
-        let e = ServerArena::open(d.path(), "td3fd-frames.huge.1.2", 1).unwrap_err();
+        let e = refused(ServerArena::open(d.path(), "td3fd-frames.huge.1.2", 1));
         assert!(e.reason.contains(&format!("at most {ARENA_SLOTS}")), "{e}");
+    }
+
+    /// The SIGBUS attack: the actor's file is cut short while the server maps it and holds a
+    /// frame in it. Without the guard, the reads below end the test process.
+    #[test]
+    fn an_arena_shrunk_under_its_mapping_reads_zeros_and_is_let_go() {
+        let d = dir();
+        let client = ClientArena::create_in(d.path(), "shrinking", 4).unwrap();
+        let mut arenas = ServerArenas::new(d.path(), 9);
+        let server = arenas.get(client.name()).unwrap();
+        let mut f = client.frame().unwrap();
+        f.fill(7);
+        let f = f.freeze();
+        let (_, slot) = f.slot().unwrap();
+        server.hold(slot);
+        assert_eq!(server.frame(slot)[0], 7);
+        assert!(!server.spoiled());
+        let faults = fault::faults();
+
+        std::fs::OpenOptions::new().write(true).open(d.path().join(client.name())).unwrap().set_len(0).unwrap();
+        assert!(server.frame(slot).iter().all(|&b| b == 0), "the shrunk arena's frame reads as zeros");
+        assert!(server.spoiled(), "and the arena is marked");
+        server.release(slot);
+        server.hold(slot);
+        assert!(f.bytes().iter().all(|&b| b == 0), "the actor's own mapping survives too");
+        assert!(fault::faults() >= faults + 2, "both faults counted");
+
+        let e = match arenas.get(client.name()) {
+            Err(ArenaError::Invalid(field)) => field,
+            other => panic!("a spoiled arena is reopened, and the shrunk file refused: {other:?}"),
+        };
+        assert!(e.reason.contains("0 bytes"), "{e}");
+    }
+
+    #[test]
+    fn io_errors_that_pass_are_unavailable_the_rest_invalid() {
+        let of = |code| ArenaError::of_io("opening x", std::io::Error::from_raw_os_error(code));
+        assert!(matches!(of(libc::EMFILE), ArenaError::Unavailable(_)));
+        assert!(matches!(of(libc::ENOMEM), ArenaError::Unavailable(_)));
+        assert!(matches!(of(libc::ENOENT), ArenaError::Invalid(_)));
+        assert!(matches!(of(libc::EACCES), ArenaError::Invalid(_)));
     }
 
     #[test]

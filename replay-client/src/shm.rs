@@ -37,7 +37,7 @@ use iceoryx2::prelude::*;
 use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
 use tracing::warn;
 
-use crate::arena::{ARENA_SLOTS, ClientArena, FrameWriter, ServerArena, ServerArenas, ShmFrame};
+use crate::arena::{ARENA_SLOTS, ArenaError, ClientArena, FrameWriter, ServerArena, ServerArenas, ShmFrame};
 use crate::{AckLog, WriterKey, new_incarnation};
 
 /// Default iceoryx2 service name of the intake.
@@ -241,27 +241,74 @@ pub struct DecodedBatch<F> {
     pub transitions: Vec<ShmTransition<F>>,
 }
 
+/// Why a batch was not taken: refused for good, or not now.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DecodeError {
+    /// The batch is malformed; the field names the first bad part (answered with error 1: do
+    /// not resend).
+    Invalid(InvalidField),
+    /// The batch may be fine but its arena cannot be mapped now (answered with error 2: the
+    /// writer resends it).
+    Unavailable(String),
+}
+
+impl From<InvalidField> for DecodeError {
+    fn from(field: InvalidField) -> Self {
+        DecodeError::Invalid(field)
+    }
+}
+
+impl From<ArenaError> for DecodeError {
+    fn from(e: ArenaError) -> Self {
+        match e {
+            ArenaError::Invalid(field) => DecodeError::Invalid(field),
+            ArenaError::Unavailable(why) => DecodeError::Unavailable(why),
+        }
+    }
+}
+
+impl DecodeError {
+    /// The bad field, for a malformed batch.
+    pub fn invalid(&self) -> Option<&InvalidField> {
+        match self {
+            DecodeError::Invalid(field) => Some(field),
+            DecodeError::Unavailable(_) => None,
+        }
+    }
+}
+
+impl std::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DecodeError::Invalid(field) => field.fmt(f),
+            DecodeError::Unavailable(why) => write!(f, "not taken for now: {why}"),
+        }
+    }
+}
+
+impl std::error::Error for DecodeError {}
+
 /// Reads and validates a batch in the layout above. Each frame is handed to `frame` where it is
 /// (inline bytes, or a slot of the batch's arena, opened through `arenas`), which makes the
 /// caller's frame of it (the server keeps slots in place and copies inline frames once); a
-/// chained s is a clone of the previous s'. The error names the first bad field; nothing from
-/// the bytes can make it panic.
-pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl FnMut(FrameSource<'_>) -> F) -> Result<DecodedBatch<F>, InvalidField> {
+/// chained s is a clone of the previous s'. The error names the first bad field, or says why
+/// the batch's arena cannot be used now; nothing from the bytes can make it panic.
+pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl FnMut(FrameSource<'_>) -> F) -> Result<DecodedBatch<F>, DecodeError> {
     let take = |at: usize, n: usize| bytes.get(at..at + n).ok_or_else(|| InvalidField::new("batch", format!("truncated at byte {at} of {}", bytes.len())));
     if take(0, 4)? != MAGIC {
-        return Err(InvalidField::new("batch", "not a td3fd shared-memory batch (bad magic)"));
+        return Err(InvalidField::new("batch", "not a td3fd shared-memory batch (bad magic)").into());
     }
     let u16_at = |at| take(at, 2).map(|b| u16::from_le_bytes([b[0], b[1]]));
     let u32_at = |at| take(at, 4).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")));
     let u64_at = |at| take(at, 8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
     let version = u16_at(4)?;
     if version != VERSION {
-        return Err(InvalidField::new("version", format!("layout version {version} is not {VERSION}")));
+        return Err(InvalidField::new("version", format!("layout version {version} is not {VERSION}")).into());
     }
     let id_len = u16_at(6)? as usize;
     let count = u32_at(8)? as usize;
     if count > proto::domain::MAX_TRANSITIONS_PER_INSERT {
-        return Err(InvalidField::new("transitions", format!("{count} transitions, at most {}", proto::domain::MAX_TRANSITIONS_PER_INSERT)));
+        return Err(InvalidField::new("transitions", format!("{count} transitions, at most {}", proto::domain::MAX_TRANSITIONS_PER_INSERT)).into());
     }
     let arena_len = u16_at(12)? as usize;
     let sequence = u64_at(16)?;
@@ -272,7 +319,9 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
     let mut at = HEADER + padded(id_len);
     let arena_name = std::str::from_utf8(take(at, arena_len)?).map_err(|_| InvalidField::new("arena", "not UTF-8"))?;
     if !arena_name.is_empty() && !crate::arena::is_arena_of(arena_name, &actor_id) {
-        return Err(InvalidField::new("arena", format!("{arena_name:?} is not an arena of writer {actor_id:?}: a batch may name only its own writer's arena")));
+        return Err(
+            InvalidField::new("arena", format!("{arena_name:?} is not an arena of writer {actor_id:?}: a batch may name only its own writer's arena")).into()
+        );
     }
     at += padded(arena_len);
     let mut arena = None;
@@ -292,10 +341,10 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
         let (terminated, truncated, is_demo) = (flags & TERMINATED != 0, flags & TRUNCATED != 0, flags & IS_DEMO != 0);
         sim::validate_fields(&state, &action, reward, &next_state, terminated, truncated).map_err(field)?;
         if flags & CHAINED != 0 && flags & DEPTH_IN_SLOT != 0 {
-            return Err(field(InvalidField::new("flags", "s both chained and in a slot")));
+            return Err(field(InvalidField::new("flags", "s both chained and in a slot")).into());
         }
         at += META;
-        let mut read_frame = |in_slot: bool, name: &str| -> Result<F, InvalidField> {
+        let mut read_frame = |in_slot: bool, name: &str| -> Result<F, DecodeError> {
             let within = |e: InvalidField| field(e.within(name));
             if !in_slot {
                 let bytes = take(at, DEPTH_FRAME_BYTES).map_err(within)?;
@@ -306,13 +355,13 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
             at += SLOT_REF;
             if arena.is_none() {
                 if arena_name.is_empty() {
-                    return Err(within(InvalidField::new("slot", "a frame in a slot, but the batch names no arena")));
+                    return Err(within(InvalidField::new("slot", "a frame in a slot, but the batch names no arena")).into());
                 }
                 arena = Some(arenas.get(arena_name)?);
             }
             let a = arena.as_ref().expect("opened above");
             if slot >= a.slots() {
-                return Err(within(InvalidField::new("slot", format!("slot {slot}, the arena has {}", a.slots()))));
+                return Err(within(InvalidField::new("slot", format!("slot {slot}, the arena has {}", a.slots()))).into());
             }
             Ok(frame(FrameSource::Slot(a, slot)))
         };
@@ -328,7 +377,7 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
         records.push(ShmTransition { depth, state, action, reward, next_depth, next_state, terminated, truncated, is_demo });
     }
     if at != bytes.len() {
-        return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)));
+        return Err(InvalidField::new("batch", format!("{} trailing bytes", bytes.len() - at)).into());
     }
     Ok(DecodedBatch { writer: WriterKey { actor_id, incarnation }, sequence, policy_version, transitions: records })
 }
@@ -697,6 +746,7 @@ mod tests {
             FrameSource::Inline(bytes) => (bytes.to_vec(), false),
             FrameSource::Slot(arena, slot) => (arena.frame(slot).to_vec(), true),
         })
+        .map_err(|e| e.invalid().cloned().unwrap_or_else(|| panic!("not a refusal: {e}")))
     }
 
     fn as_transitions(batch: &DecodedBatch<(Vec<u8>, bool)>) -> Vec<Transition> {

@@ -634,6 +634,13 @@ impl Replay {
             m(&mut out, "td3fd_replay_wal_bytes_total", "counter", "Write-ahead log bytes written.", st.wal_bytes as f64);
             m(&mut out, "td3fd_replay_wal_syncs_total", "counter", "Write-ahead log syncs (group commits).", st.wal_syncs as f64);
         }
+        m(
+            &mut out,
+            "td3fd_replay_arena_faults_total",
+            "counter",
+            "Reads of an actor's frame arena that faulted because its file shrank (that arena's frames read as zeros).",
+            replay_client::arena::fault::faults() as f64,
+        );
         if let Some(l) = st.rate_limiter {
             m(&mut out, "td3fd_replay_rate_limiter_diff", "gauge", "samples_per_insert * inserts - samples.", l.diff);
         }

@@ -135,7 +135,7 @@ impl ReplayService for ReplayGrpc {
                                 return;
                             }
                         }
-                        let _ = tx.send(Err(status)).await;
+                        let _ = tx.send(Err(proto::limits::oversize_as_exhausted(status))).await;
                         return;
                     }
                     Ok(wire) => wire,

@@ -39,7 +39,6 @@ use proto::security::ServerSecurity;
 use proto::serve::{MAX_MESSAGE_BYTES, health_reporter, reflection_service};
 use proto::v1::replay_service_server::ReplayServiceServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
@@ -72,6 +71,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let addr = listener.local_addr()?;
+    let incoming = limits.server.incoming(listener).map_err(anyhow::Error::msg)?;
     let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
     let (reporter, health) = health_reporter();
     reporter.set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
@@ -153,8 +153,9 @@ pub async fn serve(
     proto::serve::server_builder(&security, &limits.server)?
         .add_service(health)
         .add_service(reflection_service(&security))
+        .add_service(proto::serve::reflection_service_v1alpha(&security))
         .add_service(InterceptedService::new(service, RequireBearer::new(security.token.clone())))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     let _ = stop_tx.send(());
     shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);

@@ -17,8 +17,7 @@ use iceoryx2::prelude::*;
 use proto::domain::InsertAck;
 use replay_client::WriterKey;
 use replay_client::arena::{self, ServerArenas};
-use replay_client::shm::{FrameSource, IntakeService, ShmAck, open_service};
-use sim::InvalidField;
+use replay_client::shm::{DecodeError, FrameSource, IntakeService, ShmAck, open_service};
 use tracing::{info, warn};
 
 use crate::buffer::{FrameMaker, Stored};
@@ -34,7 +33,7 @@ pub(crate) struct ShmBatch {
 
 /// [`replay_client::shm::decode`] into records: frames in slots kept there, inline ones copied
 /// once into frames from `frames`.
-pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArenas) -> Result<ShmBatch, InvalidField> {
+pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArenas) -> Result<ShmBatch, DecodeError> {
     let batch = replay_client::shm::decode(bytes, arenas, |source| match source {
         FrameSource::Inline(bytes) => frames.frame(bytes),
         FrameSource::Slot(arena, slot) => frames.shared_frame(arena, slot),
@@ -156,10 +155,14 @@ pub fn serve(
         };
         idle = Duration::from_micros(50);
         match decode(request.payload(), &frames, &mut arenas) {
-            Err(field) => {
+            Err(DecodeError::Invalid(field)) => {
                 replay.record_reject(&field.field);
                 warn!(%field, "iceoryx2 batch refused");
                 respond(request, ShmAck { error: 1, ..Default::default() }, generation);
+            }
+            Err(DecodeError::Unavailable(why)) => {
+                warn!(reason = %why, "iceoryx2 batch not taken for now; the actor resends it");
+                respond(request, ShmAck { error: 2, ..Default::default() }, generation);
             }
             Ok(batch) => match runtime.block_on(replay.admit(&batch.writer, batch.sequence, batch.records, None)) {
                 Ok(Admission::Acked(ack)) => respond(request, ack_of(Ok(ack)), generation),

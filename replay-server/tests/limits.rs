@@ -1,8 +1,9 @@
 //! Each limit of the replay server crossed on a real process (`replay-server` with the limit set
 //! low where the default would take too long to reach): the call that crosses it gets
-//! `RESOURCE_EXHAUSTED` naming the limit and its flag (a message too large: tonic's
-//! `OUT_OF_RANGE` naming the size and the limit, before anything is decoded), and the server
-//! goes on serving the calls within the limits — the same client's next one included.
+//! `RESOURCE_EXHAUSTED` naming the limit and its flag (a message too large: naming its size and
+//! the limit, refused before anything is decoded), and the server goes on serving the calls
+//! within the limits — the same client's next one included. Connections beyond the cap, and
+//! connections that say nothing, are closed.
 
 use std::time::{Duration, Instant};
 
@@ -142,8 +143,97 @@ async fn a_message_larger_than_the_largest_valid_request_is_refused_before_decod
     let request = v1::InsertRequest { actor_id: "big".into(), sequence: 1, incarnation: 1, transitions: vec![transition; n], policy_version: 0 };
     let mut acks = c.insert(tokio_stream::iter([request])).await.unwrap().into_inner();
     let e = acks.next().await.expect("a status").unwrap_err();
-    assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains(&proto::domain::MAX_INSERT_REQUEST_BYTES.to_string()), "names the limit: {}", e.message());
     let stats = client(&url).await.stats(v1::StatsRequest {}).await.unwrap().into_inner();
     assert_eq!(stats.actor_inserts_total, 0, "nothing of the refused message was stored");
+
+    // A unary call too: the insert's bytes sent to Sample (refused before they are decoded).
+    let channel = tonic::transport::Channel::from_shared(url.clone()).unwrap().connect().await.unwrap();
+    let mut raw = tonic::client::Grpc::new(channel).max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+    raw.ready().await.unwrap();
+    let request = v1::InsertRequest {
+        actor_id: "big".into(),
+        sequence: 1,
+        incarnation: 1,
+        transitions: vec![v1::Transition { action: vec![0.0; 1 << 20], ..Default::default() }; 4],
+        policy_version: 0,
+    };
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/td3fd.v1.ReplayService/Sample");
+    let e = raw.unary::<_, v1::SampleBatch, _>(tonic::Request::new(request), path, tonic_prost::ProstCodec::default()).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains(&proto::domain::MAX_INSERT_REQUEST_BYTES.to_string()), "names the limit: {}", e.message());
+    client(&url).await.stats(v1::StatsRequest {}).await.expect("the server serves on");
+}
+
+/// `--max-connections`: a connection beyond the cap is closed at once (its calls fail
+/// `UNAVAILABLE`) while those within it are served, and a freed place is taken again.
+#[tokio::test]
+async fn connections_beyond_the_cap_are_closed_and_the_rest_served() {
+    let (_server, url) = start(&["--max-connections", "2"]).await;
+    let mut first = client(&url).await;
+    let mut second = client(&url).await;
+    first.stats(v1::StatsRequest {}).await.unwrap();
+    second.stats(v1::StatsRequest {}).await.unwrap();
+    let e = match proto::clients::replay(&url, &Credentials::none()).await {
+        Err(e) => format!("{e:#}"),
+        Ok(mut third) => format!("{:?}", third.stats(v1::StatsRequest {}).await.expect_err("a third connection is not served")),
+    };
+    assert!(!e.is_empty());
+    first.stats(v1::StatsRequest {}).await.expect("the first connection is still served");
+    drop(first);
+    // The freed place is taken by the next connection (the server notices the close at once).
+    tests::process::wait_for("a connection in the freed place", Duration::from_secs(10), || {
+        let url = url.clone();
+        async move {
+            let mut c = proto::clients::replay(&url, &Credentials::none()).await.map_err(|e| format!("{e:#}"))?;
+            c.stats(v1::StatsRequest {}).await.map_err(|e| e.to_string())
+        }
+    })
+    .await;
+    second.stats(v1::StatsRequest {}).await.unwrap();
+}
+
+/// `--idle-timeout-s`: a connection that never says anything is closed; a live client, quiet
+/// for longer than that but answering keepalive pings, is not.
+#[tokio::test]
+async fn a_silent_connection_is_closed_and_a_quiet_live_client_kept() {
+    use tokio::io::AsyncReadExt;
+    let (_server, url) = start(&["--idle-timeout-s", "3", "--keepalive-interval-s", "1", "--keepalive-timeout-s", "1"]).await;
+    let mut live = client(&url).await;
+    live.stats(v1::StatsRequest {}).await.unwrap();
+    let mut silent = tokio::net::TcpStream::connect(url.trim_start_matches("http://")).await.unwrap();
+    let opened = Instant::now();
+    let mut byte = [0u8; 64];
+    // The server's side of HTTP/2 may write its preface; then the connection is closed.
+    let closed = tokio::time::timeout(Duration::from_secs(20), async {
+        loop {
+            match silent.read(&mut byte).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => continue,
+            }
+        }
+    })
+    .await;
+    assert!(closed.is_ok(), "a silent connection was kept for 20 s");
+    assert!(opened.elapsed() >= Duration::from_secs(2), "closed after {:?}, before the idle timeout", opened.elapsed());
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    live.stats(v1::StatsRequest {}).await.expect("the quiet live client's connection is kept");
+}
+
+#[test]
+fn an_idle_timeout_shorter_than_a_keepalive_round_is_refused_at_start() {
+    let addr = free_addr();
+    let output = tests::process::run_bounded(
+        {
+            let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
+            c.args(["--addr", &addr.to_string(), "--metrics-addr", "", "--idle-timeout-s", "20"]);
+            c
+        },
+        Duration::from_secs(20),
+        "replay-server with a short idle timeout",
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--idle-timeout-s 20 must be longer"), "{stderr}");
 }

@@ -253,3 +253,46 @@ print("OK")
     let out = tests::run_python(code, &[&target, &file("ca.crt"), &file("tls.crt"), &file("tls.key"), TOKEN]).unwrap();
     assert_eq!(out.split_whitespace().collect::<Vec<_>>(), ["UNAUTHENTICATED", "OK"], "{out}");
 }
+
+/// Python's `grpcio-reflection` (which speaks reflection v1alpha) lists the services over mTLS
+/// with the token, and is refused without it.
+#[tokio::test]
+async fn python_grpcio_reflection_lists_the_services_over_mtls_with_the_token() {
+    let pki = Pki::new();
+    let server = start(&pki, true, &[]).await;
+    let code = r#"
+import collections, sys, grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+target, ca, cert, key, token = sys.argv[1:6]
+read = lambda p: open(p, "rb").read()
+
+class Details(collections.namedtuple("Details", ("method", "timeout", "metadata", "credentials", "wait_for_ready", "compression")), grpc.ClientCallDetails):
+    pass
+
+class Bearer(grpc.StreamStreamClientInterceptor):
+    def __init__(self, token):
+        self.token = token
+    def intercept_stream_stream(self, continuation, d, requests):
+        metadata = list(d.metadata or []) + [("authorization", "Bearer " + self.token)]
+        return continuation(Details(d.method, d.timeout, metadata, d.credentials, d.wait_for_ready, d.compression), requests)
+
+def services(token):
+    channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(read(ca), read(key), read(cert)))
+    return ProtoReflectionDescriptorDatabase(grpc.intercept_channel(channel, Bearer(token))).get_services()
+
+try:
+    services("wrong")
+    print("listed with a wrong token")
+except grpc.RpcError as e:
+    print(e.code().name)
+print(" ".join(sorted(services(token))))
+"#;
+    let target = server.url.trim_start_matches("https://").to_string();
+    let file = |n: &str| pki.file(n).display().to_string();
+    let out = tests::run_python(code, &[&target, &file("ca.crt"), &file("tls.crt"), &file("tls.key"), TOKEN]).unwrap();
+    let words: Vec<&str> = out.split_whitespace().collect();
+    assert_eq!(words.first(), Some(&"UNAUTHENTICATED"), "{out}");
+    for service in ["td3fd.v1.ReplayService", "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"] {
+        assert!(words.contains(&service), "{service} not listed: {out}");
+    }
+}

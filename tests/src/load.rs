@@ -1,12 +1,15 @@
-//! A load run against one `replay-server` process: many writers, each on its own thread with its
-//! own connection (gRPC) or its own iceoryx2 port and frame arena, as actor processes have them,
-//! and a sampler in the learner's place (a `SampleStream` of 128-transition batches), for a
-//! while. Every writer sends a 64-transition batch and waits for its ack before the next (one
-//! batch in flight: the ack latency is the round trip under the load of all the others), at a
-//! paced rate. At the end it flushes, and the server's counts are checked against the acks.
+//! A load run against one replay server and one learner (`td3fd replay-server` and `td3fd
+//! learner` processes): many writers, each on its own thread with its own connection (gRPC) or
+//! its own iceoryx2 port and frame arena, as actor processes have them, each also holding a
+//! policy stream from the learner, as actors do; the learner samples and trains as fast as it
+//! can (TD3, one thread: the rate limiter is off) and broadcasts its policy every 20 updates.
+//! Every writer sends a 64-transition batch and waits for its ack before the next (one batch in
+//! flight: the ack latency is the round trip under the load of all the others), at a paced
+//! rate. At the end it flushes, and the server's counts are checked against the acks.
+//! Without the learner (`LoadSpec::learner` false) a `SampleStream` reader stands in for it.
 //!
-//! Used by `replay-server/tests/load.rs` (16 writers, in CI) and `cargo bench -p replay-server
-//! --bench load` (64 + 8 writers for minutes; RELIABILITY.md has its figures).
+//! Used by `td3fd/tests/load.rs` (16 writers, in CI) and `cargo bench -p td3fd --bench load`
+//! (64 + 8 writers for minutes; RELIABILITY.md has its figures).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -33,6 +36,9 @@ pub struct LoadSpec {
     pub batches_per_s: f64,
     /// The replay server's buffer capacity (the run inserts more, so eviction is part of it).
     pub buffer_size: usize,
+    /// Run a learner (it samples, trains and streams its policy to every writer); otherwise a
+    /// `SampleStream` reader stands in for it.
+    pub learner: bool,
 }
 
 /// What a load run measured.
@@ -50,8 +56,12 @@ pub struct LoadReport {
     pub duplicates: u64,
     /// Rejected transitions, by field, as the server counts them.
     pub rejects: u64,
-    /// Batches the sampler received.
+    /// Batches the sampler received (with a learner: its updates).
     pub sampled_batches: u64,
+    /// With a learner: policy broadcasts each writer received, fewest and most.
+    pub policies_received: Option<(u64, u64)>,
+    /// With a learner: its resident memory, the largest seen.
+    pub learner_rss_mib: Option<f64>,
     /// Ack latency percentiles (one batch in flight per writer), milliseconds.
     pub ack_ms_p50: f64,
     /// 99th percentile.
@@ -69,10 +79,13 @@ impl LoadReport {
     }
 
     /// One Markdown table row: writers, seconds, acked/s, p50, p99, max, RSS start/max/end,
-    /// acked, stored, duplicates.
+    /// acked, stored, duplicates, then the learner's updates (or the sampler's batches), the
+    /// policies each writer received (fewest–most) and the learner's largest RSS.
     pub fn markdown_row(&self, label: &str) -> String {
+        let policies = self.policies_received.map_or("–".to_string(), |(lo, hi)| format!("{lo}–{hi}"));
+        let learner_rss = self.learner_rss_mib.map_or("–".to_string(), |m| format!("{m:.0}"));
         format!(
-            "| {label} | {} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} | {:.0} / {:.0} / {:.0} | {} | {} | {} |",
+            "| {label} | {} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} | {:.0} / {:.0} / {:.0} | {} | {} | {} | {} | {policies} | {learner_rss} |",
             self.writers,
             self.seconds,
             self.acked_per_s(),
@@ -84,12 +97,13 @@ impl LoadReport {
             self.rss_mib.2,
             self.acked,
             self.stored,
-            self.duplicates
+            self.duplicates,
+            self.sampled_batches,
         )
     }
 
     /// The header of [`markdown_row`](Self::markdown_row).
-    pub const MARKDOWN_HEADER: &'static str = "| run | writers | seconds | acked transitions/s | ack p50 ms | ack p99 ms | ack max ms | server RSS MiB start / max / end | acked | stored | duplicates |\n|---|---|---|---|---|---|---|---|---|---|---|";
+    pub const MARKDOWN_HEADER: &'static str = "| run | writers | seconds | acked transitions/s | ack p50 ms | ack p99 ms | ack max ms | server RSS MiB start / max / end | acked | stored | duplicates | learner updates (sampler batches) | policies received per writer | learner RSS MiB max |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|";
 }
 
 fn rss_mib(pid: u32) -> f64 {
@@ -106,10 +120,41 @@ fn observation(frames: &[Vec<u8>], k: u64) -> Observation {
     Observation { depth: frames[k as usize % frames.len()].clone(), state: [(k % 100) as f32 * 0.01; STATE_DIM] }
 }
 
-/// One writer's loop on its own thread: paced batches, each waited for; returns acked
-/// transitions and the ack latencies (ms).
-fn writer_thread(mut writer: Writer, spec: LoadSpec, start_at: Instant, stop: Arc<AtomicBool>) -> (u64, Vec<f64>) {
+/// An actor's policy stream from the learner at `url`, reopened whenever it ends, until `stop`:
+/// counts the policies received.
+async fn follow_policy(url: String, actor_id: String, stop: Arc<AtomicBool>, received: Arc<AtomicU64>) {
+    let mut have = 0;
+    while !stop.load(Ordering::Relaxed) {
+        let request = v1::PolicyRequest { actor_id: actor_id.clone(), have_version: have };
+        let opened = async { proto::clients::learner(&url, &Credentials::none()).await?.stream_policy(request).await.map_err(anyhow::Error::from) };
+        let Ok(stream) = opened.await else {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            continue;
+        };
+        let mut stream = stream.into_inner();
+        while let Some(Ok(policy)) = tokio_stream::StreamExt::next(&mut stream).await {
+            have = policy.version;
+            received.fetch_add(1, Ordering::Relaxed);
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
+        }
+    }
+}
+
+/// One writer's loop on its own thread: paced batches, each waited for (and, with a learner,
+/// its policy stream followed beside them); returns acked transitions and the ack latencies (ms).
+fn writer_thread(
+    mut writer: Writer,
+    spec: LoadSpec,
+    start_at: Instant,
+    stop: Arc<AtomicBool>,
+    policy: Option<(String, String, Arc<AtomicU64>)>,
+) -> (u64, Vec<f64>) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime");
+    if let Some((url, id, received)) = policy {
+        rt.spawn(follow_policy(url, id, stop.clone(), received));
+    }
     rt.block_on(async move {
         let frames = frames();
         let mut pending = PendingSteps::default();
@@ -136,13 +181,15 @@ fn writer_thread(mut writer: Writer, spec: LoadSpec, start_at: Instant, stop: Ar
     })
 }
 
-/// Runs `spec` against a fresh `replay-server` (the binary at `replay_server`, files in `dir`,
-/// the write-ahead log on: every ack is a synced one). Panics if a writer cannot start.
-pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
+/// Runs `spec` against a fresh replay server and (with [`LoadSpec::learner`]) learner: `td3fd
+/// replay-server` and `td3fd learner` processes of the binary at `td3fd`, files in `dir`, the
+/// write-ahead log on (every ack is a synced one). Panics if a writer cannot start.
+pub fn run(td3fd: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
     let addr = free_addr();
     let service = format!("td3fd-load/{}/{}", std::process::id(), addr.port());
-    let mut command = std::process::Command::new(replay_server);
+    let mut command = std::process::Command::new(td3fd);
     command
+        .arg("replay-server")
         .args(["--addr", &addr.to_string(), "--metrics-addr", "", "--samples-per-insert", "0", "--min-size-to-sample", "256", "--snapshot-interval-s", "0"])
         .args(["--buffer-size", &spec.buffer_size.to_string(), "--iceoryx2", &service, "--max-writers", "4096"])
         .arg("--snapshot")
@@ -154,26 +201,59 @@ pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
     let url = format!("http://{addr}");
     let rss_start = rss_mib(server.id());
 
+    let learner = spec.learner.then(|| {
+        let learner_addr = free_addr();
+        let mut command = std::process::Command::new(td3fd);
+        command
+            .arg("learner")
+            .args(["--addr", &learner_addr.to_string(), "--metrics-addr", "", "--replay", &url])
+            .arg("--run-dir")
+            .arg(dir.join("learner"))
+            .env("RUST_LOG", "warn");
+        for setting in [
+            "algorithm=td3",
+            "threads=1",
+            "batch_size=128",
+            "learning_starts=256",
+            "policy_broadcast_interval=20",
+            "eval_interval=0",
+            "checkpoint_interval=1000000",
+            "total_timesteps=1000000000",
+            "log_interval=1000",
+        ] {
+            command.args(["--set", setting]);
+        }
+        let process = Process::start("learner", command);
+        rt.block_on(wait_until_listening(learner_addr, Duration::from_secs(60)));
+        (process, format!("http://{learner_addr}"))
+    });
+
     let stop = Arc::new(AtomicBool::new(false));
     let start_at = Instant::now() + Duration::from_secs(2);
     let mut threads = Vec::new();
+    let mut received = Vec::new();
     for k in 0..spec.grpc_writers + spec.shm_writers {
         let (url, service, stop, spec) = (url.clone(), service.clone(), stop.clone(), spec.clone());
+        let id = format!("load-{k}");
+        let policy = learner.as_ref().map(|(_, learner_url)| {
+            let count = Arc::new(AtomicU64::new(0));
+            received.push(count.clone());
+            (learner_url.clone(), id.clone(), count)
+        });
         // Writers are made on their own thread (iceoryx2 ports stay on the thread that made them).
         threads.push(std::thread::spawn(move || {
-            let id = format!("load-{k}");
             let writer = if k < spec.grpc_writers {
                 Writer::Grpc(replay_client::ReplayWriter::new(&url, Credentials::none(), &id).expect("a gRPC writer"))
             } else {
                 Writer::Iceoryx2(replay_client::ShmWriter::new(&service, &id).expect("an iceoryx2 writer"))
             };
-            writer_thread(writer, spec, start_at, stop)
+            writer_thread(writer, spec, start_at, stop, policy)
         }));
     }
 
-    // The sampler, in the learner's place.
+    // Without a learner, a sampler in its place.
     let sampled = Arc::new(AtomicU64::new(0));
-    let sampler = {
+    let sampler = (!spec.learner).then(|| {
         let (url, sampled, stop) = (url.clone(), sampled.clone(), stop.clone());
         rt.spawn(async move {
             while !stop.load(Ordering::Relaxed) {
@@ -193,14 +273,18 @@ pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
                 }
             }
         })
-    };
+    });
 
     std::thread::sleep(start_at.saturating_duration_since(Instant::now()));
     let started = Instant::now();
     let mut rss_max = rss_start;
+    let mut learner_rss = 0f64;
     while started.elapsed() < spec.duration {
         std::thread::sleep(Duration::from_millis(500));
         rss_max = rss_max.max(rss_mib(server.id()));
+        if let Some((process, _)) = &learner {
+            learner_rss = learner_rss.max(rss_mib(process.id()));
+        }
     }
     stop.store(true, Ordering::Relaxed);
     let mut acked = 0;
@@ -211,14 +295,21 @@ pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
         latencies.extend(l);
     }
     let seconds = started.elapsed().as_secs_f64();
-    rt.block_on(async {
-        let _ = tokio::time::timeout(Duration::from_secs(10), sampler).await;
-    });
+    if let Some(sampler) = sampler {
+        rt.block_on(async {
+            let _ = tokio::time::timeout(Duration::from_secs(10), sampler).await;
+        });
+    }
+    let updates = learner
+        .as_ref()
+        .map(|(_, learner_url)| rt.block_on(crate::process::learner_status(learner_url, &Credentials::none())).expect("the learner's status").update_step);
     let stats = rt.block_on(replay_stats(&url, &Credentials::none())).expect("the replay server's stats");
     let rss_end = rss_mib(server.id());
     rss_max = rss_max.max(rss_end);
     latencies.sort_by(f64::total_cmp);
     let pct = |p: f64| latencies.get(((latencies.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
+    let counts: Vec<u64> = received.iter().map(|c| c.load(Ordering::Relaxed)).collect();
+    drop(learner);
     drop(server);
     LoadReport {
         writers: spec.grpc_writers + spec.shm_writers,
@@ -227,7 +318,9 @@ pub fn run(replay_server: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
         stored: stats.actor_inserts_total,
         duplicates: stats.duplicates_total,
         rejects: stats.rejects.iter().map(|r| r.count).sum(),
-        sampled_batches: sampled.load(Ordering::Relaxed),
+        sampled_batches: updates.unwrap_or_else(|| sampled.load(Ordering::Relaxed)),
+        policies_received: spec.learner.then(|| (counts.iter().copied().min().unwrap_or(0), counts.iter().copied().max().unwrap_or(0))),
+        learner_rss_mib: spec.learner.then_some(learner_rss),
         ack_ms_p50: pct(0.5),
         ack_ms_p99: pct(0.99),
         ack_ms_max: latencies.last().copied().unwrap_or(f64::NAN),

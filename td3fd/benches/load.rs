@@ -1,11 +1,12 @@
 //! The load run of issue 18 (`tests::load`): 64 writers over gRPC and 8 over iceoryx2 (each on its
-//! own connection or port, as actor processes), and a sampler in the learner's place, against one
-//! replay server with the write-ahead log for 5 minutes. Prints one Markdown row (RELIABILITY.md
-//! keeps the latest) and fails if anything acknowledged is missing or doubled.
+//! own connection or port and with a policy stream from the learner, as actor processes), against
+//! one replay server with the write-ahead log and one learner training from it, for 5 minutes.
+//! Prints one Markdown row (RELIABILITY.md keeps the latest) and fails if anything acknowledged
+//! is missing or doubled.
 //!
 //! ```text
-//! cargo bench -p replay-server --bench load                     # 64 + 8 writers, 300 s
-//! LOAD_GRPC=16 LOAD_SHM=0 LOAD_SECONDS=60 LOAD_BATCHES_PER_S=4 cargo bench -p replay-server --bench load
+//! cargo bench -p td3fd --bench load                     # 64 + 8 writers and the learner, 300 s
+//! LOAD_GRPC=16 LOAD_SHM=0 LOAD_SECONDS=60 LOAD_LEARNER=0 cargo bench -p td3fd --bench load
 //! ```
 
 use std::time::Duration;
@@ -23,12 +24,16 @@ fn main() {
         duration: Duration::from_secs(env("LOAD_SECONDS", 300)),
         batches_per_s: env("LOAD_BATCHES_PER_S", 2.0),
         buffer_size: env("LOAD_BUFFER_SIZE", 50_000),
+        learner: env("LOAD_LEARNER", 1) != 0,
     };
     eprintln!("load: {spec:?}");
     let dir = tempfile::tempdir().unwrap();
-    let report = tests::load::run(env!("CARGO_BIN_EXE_replay-server").as_ref(), dir.path(), &spec);
+    let report = tests::load::run(env!("CARGO_BIN_EXE_td3fd").as_ref(), dir.path(), &spec);
     println!("{}\n{}", LoadReport::MARKDOWN_HEADER, report.markdown_row(&format!("{} gRPC + {} iceoryx2", spec.grpc_writers, spec.shm_writers)));
-    println!("sampled batches: {}, rejects: {}", report.sampled_batches, report.rejects);
+    println!(
+        "learner updates (or sampled batches): {}, policies received per writer: {:?}, rejects: {}",
+        report.sampled_batches, report.policies_received, report.rejects
+    );
     assert_eq!(report.stored, report.acked, "acknowledged transitions missing or extra: {report:?}");
     assert_eq!(report.duplicates, 0, "{report:?}");
 }

@@ -192,3 +192,44 @@ async fn follow_intake(mut state: tokio::sync::watch::Receiver<bool>, reporter: 
         warn!("the iceoryx2 intake thread ended before shutdown; health is NOT_SERVING");
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+    use std::time::Duration;
+
+    use tonic_health::pb::health_check_response::ServingStatus;
+
+    use super::*;
+
+    /// The intake thread's end (an error, a panic: its `Gone` guard drops the sender) turns the
+    /// replay service's health NOT_SERVING, whatever it was.
+    #[tokio::test]
+    async fn health_turns_not_serving_when_the_intake_thread_ends() {
+        let (reporter, health) = health_reporter();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        tokio::spawn(tonic::transport::Server::builder().add_service(health).serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)));
+        let status = || async move {
+            let channel = tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+            let request = tonic_health::pb::HealthCheckRequest { service: "td3fd.v1.ReplayService".into() };
+            tonic_health::pb::health_client::HealthClient::new(channel).check(request).await.unwrap().into_inner().status
+        };
+        let wait_for = |want: ServingStatus| async move {
+            ::tests::process::wait_for(&format!("health {want:?}"), Duration::from_secs(10), || async move {
+                let now = status().await;
+                if now == want as i32 { Ok(()) } else { Err(format!("{now}")) }
+            })
+            .await
+        };
+
+        let (intake, state) = tokio::sync::watch::channel(false);
+        tokio::spawn(follow_intake(state, reporter, Arc::new(AtomicBool::new(false))));
+        wait_for(ServingStatus::NotServing).await;
+        intake.send_replace(true);
+        wait_for(ServingStatus::Serving).await;
+        drop(intake); // the thread is gone
+        wait_for(ServingStatus::NotServing).await;
+    }
+}

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-time (and idempotent) set-up of a checkout, everything the tests and the images need:
 #   1. a project-local virtual environment .venv with torch==2.15.0 (libtorch for tch) and the
-#      Python packages the tests use (scripts/requirements.txt);
+#      Python packages the tests use (scripts/requirements.txt), and .venv/wheelhouse with the
+#      Python package's dependencies as wheels;
 #   2. .cargo/config.toml pointing the build at that libtorch and giving every binary an rpath to
 #      it, so plain `cargo build`, `cargo test` and the built binaries work with no variables set;
 #   3. the Debian packages the image build needs where they are missing (debootstrap: with no
@@ -24,9 +25,13 @@ fi
 
 stamp="$venv/.requirements.sha256"
 want=$(sha256sum "$requirements" | cut -d' ' -f1)
-if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
+if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ] || [ ! -d "$venv/wheelhouse" ]; then
   say "installing $(grep -cvE '^\s*(#|$)' "$requirements") Python requirements (torch is large: a few minutes the first time)"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$requirements"
+  # What the Python package (python/) needs, as wheels: its test installs the built wheel into a
+  # clean venv from here, without the network.
+  say "downloading the Python package's dependencies into $venv/wheelhouse"
+  "$venv/bin/pip" download --quiet --disable-pip-version-check --dest "$venv/wheelhouse" "gymnasium==1.4.0" "numpy>=1.26,<3"
   echo "$want" > "$stamp"
 else
   say "Python requirements already installed"

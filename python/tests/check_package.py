@@ -1,0 +1,90 @@
+"""Checks an installed td3fd package: Gymnasium's env_checker on every environment, seeding,
+the expert, the native vector environment, and a demonstration file read as NumPy arrays.
+
+    python python/tests/check_package.py SCENE_FILE DEMOS_FILE
+
+Prints one JSON object (what it checked and measured) for the caller to compare; exits non-zero
+on the first failed check. `cargo test -p tests --test python_package` runs it in a clean venv.
+"""
+
+import json
+import sys
+import warnings
+
+import gymnasium
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+
+import td3fd
+
+scene, demos_path = sys.argv[1:3]
+report = {"check_env": {}}
+
+for env_id in list(td3fd.WORLDS) + ["td3fd/Scene-v0"]:
+    kwargs = {"scene": scene} if env_id == "td3fd/Scene-v0" else {}
+    env = gymnasium.make(env_id, **kwargs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=False)
+    # The only warnings allowed: the state vector's unbounded Box (it is normalised, not bounded).
+    other = [str(w.message) for w in caught if "infinity" not in str(w.message)]
+    assert not other, f"{env_id}: {other}"
+    report["check_env"][env_id] = "passed"
+    assert env.observation_space["depth"].shape == (80, 100) and env.action_space.shape == (3,)
+    frame = env.unwrapped.render()
+    assert frame.shape == (80, 100) and frame.dtype == np.uint8, (frame.shape, frame.dtype)
+    env.close()
+
+# Seeding the Gymnasium way: the same seed, the same episode.
+env = gymnasium.make("td3fd/World1-v0")
+a, _ = env.reset(seed=7)
+b, _ = env.reset(seed=7)
+assert np.array_equal(a["depth"], b["depth"]) and np.array_equal(a["state"], b["state"])
+c, _ = env.reset(seed=8)
+assert not np.array_equal(a["state"], c["state"]), "another seed, another goal"
+
+# The expert flies an episode to its end.
+obs, info = env.reset(seed=3)
+expert = td3fd.ExpertPolicy(env)
+done, steps, total = False, 0, 0.0
+while not done:
+    obs, reward, terminated, truncated, info = env.step(expert(obs))
+    total += reward
+    steps += 1
+    done = terminated or truncated
+report["expert"] = {"outcome": info["outcome"], "steps": steps, "return": total}
+
+# Stepping a finished episode is an error, not a crash.
+try:
+    env.step([0.0, 0.0, 0.0])
+    raise AssertionError("a step after the end was accepted")
+except RuntimeError:
+    pass
+
+# The native vector environment: stacked observations, next-step autoreset.
+vec = gymnasium.make_vec("td3fd/World1-v0", num_envs=4, vectorization_mode="vector_entry_point")
+assert type(vec).__name__ == "Td3fdVectorEnv", type(vec)
+obs, _ = vec.reset(seed=1)
+assert obs["depth"].shape == (4, 80, 100) and obs["state"].shape == (4, 6)
+ended = np.zeros(4, bool)
+for _ in range(400):
+    obs, reward, terminated, truncated, infos = vec.step(vec.action_space.sample())
+    assert reward.shape == (4,) and terminated.dtype == np.bool_
+    ended |= terminated | truncated
+assert ended.any(), "random flight ends episodes within 400 steps"
+report["vector"] = "passed"
+
+# A demonstration file as NumPy arrays.
+d = td3fd.load_demos(demos_path)
+report["demos"] = {
+    "n": int(d["reward"].shape[0]),
+    "shapes": {k: list(v.shape) for k, v in d.items() if k != "metadata"},
+    "dtypes": {k: str(v.dtype) for k, v in d.items() if k != "metadata"},
+    "reward_sum": float(d["reward"].astype(np.float64).sum()),
+    "first_action": d["action"][0].tolist(),
+    "depth_checksum": int(d["depth"].astype(np.int64).sum()),
+    "next_depth_checksum": int(d["next_depth"].astype(np.int64).sum()),
+    "terminated": int(d["terminated"].sum()),
+    "episodes": sorted(set(d["episode"].tolist())),
+}
+print(json.dumps(report))

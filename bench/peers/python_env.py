@@ -7,7 +7,8 @@ gym-pybullet-drones renders with), in the same scene, each on one pinned core.
 SCENE_OBJ is world1 as a mesh (`td3fd export-scene --world world1 --out x.toml --obj x.obj`):
 pybullet loads it as one static mesh; its camera flies the same kind of path our UAV flies
 (forward at take-off altitude, turning), one `stepSimulation` and one depth image per step.
-Prints one JSON object.
+The vector environment is also measured on every core first (its threads), then everything on
+one pinned core. Prints one JSON object.
 """
 
 import argparse
@@ -45,8 +46,8 @@ def td3fd_single(seconds):
     return timed(seconds, step)
 
 
-def td3fd_vector(seconds, n):
-    env = gymnasium.make_vec("td3fd/World1-v0", num_envs=n, vectorization_mode="vector_entry_point")
+def td3fd_vector(seconds, n, threads=None):
+    env = gymnasium.make_vec("td3fd/World1-v0", num_envs=n, vectorization_mode="vector_entry_point", threads=threads)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
 
@@ -96,9 +97,11 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--num-envs", type=int, default=16)
     a = ap.parse_args()
+    cores = len(os.sched_getaffinity(0))
+    vector_all = td3fd_vector(a.seconds, a.num_envs)
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     single = td3fd_single(a.seconds)
-    vector = td3fd_vector(a.seconds, a.num_envs)
+    vector = td3fd_vector(a.seconds, a.num_envs, threads=1)
     bullet = pybullet_depth(a.seconds, a.obj)
     print(
         json.dumps(
@@ -106,6 +109,8 @@ def main():
                 "td3fd_python_steps_per_second": single,
                 "td3fd_python_vector_steps_per_second": vector,
                 "num_envs": a.num_envs,
+                "td3fd_python_vector_all_cores_steps_per_second": vector_all,
+                "cores": cores,
                 "pybullet_depth_steps_per_second": bullet,
                 "ratio_single": single / bullet,
                 "ratio_vector": vector / bullet,

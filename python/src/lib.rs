@@ -156,59 +156,125 @@ impl NativeEnv {
     }
 }
 
-/// `n` environments stepped together in Rust (the GIL released), each reset the step after its
-/// episode ends, from the next seed of its own sequence.
+/// `n` environments stepped together in Rust with the GIL released, spread over the machine's
+/// cores (`threads`), each reset the step after its episode ends, from the next seed of its own
+/// sequence.
 #[pyclass(module = "td3fd._native", name = "VecEnv")]
 pub struct NativeVecEnv {
-    envs: Vec<Env>,
-    observations: Vec<Observation>,
+    slots: Vec<Slot>,
+    threads: usize,
+    started: bool,
+}
+
+/// One environment of a [`NativeVecEnv`] and what its next step needs.
+struct Slot {
+    env: Env,
     /// Ended on the last step: reset on the next.
-    ended: Vec<bool>,
-    seeds: Vec<u64>,
+    ended: bool,
+    seed: u64,
+    /// The last step's results.
+    observation: Option<Observation>,
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    outcome: Option<EpisodeOutcome>,
+}
+
+impl Slot {
+    fn reset(&mut self, seed: u64) {
+        self.seed = seed;
+        self.observation = Some(self.env.reset(seed));
+        (self.ended, self.reward, self.terminated, self.truncated, self.outcome) = (false, 0.0, false, false, None);
+    }
+
+    /// One step with `action`, or the reset of an episode that ended on the last one (from the
+    /// seed `stride` on).
+    fn step(&mut self, action: &Action, stride: u64) {
+        if self.ended {
+            self.reset(self.seed.wrapping_add(stride));
+            return;
+        }
+        let r = self.env.step(action);
+        self.ended = r.terminated || r.truncated;
+        (self.reward, self.terminated, self.truncated, self.outcome) = (f64::from(r.reward), r.terminated, r.truncated, r.info.outcome);
+        self.observation = Some(r.observation);
+    }
+}
+
+impl NativeVecEnv {
+    /// Runs `f` on every slot (with its index), the slots split over the threads.
+    fn each(&mut self, f: impl Fn(usize, &mut Slot) + Sync) {
+        let chunk = self.slots.len().div_ceil(self.threads);
+        if self.threads <= 1 {
+            self.slots.iter_mut().enumerate().for_each(|(k, s)| f(k, s));
+            return;
+        }
+        std::thread::scope(|scope| {
+            for (c, slots) in self.slots.chunks_mut(chunk).enumerate() {
+                let f = &f;
+                scope.spawn(move || slots.iter_mut().enumerate().for_each(|(k, s)| f(c * chunk + k, s)));
+            }
+        });
+    }
+
+    fn stacked<'py>(&self, py: Python<'py>) -> PyResult<Stacked<'py>> {
+        let n = self.slots.len();
+        let observations = || self.slots.iter().map(|s| s.observation.as_ref().expect("reset before any step"));
+        let depth: Vec<u8> = observations().flat_map(|o| o.depth.iter().copied()).collect();
+        let state: Vec<f32> = observations().flat_map(|o| o.state).collect();
+        Ok((depth.into_pyarray(py).reshape([n, DEPTH_HEIGHT, DEPTH_WIDTH])?, state.into_pyarray(py).reshape([n, STATE_DIM])?))
+    }
 }
 
 type Stacked<'py> = (Bound<'py, PyArray3<u8>>, Bound<'py, PyArray2<f32>>);
 
-fn stacked<'py>(py: Python<'py>, observations: &[Observation]) -> PyResult<Stacked<'py>> {
-    let n = observations.len();
-    let depth: Vec<u8> = observations.iter().flat_map(|o| o.depth.iter().copied()).collect();
-    let state: Vec<f32> = observations.iter().flat_map(|o| o.state).collect();
-    Ok((depth.into_pyarray(py).reshape([n, DEPTH_HEIGHT, DEPTH_WIDTH])?, state.into_pyarray(py).reshape([n, STATE_DIM])?))
-}
-
 #[pymethods]
 impl NativeVecEnv {
-    /// `n` environments of one world (as [`NativeEnv`]'s arguments).
+    /// `n` environments of one world (as [`NativeEnv`]'s arguments), stepped on `threads`
+    /// threads (default: one per core, at most `n`).
     #[new]
-    #[pyo3(signature = (n, world = "world1", world_seed = 0, scene = None, max_steps = None))]
-    fn new(n: usize, world: &str, world_seed: u64, scene: Option<PathBuf>, max_steps: Option<u32>) -> PyResult<Self> {
+    #[pyo3(signature = (n, world = "world1", world_seed = 0, scene = None, max_steps = None, threads = None))]
+    fn new(n: usize, world: &str, world_seed: u64, scene: Option<PathBuf>, max_steps: Option<u32>, threads: Option<usize>) -> PyResult<Self> {
         if n == 0 {
             return Err(PyValueError::new_err("n: at least one environment"));
         }
+        if threads == Some(0) {
+            return Err(PyValueError::new_err("threads: at least one"));
+        }
         let world = world_of(world, world_seed, scene)?;
         let config = env_config(max_steps)?;
-        Ok(NativeVecEnv {
-            envs: (0..n).map(|_| Env::new(world.clone(), config)).collect(),
-            observations: Vec::new(),
-            ended: vec![false; n],
-            seeds: vec![0; n],
-        })
+        let slot = |_| Slot {
+            env: Env::new(world.clone(), config),
+            ended: false,
+            seed: 0,
+            observation: None,
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+            outcome: None,
+        };
+        let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |c| c.get())).min(n);
+        Ok(NativeVecEnv { slots: (0..n).map(slot).collect(), threads, started: false })
     }
 
     /// Environments.
     #[getter]
     fn num_envs(&self) -> usize {
-        self.envs.len()
+        self.slots.len()
+    }
+
+    /// Threads the environments are stepped on.
+    #[getter]
+    fn threads(&self) -> usize {
+        self.threads
     }
 
     /// Resets every environment, environment `k` from `seed + k`: `(depth u8[n, 80, 100],
     /// state f32[n, 6])`.
     fn reset<'py>(&mut self, py: Python<'py>, seed: u64) -> PyResult<Stacked<'py>> {
-        let envs = &mut self.envs;
-        self.observations = py.allow_threads(|| envs.iter_mut().enumerate().map(|(k, e)| e.reset(seed.wrapping_add(k as u64))).collect());
-        self.seeds = (0..self.envs.len() as u64).map(|k| seed.wrapping_add(k)).collect();
-        self.ended.fill(false);
-        stacked(py, &self.observations)
+        py.allow_threads(|| self.each(|k, s| s.reset(seed.wrapping_add(k as u64))));
+        self.started = true;
+        self.stacked(py)
     }
 
     /// Steps every environment with its row of `actions` (f32[n, 3]); one that ended on the
@@ -227,8 +293,8 @@ impl NativeVecEnv {
         Bound<'py, PyArray1<bool>>,
         Vec<Option<&'static str>>,
     )> {
-        let n = self.envs.len();
-        if self.observations.is_empty() {
+        let n = self.slots.len();
+        if !self.started {
             return Err(PyRuntimeError::new_err("call reset() first"));
         }
         let shape = actions.shape();
@@ -236,34 +302,12 @@ impl NativeVecEnv {
             return Err(PyValueError::new_err(format!("actions: shape {shape:?}, expected [{n}, {ACTION_DIM}]")));
         }
         let actions: Vec<Action> = actions.as_array().rows().into_iter().map(|r| action_of(&r.to_vec())).collect::<PyResult<_>>()?;
-        let (envs, ended, seeds) = (&mut self.envs, &mut self.ended, &mut self.seeds);
-        let results: Vec<(Observation, f64, bool, bool, Option<EpisodeOutcome>)> = py.allow_threads(|| {
-            envs.iter_mut()
-                .zip(actions.iter())
-                .zip(ended.iter_mut().zip(seeds.iter_mut()))
-                .map(|((env, action), (ended, seed))| {
-                    if *ended {
-                        *ended = false;
-                        *seed = seed.wrapping_add(n as u64);
-                        return (env.reset(*seed), 0.0, false, false, None);
-                    }
-                    let r = env.step(action);
-                    *ended = r.terminated || r.truncated;
-                    (r.observation, f64::from(r.reward), r.terminated, r.truncated, r.info.outcome)
-                })
-                .collect()
-        });
-        let mut reward = Vec::with_capacity(n);
-        let (mut terminated, mut truncated, mut outcomes) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-        self.observations.clear();
-        for (observation, r, term, trunc, outcome) in results {
-            self.observations.push(observation);
-            reward.push(r);
-            terminated.push(term);
-            truncated.push(trunc);
-            outcomes.push(outcome_name(outcome));
-        }
-        let (depth, state) = stacked(py, &self.observations)?;
+        py.allow_threads(|| self.each(|k, s| s.step(&actions[k], n as u64)));
+        let (depth, state) = self.stacked(py)?;
+        let reward: Vec<f64> = self.slots.iter().map(|s| s.reward).collect();
+        let terminated: Vec<bool> = self.slots.iter().map(|s| s.terminated).collect();
+        let truncated: Vec<bool> = self.slots.iter().map(|s| s.truncated).collect();
+        let outcomes = self.slots.iter().map(|s| outcome_name(s.outcome)).collect();
         Ok((depth, state, reward.into_pyarray(py), terminated.into_pyarray(py), truncated.into_pyarray(py), outcomes))
     }
 }

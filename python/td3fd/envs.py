@@ -89,7 +89,8 @@ class ExpertPolicy:
 
 
 class Td3fdVectorEnv(VectorEnv):
-    """``num_envs`` environments of one world, stepped together in Rust with the GIL released.
+    """``num_envs`` environments of one world, stepped together in Rust with the GIL released,
+    spread over ``threads`` threads (default: one per core).
 
     Next-step autoreset (Gymnasium's default): an environment whose episode ended on one step is
     reset on the next (that step's action ignored, reward 0, neither flag set).
@@ -97,10 +98,19 @@ class Td3fdVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, world: str = "world1", world_seed: int = 0, scene: Optional[str] = None, max_steps: Optional[int] = None, render_mode: Optional[str] = None):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        world: str = "world1",
+        world_seed: int = 0,
+        scene: Optional[str] = None,
+        max_steps: Optional[int] = None,
+        threads: Optional[int] = None,
+        render_mode: Optional[str] = None,
+    ):
         if render_mode is not None:
             raise ValueError("the vector environment does not render; render one Td3fdEnv instead")
-        self._envs = _native.VecEnv(num_envs, world, world_seed, scene, max_steps)
+        self._envs = _native.VecEnv(num_envs, world, world_seed, scene, max_steps, threads)
         self.num_envs = num_envs
         self.single_observation_space, self.single_action_space = _spaces()
         self.observation_space = batch_space(self.single_observation_space, num_envs)

@@ -23,15 +23,16 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 
+# What the Python package (python/) needs, as wheels: its test installs the built wheel into a
+# clean venv from "$venv/wheelhouse", without the network.
+wheelhouse_packages=("gymnasium==1.4.0" "numpy>=1.26,<3" "minari[hdf5]==0.5.4" "pillow>=10")
 stamp="$venv/.requirements.sha256"
-want=$(sha256sum "$requirements" | cut -d' ' -f1)
+want=$({ cat "$requirements"; printf '%s\n' "${wheelhouse_packages[@]}"; } | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ] || [ ! -d "$venv/wheelhouse" ]; then
   say "installing $(grep -cvE '^\s*(#|$)' "$requirements") Python requirements (torch is large: a few minutes the first time)"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$requirements"
-  # What the Python package (python/) needs, as wheels: its test installs the built wheel into a
-  # clean venv from here, without the network.
   say "downloading the Python package's dependencies into $venv/wheelhouse"
-  "$venv/bin/pip" download --quiet --disable-pip-version-check --dest "$venv/wheelhouse" "gymnasium==1.4.0" "numpy>=1.26,<3"
+  "$venv/bin/pip" download --quiet --disable-pip-version-check --dest "$venv/wheelhouse" "${wheelhouse_packages[@]}"
   echo "$want" > "$stamp"
 else
   say "Python requirements already installed"

@@ -1,13 +1,17 @@
 """Checks an installed td3fd package: Gymnasium's env_checker on every environment, seeding,
-the expert, the native vector environment, and a demonstration file read as NumPy arrays.
+the expert, the native vector environment, a demonstration file read as NumPy arrays, and the
+same file exported as a Minari dataset that Minari loads (and its CLI shows) and that holds the
+demonstrations exactly.
 
-    python python/tests/check_package.py SCENE_FILE DEMOS_FILE
+    MINARI_DATASETS_PATH=DIR python python/tests/check_package.py SCENE_FILE DEMOS_FILE
 
 Prints one JSON object (what it checked and measured) for the caller to compare; exits non-zero
 on the first failed check. `cargo test -p tests --test python_package` runs it in a clean venv.
 """
 
 import json
+import os
+import subprocess
 import sys
 import warnings
 
@@ -87,4 +91,29 @@ report["demos"] = {
     "terminated": int(d["terminated"].sum()),
     "episodes": sorted(set(d["episode"].tolist())),
 }
+# The same file as a Minari dataset: loaded by Minari, shown by its CLI, exactly the demonstrations.
+import minari
+
+from td3fd import minari_export
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # Minari's advice to give an author e-mail
+    minari_export.export(demos_path, "td3fd/world1/check-v0", world="world1")
+dataset = minari.load_dataset("td3fd/world1/check-v0")
+assert dataset.total_steps == len(d["reward"]), (dataset.total_steps, len(d["reward"]))
+at = 0
+for episode in dataset.iterate_episodes():
+    n = len(episode.actions)
+    rows = slice(at, at + n)
+    assert np.array_equal(episode.observations["depth"][:-1], d["depth"][rows]) and np.array_equal(episode.observations["depth"][1:], d["next_depth"][rows])
+    assert np.array_equal(episode.observations["state"][:-1], d["state"][rows]) and np.array_equal(episode.observations["state"][1:], d["next_state"][rows])
+    assert np.array_equal(episode.actions, d["action"][rows])
+    assert np.array_equal(episode.rewards.astype(np.float32), d["reward"][rows])
+    assert np.array_equal(episode.terminations, d["terminated"][rows]) and np.array_equal(episode.truncations, d["truncated"][rows])
+    at += n
+assert at == len(d["reward"])
+assert dataset.recover_environment().spec.id == "td3fd/World1-v0"
+shown = subprocess.run([os.path.join(os.path.dirname(sys.executable), "minari"), "show", "td3fd/world1/check-v0"], capture_output=True, text=True)
+assert shown.returncode == 0 and "Total Episodes" in shown.stdout, shown.stdout + shown.stderr
+report["minari"] = {"episodes": dataset.total_episodes, "steps": dataset.total_steps, "exact": True}
 print(json.dumps(report))

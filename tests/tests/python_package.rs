@@ -1,8 +1,9 @@
 //! The Python package (`python/`, issue: meet users where they are): built into a wheel with
 //! maturin, installed with pip into a clean virtual environment (offline, from the wheelhouse
 //! `scripts/setup.sh` downloads), where `python/tests/check_package.py` runs Gymnasium's
-//! `env_checker.check_env` on every environment, the expert, the native vector environment, and
-//! reads a demonstration file this side recorded; its figures are compared with Rust's.
+//! `env_checker.check_env` on every environment, the expert, the native vector environment,
+//! reads a demonstration file this side recorded (its figures are compared with Rust's), and
+//! exports it as a Minari dataset that Minari loads and shows and that holds it exactly.
 
 use std::process::Command;
 use std::sync::Arc;
@@ -33,7 +34,7 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     make.args(["-m", "venv"]).arg(&venv);
     ok(run_bounded(make, Duration::from_secs(120), "python -m venv"), "python -m venv");
     let mut install = Command::new(venv.join("bin/pip"));
-    install.args(["install", "--quiet", "--no-index", "--find-links"]).arg(root.join(".venv/wheelhouse")).arg("--find-links").arg(&wheels).arg("td3fd");
+    install.args(["install", "--quiet", "--no-index", "--find-links"]).arg(root.join(".venv/wheelhouse")).arg("--find-links").arg(&wheels).arg("td3fd[minari]");
     ok(run_bounded(install, Duration::from_secs(300), "pip install td3fd"), "pip install of the wheel into a clean venv");
 
     let scene = tmp.path().join("rocks.toml");
@@ -44,7 +45,7 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     demos.save(&demos_path).unwrap();
 
     let mut check = Command::new(venv.join("bin/python"));
-    check.arg(root.join("python/tests/check_package.py")).arg(&scene).arg(&demos_path);
+    check.arg(root.join("python/tests/check_package.py")).arg(&scene).arg(&demos_path).env("MINARI_DATASETS_PATH", tmp.path().join("minari"));
     let out = ok(run_bounded(check, Duration::from_secs(600), "check_package.py"), "check_package.py");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
     for id in ["td3fd/World1-v0", "td3fd/World2-v0", "td3fd/Rocks-v0", "td3fd/Neighborhood-v0", "td3fd/Scene-v0"] {
@@ -72,4 +73,8 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     assert_eq!(d["next_depth_checksum"].as_i64(), Some(checksum(&|t| &t.next_observation.depth)));
     assert_eq!(d["terminated"].as_u64(), Some(demos.transitions.iter().filter(|t| t.terminated).count() as u64));
     assert_eq!(d["episodes"], serde_json::json!([0, 1]));
+    // And as a Minari dataset, exactly (the script compares every array).
+    assert_eq!(v["minari"]["episodes"], 2);
+    assert_eq!(v["minari"]["steps"], n);
+    assert_eq!(v["minari"]["exact"], true);
 }

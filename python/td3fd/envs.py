@@ -49,8 +49,13 @@ class Td3fdEnv(gymnasium.Env):
         self.render_mode = render_mode
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        """``seed`` seeds the environment's generator, the Gymnasium way (each episode's seed is
+        drawn from it); ``options={"episode_seed": k}`` flies exactly episode ``k`` (the goal and
+        heading td3fd's own evaluations use for that seed: ``td3fd eval`` flies 10000, 10001, …)."""
         super().reset(seed=seed)
         episode_seed = _seed_from(self.np_random)
+        if options and "episode_seed" in options:
+            episode_seed = int(options["episode_seed"])
         depth, state = self._env.reset(episode_seed)
         return {"depth": depth, "state": state}, {"episode_seed": episode_seed, "goal": self._env.goal}
 

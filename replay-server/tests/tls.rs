@@ -296,3 +296,56 @@ print(" ".join(sorted(services(token))))
         assert!(words.contains(&service), "{service} not listed: {out}");
     }
 }
+
+/// The Python client example of the docs (`python/examples/grpc_client.py`), its stubs generated
+/// from `td3fd.proto` alone by grpcio-tools, reads the stats and samples a batch over mTLS with
+/// the token; what it reads is what was inserted.
+#[tokio::test]
+async fn the_python_client_generated_from_the_proto_reads_stats_and_samples() {
+    let pki = Pki::new();
+    let server = start(&pki, true, &["--min-size-to-sample", "1", "--samples-per-insert", "0"]).await;
+    let transitions: Vec<sim::Transition> = (0..40u8)
+        .map(|k| sim::Transition {
+            observation: sim::Observation { depth: vec![k; sim::DEPTH_FRAME_BYTES], state: [0.1; sim::STATE_DIM] },
+            action: [0.5, 0.0, -0.5],
+            reward: -0.25,
+            next_observation: sim::Observation { depth: vec![k + 1; sim::DEPTH_FRAME_BYTES], state: [0.2; sim::STATE_DIM] },
+            terminated: k == 39,
+            truncated: false,
+            is_demo: false,
+        })
+        .collect();
+    let mut writer = replay_client::ReplayWriter::new(&server.url, pki.credentials(Some(TOKEN), Some(&pki)), "python-example").unwrap();
+    writer.send(transitions, 1).await;
+    writer.flush().await;
+    assert_eq!(writer.acked_transitions(), 40);
+
+    let root = tests::repo_root();
+    let generated = tempfile::tempdir().unwrap();
+    let python = tests::venv_python().unwrap();
+    let protoc = std::process::Command::new(&python)
+        .args(["-m", "grpc_tools.protoc", "-I"])
+        .arg(root.join("proto/proto/td3fd/v1"))
+        .arg(format!("--python_out={}", generated.path().display()))
+        .arg(format!("--grpc_python_out={}", generated.path().display()))
+        .arg("td3fd.proto")
+        .output()
+        .unwrap();
+    assert!(protoc.status.success(), "grpc_tools.protoc: {}", String::from_utf8_lossy(&protoc.stderr));
+    let target = server.url.trim_start_matches("https://").to_string();
+    let file = |n: &str| pki.file(n).display().to_string();
+    let out = std::process::Command::new(&python)
+        .arg(root.join("python/examples/grpc_client.py"))
+        .args(["--replay", &target, "--token", TOKEN, "--ca", &file("ca.crt"), "--cert", &file("tls.crt"), "--key", &file("tls.key"), "--batch-size", "16"])
+        .env("PYTHONPATH", generated.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["replay"]["size"], 40);
+    assert_eq!(v["batch"]["n"], 16);
+    assert_eq!(v["batch"]["depth"], serde_json::json!([16, 80, 100]));
+    assert_eq!(v["batch"]["action"], serde_json::json!([16, 3]));
+    assert_eq!(v["batch"]["reward_sum"], -4.0, "16 rewards of -0.25");
+}

@@ -349,3 +349,43 @@ async fn the_python_client_generated_from_the_proto_reads_stats_and_samples() {
     assert_eq!(v["batch"]["action"], serde_json::json!([16, 3]));
     assert_eq!(v["batch"]["reward_sum"], -4.0, "16 rewards of -0.25");
 }
+
+/// `buf curl` (the Buf CLI, written in Go, from PyPI's `buf-bin`: a gRPC client written
+/// elsewhere, standing in for grpcurl, which this machine cannot install) with the local CA, a
+/// client certificate and the token lists the services through reflection (v1 and v1alpha) and
+/// calls `Stats`; without the token, without a client certificate, or without TLS it is refused.
+#[tokio::test]
+async fn buf_curl_is_served_over_mtls_with_the_token_and_refused_otherwise() {
+    let pki = Pki::new();
+    let server = start(&pki, true, &[]).await;
+    let buf = tests::repo_root().join(".venv/bin/buf");
+    let file = |n: &str| pki.file(n).display().to_string();
+    let (ca, cert, key) = (file("ca.crt"), file("tls.crt"), file("tls.key"));
+    let auth = format!("authorization: Bearer {TOKEN}");
+    let stats = format!("{}/td3fd.v1.ReplayService/Stats", server.url);
+    let run = |args: &[&str]| -> (bool, String) {
+        let out = std::process::Command::new(&buf).args(["curl", "--protocol", "grpc"]).args(args).output().expect("buf (scripts/setup.sh installs buf-bin)");
+        (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+    };
+    let mtls = ["--cacert", ca.as_str(), "--cert", cert.as_str(), "--key", key.as_str()];
+    let with_token = ["-H", auth.as_str(), "--reflect-header", "*"];
+
+    for protocol in ["grpc-v1", "grpc-v1alpha"] {
+        let (ok, out) = run(&[&mtls[..], &with_token[..], &["--reflect-protocol", protocol, "--list-services", &server.url]].concat());
+        assert!(ok && out.contains("td3fd.v1.ReplayService"), "{protocol}: {out}");
+    }
+    let (ok, out) = run(&[&mtls[..], &with_token[..], &[stats.as_str()]].concat());
+    assert!(ok && out.contains("capacity"), "Stats over mTLS with the token: {out}");
+
+    // The token for reflection only: the call itself goes without it.
+    let (ok, out) = run(&[&mtls[..], &["--reflect-header", auth.as_str(), stats.as_str()]].concat());
+    let unauthenticated = |out: &str| out.to_lowercase().contains("unauthenticated") || out.contains("not authenticated");
+    assert!(!ok && unauthenticated(&out), "no token: {out}");
+    let (ok, out) = run(&[&mtls[..], &["--list-services", server.url.as_str()]].concat());
+    assert!(!ok && unauthenticated(&out), "reflection without the token (buf words UNAUTHENTICATED as `not authenticated`): {out}");
+    let (ok, out) = run(&[&["--cacert", ca.as_str()][..], &with_token[..], &[stats.as_str()]].concat());
+    assert!(!ok, "no client certificate: {out}");
+    let plain = stats.replacen("https://", "http://", 1);
+    let (ok, out) = run(&[&["--http2-prior-knowledge"][..], &with_token[..], &[plain.as_str()]].concat());
+    assert!(!ok, "no TLS: {out}");
+}

@@ -95,8 +95,10 @@ pub fn q_filter(q_recorded: &Tensor, q_policy: &Tensor) -> Tensor {
 /// A mini-batch as tensors on the learner's device.
 #[derive(Debug)]
 pub struct Batch {
-    /// s depth as floats in [0, 1] (the u8 frame / 255) `[B, 1, H, W]`: converted once per batch
-    /// rather than in each of the seven encoder passes of an update.
+    /// s depth as floats in [0, 1] (the u8 frame / 255), in 4×4 pixel blocks, channels-last
+    /// (`[B, 16, H/4, W/4]`, [`policy::networks::frames_in_blocks`]; the encoders also take
+    /// plain `[B, 1, H, W]` frames): converted once per batch rather than in each of the
+    /// encoder passes of an update.
     pub depth: Tensor,
     /// s state `[B, 6]`.
     pub state: Tensor,
@@ -138,9 +140,10 @@ impl Batch {
     /// Tensors from a sampled batch.
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
-        let (h, w) = (sim::DEPTH_HEIGHT as i64, sim::DEPTH_WIDTH as i64);
-        // One kernel: dividing the u8 tensor by a float scalar gives floats (type promotion).
-        let normalised = |frames: &[u8]| Tensor::from_slice(frames).reshape([n, 1, h, w]).to(device) / 255.0;
+        // Frames in 4×4 blocks, channels-last: the encoders' quickest input (same features).
+        // One kernel then: dividing the u8 tensor by a float scalar gives floats (type
+        // promotion), in the same layout.
+        let normalised = |frames: &[u8]| policy::networks::frames_in_blocks(frames, b.len()).to(device) / 255.0;
         let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
             depth: normalised(&b.depth),
@@ -301,37 +304,82 @@ impl Networks {
         Contribution::of(&self.critic_params, &loss, mean_q)
     }
 
-    /// Eq. (6)/(7) on a part of a batch of `rows`: its share of `−mean Q₁(s, π(s)) + λw·L_BC`,
-    /// with L_BC over the `mask`ed rows of the whole batch (`bc_rows` of them, at least 1), and
-    /// of L_BC.
-    fn actor_contribution(&mut self, part: &Batch, mask: &Tensor, lambda_w: f64, rows: f64, bc_rows: f64) -> Contribution {
-        // The actor step must not move the critics. With their parameters untracked for this
-        // pass, autograd also skips the critic encoder's backward (its input is data).
-        self.critic_vs.freeze();
+    /// The first half of an actor step on a part of a batch: π(s) with its graph, critic 1's
+    /// features of s, and the part's L_BC mask — `base_mask`, Q-filtered when `filtered` is set
+    /// ([`q_filter`]: the critic on the recorded actions and on π(s), its encoder once). Each
+    /// part's mask is needed before any part's loss: L_BC is a mean over the whole batch's
+    /// masked rows.
+    fn actor_pass(&self, part: &Batch, base_mask: &Tensor, filtered: bool) -> ActorPass {
         let pi = self.actor.forward(&part.depth, &part.state);
-        let q = self.critic1.forward(&part.depth, &part.state, &pi).sum(Kind::Float) / rows;
-        let bc = bc_loss_sum(&pi, &part.action, mask) / bc_rows;
+        // The critic's encoder does not see the action: its features of s need no graph (and
+        // `forward_together` under `no_grad` takes conv1's plain form, quicker forward).
+        let critic_features = tch::no_grad(|| DepthEncoder::forward_together(&[self.critic1.encoder()], &part.depth, &part.state).remove(0));
+        let mask = if filtered {
+            tch::no_grad(|| {
+                let recorded = self.critic1.q_from_features(&critic_features, &part.action);
+                base_mask * q_filter(&recorded, &self.critic1.q_from_features(&critic_features, &pi.detach()))
+            })
+        } else {
+            base_mask.shallow_clone()
+        };
+        ActorPass { pi, critic_features, mask }
+    }
+
+    /// Eq. (6)/(7) on a part of a batch of `rows`, after its [`Networks::actor_pass`]: its
+    /// share of `−mean Q₁(s, π(s)) + λw·L_BC`, with L_BC over the masked rows of the whole batch
+    /// (`bc_rows` of them, at least 1), and of L_BC.
+    fn actor_contribution(&mut self, part: &Batch, pass: &ActorPass, lambda_w: f64, rows: f64, bc_rows: f64) -> Contribution {
+        // The actor step must not move the critics: with their parameters untracked, the
+        // gradient flows through critic 1's MLP to the action only.
+        self.critic_vs.freeze();
+        let q = self.critic1.q_from_features(&pass.critic_features, &pass.pi).sum(Kind::Float) / rows;
+        let bc = bc_loss_sum(&pass.pi, &part.action, &pass.mask) / bc_rows;
         let loss = -q + &bc * lambda_w;
         let contribution = Contribution::of(&self.actor_params, &loss, bc.double_value(&[]));
         self.critic_vs.unfreeze();
         contribution
     }
+}
 
-    /// The Q-filter's mask on a whole batch (`q_filter`): the critic is evaluated on the
-    /// recorded actions and on the policy's, its encoder once.
-    fn q_filter_mask(&self, batch: &Batch) -> Tensor {
-        tch::no_grad(|| {
-            let features = DepthEncoder::forward_together(&[self.critic1.encoder()], &batch.depth, &batch.state).remove(0);
-            let pi = self.actor.forward(&batch.depth, &batch.state);
-            q_filter(&self.critic1.q_from_features(&features, &batch.action), &self.critic1.q_from_features(&features, &pi))
-        })
+/// What [`Networks::actor_pass`] computed on a part, kept for its [`Networks::actor_contribution`].
+struct ActorPass {
+    pi: Tensor,
+    critic_features: Tensor,
+    mask: Tensor,
+}
+
+impl ActorPass {
+    /// Rows of the part whose action is cloned.
+    fn masked_rows(&self) -> f64 {
+        self.mask.sum(Kind::Float).double_value(&[])
     }
 }
 
 /// Work for a helper thread: one part of a batch.
 enum Job {
-    Critic { part: Batch, rows: f64 },
-    Actor { part: Batch, mask: Tensor, lambda_w: f64, rows: f64, bc_rows: f64 },
+    Critic {
+        part: Batch,
+        rows: f64,
+    },
+    /// The first half of an actor step ([`Networks::actor_pass`]); the helper keeps the pass.
+    ActorPass {
+        part: Batch,
+        base_mask: Tensor,
+        filtered: bool,
+    },
+    /// The second half, on the pass kept.
+    Actor {
+        lambda_w: f64,
+        rows: f64,
+        bc_rows: f64,
+    },
+}
+
+/// A helper's answer to a job.
+enum Answer {
+    Contribution(Contribution),
+    /// After an actor pass: the part's masked rows.
+    MaskedRows(f64),
 }
 
 /// A thread that computes one part of every update's gradients on a replica of the networks
@@ -339,7 +387,7 @@ enum Job {
 /// agent's own thread works on another part and writes no parameter.
 struct Helper {
     jobs: Option<std::sync::mpsc::Sender<Job>>,
-    answers: std::sync::mpsc::Receiver<Contribution>,
+    answers: std::sync::mpsc::Receiver<Answer>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -350,12 +398,22 @@ impl Helper {
         let thread = std::thread::Builder::new().name(format!("update-{index}")).spawn(move || {
             // One intra-op thread: the parts are the parallelism.
             tch::set_num_threads(1);
+            let mut kept: Option<(Batch, ActorPass)> = None;
             while let Ok(job) = inbox.recv() {
-                let contribution = match job {
-                    Job::Critic { part, rows } => replica.critic_contribution(&part, rows),
-                    Job::Actor { part, mask, lambda_w, rows, bc_rows } => replica.actor_contribution(&part, &mask, lambda_w, rows, bc_rows),
+                let answer = match job {
+                    Job::Critic { part, rows } => Answer::Contribution(replica.critic_contribution(&part, rows)),
+                    Job::ActorPass { part, base_mask, filtered } => {
+                        let pass = replica.actor_pass(&part, &base_mask, filtered);
+                        let rows = pass.masked_rows();
+                        kept = Some((part, pass));
+                        Answer::MaskedRows(rows)
+                    }
+                    Job::Actor { lambda_w, rows, bc_rows } => {
+                        let (part, pass) = kept.take().expect("an actor pass before its step");
+                        Answer::Contribution(replica.actor_contribution(&part, &pass, lambda_w, rows, bc_rows))
+                    }
                 };
-                if outbox.send(contribution).is_err() {
+                if outbox.send(answer).is_err() {
                     break;
                 }
             }
@@ -367,8 +425,22 @@ impl Helper {
         self.jobs.as_ref().expect("jobs open until drop").send(job).expect("an update helper thread stopped (it panicked; see above)");
     }
 
-    fn answer(&self) -> Contribution {
+    fn answer(&self) -> Answer {
         self.answers.recv().expect("an update helper thread stopped (it panicked; see above)")
+    }
+
+    fn contribution(&self) -> Contribution {
+        match self.answer() {
+            Answer::Contribution(c) => c,
+            Answer::MaskedRows(_) => unreachable!("a contribution answers a critic or actor job"),
+        }
+    }
+
+    fn masked_rows(&self) -> f64 {
+        match self.answer() {
+            Answer::MaskedRows(rows) => rows,
+            Answer::Contribution(_) => unreachable!("masked rows answer an actor pass"),
+        }
     }
 }
 
@@ -514,7 +586,7 @@ impl Agent {
             helper.send(Job::Critic { part, rows });
         }
         let mut contributions = vec![self.networks.critic_contribution(&own, rows)];
-        contributions.extend(self.helpers[..helpers].iter().map(Helper::answer));
+        contributions.extend(self.helpers[..helpers].iter().map(Helper::contribution));
         let total = Contribution::total(contributions);
         let stepped = total.gradient.as_ref().is_some_and(|g| self.critic_opt.step_if_finite(g));
         self.updates += 1;
@@ -531,19 +603,25 @@ impl Agent {
     /// gradient was non-finite; the targets do not move then either).
     pub fn actor_step(&mut self, batch: &Batch, lambda: f64) -> (f64, f64, bool) {
         let c = self.config;
-        let mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
-        // A new tensor, never in place: `mask` may share the batch's `is_demo` storage.
-        let mask = if self.q_filter && lambda > 0.0 { mask * self.networks.q_filter_mask(batch) } else { mask };
-        let bc_rows = mask.sum(Kind::Float).double_value(&[]).max(1.0);
+        let base_mask = if c.bc_on_all_transitions { batch.is_demo.ones_like() } else { batch.is_demo.shallow_clone() };
+        let filtered = self.q_filter && lambda > 0.0;
         let (rows, lambda_w) = (batch.rows() as f64, lambda * c.bc_weight);
-        let mut parts = self.parts(batch, Some(&mask)).into_iter();
+        // Two rounds: every part's π(s) and mask (L_BC's denominator counts the whole batch's
+        // masked rows), then every part's loss and gradient.
+        let mut parts = self.parts(batch, Some(&base_mask)).into_iter();
         let (own, own_mask) = parts.next().expect("a batch has a part");
         let helpers = parts.len();
-        for ((part, mask), helper) in parts.zip(&self.helpers) {
-            helper.send(Job::Actor { part, mask: mask.expect("cut alike"), lambda_w, rows, bc_rows });
+        for ((part, base_mask), helper) in parts.zip(&self.helpers) {
+            helper.send(Job::ActorPass { part, base_mask: base_mask.expect("cut alike"), filtered });
         }
-        let mut contributions = vec![self.networks.actor_contribution(&own, &own_mask.expect("cut alike"), lambda_w, rows, bc_rows)];
-        contributions.extend(self.helpers[..helpers].iter().map(Helper::answer));
+        let own_pass = self.networks.actor_pass(&own, &own_mask.expect("cut alike"), filtered);
+        let masked: f64 = own_pass.masked_rows() + self.helpers[..helpers].iter().map(Helper::masked_rows).sum::<f64>();
+        let bc_rows = masked.max(1.0);
+        for helper in &self.helpers[..helpers] {
+            helper.send(Job::Actor { lambda_w, rows, bc_rows });
+        }
+        let mut contributions = vec![self.networks.actor_contribution(&own, &own_pass, lambda_w, rows, bc_rows)];
+        contributions.extend(self.helpers[..helpers].iter().map(Helper::contribution));
         let total = Contribution::total(contributions);
         let stepped = total.gradient.as_ref().is_some_and(|g| self.actor_opt.step_if_finite(g));
         if stepped {
@@ -908,7 +986,8 @@ mod tests {
         s.push(&t);
         s.push(&sim::Transition { terminated: false, is_demo: false, ..t.clone() });
         let b = Batch::from_sample(&s, Device::Cpu);
-        assert_eq!(b.depth.size(), [2, 1, 80, 100]);
+        assert_eq!(b.depth.size(), [2, 16, 20, 25]);
+        assert_eq!(b.depth.stride()[1], 1, "channels-last");
         assert_eq!(b.depth.kind(), Kind::Float);
         assert!((b.depth.max().double_value(&[]) - 3.0 / 255.0).abs() < 1e-7, "u8 / 255");
         assert_eq!(values(&b.terminated), vec![1.0, 0.0]);

@@ -56,7 +56,8 @@ impl DepthEncoder {
         }
     }
 
-    /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1]; `state`: `[B, STATE_DIM]` float.
+    /// `depth`: `[B, 1, H, W]` u8 or float already in [0, 1], or the same frames in blocks
+    /// (`[B, 16, H/4, W/4]`, [`frames_in_blocks`], u8 or float); `state`: `[B, STATE_DIM]` float.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
         let conv1 = first_conv(&normalised(depth), &self.conv1.ws, self.conv1.bs.as_ref().expect("layers have biases"));
         let x = conv1.relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
@@ -92,27 +93,62 @@ impl DepthEncoder {
     }
 }
 
-/// The first convolution (8×8, stride 4, one input channel), in whichever of two equal forms
-/// suits the pass. Its weight gradient is costly in the plain form: one input channel makes
-/// oneDNN's backward kernel slow. Split into 4×4 pixel blocks (`pixel_unshuffle`: 16 channels of
-/// 20×25), the same convolution is a 2×2 one with stride 1 over the blocks, with the weight
-/// rearranged, `w'[o, 4·dy + dx, ky, kx] = w[o, 0, 4·ky + dy, 4·kx + dx]`: the same products and
-/// sums (in another order), the same gradient for `w`, and a backward pass several times faster.
-/// Its forward is slower (the input is rearranged first), so passes that need no gradient for
-/// the weight (targets, frozen critics, inference) use the plain form.
-fn first_conv(depth: &Tensor, weight: &Tensor, bias: &Tensor) -> Tensor {
-    const BLOCK: i64 = 4;
-    const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK as usize) && DEPTH_WIDTH.is_multiple_of(BLOCK as usize), "frames split into whole blocks");
-    if weight.requires_grad() {
-        let filters = weight.size()[0];
-        let blocked = weight.reshape([filters, 2, BLOCK, 2, BLOCK]).permute([0, 2, 4, 1, 3]).reshape([filters, BLOCK * BLOCK, 2, 2]);
-        depth.pixel_unshuffle(BLOCK).conv2d(&blocked, Some(bias), [1, 1], [0, 0], [1, 1], 1)
-    } else {
-        depth.conv2d(weight, Some(bias), [BLOCK, BLOCK], [0, 0], [1, 1], 1)
+/// Side of the pixel blocks of the first convolution's block form ([`first_conv`]).
+pub const BLOCK: usize = 4;
+const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK) && DEPTH_WIDTH.is_multiple_of(BLOCK), "frames split into whole blocks");
+
+/// `rows` u8 depth frames (`DEPTH_HEIGHT × DEPTH_WIDTH` each, row-major, one after another) in
+/// the form the encoders read fastest: split into 4×4 pixel blocks, a `[rows, 16, 20, 25]` u8
+/// tensor (channel `4·dy + dx` holds pixel `(4·by + dy, 4·bx + dx)`, as `pixel_unshuffle(4)`
+/// gives) laid out channels-last (the 16 pixels of a block side by side in memory), which
+/// oneDNN's convolutions run faster than the plain frames, forward and backward
+/// (BENCHMARKS.md, issue 16). Every [`DepthEncoder`] pass accepts it in place of
+/// `[rows, 1, H, W]` frames and gives the same features. Rearranged here, once per batch, at the
+/// cost of a copy: libtorch's `pixel_unshuffle` is a strided gather several times slower.
+///
+/// Panics if `frames` does not hold `rows` frames.
+pub fn frames_in_blocks(frames: &[u8], rows: usize) -> Tensor {
+    const B: usize = BLOCK;
+    let (bh, bw) = (DEPTH_HEIGHT / B, DEPTH_WIDTH / B);
+    assert_eq!(frames.len(), rows * DEPTH_HEIGHT * DEPTH_WIDTH, "{rows} frames of {DEPTH_HEIGHT}×{DEPTH_WIDTH}");
+    let mut blocked = vec![0u8; frames.len()];
+    // Output order: frame, block row, block column, then the block's 16 pixels (dy, dx).
+    for (frame, out) in frames.chunks_exact(DEPTH_HEIGHT * DEPTH_WIDTH).zip(blocked.chunks_exact_mut(DEPTH_HEIGHT * DEPTH_WIDTH)) {
+        for (y, row) in frame.chunks_exact(DEPTH_WIDTH).enumerate() {
+            let (by, dy) = (y / B, y % B);
+            for (bx, pixels) in row.chunks_exact(B).enumerate() {
+                let at = ((by * bw + bx) * B + dy) * B;
+                out[at..at + B].copy_from_slice(pixels);
+            }
+        }
     }
+    debug_assert_eq!(bh * bw * B * B, DEPTH_HEIGHT * DEPTH_WIDTH);
+    Tensor::from_slice(&blocked).reshape([rows as i64, bh as i64, bw as i64, (B * B) as i64]).permute([0, 3, 1, 2])
 }
 
-/// Depth as floats in [0, 1]: u8 frames are divided by 255, floats are taken as they are.
+/// The first convolution (8×8, stride 4, one input channel), in whichever of two equal forms
+/// suits the pass. Split into 4×4 pixel blocks (16 channels of 20×25), the same convolution is a
+/// 2×2 one with stride 1 over the blocks, with the weight rearranged,
+/// `w'[o, 4·dy + dx, ky, kx] = w[o, 0, 4·ky + dy, 4·kx + dx]`: the same products and sums (in
+/// another order) and the same gradient for `w`. Frames already in blocks
+/// ([`frames_in_blocks`]) always take the block form. Plain frames take it only where the
+/// weight needs a gradient — with one input channel, oneDNN's backward kernel for the plain
+/// form is several times slower — and are rearranged first; otherwise (inference, targets,
+/// frozen critics) the plain form, whose forward is quicker than rearranging.
+fn first_conv(depth: &Tensor, weight: &Tensor, bias: &Tensor) -> Tensor {
+    const B: i64 = BLOCK as i64;
+    let in_blocks = depth.size()[1] == B * B;
+    if !in_blocks && !weight.requires_grad() {
+        return depth.conv2d(weight, Some(bias), [B, B], [0, 0], [1, 1], 1);
+    }
+    let filters = weight.size()[0];
+    let blocked_weight = weight.reshape([filters, 2, B, 2, B]).permute([0, 2, 4, 1, 3]).reshape([filters, B * B, 2, 2]);
+    let blocks = if in_blocks { depth.shallow_clone() } else { depth.pixel_unshuffle(B) };
+    blocks.conv2d(&blocked_weight, Some(bias), [1, 1], [0, 0], [1, 1], 1)
+}
+
+/// Depth as floats in [0, 1]: u8 frames are divided by 255 (keeping their memory layout),
+/// floats are taken as they are.
 fn normalised(depth: &Tensor) -> Tensor {
     if depth.kind() == Kind::Uint8 { depth / 255.0 } else { depth.shallow_clone() }
 }
@@ -266,6 +302,46 @@ mod tests {
         let (g_plain, g_blocks) = (grad(&plain), grad(&blocks));
         let scale = g_plain.abs().max().double_value(&[]);
         assert!(scale > 0.0 && (&g_blocks - &g_plain).abs().max().double_value(&[]) < 1e-5 * scale, "same weight gradient");
+    }
+
+    /// Frames in blocks are `pixel_unshuffle(4)` of the frames, channels-last, and every
+    /// encoder pass gives on them the features and gradients it gives on the plain frames.
+    #[test]
+    fn frames_in_blocks_give_the_plain_frames_features_and_gradients() {
+        tch::manual_seed(5);
+        let rows = 3;
+        let frames: Vec<u8> = (0..rows * DEPTH_HEIGHT * DEPTH_WIDTH).map(|i| (i * 7 % 251) as u8).collect();
+        let plain = Tensor::from_slice(&frames).reshape([rows as i64, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
+        let blocks = frames_in_blocks(&frames, rows);
+        assert_eq!(blocks.size(), [rows as i64, 16, 20, 25]);
+        assert!(blocks.equal(&plain.pixel_unshuffle(BLOCK as i64)), "the blocks are pixel_unshuffle's");
+        assert_eq!(blocks.stride()[1], 1, "channels-last: a block's pixels side by side");
+        let normalised_blocks = normalised(&blocks);
+        assert_eq!(normalised_blocks.stride(), blocks.stride(), "normalising keeps the layout");
+
+        let vs = nn::VarStore::new(Device::Cpu);
+        let encoders: Vec<DepthEncoder> = (0..2).map(|i| DepthEncoder::new(&(vs.root() / format!("e{i}")))).collect();
+        let refs: Vec<&DepthEncoder> = encoders.iter().collect();
+        let state = Tensor::rand([rows as i64, STATE_DIM as i64], (Kind::Float, Device::Cpu));
+        let close = |a: &Tensor, b: &Tensor| a.allclose(b, 1e-5, 1e-6, false);
+        // Forward only (the weight's gradient not needed: the plain frames take the plain form).
+        tch::no_grad(|| {
+            let (on_plain, on_blocks) = (DepthEncoder::forward_together(&refs, &plain, &state), DepthEncoder::forward_together(&refs, &blocks, &state));
+            assert!(on_plain.iter().zip(&on_blocks).all(|(a, b)| close(a, b)), "forward_together differs");
+        });
+        assert!(close(&encoders[0].forward(&plain, &state), &encoders[0].forward(&blocks, &state)), "forward differs");
+        // Gradients of every parameter.
+        let params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        let inputs: Vec<&Tensor> = params.iter().map(|(_, p)| p).collect();
+        let loss = |depth: &Tensor| {
+            let features = DepthEncoder::forward_together(&refs, depth, &state);
+            features[0].square().sum(Kind::Float) - features[1].sum(Kind::Float) * 3.0
+        };
+        let (on_plain, on_blocks) =
+            (Tensor::run_backward(&[loss(&plain)], &inputs, false, false), Tensor::run_backward(&[loss(&blocks)], &inputs, false, false));
+        for (((name, _), a), b) in params.iter().zip(&on_plain).zip(&on_blocks) {
+            assert!(a.allclose(b, 1e-4, 1e-5, false), "gradient of {name} differs");
+        }
     }
 
     /// One pass through several encoders gives each one's own features and gradients.

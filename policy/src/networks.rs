@@ -98,31 +98,35 @@ pub const BLOCK: usize = 4;
 const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK) && DEPTH_WIDTH.is_multiple_of(BLOCK), "frames split into whole blocks");
 
 /// `rows` u8 depth frames (`DEPTH_HEIGHT × DEPTH_WIDTH` each, row-major, one after another) in
-/// the form the encoders read fastest: split into 4×4 pixel blocks, a `[rows, 16, 20, 25]` u8
-/// tensor (channel `4·dy + dx` holds pixel `(4·by + dy, 4·bx + dx)`, as `pixel_unshuffle(4)`
-/// gives) laid out channels-last (the 16 pixels of a block side by side in memory), which
-/// oneDNN's convolutions run faster than the plain frames, forward and backward
-/// (BENCHMARKS.md, issue 16). Every [`DepthEncoder`] pass accepts it in place of
-/// `[rows, 1, H, W]` frames and gives the same features. Rearranged here, once per batch, at the
-/// cost of a copy: libtorch's `pixel_unshuffle` is a strided gather several times slower.
+/// the form the encoders read fastest: as floats in [0, 1] (the u8 value / 255), split into
+/// 4×4 pixel blocks, a `[rows, 16, 20, 25]` tensor (channel `4·dy + dx` holds pixel
+/// `(4·by + dy, 4·bx + dx)`, as `pixel_unshuffle(4)` gives) laid out channels-last (the 16
+/// pixels of a block side by side in memory), which oneDNN's convolutions run faster than the
+/// plain frames, forward and backward (BENCHMARKS.md, issue 16). Every [`DepthEncoder`] pass
+/// accepts it in place of `[rows, 1, H, W]` frames and gives the same features. Made here in
+/// one pass over the bytes: libtorch's `pixel_unshuffle` is a strided gather, and its u8 → float
+/// division runs several times slower than this table lookup (the same correctly rounded
+/// quotients).
 ///
 /// Panics if `frames` does not hold `rows` frames.
 pub fn frames_in_blocks(frames: &[u8], rows: usize) -> Tensor {
     const B: usize = BLOCK;
     let (bh, bw) = (DEPTH_HEIGHT / B, DEPTH_WIDTH / B);
     assert_eq!(frames.len(), rows * DEPTH_HEIGHT * DEPTH_WIDTH, "{rows} frames of {DEPTH_HEIGHT}×{DEPTH_WIDTH}");
-    let mut blocked = vec![0u8; frames.len()];
-    // Output order: frame, block row, block column, then the block's 16 pixels (dy, dx).
-    for (frame, out) in frames.chunks_exact(DEPTH_HEIGHT * DEPTH_WIDTH).zip(blocked.chunks_exact_mut(DEPTH_HEIGHT * DEPTH_WIDTH)) {
-        for (y, row) in frame.chunks_exact(DEPTH_WIDTH).enumerate() {
-            let (by, dy) = (y / B, y % B);
-            for (bx, pixels) in row.chunks_exact(B).enumerate() {
-                let at = ((by * bw + bx) * B + dy) * B;
-                out[at..at + B].copy_from_slice(pixels);
+    let scaled: [f32; 256] = std::array::from_fn(|v| v as f32 / 255.0);
+    // Written in output order (frame, block row, block column, then the block's 16 pixels
+    // dy, dx), never zeroed first: a frame's rows are read from cache.
+    let mut blocked = Vec::with_capacity(frames.len());
+    for frame in frames.chunks_exact(DEPTH_HEIGHT * DEPTH_WIDTH) {
+        for by in 0..bh {
+            for bx in 0..bw {
+                for dy in 0..B {
+                    let start = (by * B + dy) * DEPTH_WIDTH + bx * B;
+                    blocked.extend(frame[start..start + B].iter().map(|&p| scaled[usize::from(p)]));
+                }
             }
         }
     }
-    debug_assert_eq!(bh * bw * B * B, DEPTH_HEIGHT * DEPTH_WIDTH);
     Tensor::from_slice(&blocked).reshape([rows as i64, bh as i64, bw as i64, (B * B) as i64]).permute([0, 3, 1, 2])
 }
 
@@ -314,10 +318,10 @@ mod tests {
         let plain = Tensor::from_slice(&frames).reshape([rows as i64, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
         let blocks = frames_in_blocks(&frames, rows);
         assert_eq!(blocks.size(), [rows as i64, 16, 20, 25]);
-        assert!(blocks.equal(&plain.pixel_unshuffle(BLOCK as i64)), "the blocks are pixel_unshuffle's");
+        assert_eq!(blocks.kind(), Kind::Float);
+        // Bit for bit what libtorch's division gives.
+        assert!(blocks.equal(&(plain.pixel_unshuffle(BLOCK as i64) / 255.0)), "the blocks are pixel_unshuffle's, / 255");
         assert_eq!(blocks.stride()[1], 1, "channels-last: a block's pixels side by side");
-        let normalised_blocks = normalised(&blocks);
-        assert_eq!(normalised_blocks.stride(), blocks.stride(), "normalising keeps the layout");
 
         let vs = nn::VarStore::new(Device::Cpu);
         let encoders: Vec<DepthEncoder> = (0..2).map(|i| DepthEncoder::new(&(vs.root() / format!("e{i}")))).collect();

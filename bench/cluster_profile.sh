@@ -28,6 +28,8 @@ python3 - "$label" "$t0" "$t1" "$s0" "$s1" <<'PY'
 import json, sys
 label, t0, t1, a, b = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), json.loads(sys.argv[4]), json.loads(sys.argv[5])
 dt = t1 - t0
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown CPU")
+print(f"machine: {cpu}, {__import__('os').cpu_count()} cores (figures differ between host CPU models: compare within one run)")
 print(f"{label}: {(b['update_step'] - a['update_step']) / dt:.1f} updates/s, {(b['env_steps'] - a['env_steps']) / dt:.1f} env steps/s over {dt:.0f} s of reinforcement")
 PY
 kill -TERM $pid; wait $pid || true

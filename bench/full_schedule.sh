@@ -39,6 +39,8 @@ done
 python3 - "$work" "${seeds[*]}" "${builds[@]}" <<'PY'
 import json, sys, pathlib
 work, seeds, builds = pathlib.Path(sys.argv[1]), sys.argv[2].split(), [b.split("=", 1)[0] for b in sys.argv[3:]]
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown CPU")
+print(f"machine: {cpu}, {__import__('os').cpu_count()} cores (figures differ between host CPU models: compare within one run)")
 print("| build | seed | wall-clock | updates | updates/s | cores busy (of 2) | final success, world1 (50 episodes) |")
 print("|---|---|---|---|---|---|---|")
 walls = {}

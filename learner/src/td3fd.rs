@@ -320,8 +320,7 @@ impl Networks {
     /// masked rows.
     fn actor_pass(&self, part: &Batch, base_mask: &Tensor, filtered: bool) -> ActorPass {
         let pi = self.actor.forward(&part.depth, &part.state);
-        // The critic's encoder does not see the action: its features of s need no graph (and
-        // `forward_together` under `no_grad` takes conv1's plain form, quicker forward).
+        // The critic's encoder does not see the action: its features of s need no graph.
         let critic_features = tch::no_grad(|| DepthEncoder::forward_together(&[self.critic1.encoder()], &part.depth, &part.state).remove(0));
         let mask = if filtered {
             tch::no_grad(|| {

@@ -137,29 +137,18 @@ impl Batch {
         }
     }
 
-    /// Tensors from a sampled batch. The two sets of frames are converted side by side, s' on a
-    /// thread of its own: the trainer's helpers are idle meanwhile.
+    /// Tensors from a sampled batch.
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
         // Floats in 4×4 blocks, channels-last: the encoders' quickest input (same features).
         let normalised = |frames: &[u8]| policy::networks::frames_in_blocks(frames, b.len()).to(device);
-        let (depth, next_depth) = std::thread::scope(|s| {
-            let next = std::thread::Builder::new().name("batch-frames".into()).spawn_scoped(s, || normalised(&b.next_depth));
-            let depth = normalised(&b.depth);
-            let next_depth = match next {
-                Ok(thread) => thread.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)),
-                // Where no thread can be started, the trainer converts both.
-                Err(_) => normalised(&b.next_depth),
-            };
-            (depth, next_depth)
-        });
         let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
-            depth,
+            depth: normalised(&b.depth),
             state: Tensor::from_slice(&b.state).reshape([n, sim::STATE_DIM as i64]).to(device),
             action: Tensor::from_slice(&b.action).reshape([n, sim::ACTION_DIM as i64]).to(device),
             reward: Tensor::from_slice(&b.reward).reshape([n, 1]).to(device),
-            next_depth,
+            next_depth: normalised(&b.next_depth),
             next_state: Tensor::from_slice(&b.next_state).reshape([n, sim::STATE_DIM as i64]).to(device),
             terminated: flag(&b.terminated).to(device),
             is_demo: flag(&b.is_demo).to(device),

@@ -104,9 +104,9 @@ const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK) && DEPTH_WIDTH.is_multi
 /// pixels of a block side by side in memory), which oneDNN's convolutions run faster than the
 /// plain frames, forward and backward (BENCHMARKS.md, issue 16). Every [`DepthEncoder`] pass
 /// accepts it in place of `[rows, 1, H, W]` frames and gives the same features. Made here in
-/// one pass over the bytes: libtorch's `pixel_unshuffle` is a strided gather, and its u8 → float
-/// division runs several times slower than this table lookup (the same correctly rounded
-/// quotients).
+/// one pass over the bytes, written straight into the tensor: libtorch's `pixel_unshuffle` is a
+/// strided gather, and its u8 → float division runs several times slower than this table lookup
+/// (the same correctly rounded quotients).
 ///
 /// Panics if `frames` does not hold `rows` frames.
 pub fn frames_in_blocks(frames: &[u8], rows: usize) -> Tensor {
@@ -114,20 +114,31 @@ pub fn frames_in_blocks(frames: &[u8], rows: usize) -> Tensor {
     let (bh, bw) = (DEPTH_HEIGHT / B, DEPTH_WIDTH / B);
     assert_eq!(frames.len(), rows * DEPTH_HEIGHT * DEPTH_WIDTH, "{rows} frames of {DEPTH_HEIGHT}×{DEPTH_WIDTH}");
     let scaled: [f32; 256] = std::array::from_fn(|v| v as f32 / 255.0);
+    let blocked = Tensor::empty([rows as i64, bh as i64, bw as i64, (B * B) as i64], (Kind::Float, tch::Device::Cpu));
+    if rows == 0 {
+        return blocked.permute([0, 3, 1, 2]);
+    }
+    // SAFETY: `blocked` was just allocated by libtorch as a contiguous CPU float tensor of
+    // `frames.len()` elements, and nothing else refers to its storage while this slice lives.
+    #[allow(unsafe_code)]
+    let out = unsafe { std::slice::from_raw_parts_mut(blocked.data_ptr().cast::<f32>(), frames.len()) };
     // Written in output order (frame, block row, block column, then the block's 16 pixels
-    // dy, dx), never zeroed first: a frame's rows are read from cache.
-    let mut blocked = Vec::with_capacity(frames.len());
+    // dy, dx), straight into the tensor: a frame's rows are read from cache.
+    let mut out = out.iter_mut();
     for frame in frames.chunks_exact(DEPTH_HEIGHT * DEPTH_WIDTH) {
         for by in 0..bh {
             for bx in 0..bw {
                 for dy in 0..B {
                     let start = (by * B + dy) * DEPTH_WIDTH + bx * B;
-                    blocked.extend(frame[start..start + B].iter().map(|&p| scaled[usize::from(p)]));
+                    // The block's pixels first: zip stops on them without taking a 5th slot.
+                    for (&p, o) in frame[start..start + B].iter().zip(out.by_ref()) {
+                        *o = scaled[usize::from(p)];
+                    }
                 }
             }
         }
     }
-    Tensor::from_slice(&blocked).reshape([rows as i64, bh as i64, bw as i64, (B * B) as i64]).permute([0, 3, 1, 2])
+    blocked.permute([0, 3, 1, 2])
 }
 
 /// The first convolution (8×8, stride 4, one input channel), in whichever of two equal forms
@@ -322,6 +333,7 @@ mod tests {
         // Bit for bit what libtorch's division gives.
         assert!(blocks.equal(&(plain.pixel_unshuffle(BLOCK as i64) / 255.0)), "the blocks are pixel_unshuffle's, / 255");
         assert_eq!(blocks.stride()[1], 1, "channels-last: a block's pixels side by side");
+        assert_eq!(frames_in_blocks(&[], 0).size(), [0, 16, 20, 25]);
 
         let vs = nn::VarStore::new(Device::Cpu);
         let encoders: Vec<DepthEncoder> = (0..2).map(|i| DepthEncoder::new(&(vs.root() / format!("e{i}")))).collect();

@@ -141,14 +141,14 @@ impl Batch {
     pub fn from_sample(b: &sim::SampleBatch, device: Device) -> Batch {
         let n = b.len() as i64;
         // Floats in 4×4 blocks, channels-last: the encoders' quickest input (same features).
-        let normalised = |frames: &[u8]| policy::networks::frames_in_blocks(frames, b.len()).to(device);
+        let in_blocks = |frames: &[u8]| policy::networks::frames_in_blocks(frames, b.len()).to(device);
         let flag = |v: &[bool]| Tensor::from_slice(&v.iter().map(|&x| f32::from(u8::from(x))).collect::<Vec<f32>>()).reshape([n, 1]);
         Batch {
-            depth: normalised(&b.depth),
+            depth: in_blocks(&b.depth),
             state: Tensor::from_slice(&b.state).reshape([n, sim::STATE_DIM as i64]).to(device),
             action: Tensor::from_slice(&b.action).reshape([n, sim::ACTION_DIM as i64]).to(device),
             reward: Tensor::from_slice(&b.reward).reshape([n, 1]).to(device),
-            next_depth: normalised(&b.next_depth),
+            next_depth: in_blocks(&b.next_depth),
             next_state: Tensor::from_slice(&b.next_state).reshape([n, sim::STATE_DIM as i64]).to(device),
             terminated: flag(&b.terminated).to(device),
             is_demo: flag(&b.is_demo).to(device),
@@ -310,7 +310,7 @@ impl Networks {
     fn actor_pass(&self, part: &Batch, base_mask: &Tensor, filtered: bool) -> ActorPass {
         let pi = self.actor.forward(&part.depth, &part.state);
         // The critic's encoder does not see the action: its features of s need no graph.
-        let critic_features = tch::no_grad(|| DepthEncoder::forward_together(&[self.critic1.encoder()], &part.depth, &part.state).remove(0));
+        let critic_features = tch::no_grad(|| self.critic1.encoder().forward(&part.depth, &part.state));
         let mask = if filtered {
             tch::no_grad(|| {
                 let recorded = self.critic1.q_from_features(&critic_features, &part.action);

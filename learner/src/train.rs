@@ -672,9 +672,18 @@ impl Trainer {
             updates_per_second: self.updates_per_second,
             env_steps_per_second: f64::from_bits(self.view.insert_rate.load(Ordering::Relaxed)),
             total_updates_planned: self.config.planned_updates(),
-            evaluations_pending: self.evaluator.as_ref().map_or(0, |e| e.pending() as u32),
+            evaluations_pending: self.evaluations_pending(),
             skipped_updates: self.skipped_updates,
         });
+    }
+
+    /// Evaluations queued or running, and the final one once the schedule is finished but before
+    /// it is queued: "finished with none pending" must mean the final policy's result is written
+    /// (`td3fd train` stops the cluster on it).
+    fn evaluations_pending(&self) -> u32 {
+        let Some(evaluator) = self.evaluator.as_ref() else { return 0 };
+        let final_one_due = self.phase == Some(Phase::Finished) && self.next_evaluation.is_some();
+        evaluator.pending() as u32 + u32::from(final_one_due)
     }
 
     /// Broadcasts a new version: the current weights, or (TD3's warm-up) "explore at random".

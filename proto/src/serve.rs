@@ -66,13 +66,8 @@ pub(crate) fn endpoint(url: &str) -> Result<tonic::transport::Endpoint, tonic::t
 pub fn reflection_service(
     security: &ServerSecurity,
 ) -> InterceptedService<tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection>, RequireBearer> {
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .expect("the embedded descriptor sets are valid");
-    let token = if security.open_reflection { None } else { security.token.clone() };
-    InterceptedService::new(reflection, RequireBearer::new(token))
+    let reflection = reflection_builder().build_v1().expect("the embedded descriptor sets are valid");
+    InterceptedService::new(reflection, reflection_access(security))
 }
 
 /// [`reflection_service`] in reflection's older `v1alpha` protocol, which Python's
@@ -80,13 +75,20 @@ pub fn reflection_service(
 pub fn reflection_service_v1alpha(
     security: &ServerSecurity,
 ) -> InterceptedService<tonic_reflection::server::v1alpha::ServerReflectionServer<impl tonic_reflection::server::v1alpha::ServerReflection>, RequireBearer> {
-    let reflection = tonic_reflection::server::Builder::configure()
+    let reflection = reflection_builder().build_v1alpha().expect("the embedded descriptor sets are valid");
+    InterceptedService::new(reflection, reflection_access(security))
+}
+
+/// What both reflection protocols describe: our services and gRPC health.
+fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()
-        .expect("the embedded descriptor sets are valid");
-    let token = if security.open_reflection { None } else { security.token.clone() };
-    InterceptedService::new(reflection, RequireBearer::new(token))
+}
+
+/// Who may ask: anyone with `--open-reflection`, else bearers of the token.
+fn reflection_access(security: &ServerSecurity) -> RequireBearer {
+    RequireBearer::new(if security.open_reflection { None } else { security.token.clone() })
 }
 
 /// `INVALID_ARGUMENT` whose message starts with the offending field's path.

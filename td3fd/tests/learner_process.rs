@@ -258,3 +258,32 @@ async fn policy_streams_beyond_the_limit_are_refused_by_name() {
     })
     .await;
 }
+
+/// `td3fd train` stops the cluster as soon as the learner reports "finished" with no evaluation
+/// pending, so that state must never be seen before the final policy's evaluation is written.
+/// A `bc` learner (imitation only; its final policy is evaluated at point 0) is polled on one
+/// connection as fast as it answers, from before imitation ends until that state is reached.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn finished_with_nothing_pending_means_the_final_evaluation_is_written() {
+    let (replay_addr, _replay, _stop_replay) = start_replay().await;
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let overrides = ["algorithm=bc", "imitation_updates=40", "batch_size=16", "log_interval=10", "threads=1", "eval_interval=40", "eval_episodes=2"];
+    let learner = Learner::spawn(replay_addr, &run_dir, &overrides, dir.path().join("learner.log"));
+    learner.wait_for("the learner to answer", |_| true).await;
+    let credentials = proto::security::Credentials::with_token(Some(TOKEN.into()));
+    let mut client = proto::clients::learner(&format!("http://{}", learner.addr), &credentials).await.unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(240);
+    let mut polls = 0u64;
+    loop {
+        let s = client.status(v1::StatusRequest {}).await.expect("status").into_inner();
+        polls += 1;
+        if s.phase == "finished" && s.evaluations_pending == 0 {
+            let log = learner::evaluation::read_log(&run_dir).unwrap();
+            assert!(log.iter().any(|e| e.env_steps == 0), "finished with nothing pending at poll {polls}, yet no final evaluation in {log:?}: {s:?}");
+            assert_eq!(s.last_evaluation.map(|e| e.env_steps), Some(0), "the status names the final evaluation");
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "not finished after {polls} polls: {s:?}");
+    }
+}

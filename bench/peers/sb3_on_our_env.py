@@ -22,6 +22,7 @@ import time
 import gymnasium
 import numpy as np
 import torch as th
+import stable_baselines3
 from stable_baselines3 import TD3
 from stable_baselines3.common.noise import NormalActionNoise
 
@@ -111,6 +112,7 @@ def main():
                 "eval_seconds": time.perf_counter() - start,
                 "final_world1": report,
                 "torch": th.__version__,
+                "sb3": stable_baselines3.__version__,
                 "threads": th.get_num_threads(),
             }
         )

@@ -46,7 +46,7 @@ print(f"machine: {cpu}, {__import__('os').cpu_count()} cores")
 print("| run | wall-clock | updates | updates/s | final noiseless success, world1 (50 episodes) | average reward |")
 print("|---|---|---|---|---|---|")
 f = sb3["final_world1"]
-print(f"| SB3 {sb3.get('sb3', '')} TD3 on `td3fd/World1-v0`, one process | {fmt(sb3['train_seconds'])} (training) | {sb3['updates']} | {sb3['updates_per_second']:.1f} | {100 * f['success_rate']:.0f} % | {f['average_reward']:.2f} |")
+print(f"| SB3 {sb3.get('sb3', '(version not recorded)')} TD3 on `td3fd/World1-v0`, one process | {fmt(sb3['train_seconds'])} (training) | {sb3['updates']} | {sb3['updates_per_second']:.1f} | {100 * f['success_rate']:.0f} % | {f['average_reward']:.2f} |")
 print(f"| our cluster, `td3` (2 actors × 4 envs, replay server, learner) | {fmt(wall)} (all of `td3fd train`) | {updates} | {updates / wall:.1f} | {100 * final['success_rate']:.0f} % | {final['average_reward']:.2f} |")
 print(f"\nwall-clock SB3 / ours: {sb3['train_seconds'] / wall:.2f}x (this session, one after the other)")
 PY

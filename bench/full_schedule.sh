@@ -21,6 +21,10 @@ done
 [ ${#builds[@]} -gt 0 ] || { echo "give at least one <label>=<binary>" >&2; exit 2; }
 mkdir -p "$work"
 demos="$work/world1-10.safetensors"
+# Recorded once, before any run, so that no build's wall-clock includes the expert's flights
+# (what `td3fd train` records when the file is missing: world1, seeds 0–9).
+first_bin=${builds[0]#*=}
+"$first_bin" record-demos --world world1 --episodes 10 --seed 0 --out "$demos" --if-missing >/dev/null
 for seed in "${seeds[@]}"; do
   for build in "${builds[@]}"; do
     label=${build%%=*}; bin=${build#*=}

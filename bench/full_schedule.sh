@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
 # The full TD3fD schedule (the paper's budgets: 5 000 imitation updates, 50 000 env steps with
 # one update each, evaluations every 2 500 steps) as `td3fd train` runs it, for two builds side
-# by side: wall-clock, updates/s, CPU utilisation of the whole run (`profile.json`) and the
-# final policy's noiseless success in world1 (50 episodes, the evaluation `td3fd train` ends with).
+# by side: wall-clock, updates/s, CPU utilisation of the whole run (`profile.json`), the share
+# of the machine the hypervisor took meanwhile (steal time, from /proc/stat before and after
+# each run: on a shared cloud VM it slows a run without showing in its CPU time, so a
+# before/after pair compares fairly only where the steal was alike) and the final policy's
+# noiseless success in world1 (50 episodes, the evaluation `td3fd train` ends with).
 #
 # Usage: bench/full_schedule.sh <work dir> <label>=<td3fd binary>... [-- seeds, default "0 1"]
 #   e.g. bench/full_schedule.sh runs/full before=/tmp/bin/td3fd-before after=/tmp/bin/td3fd-after -- 0 1
@@ -33,11 +36,13 @@ for seed in "${seeds[@]}"; do
       echo "[full_schedule] $label seed $seed: finished before, kept" >&2; continue
     fi
     echo "[full_schedule] $label seed $seed: training ($(date -u +%H:%M:%S))" >&2
+    head -1 /proc/stat >"$dir.procstat"
     "$bin" train --run-dir "$dir" --demos "$demos" --world world1 --demo-episodes 10 --eval-episodes 50 \
       --actors 2 --envs 4 --replay-port 50061 --learner-port 50062 \
       --set algorithm=td3fd --set seed="$seed" --set imitation_updates=5000 --set total_timesteps=50000 \
       --set learning_starts=1000 --set bc_decay_steps=5000 --set eval_interval=2500 --set eval_episodes=20 \
       >"$dir.out" 2>"$dir.err" || { echo "[full_schedule] $label seed $seed failed; see $dir.err" >&2; exit 1; }
+    head -1 /proc/stat >>"$dir.procstat"
   done
 done
 python3 - "$work" "${seeds[*]}" "${builds[@]}" <<'PY'
@@ -45,14 +50,27 @@ import json, sys, pathlib
 work, seeds, builds = pathlib.Path(sys.argv[1]), sys.argv[2].split(), [b.split("=", 1)[0] for b in sys.argv[3:]]
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown CPU")
 print(f"machine: {cpu}, {__import__('os').cpu_count()} cores (figures differ between host CPU models: compare within one run)")
-print("| build | seed | wall-clock | updates | updates/s | cores busy (of 2) | final success, world1 (50 episodes) |")
-print("|---|---|---|---|---|---|---|")
+
+
+def steal(d, profile):
+    """The hypervisor's share of the machine over the run: /proc/stat's aggregate line before and
+    after (user nice system idle iowait irq softirq steal …), else what profile.json says."""
+    try:
+        a, b = ([int(x) for x in line.split()[1:9]] for line in (d.parent / f"{d.name}.procstat").read_text().splitlines()[:2])
+        total = sum(b) - sum(a)
+        return (b[7] - a[7]) / total if total > 0 else None
+    except (OSError, ValueError):
+        return (profile.get("machine") or {}).get("steal")
+
+
+print("| build | seed | wall-clock | updates | updates/s | cores busy (of 2) | steal | final success, world1 (50 episodes) |")
+print("|---|---|---|---|---|---|---|---|")
 walls = {}
 for seed in seeds:
     for label in builds:
         d = work / f"{label}-td3fd-seed{seed}"
         if not (d / "eval.json").exists():
-            print(f"| {label} | {seed} | not run (or not finished) | | | | |")
+            print(f"| {label} | {seed} | not run (or not finished) | | | | | |")
             continue
         run = json.loads((d / "run.json").read_text())
         profile = json.loads((d / "profile.json").read_text())
@@ -64,7 +82,9 @@ for seed in seeds:
         wall = run["wall_clock_s"]
         walls.setdefault(label, []).append(wall)
         ups = f"{updates / wall:.1f}" if updates else "–"
-        print(f"| {label} | {seed} | {int(wall // 60)} min {wall % 60:.0f} s | {updates or '–'} | {ups} | {profile['busy_cores']:.2f} | {100 * final['success_rate']:.0f} % |")
+        stolen = steal(d, profile)
+        stolen = f"{100 * stolen:.0f} %" if stolen is not None else "–"
+        print(f"| {label} | {seed} | {int(wall // 60)} min {wall % 60:.0f} s | {updates or '–'} | {ups} | {profile['busy_cores']:.2f} | {stolen} | {100 * final['success_rate']:.0f} % |")
 if len(builds) > 1:
     base = builds[0]
     for label in builds[1:]:

@@ -53,8 +53,9 @@ print(f"machine: {cpu}, {__import__('os').cpu_count()} cores (figures differ bet
 
 
 def steal(d, profile):
-    """The hypervisor's share of the machine over the run: /proc/stat's aggregate line before and
-    after (user nice system idle iowait irq softirq steal …), else what profile.json says."""
+    """The hypervisor's share of the machine over the run (a resumed run: its last session):
+    /proc/stat's aggregate line before and after (user nice system idle iowait irq softirq
+    steal …), else what profile.json says."""
     try:
         a, b = ([int(x) for x in line.split()[1:9]] for line in (d.parent / f"{d.name}.procstat").read_text().splitlines()[:2])
         total = sum(b) - sum(a)

@@ -9,7 +9,11 @@
 //! sets them against the session's wall-clock × cores: `profile.json` in the run directory and,
 //! with `td3fd train --profile`, a table on stderr. The learner adds where its trainer thread's
 //! time went (`trainer-time.json`: waiting for batches, converting, updating, broadcasting,
-//! checkpointing) — see `learner::train::TrainerTime`.
+//! checkpointing) — see `learner::train::TrainerTime`. Beside them it reads the machine's own
+//! totals (`/proc/stat`) at the start and in each report, so the report also says how much of
+//! the machine went elsewhere: to processes outside the cluster, to idleness, and to the
+//! hypervisor (steal time: on a shared cloud VM, the cores' time other guests of the host took,
+//! which slows every figure of a run without showing in any thread's CPU time).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -33,11 +37,42 @@ pub(crate) struct CpuProfile {
     ticks_per_second: f64,
     /// (process label, pid, tid) → latest reading.
     threads: BTreeMap<(String, u32, u32), ThreadTime>,
+    /// The machine's totals when the profile started (absent where `/proc/stat` is unreadable).
+    machine_at_start: Option<MachineTicks>,
+}
+
+/// The machine's CPU time since boot, summed over its cores, in USER_HZ ticks (`/proc/stat`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MachineTicks {
+    /// user + nice + system + irq + softirq (guest time is already inside user and nice).
+    busy: u64,
+    /// idle + iowait.
+    idle: u64,
+    /// Time the hypervisor ran something else while this guest's cores wanted to run.
+    steal: u64,
+}
+
+impl MachineTicks {
+    fn now() -> Option<MachineTicks> {
+        machine_ticks(&std::fs::read_to_string("/proc/stat").ok()?)
+    }
+}
+
+/// The aggregate `cpu ` line of `/proc/stat`: user nice system idle iowait irq softirq steal
+/// (guest, guest_nice); kernels before 2.6.11 stop before steal, which then counts as 0.
+fn machine_ticks(stat: &str) -> Option<MachineTicks> {
+    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
+    let fields: Vec<u64> = line.split_whitespace().skip(1).map(|f| f.parse().ok()).collect::<Option<_>>()?;
+    if fields.len() < 4 {
+        return None;
+    }
+    let field = |i: usize| fields.get(i).copied().unwrap_or(0);
+    Some(MachineTicks { busy: field(0) + field(1) + field(2) + field(5) + field(6), idle: field(3) + field(4), steal: field(7) })
 }
 
 impl CpuProfile {
     pub(crate) fn new() -> CpuProfile {
-        CpuProfile { started: Instant::now(), ticks_per_second: USER_HZ, threads: BTreeMap::new() }
+        CpuProfile { started: Instant::now(), ticks_per_second: USER_HZ, threads: BTreeMap::new(), machine_at_start: MachineTicks::now() }
     }
 
     /// Reads every thread of process `pid`, labelled `process` (a process gone is skipped).
@@ -67,6 +102,7 @@ impl CpuProfile {
             *p.2.entry(&t.name).or_default() += t.cpu_s;
         }
         let total: f64 = processes.values().map(|p| p.1).sum();
+        let machine = self.machine_at_start.zip(MachineTicks::now()).map(|(start, end)| self.machine_shares(start, end, total));
         let rows: Vec<serde_json::Value> = processes
             .iter()
             .map(|(name, (pids, cpu, threads))| {
@@ -88,6 +124,23 @@ impl CpuProfile {
             "busy_cores": round(if wall > 0.0 { total / wall } else { 0.0 }),
             "utilisation": round(share(total)),
             "processes": rows,
+            "machine": machine,
+        })
+    }
+
+    /// Where the whole machine's time went between two readings (`core_s`: seconds summed over
+    /// its cores), as shares of it: other processes (the busy time beyond the cluster's
+    /// `cluster_cpu_s`, its threads' CPU time), idle, and steal.
+    fn machine_shares(&self, start: MachineTicks, end: MachineTicks, cluster_cpu_s: f64) -> serde_json::Value {
+        let delta = |f: fn(&MachineTicks) -> u64| f(&end).saturating_sub(f(&start)) as f64 / self.ticks_per_second;
+        let (busy, idle, steal) = (delta(|m| m.busy), delta(|m| m.idle), delta(|m| m.steal));
+        let all = busy + idle + steal;
+        let share = |s: f64| if all > 0.0 { round(s / all) } else { 0.0 };
+        serde_json::json!({
+            "core_s": round(all),
+            "steal": share(steal),
+            "idle": share(idle),
+            "other_processes": share((busy - cluster_cpu_s).max(0.0)),
         })
     }
 }
@@ -118,6 +171,14 @@ pub(crate) fn table(report: &serde_json::Value, trainer_time: Option<&serde_json
         report["busy_cores"].as_f64().unwrap_or(0.0),
         pct(&report["utilisation"]),
     ));
+    if let Some(m) = report["machine"].as_object() {
+        out.push_str(&format!(
+            "The rest of the machine meanwhile: {} idle, {} other processes, {} taken by the hypervisor (steal: other guests of a shared host; it slows every figure here)\n",
+            pct(&m["idle"]),
+            pct(&m["other_processes"]),
+            pct(&m["steal"]),
+        ));
+    }
     out.push_str("| process | thread | CPU s | share of the machine |\n|---|---|---|---|\n");
     for p in report["processes"].as_array().into_iter().flatten() {
         let label = match p["processes"].as_u64() {
@@ -161,6 +222,29 @@ mod tests {
         assert_eq!(cpu_ticks("garbage"), None);
     }
 
+    #[test]
+    fn machine_totals_are_read_from_the_aggregate_line() {
+        let stat = "cpu  100 5 20 700 10 1 2 30 4 0\ncpu0 50 2 10 350 5 0 1 15 2 0\nintr 1 2 3\n";
+        assert_eq!(machine_ticks(stat), Some(MachineTicks { busy: 128, idle: 710, steal: 30 }));
+        // An old kernel without the steal column.
+        assert_eq!(machine_ticks("cpu  1 2 3 4\n"), Some(MachineTicks { busy: 6, idle: 4, steal: 0 }));
+        assert_eq!(machine_ticks("cpu0 1 2 3 4\n"), None);
+        assert_eq!(machine_ticks("cpu  1 x 3 4\n"), None);
+    }
+
+    #[test]
+    fn the_machine_shares_split_its_time_into_cluster_other_idle_and_steal() {
+        let p = CpuProfile::new();
+        let start = MachineTicks { busy: 1000, idle: 500, steal: 0 };
+        // 10 s of machine time: 6 s busy (4 s of them the cluster's), 2 s idle, 2 s stolen.
+        let end = MachineTicks { busy: 1600, idle: 700, steal: 200 };
+        let shares = p.machine_shares(start, end, 4.0);
+        assert_eq!(shares["core_s"], 10.0);
+        assert_eq!(shares["steal"], 0.2);
+        assert_eq!(shares["idle"], 0.2);
+        assert_eq!(shares["other_processes"], 0.2);
+    }
+
     /// This test process's own threads are found, with its CPU time.
     #[test]
     fn a_running_process_is_profiled_per_thread() {
@@ -177,5 +261,9 @@ mod tests {
         assert_eq!(me["process"], "me");
         assert!(me["cpu_s"].as_f64().unwrap() >= 0.1, "{report}");
         assert!(table(&report, None).contains("| **me** | all |"));
+        if std::path::Path::new("/proc/stat").exists() {
+            assert!(report["machine"]["core_s"].as_f64().unwrap() > 0.0, "{report}");
+            assert!(table(&report, None).contains("taken by the hypervisor"));
+        }
     }
 }

@@ -9,6 +9,10 @@
 //! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300) and
 //! `BENCH_THREADS` (default 2); `BENCH_DEVICE=cuda` times ours on a GPU.
 //!
+//! Our rows also give the process's CPU time per update and the hypervisor's steal over the
+//! timed updates: on a shared VM, where steal comes and goes, two builds' CPU ms per update
+//! compare where their updates/s do not (our parts wait for each other blocking, not spinning).
+//!
 //! Ours runs with the allocator settings the learner makes at start-up
 //! ([`learner::memory::keep_freed_memory`]); SB3 runs twice, as installed and with the same
 //! settings given through `GLIBC_TUNABLES`, so the table shows what they contribute.
@@ -30,6 +34,29 @@ struct Split {
     critic_ms: f64,
     actor_ms: f64,
     updates_per_second: f64,
+    /// This process's CPU time (user + system, every thread) per update: unlike the wall-clock
+    /// figures it does not grow when the hypervisor takes a core away (steal) or a thread
+    /// blocks at a barrier; spinning waits (libtorch's intra-op threads) do count.
+    cpu_ms: Option<f64>,
+    /// The hypervisor's share of the machine's time over the timed updates (`/proc/stat`).
+    steal: Option<f64>,
+}
+
+/// CPU time of this process so far, user + system, in seconds.
+fn process_cpu_seconds() -> Option<f64> {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::uninit();
+    // SAFETY: getrusage writes a whole `rusage` into the pointer it is given and returns 0 on success.
+    #[allow(unsafe_code)]
+    let usage = unsafe { (libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr()) == 0).then(|| usage.assume_init())? };
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    Some(seconds(usage.ru_utime) + seconds(usage.ru_stime))
+}
+
+/// The machine's time so far from `/proc/stat`'s first line: (all of it, the steal), in ticks.
+fn machine_ticks() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let fields: Vec<u64> = stat.lines().next()?.split_whitespace().skip(1).take(8).map(|v| v.parse().ok()).collect::<Option<_>>()?;
+    Some((fields.iter().sum(), *fields.get(7)?))
 }
 
 fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
@@ -84,10 +111,12 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
     let warmup = 20;
     let (mut sample, mut critic, mut actor, mut actor_steps) = (0.0, 0.0, 0.0, 0usize);
     let start = Instant::now();
-    let mut timed_start = start;
+    let (mut timed_start, mut cpu_start, mut ticks_start) = (start, None, None);
     for i in 0..warmup + updates {
         if i == warmup {
             timed_start = Instant::now();
+            cpu_start = process_cpu_seconds();
+            ticks_start = machine_ticks();
         }
         let t0 = Instant::now();
         let batch = Batch::from_sample(&buffer.sample(BATCH, &mut rng), device);
@@ -109,7 +138,17 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
     }
     let total = timed_start.elapsed().as_secs_f64();
     let n = updates as f64;
-    Split { sample_ms: 1e3 * sample / n, critic_ms: 1e3 * critic / n, actor_ms: 1e3 * actor / actor_steps.max(1) as f64, updates_per_second: n / total }
+    let cpu_ms = cpu_start.zip(process_cpu_seconds()).map(|(a, b)| 1e3 * (b - a) / n);
+    let steal =
+        ticks_start.zip(machine_ticks()).and_then(|((all0, steal0), (all1, steal1))| (all1 > all0).then(|| (steal1 - steal0) as f64 / (all1 - all0) as f64));
+    Split {
+        sample_ms: 1e3 * sample / n,
+        critic_ms: 1e3 * critic / n,
+        actor_ms: 1e3 * actor / actor_steps.max(1) as f64,
+        updates_per_second: n / total,
+        cpu_ms,
+        steal,
+    }
 }
 
 /// SB3's numbers; `tunables` gives it the allocator settings our learner makes for itself.
@@ -133,6 +172,8 @@ fn sb3(updates: usize, threads: i32, tunables: bool) -> Option<Split> {
         critic_ms: v["critic_ms"].as_f64()?,
         actor_ms: v["actor_ms"].as_f64()?,
         updates_per_second: v["updates_per_second"].as_f64()?,
+        cpu_ms: None,
+        steal: None,
     })
 }
 
@@ -153,9 +194,15 @@ fn main() {
     let peer_tuned = if cpu { sb3(updates, threads, true) } else { None };
     let us = ours(updates, threads, device, false);
     let intra_op = (cpu && threads > 1).then(|| ours(updates, threads, device, true));
-    println!("| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) |");
-    println!("|---|---|---|---|---|");
-    let row = |name: &str, s: &Split| println!("| {name} | {:.1} | {:.2} | {:.2} | {:.2} |", s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms);
+    println!(
+        "| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) | CPU ms per update | steal |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    let or_dash = |v: Option<f64>, f: &dyn Fn(f64) -> String| v.map_or("–".to_string(), f);
+    let row = |name: &str, s: &Split| {
+        let (cpu, steal) = (or_dash(s.cpu_ms, &|v| format!("{v:.1}")), or_dash(s.steal, &|v| format!("{:.0} %", 100.0 * v)));
+        println!("| {name} | {:.1} | {:.2} | {:.2} | {:.2} | {cpu} | {steal} |", s.updates_per_second, s.sample_ms, s.critic_ms, s.actor_ms)
+    };
     row("td3fd (tch)", &us);
     if let Some(i) = &intra_op {
         row("td3fd (tch), the batch in one part on libtorch's intra-op threads", i);
@@ -176,8 +223,8 @@ fn main() {
         "{}",
         serde_json::json!({
             "updates": updates, "threads": threads, "device": format!("{device:?}"),
-            "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms},
-            "ours_intra_op": intra_op.map(|i| serde_json::json!({"updates_per_second": i.updates_per_second, "sample_ms": i.sample_ms, "critic_ms": i.critic_ms, "actor_ms": i.actor_ms})),
+            "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms, "cpu_ms": us.cpu_ms, "steal": us.steal},
+            "ours_intra_op": intra_op.map(|i| serde_json::json!({"updates_per_second": i.updates_per_second, "sample_ms": i.sample_ms, "critic_ms": i.critic_ms, "actor_ms": i.actor_ms, "cpu_ms": i.cpu_ms, "steal": i.steal})),
             "sb3": peer.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
             "sb3_allocator_settings": peer_tuned.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),
             "ratio": peer.map(|p| us.updates_per_second / p.updates_per_second),

@@ -5,7 +5,9 @@
 # of the machine the hypervisor took meanwhile (steal time, from /proc/stat before and after
 # each run: on a shared cloud VM it slows a run without showing in its CPU time, so a
 # before/after pair compares fairly only where the steal was alike) and the final policy's
-# noiseless success in world1 (50 episodes, the evaluation `td3fd train` ends with).
+# noiseless success in world1 (50 episodes, the evaluation `td3fd train` ends with); then
+# where each run's time went: per process, the learner's trainer thread by part, and the
+# learner's CPU time per update.
 #
 # Usage: bench/full_schedule.sh <work dir> <label>=<td3fd binary>... [-- seeds, default "0 1"]
 #   e.g. bench/full_schedule.sh runs/full before=/tmp/bin/td3fd-before after=/tmp/bin/td3fd-after -- 0 1
@@ -86,6 +88,32 @@ for seed in seeds:
         stolen = steal(d, profile)
         stolen = f"{100 * stolen:.0f} %" if stolen is not None else "–"
         print(f"| {label} | {seed} | {int(wall // 60)} min {wall % 60:.0f} s | {updates or '–'} | {ups} | {profile['busy_cores']:.2f} | {stolen} | {100 * final['success_rate']:.0f} % |")
+
+# Where each run's time went (profile.json, trainer-time.json): the machine's share of each
+# process, the learner's trainer thread by part, and the learner's CPU time per update (its
+# work, whatever the parallelism: unlike wall-clock it does not grow when the hypervisor
+# takes a core or a thread waits blocking).
+print("\n| build | seed | learner | replay server | actors | rest (idle, steal, other) | trainer: updating / converting / waiting | learner CPU ms per update |")
+print("|---|---|---|---|---|---|---|---|")
+for seed in seeds:
+    for label in builds:
+        d = work / f"{label}-td3fd-seed{seed}"
+        try:
+            profile = json.loads((d / "profile.json").read_text())
+            trainer = json.loads((d / "trainer-time.json").read_text())
+            scalars = (d / "tensorboard" / "scalars.csv").read_text().splitlines()
+        except OSError:
+            continue
+        share = {p["process"]: p["share_of_machine"] for p in profile["processes"]}
+        learner_cpu = next((p["cpu_s"] for p in profile["processes"] if p["process"] == "learner"), None)
+        header = scalars[0].split(",")
+        updates = int(float(scalars[-1].split(",")[header.index("step")])) if "step" in header else None
+        whole = sum(v for v in trainer.values() if isinstance(v, (int, float))) or 1.0
+        part = lambda key: 100 * trainer.get(key, 0.0) / whole
+        per_update = f"{1e3 * learner_cpu / updates:.1f}" if learner_cpu and updates else "–"
+        rest = 100 * (1 - sum(share.values()))
+        print(f"| {label} | {seed} | {100 * share.get('learner', 0):.1f} % | {100 * share.get('replay-server', 0):.1f} % | {100 * share.get('actors', 0):.1f} % | {rest:.1f} % "
+              f"| {part('updating'):.1f} / {part('converting'):.1f} / {part('waiting_for_a_batch'):.1f} % | {per_update} |")
 if len(builds) > 1:
     base = builds[0]
     for label in builds[1:]:

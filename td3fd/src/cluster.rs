@@ -394,6 +394,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
             let label = if p.name.starts_with("actor") { "actors" } else { &p.name };
             profile.sample(label, p.child.id());
         }
+        profile.mark();
     };
     let mut outcome: Result<bool> = Ok(false);
     let mut actors_stopped = false;

@@ -10,10 +10,12 @@
 //! with `td3fd train --profile`, a table on stderr. The learner adds where its trainer thread's
 //! time went (`trainer-time.json`: waiting for batches, converting, updating, broadcasting,
 //! checkpointing) — see `learner::train::TrainerTime`. Beside them it reads the machine's own
-//! totals (`/proc/stat`) at the start and in each report, so the report also says how much of
-//! the machine went elsewhere: to processes outside the cluster, to idleness, and to the
-//! hypervisor (steal time: on a shared cloud VM, the cores' time other guests of the host took,
-//! which slows every figure of a run without showing in any thread's CPU time).
+//! totals (`/proc/stat`) at the start and after each round of samples, so the report also says
+//! how much of the machine went elsewhere: to processes outside the cluster, to idleness, and to
+//! the hypervisor (steal time: on a shared cloud VM, the cores' time other guests of the host took,
+//! which slows every figure of a run without showing in any thread's CPU time). The report ends
+//! at the last round of samples: what the processes do while they stop after it is left out of
+//! every figure alike.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -39,6 +41,11 @@ pub(crate) struct CpuProfile {
     threads: BTreeMap<(String, u32, u32), ThreadTime>,
     /// The machine's totals when the profile started (absent where `/proc/stat` is unreadable).
     machine_at_start: Option<MachineTicks>,
+    /// When the last round of samples ended ([`CpuProfile::mark`]), with the machine's totals
+    /// then: the report's window ends there, so that the work of processes stopping after
+    /// their last sample (a checkpoint, a snapshot) is in neither the cluster's CPU time nor
+    /// the machine's nor the wall-clock, instead of showing as other processes.
+    marked: Option<(Instant, Option<MachineTicks>)>,
 }
 
 /// The machine's CPU time since boot, summed over its cores, in USER_HZ ticks (`/proc/stat`).
@@ -72,7 +79,13 @@ fn machine_ticks(stat: &str) -> Option<MachineTicks> {
 
 impl CpuProfile {
     pub(crate) fn new() -> CpuProfile {
-        CpuProfile { started: Instant::now(), ticks_per_second: USER_HZ, threads: BTreeMap::new(), machine_at_start: MachineTicks::now() }
+        CpuProfile { started: Instant::now(), ticks_per_second: USER_HZ, threads: BTreeMap::new(), machine_at_start: MachineTicks::now(), marked: None }
+    }
+
+    /// Ends a round of [`CpuProfile::sample`] calls (one per process): the report covers the
+    /// session up to the last mark (up to the report itself if there is none).
+    pub(crate) fn mark(&mut self) {
+        self.marked = Some((Instant::now(), MachineTicks::now()));
     }
 
     /// Reads every thread of process `pid`, labelled `process` (a process gone is skipped).
@@ -88,9 +101,10 @@ impl CpuProfile {
         }
     }
 
-    /// The summary since the first sample on a machine with `cores`.
+    /// The summary from the profile's start to its last [`CpuProfile::mark`] on a machine with `cores`.
     pub(crate) fn report(&self, cores: usize) -> serde_json::Value {
-        let wall = self.started.elapsed().as_secs_f64();
+        let (end, machine_at_end) = self.marked.unwrap_or_else(|| (Instant::now(), MachineTicks::now()));
+        let wall = end.duration_since(self.started).as_secs_f64();
         let capacity = wall * cores as f64;
         let share = |cpu: f64| if capacity > 0.0 { cpu / capacity } else { 0.0 };
         // Process label → (pids, CPU s, thread name → CPU s).
@@ -102,7 +116,7 @@ impl CpuProfile {
             *p.2.entry(&t.name).or_default() += t.cpu_s;
         }
         let total: f64 = processes.values().map(|p| p.1).sum();
-        let machine = self.machine_at_start.zip(MachineTicks::now()).map(|(start, end)| self.machine_shares(start, end, total));
+        let machine = self.machine_at_start.zip(machine_at_end).map(|(start, end)| self.machine_shares(start, end, total));
         let rows: Vec<serde_json::Value> = processes
             .iter()
             .map(|(name, (pids, cpu, threads))| {
@@ -243,6 +257,29 @@ mod tests {
         assert_eq!(shares["steal"], 0.2);
         assert_eq!(shares["idle"], 0.2);
         assert_eq!(shares["other_processes"], 0.2);
+    }
+
+    /// The report ends at the last mark: CPU time spent after it is in no figure (before, the
+    /// machine's totals and the wall-clock ran on to the report and showed it as other processes).
+    #[test]
+    fn the_report_ends_at_the_last_mark() {
+        let mut p = CpuProfile::new();
+        p.sample("me", std::process::id());
+        p.mark();
+        let (marked_at, _) = p.marked.expect("marked");
+        let spin = Instant::now();
+        let mut x = 0u64;
+        while spin.elapsed().as_millis() < 300 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+        }
+        std::hint::black_box(x);
+        let report = p.report(2);
+        let wall = report["wall_clock_s"].as_f64().unwrap();
+        assert!(wall <= marked_at.duration_since(p.started).as_secs_f64() + 1e-3, "the wall-clock stops at the mark: {wall}");
+        assert!(wall < 0.25, "the 300 ms spun after the mark are not in the window: {wall}");
+        if let Some(core_s) = report["machine"]["core_s"].as_f64() {
+            assert!(core_s < 0.5, "the machine's time stops at the mark too: {core_s} core-s");
+        }
     }
 
     /// This test process's own threads are found, with its CPU time.

@@ -266,7 +266,7 @@ mod tests {
         let mut p = CpuProfile::new();
         p.sample("me", std::process::id());
         p.mark();
-        let (marked_at, _) = p.marked.expect("marked");
+        let (marked_at, machine_at_mark) = p.marked.expect("marked");
         let spin = Instant::now();
         let mut x = 0u64;
         while spin.elapsed().as_millis() < 300 {
@@ -275,11 +275,11 @@ mod tests {
         std::hint::black_box(x);
         let report = p.report(2);
         let wall = report["wall_clock_s"].as_f64().unwrap();
-        assert!(wall <= marked_at.duration_since(p.started).as_secs_f64() + 1e-3, "the wall-clock stops at the mark: {wall}");
-        assert!(wall < 0.25, "the 300 ms spun after the mark are not in the window: {wall}");
-        if let Some(core_s) = report["machine"]["core_s"].as_f64() {
-            assert!(core_s < 0.5, "the machine's time stops at the mark too: {core_s} core-s");
-        }
+        let window = marked_at.duration_since(p.started).as_secs_f64();
+        assert!((wall - window).abs() < 1e-3, "the wall-clock stops at the mark: {wall} s, marked after {window} s");
+        // The machine's shares are those of the readings at the start and at the mark.
+        let expected = p.machine_at_start.zip(machine_at_mark).map(|(start, end)| p.machine_shares(start, end, report["cpu_s"].as_f64().unwrap()));
+        assert_eq!(report["machine"], expected.unwrap_or(serde_json::Value::Null));
     }
 
     /// This test process's own threads are found, with its CPU time.

@@ -23,6 +23,7 @@ use std::time::Instant;
 use learner::td3fd::{Agent, Batch, Td3fdConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use service_runtime::machine::MachineTicks;
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, SampleBatch, Transition};
 
 const FILL: usize = 5000;
@@ -50,13 +51,6 @@ fn process_cpu_seconds() -> Option<f64> {
     let usage = unsafe { (libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr()) == 0).then(|| usage.assume_init())? };
     let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
     Some(seconds(usage.ru_utime) + seconds(usage.ru_stime))
-}
-
-/// The machine's time so far from `/proc/stat`'s first line: (all of it, the steal), in ticks.
-fn machine_ticks() -> Option<(u64, u64)> {
-    let stat = std::fs::read_to_string("/proc/stat").ok()?;
-    let fields: Vec<u64> = stat.lines().next()?.split_whitespace().skip(1).take(8).map(|v| v.parse().ok()).collect::<Option<_>>()?;
-    Some((fields.iter().sum(), *fields.get(7)?))
 }
 
 fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
@@ -116,7 +110,7 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
         if i == warmup {
             timed_start = Instant::now();
             cpu_start = process_cpu_seconds();
-            ticks_start = machine_ticks();
+            ticks_start = MachineTicks::now();
         }
         let t0 = Instant::now();
         let batch = Batch::from_sample(&buffer.sample(BATCH, &mut rng), device);
@@ -139,8 +133,7 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
     let total = timed_start.elapsed().as_secs_f64();
     let n = updates as f64;
     let cpu_ms = cpu_start.zip(process_cpu_seconds()).map(|(a, b)| 1e3 * (b - a) / n);
-    let steal =
-        ticks_start.zip(machine_ticks()).and_then(|((all0, steal0), (all1, steal1))| (all1 > all0).then(|| (steal1 - steal0) as f64 / (all1 - all0) as f64));
+    let steal = ticks_start.zip(MachineTicks::now()).and_then(|(start, end)| end.steal_share(&start));
     Split {
         sample_ms: 1e3 * sample / n,
         critic_ms: 1e3 * critic / n,

@@ -5,9 +5,11 @@
 //!   each service exposes on its metrics port, and the one way to write a metric into it;
 //! - [`init_logging`]: the `tracing` subscriber (`RUST_LOG`, human-readable or JSON lines);
 //! - [`shutdown_signal`]: SIGTERM or Ctrl-C, which every process answers with a clean shutdown;
-//! - [`config`]: the cluster's one configuration file, a section per service.
+//! - [`config`]: the cluster's one configuration file, a section per service;
+//! - [`machine`]: the machine's CPU time, steal included (`/proc/stat`), for profiles and benchmarks.
 
 pub mod config;
+pub mod machine;
 
 /// Who may read `/metrics`: over TLS when `tls` is set (under mTLS its configuration requires a
 /// client certificate), with `Authorization: Bearer <token>` when `token` is set.

@@ -21,6 +21,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
+use service_runtime::machine::MachineTicks;
+
 /// The unit of `/proc/…/stat` times: Linux reports them in USER_HZ, 100 on every architecture's
 /// user ABI (`getconf CLK_TCK`), whatever the kernel's own tick rate.
 const USER_HZ: f64 = 100.0;
@@ -46,35 +48,6 @@ pub(crate) struct CpuProfile {
     /// their last sample (a checkpoint, a snapshot) is in neither the cluster's CPU time nor
     /// the machine's nor the wall-clock, instead of showing as other processes.
     marked: Option<(Instant, Option<MachineTicks>)>,
-}
-
-/// The machine's CPU time since boot, summed over its cores, in USER_HZ ticks (`/proc/stat`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct MachineTicks {
-    /// user + nice + system + irq + softirq (guest time is already inside user and nice).
-    busy: u64,
-    /// idle + iowait.
-    idle: u64,
-    /// Time the hypervisor ran something else while this guest's cores wanted to run.
-    steal: u64,
-}
-
-impl MachineTicks {
-    fn now() -> Option<MachineTicks> {
-        machine_ticks(&std::fs::read_to_string("/proc/stat").ok()?)
-    }
-}
-
-/// The aggregate `cpu ` line of `/proc/stat`: user nice system idle iowait irq softirq steal
-/// (guest, guest_nice); kernels before 2.6.11 stop before steal, which then counts as 0.
-fn machine_ticks(stat: &str) -> Option<MachineTicks> {
-    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
-    let fields: Vec<u64> = line.split_whitespace().skip(1).map(|f| f.parse().ok()).collect::<Option<_>>()?;
-    if fields.len() < 4 {
-        return None;
-    }
-    let field = |i: usize| fields.get(i).copied().unwrap_or(0);
-    Some(MachineTicks { busy: field(0) + field(1) + field(2) + field(5) + field(6), idle: field(3) + field(4), steal: field(7) })
 }
 
 impl CpuProfile {
@@ -146,8 +119,9 @@ impl CpuProfile {
     /// its cores), as shares of it: other processes (the busy time beyond the cluster's
     /// `cluster_cpu_s`, its threads' CPU time), idle, and steal.
     fn machine_shares(&self, start: MachineTicks, end: MachineTicks, cluster_cpu_s: f64) -> serde_json::Value {
-        let delta = |f: fn(&MachineTicks) -> u64| f(&end).saturating_sub(f(&start)) as f64 / self.ticks_per_second;
-        let (busy, idle, steal) = (delta(|m| m.busy), delta(|m| m.idle), delta(|m| m.steal));
+        let d = end.since(&start);
+        let seconds = |ticks: u64| ticks as f64 / self.ticks_per_second;
+        let (busy, idle, steal) = (seconds(d.busy), seconds(d.idle), seconds(d.steal));
         let all = busy + idle + steal;
         let share = |s: f64| if all > 0.0 { round(s / all) } else { 0.0 };
         serde_json::json!({
@@ -234,16 +208,6 @@ mod tests {
         let stat = "4242 (tokio (x) w) S 1 4242 4242 0 -1 4194560 1234 0 0 0 150 25 0 0 20 0 3 0 100 0 0";
         assert_eq!(cpu_ticks(stat), Some(175));
         assert_eq!(cpu_ticks("garbage"), None);
-    }
-
-    #[test]
-    fn machine_totals_are_read_from_the_aggregate_line() {
-        let stat = "cpu  100 5 20 700 10 1 2 30 4 0\ncpu0 50 2 10 350 5 0 1 15 2 0\nintr 1 2 3\n";
-        assert_eq!(machine_ticks(stat), Some(MachineTicks { busy: 128, idle: 710, steal: 30 }));
-        // An old kernel without the steal column.
-        assert_eq!(machine_ticks("cpu  1 2 3 4\n"), Some(MachineTicks { busy: 6, idle: 4, steal: 0 }));
-        assert_eq!(machine_ticks("cpu0 1 2 3 4\n"), None);
-        assert_eq!(machine_ticks("cpu  1 x 3 4\n"), None);
     }
 
     #[test]

@@ -85,11 +85,12 @@ def main():
     p.add_argument("--updates", type=int, default=300)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--fill", type=int, default=5000)
+    p.add_argument("--batch", type=int, default=128)
     a = p.parse_args()
     th.set_num_threads(a.threads)
     th.manual_seed(0)
     env = SpacesOnly()
-    model = TD3(TwinEncoderPolicy, env, buffer_size=a.fill, batch_size=128, learning_rate=3e-4, tau=0.005, gamma=0.99,
+    model = TD3(TwinEncoderPolicy, env, buffer_size=a.fill, batch_size=a.batch, learning_rate=3e-4, tau=0.005, gamma=0.99,
                 policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, device="cpu", seed=0,
                 policy_kwargs=dict(features_extractor_class=DepthStateExtractor, net_arch=[64, 64], share_features_extractor=False))
     model.set_logger(configure(None, []))
@@ -115,10 +116,10 @@ def main():
         return out
     model.critic.optimizer.step = timed_critic_step
 
-    model.train(gradient_steps=20, batch_size=128)  # warm-up, not timed
+    model.train(gradient_steps=20, batch_size=a.batch)  # warm-up, not timed
     marks.clear()
     model._n_updates = 0  # SB3 counts updates for the policy delay: start the timed run at 0 like ours
-    model.train(gradient_steps=a.updates, batch_size=128)
+    model.train(gradient_steps=a.updates, batch_size=a.batch)
     marks.append(("s0", time.perf_counter()))
 
     starts = [t for k, t in marks if k == "s0"]

@@ -6,8 +6,9 @@
 //! transitions (ours: gathered into a `SampleBatch` as the replay server's buffer does, each
 //! frame copied out once; SB3: its `DictReplayBuffer`) and time each update split into sampling (to tensors), the critic step,
 //! and the actor step with the Polyak update (every `policy_delay` = 2 updates, so its time is
-//! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300) and
-//! `BENCH_THREADS` (default 2); `BENCH_DEVICE=cuda` times ours on a GPU.
+//! per actor step and its share per update is half). Set `BENCH_UPDATES` (default 300),
+//! `BENCH_THREADS` (default 2) and `BENCH_BATCH` (default 128, the paper's); `BENCH_DEVICE=cuda`
+//! times ours on a GPU.
 //!
 //! Our rows also give the process's CPU time per update and the hypervisor's steal over the
 //! timed updates: on a shared VM, where steal comes and goes, two builds' CPU ms per update
@@ -27,6 +28,7 @@ use service_runtime::machine::MachineTicks;
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, SampleBatch, Transition};
 
 const FILL: usize = 5000;
+/// The paper's batch size, the default of `BENCH_BATCH`.
 const BATCH: usize = 128;
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -93,7 +95,7 @@ impl Replay {
 
 /// Ours with `threads` as the learner runs them (`Agent::set_threads`: on the CPU the batch in
 /// that many parts), or, with `intra_op`, one part on libtorch's `threads` intra-op threads.
-fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Split {
+fn ours(updates: usize, batch_size: usize, threads: i32, device: tch::Device, intra_op: bool) -> Split {
     tch::manual_seed(0);
     let buffer = Replay::filled();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -113,7 +115,7 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
             ticks_start = MachineTicks::now();
         }
         let t0 = Instant::now();
-        let batch = Batch::from_sample(&buffer.sample(BATCH, &mut rng), device);
+        let batch = Batch::from_sample(&buffer.sample(batch_size, &mut rng), device);
         let t1 = Instant::now();
         agent.critic_step(&batch);
         let t2 = Instant::now();
@@ -145,12 +147,13 @@ fn ours(updates: usize, threads: i32, device: tch::Device, intra_op: bool) -> Sp
 }
 
 /// SB3's numbers; `tunables` gives it the allocator settings our learner makes for itself.
-fn sb3(updates: usize, threads: i32, tunables: bool) -> Option<Split> {
+fn sb3(updates: usize, batch_size: usize, threads: i32, tunables: bool) -> Option<Split> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv/bin/python");
     let script = root.join("bench/peers/sb3_td3.py");
     let mut command = Command::new(&python);
-    command.arg(&script).args(["--updates", &updates.to_string(), "--threads", &threads.to_string(), "--fill", &FILL.to_string()]);
+    let (updates, threads, fill, batch) = (updates.to_string(), threads.to_string(), FILL.to_string(), batch_size.to_string());
+    command.arg(&script).args(["--updates", &updates, "--threads", &threads, "--fill", &fill, "--batch", &batch]);
     if tunables {
         command.env("GLIBC_TUNABLES", learner::memory::GLIBC_TUNABLES);
     }
@@ -176,6 +179,7 @@ fn main() {
     }
     let updates = env_or("BENCH_UPDATES", 300usize);
     let threads = env_or("BENCH_THREADS", 2i32);
+    let batch_size = env_or("BENCH_BATCH", BATCH).max(1);
     let device = match std::env::var("BENCH_DEVICE").as_deref() {
         Ok("cuda") => tch::Device::Cuda(0),
         _ => tch::Device::Cpu,
@@ -183,12 +187,12 @@ fn main() {
     // What the learner binary does at start-up (`learner::memory`).
     learner::memory::keep_freed_memory();
     let cpu = device == tch::Device::Cpu;
-    let peer = if cpu { sb3(updates, threads, false) } else { None };
-    let peer_tuned = if cpu { sb3(updates, threads, true) } else { None };
-    let us = ours(updates, threads, device, false);
-    let intra_op = (cpu && threads > 1).then(|| ours(updates, threads, device, true));
+    let peer = if cpu { sb3(updates, batch_size, threads, false) } else { None };
+    let peer_tuned = if cpu { sb3(updates, batch_size, threads, true) } else { None };
+    let us = ours(updates, batch_size, threads, device, false);
+    let intra_op = (cpu && threads > 1).then(|| ours(updates, batch_size, threads, device, true));
     println!(
-        "| learner (batch {BATCH}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) | CPU ms per update | steal |"
+        "| learner (batch {batch_size}, {threads} threads, {device:?}) | updates/s | sample ms | critic ms | actor ms (per actor step) | CPU ms per update | steal |"
     );
     println!("|---|---|---|---|---|---|---|");
     let or_dash = |v: Option<f64>, f: &dyn Fn(f64) -> String| v.map_or("–".to_string(), f);
@@ -215,7 +219,7 @@ fn main() {
     println!(
         "{}",
         serde_json::json!({
-            "updates": updates, "threads": threads, "device": format!("{device:?}"),
+            "updates": updates, "batch_size": batch_size, "threads": threads, "device": format!("{device:?}"),
             "ours": {"updates_per_second": us.updates_per_second, "sample_ms": us.sample_ms, "critic_ms": us.critic_ms, "actor_ms": us.actor_ms, "cpu_ms": us.cpu_ms, "steal": us.steal},
             "ours_intra_op": intra_op.map(|i| serde_json::json!({"updates_per_second": i.updates_per_second, "sample_ms": i.sample_ms, "critic_ms": i.critic_ms, "actor_ms": i.actor_ms, "cpu_ms": i.cpu_ms, "steal": i.steal})),
             "sb3": peer.map(|p| serde_json::json!({"updates_per_second": p.updates_per_second, "sample_ms": p.sample_ms, "critic_ms": p.critic_ms, "actor_ms": p.actor_ms})),

@@ -5,8 +5,10 @@
 //! - the **trainer** (one blocking thread) owns the agent; per iteration it reads the phase from
 //!   the counters ([`TrainConfig::phase`]), takes one prefetched batch and updates;
 //! - the **sampler** task keeps one `SampleStream` open in the mode the trainer asks for
-//!   (imitation batches bypass the rate limiter; reinforcement batches are paced by it) and
-//!   reopens it after a replay restart;
+//!   (imitation batches bypass the rate limiter; reinforcement batches are paced by it),
+//!   reopens it after a replay restart, and turns each batch into tensors on the device
+//!   ([`Batch::from_sample`]) on a blocking-pool thread, off the update threads: a batch
+//!   reaches the trainer ready to compute on;
 //! - the **stats** task polls the replay server's `Stats` for env steps and insert rate;
 //! - the gRPC server answers `StreamPolicy`, `ReportEpisodes`, `Status` from [`Shared`].
 //!
@@ -118,10 +120,10 @@ struct ReplayView {
     reached: AtomicBool,
 }
 
-/// A sampled batch and the mode it was asked for in.
+/// A sampled batch, as tensors on the device, and the mode it was asked for in.
 struct Sampled {
     imitation: bool,
-    batch: sim::SampleBatch,
+    batch: Batch,
 }
 
 /// Runs the learner: serves `td3fd.v1.LearnerService` on `listener` (plus metrics) and trains
@@ -177,7 +179,7 @@ pub async fn run(
     );
     info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), security = %options.security.describe(), "learner listening");
 
-    tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), options.config.batch_size, mode_rx, batch_tx));
+    tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), options.config.batch_size, device, mode_rx, batch_tx));
     tokio::spawn(stats_loop(options.replay_url.clone(), options.credentials.clone(), view, closing.clone()));
 
     let handle = tokio::runtime::Handle::current();
@@ -213,8 +215,6 @@ pub struct TrainerTime {
     /// Blocked on the next batch: the replay server's rate limiter pacing the learner to the
     /// actors, or the sample stream itself.
     pub waiting_for_a_batch: Duration,
-    /// Sampled batch → tensors on the device.
-    pub converting: Duration,
     /// The gradient steps (forward, backward, Adam, Polyak).
     pub updating: Duration,
     /// Policy weights out (safetensors, broadcast, `policy.safetensors`).
@@ -232,7 +232,6 @@ impl TrainerTime {
         let s = |d: Duration| (d.as_secs_f64() * 1000.0).round() / 1000.0;
         serde_json::json!({
             "waiting_for_a_batch": s(self.waiting_for_a_batch),
-            "converting": s(self.converting),
             "updating": s(self.updating),
             "broadcasting": s(self.broadcasting),
             "evaluating": s(self.evaluating),
@@ -242,11 +241,13 @@ impl TrainerTime {
     }
 }
 
-/// Keeps one sample stream open in the mode the trainer asks for.
+/// Keeps one sample stream open in the mode the trainer asks for, and hands its batches on as
+/// tensors on `device`.
 async fn sample_loop(
     url: String,
     credentials: proto::security::Credentials,
     batch_size: usize,
+    device: Device,
     mut mode: watch::Receiver<Option<bool>>,
     out: mpsc::Sender<Sampled>,
 ) {
@@ -277,7 +278,11 @@ async fn sample_loop(
             tokio::select! {
                 message = stream.message() => match message {
                     Ok(Some(wire)) => match sim::SampleBatch::try_from(wire) {
-                        Ok(batch) => if out.send(Sampled { imitation, batch }).await.is_err() { return },
+                        // The conversion is a few milliseconds of CPU: not on a runtime worker.
+                        Ok(sample) => match tokio::task::spawn_blocking(move || Batch::from_sample(&sample, device)).await {
+                            Ok(batch) => if out.send(Sampled { imitation, batch }).await.is_err() { return },
+                            Err(e) => { warn!(error = %e, "converting a sampled batch to tensors failed"); break }
+                        },
                         Err(e) => { warn!(error = %e, "replay server sent a malformed batch"); break }
                     },
                     Ok(None) => break,
@@ -323,7 +328,6 @@ async fn stats_loop(url: String, credentials: proto::security::Credentials, view
 struct Trainer {
     config: TrainConfig,
     paths: RunPaths,
-    device: Device,
     agent: Agent,
     shared: Arc<Shared>,
     view: Arc<ReplayView>,
@@ -410,7 +414,6 @@ impl Trainer {
             rate_mark: (Instant::now(), agent.updates()),
             config,
             paths,
-            device,
             agent,
             shared,
             view,
@@ -483,7 +486,6 @@ impl Trainer {
         let t = self.time;
         info!(
             waiting_for_a_batch_s = t.waiting_for_a_batch.as_secs(),
-            converting_s = t.converting.as_secs(),
             updating_s = t.updating.as_secs(),
             broadcasting_s = t.broadcasting.as_secs(),
             evaluating_s = t.evaluating.as_secs(),
@@ -562,17 +564,14 @@ impl Trainer {
         Ok(())
     }
 
-    fn update(&mut self, phase: Phase, sample: &sim::SampleBatch) -> Result<()> {
+    fn update(&mut self, phase: Phase, batch: &Batch) -> Result<()> {
         let started = Instant::now();
-        let batch = Batch::from_sample(sample, self.device);
-        let converted = Instant::now();
-        self.time.converting += converted - started;
         self.lambda = self.config.lambda(phase, self.reinforcement_updates);
         if self.config.algorithm == Algorithm::Bc {
-            let bc = self.agent.bc_update(&batch);
+            let bc = self.agent.bc_update(batch);
             self.last = Losses { bc: Some(bc), actor: Some(bc), ..self.last };
         } else {
-            let l = self.agent.update(&batch, self.lambda);
+            let l = self.agent.update(batch, self.lambda);
             if l.skipped > 0 {
                 self.skipped_updates += u64::from(l.skipped);
                 // The first few, then one in a hundred: a diverging run must not flood the log.
@@ -592,7 +591,7 @@ impl Trainer {
             self.reinforcement_updates += 1;
         }
         let updated = Instant::now();
-        self.time.updating += updated - converted;
+        self.time.updating += updated - started;
         let step = self.agent.updates();
         let accounted_before = self.time.broadcasting + self.time.checkpointing;
         if step.is_multiple_of(self.config.log_interval) {

@@ -60,8 +60,11 @@ impl DepthEncoder {
     /// (`[B, 16, H/4, W/4]`, [`frames_in_blocks`], u8 or float); `state`: `[B, STATE_DIM]` float.
     pub fn forward(&self, depth: &Tensor, state: &Tensor) -> Tensor {
         let conv1 = first_conv(&normalised(depth), &self.conv1.ws, self.conv1.bs.as_ref().expect("layers have biases"));
-        let x = conv1.relu().apply(&self.conv2).relu().apply(&self.conv3).relu();
-        let x = x.flatten(1, -1).apply(&self.fc).relu();
+        let x = relu_in_place(conv1).apply(&self.conv2);
+        let x = relu_in_place(x).apply(&self.conv3);
+        // conv3's ReLU after the flatten: the same values, and its backward on the flat
+        // (contiguous) gradient rather than on channels-last maps.
+        let x = relu_in_place(relu_in_place(x.flatten(1, -1)).apply(&self.fc));
         Tensor::cat(&[x, state.shallow_clone()], 1)
     }
 
@@ -78,19 +81,29 @@ impl DepthEncoder {
         };
         let conv = |x: &Tensor, layer: fn(&DepthEncoder) -> (&Tensor, &Option<Tensor>), stride: i64, groups: i64| {
             let (ws, bs) = weights(layer);
-            x.conv2d(&Tensor::cat(&ws, 0), Some(Tensor::cat(&bs, 0)), [stride, stride], [0, 0], [1, 1], groups).relu()
+            x.conv2d(&Tensor::cat(&ws, 0), Some(Tensor::cat(&bs, 0)), [stride, stride], [0, 0], [1, 1], groups)
         };
         let (ws, bs) = weights(|e| (&e.conv1.ws, &e.conv1.bs));
-        let x = first_conv(&normalised(depth), &Tensor::cat(&ws, 0), &Tensor::cat(&bs, 0)).relu();
-        let x = conv(&x, |e| (&e.conv2.ws, &e.conv2.bs), 2, k);
+        let x = relu_in_place(first_conv(&normalised(depth), &Tensor::cat(&ws, 0), &Tensor::cat(&bs, 0)));
+        let x = relu_in_place(conv(&x, |e| (&e.conv2.ws, &e.conv2.bs), 2, k));
         let x = conv(&x, |e| (&e.conv3.ws, &e.conv3.bs), 1, k);
-        // [B, k·16, 6, 9] → [k, B, 864]: encoder i's flattened maps, in `forward`'s order.
+        // [B, k·16, 6, 9] → [k, B, 864]: encoder i's flattened maps, in `forward`'s order, with
+        // conv3's ReLU after the reshape (as in `forward`).
         let batch = x.size()[0];
-        let x = x.reshape([batch, k, CONV_FLAT as i64]).transpose(0, 1);
+        let x = relu_in_place(x.reshape([batch, k, CONV_FLAT as i64])).transpose(0, 1);
         let (ws, bs) = weights(|e| (&e.fc.ws, &e.fc.bs));
-        let features = Tensor::stack(&bs, 0).unsqueeze(1).baddbmm(&x, &Tensor::stack(&ws, 0).transpose(1, 2), 1, 1).relu();
+        let features = relu_in_place(Tensor::stack(&bs, 0).unsqueeze(1).baddbmm(&x, &Tensor::stack(&ws, 0).transpose(1, 2), 1, 1));
         features.unbind(0).into_iter().map(|f| Tensor::cat(&[f, state.shallow_clone()], 1)).collect()
     }
+}
+
+/// ReLU written over `x` itself. For the output of a convolution or a matrix product only:
+/// their backward reads their inputs, never their output, so overwriting it leaves every
+/// gradient as the out-of-place ReLU gives it (ReLU's own backward reads the result), and saves
+/// a tensor's allocation and a pass over fresh memory per layer.
+fn relu_in_place(mut x: Tensor) -> Tensor {
+    let _ = x.relu_();
+    x
 }
 
 /// Side of the pixel blocks of the first convolution's block form ([`first_conv`]).
@@ -186,7 +199,7 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        x.apply(&self.fc1).relu().apply(&self.fc2).relu().apply(&self.head)
+        relu_in_place(relu_in_place(x.apply(&self.fc1)).apply(&self.fc2)).apply(&self.head)
     }
 }
 
@@ -357,6 +370,32 @@ mod tests {
             (Tensor::run_backward(&[loss(&plain)], &inputs, false, false), Tensor::run_backward(&[loss(&blocks)], &inputs, false, false));
         for (((name, _), a), b) in params.iter().zip(&on_plain).zip(&on_blocks) {
             assert!(a.allclose(b, 1e-4, 1e-5, false), "gradient of {name} differs");
+        }
+    }
+
+    /// The encoder's features and gradients are those of the textbook layers (each ReLU out of
+    /// place, conv3's before the flatten): the in-place ReLUs and their placement change no
+    /// value.
+    #[test]
+    fn encoder_matches_the_textbook_layers() {
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let actor = Actor::new(&(vs.root() / "actor"));
+        let (depth, state) = random_inputs(4);
+        let e = &actor.encoder;
+        let textbook = || {
+            let x = (&depth / 255.0).apply(&e.conv1).relu().apply(&e.conv2).relu().apply(&e.conv3).relu();
+            let features = Tensor::cat(&[x.flatten(1, -1).apply(&e.fc).relu(), state.shallow_clone()], 1);
+            features.apply(&actor.mlp.fc1).relu().apply(&actor.mlp.fc2).relu().apply(&actor.mlp.head).tanh()
+        };
+        let params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        let inputs: Vec<&Tensor> = params.iter().map(|(_, p)| p).collect();
+        let loss = |a: Tensor| (a * Tensor::from_slice(&[1.0f32, -2.0, 0.5])).sum(Kind::Float);
+        let (ours, reference) = (actor.forward(&depth, &state), textbook());
+        assert!(ours.allclose(&reference, 1e-5, 1e-6, false), "actions differ");
+        let (ours, reference) = (Tensor::run_backward(&[loss(ours)], &inputs, false, false), Tensor::run_backward(&[loss(reference)], &inputs, false, false));
+        for (((name, _), a), b) in params.iter().zip(&ours).zip(&reference) {
+            assert!(a.allclose(b, 1e-4, 1e-6, false), "gradient of {name} differs");
         }
     }
 

@@ -8,7 +8,7 @@
 //! them per process and per thread name (`tokio-runtime-w` ×2, `trainer`, `evaluator`, …) and
 //! sets them against the session's wall-clock × cores: `profile.json` in the run directory and,
 //! with `td3fd train --profile`, a table on stderr. The learner adds where its trainer thread's
-//! time went (`trainer-time.json`: waiting for batches, converting, updating, broadcasting,
+//! time went (`trainer-time.json`: waiting for batches, updating, broadcasting, evaluating,
 //! checkpointing) — see `learner::train::TrainerTime`. Beside them it reads the machine's own
 //! totals (`/proc/stat`) at the start and after each round of samples, so the report also says
 //! how much of the machine went elsewhere: to processes outside the cluster, to idleness, and to

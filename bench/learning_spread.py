@@ -24,6 +24,7 @@ import json
 import math
 import pathlib
 import random
+import signal
 import statistics
 import sys
 
@@ -100,4 +101,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    # Piped into `head`: stop quietly, as other command-line tools do.
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     main(sys.argv[1:])

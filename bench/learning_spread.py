@@ -15,7 +15,8 @@ Usage: bench/learning_spread.py <label>=<run dir or glob>[,<more>...] <label>=..
   e.g. bench/learning_spread.py 'before=results/throughput/*/before-td3fd-seed*' \
            'after=results/throughput/*/after-td3fd-seed*'
 A run directory counts if it holds `eval.json` (written when `td3fd train` finishes) and
-`run.json`; its seed and algorithm come from `run.json`. Stdlib only.
+`run.json` (its seed comes from there); name only runs of one schedule and algorithm. Stdlib
+only.
 """
 
 import glob
@@ -34,7 +35,7 @@ EXACT_SPLITS = 2_000_000
 
 
 def runs_of(patterns):
-    """(path, seed, algorithm, final success, episodes) of every finished run the patterns name."""
+    """(path, seed, final success) of every finished run the patterns name."""
     found = []
     for pattern in patterns.split(","):
         for d in sorted(glob.glob(pattern)):
@@ -44,7 +45,7 @@ def runs_of(patterns):
                 run = json.loads((d / "run.json").read_text())
             except (OSError, ValueError):
                 continue
-            found.append((d, run.get("seed"), run.get("algorithm"), final["success_rate"], final["episodes"]))
+            found.append((d, run.get("seed"), final["success_rate"]))
     return found
 
 
@@ -53,7 +54,12 @@ def permutation_p(a, b):
     values into groups of len(a) and len(b) whose difference is at least as large in magnitude
     (all splits, or EXACT_SPLITS random ones where there are more); and whether it was exact."""
     pooled = a + b
-    observed = abs(statistics.mean(a) - statistics.mean(b))
+    total_sum = sum(pooled)
+
+    def difference(group_sum):
+        return abs(group_sum / len(a) - (total_sum - group_sum) / len(b))
+
+    observed = difference(sum(a))
     exact = math.comb(len(pooled), len(a)) <= EXACT_SPLITS
     if exact:
         splits = itertools.combinations(range(len(pooled)), len(a))
@@ -62,12 +68,9 @@ def permutation_p(a, b):
         splits = (rng.sample(range(len(pooled)), len(a)) for _ in range(EXACT_SPLITS))
     total, extreme = 0, 0
     for chosen in splits:
-        picked = set(chosen)
-        x = [pooled[i] for i in picked]
-        y = [pooled[i] for i in range(len(pooled)) if i not in picked]
         total += 1
         # A tolerance for float sums: ties with the observed split count as extreme.
-        extreme += abs(statistics.mean(x) - statistics.mean(y)) >= observed - 1e-12
+        extreme += difference(sum(pooled[i] for i in chosen)) >= observed - 1e-12
     return extreme / total, exact
 
 
@@ -84,15 +87,15 @@ def main(argv):
     print("| group | runs | final success of each run (seed) | mean | range |")
     print("|---|---|---|---|---|")
     for label, runs in groups:
-        values = [r[3] for r in runs]
-        each = ", ".join(f"{100 * r[3]:.0f} % ({r[1]})" for r in runs)
+        values = [r[2] for r in runs]
+        each = ", ".join(f"{100 * r[2]:.0f} % ({r[1]})" for r in runs)
         print(f"| {label} | {len(runs)} | {each} | {100 * statistics.mean(values):.1f} % | {100 * min(values):.0f}–{100 * max(values):.0f} % |")
     print()
     for label, runs in groups:
         print(f"{label}: " + "; ".join(str(r[0]) for r in runs))
     if len(groups) == 2:
         (la, ra), (lb, rb) = groups
-        a, b = [r[3] for r in ra], [r[3] for r in rb]
+        a, b = [r[2] for r in ra], [r[2] for r in rb]
         p, exact = permutation_p(a, b)
         splits = f"all {math.comb(len(a) + len(b), len(a))}" if exact else f"{EXACT_SPLITS} random"
         print()

@@ -11,6 +11,8 @@
 //!   Then the targets move by Polyak averaging with τ.
 //! - `td3` is the same update with w = 0; `bc` trains the actor on L_BC alone.
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
@@ -68,6 +70,27 @@ pub fn bc_lambda(t: u64, decay_steps: u64) -> f64 {
 /// Eq. (1): smoothed target action from the target policy's action and a noise sample.
 pub fn smoothed_target_action(target_action: &Tensor, noise: &Tensor, noise_clip: f64) -> Tensor {
     (target_action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+}
+
+/// ε of eq. (1) for every row of one update's batch: `rows × dims` draws of N(0, σ²), a
+/// function of `seed` and the update's number `update` alone (ChaCha8 stream `update` of the
+/// seed, Box–Muller). An update is then the same however many threads compute it and whatever
+/// else in the process draws from libtorch's one generator, and a run resumed from a
+/// checkpoint draws what the uninterrupted run would have.
+pub fn target_policy_noise(seed: u64, update: u64, rows: i64, dims: i64, sigma: f64, device: Device) -> Tensor {
+    let count = (rows * dims).max(0) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(update);
+    let mut draws = Vec::with_capacity(count + 1);
+    while draws.len() < count {
+        // u₁ in (0, 1]: ln u₁ is finite.
+        let (u1, u2) = (1.0 - rng.r#gen::<f64>(), rng.r#gen::<f64>());
+        let radius = (-2.0 * u1.ln()).sqrt() * sigma;
+        let angle = std::f64::consts::TAU * u2;
+        draws.extend([(radius * angle.cos()) as f32, (radius * angle.sin()) as f32]);
+    }
+    draws.truncate(count);
+    Tensor::from_slice(&draws).reshape([rows, dims]).to_device(device)
 }
 
 /// Eq. (2): `r + γ (1 − terminated) min(q1, q2)`; all `[B, 1]`.
@@ -276,9 +299,9 @@ impl Networks {
         Networks::build(self.config, self.actor_vs.device(), |i, vs| shared[i].share_into(vs))
     }
 
-    /// Eq. (1)–(3) on a part of a batch of `rows`: its share of `Σᵢ mean (Qᵢ(s, a) − y)²`, and
-    /// of mean Q₁(s, a).
-    fn critic_contribution(&self, part: &Batch, rows: f64) -> Contribution {
+    /// Eq. (1)–(3) on a part of a batch of `rows`, with the part's rows of the target policy
+    /// noise ε: its share of `Σᵢ mean (Qᵢ(s, a) − y)²`, and of mean Q₁(s, a).
+    fn critic_contribution(&self, part: &Batch, noise: &Tensor, rows: f64) -> Contribution {
         let c = self.config;
         // The three target networks see the same s', and the two critics the same s: each
         // group's encoders run as one pass (`DepthEncoder::forward_together`).
@@ -287,8 +310,7 @@ impl Networks {
             let [pi_features, q1_features, q2_features]: [Tensor; 3] =
                 DepthEncoder::forward_together(&encoders, &part.next_depth, &part.next_state).try_into().expect("three encoders");
             let pi = self.actor_target.action_from_features(&pi_features);
-            let noise = pi.randn_like() * c.target_policy_noise;
-            let next_action = smoothed_target_action(&pi, &noise, c.target_noise_clip);
+            let next_action = smoothed_target_action(&pi, noise, c.target_noise_clip);
             let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
             let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
             td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma)
@@ -356,6 +378,7 @@ impl ActorPass {
 enum Job {
     Critic {
         part: Batch,
+        noise: Tensor,
         rows: f64,
     },
     /// The first half of an actor step ([`Networks::actor_pass`]); the helper keeps the pass.
@@ -398,7 +421,7 @@ impl Helper {
             let mut kept: Option<(Batch, ActorPass)> = None;
             while let Ok(job) = inbox.recv() {
                 let answer = match job {
-                    Job::Critic { part, rows } => Answer::Contribution(replica.critic_contribution(&part, rows)),
+                    Job::Critic { part, noise, rows } => Answer::Contribution(replica.critic_contribution(&part, &noise, rows)),
                     Job::ActorPass { part, base_mask, filtered } => {
                         let pass = replica.actor_pass(&part, &base_mask, filtered);
                         let rows = pass.masked_rows();
@@ -457,6 +480,8 @@ pub struct Agent {
     actor_opt: Adam,
     critic_opt: Adam,
     updates: u64,
+    /// Seed of the target policy noise ([`Agent::seed_target_noise`]).
+    noise_seed: u64,
     /// Whether L_BC is Q-filtered ([`Agent::set_q_filter`]).
     q_filter: bool,
     /// Threads computing the other parts of each batch on the CPU ([`Agent::set_threads`]).
@@ -475,15 +500,21 @@ impl Agent {
         let networks = Networks::new(config, device)?;
         let actor_opt = Adam::new(networks.actor_params.shallow_clone(), config.learning_rate);
         let critic_opt = Adam::new(networks.critic_params.shallow_clone(), config.learning_rate);
-        Ok(Agent { config, networks, actor_opt, critic_opt, updates: 0, q_filter: false, helpers: Vec::new() })
+        Ok(Agent { config, networks, actor_opt, critic_opt, updates: 0, noise_seed: 0, q_filter: false, helpers: Vec::new() })
+    }
+
+    /// Seeds the target policy noise (0 until called): update `k`'s ε is
+    /// [`target_policy_noise`]`(seed, k, …)`, drawn on this thread for the whole batch.
+    pub fn seed_target_noise(&mut self, seed: u64) {
+        self.noise_seed = seed;
     }
 
     /// Runs every update on `threads` CPU threads (0: one per core). On the CPU, each batch is
     /// cut into that many parts of consecutive rows; this thread and `threads − 1` helper
     /// threads each compute one part's share of the losses and their gradients, with one
     /// libtorch thread each, and the shares' sum — the whole batch's gradient — makes the one
-    /// Adam step here. The update is the same (up to the order of floating-point sums; the
-    /// target noise is drawn per part). Every operation of an update runs on all threads this
+    /// Adam step here. The update is the same up to the order of floating-point sums (the
+    /// target noise is drawn for the whole batch, [`target_policy_noise`]). Every operation of an update runs on all threads this
     /// way, where libtorch's own intra-op threads leave its many small operations on one core
     /// (2-core VM: 1.07× libtorch's two threads alone, and more beside the rest of a cluster;
     /// BENCHMARKS.md). On a GPU, `threads` is libtorch's intra-op thread count for what runs on
@@ -559,15 +590,15 @@ impl Agent {
         losses
     }
 
-    /// `batch` cut into one part per update thread (fewer if it has fewer rows), with `mask`
-    /// cut alike.
-    fn parts(&self, batch: &Batch, mask: Option<&Tensor>) -> Vec<(Batch, Option<Tensor>)> {
+    /// `batch` cut into one part per update thread (fewer if it has fewer rows), with
+    /// `alongside` (one row per batch row: the target noise, the L_BC mask) cut alike.
+    fn parts(&self, batch: &Batch, alongside: Option<&Tensor>) -> Vec<(Batch, Option<Tensor>)> {
         let rows = batch.rows();
         let count = (1 + self.helpers.len() as i64).min(rows).max(1);
         (0..count)
             .map(|i| {
                 let (start, end) = (rows * i / count, rows * (i + 1) / count);
-                (batch.rows_range(start, end - start), mask.map(|m| m.narrow(0, start, end - start)))
+                (batch.rows_range(start, end - start), alongside.map(|t| t.narrow(0, start, end - start)))
             })
             .collect()
     }
@@ -576,13 +607,15 @@ impl Agent {
     /// Counts as an update.
     pub fn critic_step(&mut self, batch: &Batch) -> Losses {
         let rows = batch.rows() as f64;
-        let mut parts = self.parts(batch, None).into_iter();
-        let (own, _) = parts.next().expect("a batch has a part");
+        let [batch_rows, dims] = batch.action.size()[..] else { unreachable!("actions are [B, dims]") };
+        let noise = target_policy_noise(self.noise_seed, self.updates, batch_rows, dims, self.config.target_policy_noise, batch.action.device());
+        let mut parts = self.parts(batch, Some(&noise)).into_iter();
+        let (own, own_noise) = parts.next().expect("a batch has a part");
         let helpers = parts.len();
-        for ((part, _), helper) in parts.zip(&self.helpers) {
-            helper.send(Job::Critic { part, rows });
+        for ((part, noise), helper) in parts.zip(&self.helpers) {
+            helper.send(Job::Critic { part, noise: noise.expect("cut alike"), rows });
         }
-        let mut contributions = vec![self.networks.critic_contribution(&own, rows)];
+        let mut contributions = vec![self.networks.critic_contribution(&own, &own_noise.expect("cut alike"), rows)];
         contributions.extend(self.helpers[..helpers].iter().map(Helper::contribution));
         let total = Contribution::total(contributions);
         let stepped = total.gradient.as_ref().is_some_and(|g| self.critic_opt.step_if_finite(g));
@@ -794,9 +827,9 @@ mod tests {
     #[test]
     fn restored_state_continues_with_identical_updates() {
         tch::manual_seed(0);
-        // No target noise: the update then draws no random number, and tests running beside
-        // this one cannot change what it draws (libtorch's generator is one per process).
-        let config = Td3fdConfig { target_policy_noise: 0.0, ..Td3fdConfig::default() };
+        // The target noise is a function of the seed and the update counter: tests drawing from
+        // libtorch's generator beside this one cannot change it.
+        let config = Td3fdConfig::default();
         let mut original = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
         for _ in 0..5 {
@@ -864,10 +897,11 @@ mod tests {
     }
 
     /// An update on two threads (the batch in two parts) moves every network as the same update
-    /// on one thread does, to float rounding: with the target noise off, nothing else differs.
+    /// on one thread does, to float rounding: the target noise is the whole batch's, whoever
+    /// computes which part.
     #[test]
     fn the_batch_in_parts_gives_the_same_update() {
-        let config = Td3fdConfig { target_policy_noise: 0.0, ..Td3fdConfig::default() };
+        let config = Td3fdConfig::default();
         tch::manual_seed(6);
         let b = batch(16);
         let _ = b.is_demo.narrow(0, 0, 5).fill_(0.0);
@@ -906,6 +940,24 @@ mod tests {
             fresh.load_state(&|name| policy::weights::tensor_from(&start, name)).unwrap();
             assert!(!same(&stores1[0], &snapshot(fresh.actor_vs())));
         }
+    }
+
+    /// ε of eq. (1): the same for the same seed and update, another for another update or
+    /// seed, N(0, σ²) in distribution.
+    #[test]
+    fn target_policy_noise_is_a_function_of_seed_and_update() {
+        let noise = |seed, update| target_policy_noise(seed, update, 255, 3, 0.2, Device::Cpu);
+        assert_eq!(noise(7, 3).size(), [255, 3]);
+        assert!(noise(7, 3).equal(&noise(7, 3)));
+        assert!(!noise(7, 3).equal(&noise(7, 4)));
+        assert!(!noise(7, 3).equal(&noise(8, 3)));
+        let many = target_policy_noise(1, 0, 100_000, 3, 0.2, Device::Cpu);
+        let (mean, std) = (many.mean(Kind::Float).double_value(&[]), many.std(true).double_value(&[]));
+        assert!(mean.abs() < 0.002 && (std - 0.2).abs() < 0.002, "mean {mean}, std {std}");
+        // About 4.55 % of N(0, 1) lies beyond 2σ.
+        let beyond = many.abs().gt(0.4).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        assert!((beyond - 0.0455).abs() < 0.003, "{beyond} beyond 2σ");
+        assert!(many.isfinite().all().int64_value(&[]) != 0);
     }
 
     #[test]

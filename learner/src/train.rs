@@ -362,8 +362,10 @@ impl Trainer {
         batches: mpsc::Receiver<Sampled>,
     ) -> Result<Trainer> {
         let config = options.config.clone();
+        // The networks' initialisation; the target noise has its own stream per update.
         tch::manual_seed(config.seed as i64);
         let mut agent = Agent::new(config.update_config(), device)?;
+        agent.seed_target_noise(config.seed);
         agent.set_threads(config.threads).context("starting the update threads")?;
         info!(update_threads = agent.update_threads(), "each batch is computed in this many parts, one thread each (`threads` to choose)");
         let mut reinforcement_updates = 0;
@@ -379,8 +381,7 @@ impl Trainer {
             reinforcement_updates = m.reinforcement_updates;
             policy_version = m.policy_version;
             view.env_steps.store(m.env_steps, Ordering::Relaxed);
-            // A resumed run draws fresh (but reproducible) noise from where it stopped.
-            tch::manual_seed(config.seed.wrapping_add(m.update_step) as i64);
+            // The restored update counter picks the target noise up where the run stopped.
             info!(update_step = m.update_step, phase = %m.phase, bc_lambda = m.bc_lambda, env_steps = m.env_steps, policy_version, "resumed from checkpoint {}", path.display());
         }
         // Versions broadcast after the checkpoint (before a crash) are never issued again for

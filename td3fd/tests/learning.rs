@@ -1,12 +1,15 @@
 //! The loop learns, not only moves bytes: a short imitation phase alone (replay server preloaded
-//! with 10 expert episodes, 1 500 learner updates, no actor) gives a policy whose success rate in
+//! with 30 expert episodes, 1 500 learner updates, no actor) gives a policy whose success rate in
 //! world1 — 20 fixed evaluation seeds, no noise — is far above a random policy's on the same
 //! seeds.
 //!
-//! Stability: every source of randomness is seeded (demonstration seeds 0–9, the learner's torch
-//! seed, the replay server's sampler, the evaluation seeds), so the run repeats nearly exactly;
-//! what varies is float summation order across threads. Measured on the 2-core CI machine: 45 %
-//! success (random: 0 %). The thresholds leave a wide margin: ≥ 25 % and ≥ 20 points above random.
+//! Stability: every source of randomness is seeded (demonstration seeds 0–29, the learner's
+//! networks and target noise, the replay server's sampler, the evaluation seeds), so on one
+//! machine the run repeats bit for bit (`td3fd learner --set seed=0` twice: the same
+//! `policy.safetensors`); another CPU's float kernels give another run. The spread over the
+//! learner's seed stands in for that: seeds 0–7 on the 2-core machine gave 60, 90, 70, 60, 60,
+//! 60, 40 and 55 % (random: 0 %). With 10 episodes instead of 30 they gave 20–60 % and a CI
+//! run 15 %, too close to the thresholds: ≥ 25 % and ≥ 20 points above random.
 
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -24,7 +27,7 @@ fn success_rate(json: &std::path::Path) -> f64 {
 async fn imitation_alone_beats_a_random_policy_by_far() {
     let dir = tempfile::tempdir().unwrap();
     let d = |name: &str| dir.path().join(name).display().to_string();
-    assert!(Command::new(TD3FD).args(["record-demos", "--episodes", "10", "--out", &d("demos.safetensors")]).status().unwrap().success());
+    assert!(Command::new(TD3FD).args(["record-demos", "--episodes", "30", "--out", &d("demos.safetensors")]).status().unwrap().success());
 
     let (replay_port, learner_port) = (free_port(), free_port());
     let spawn = |args: &[&str], log: &str| {

@@ -514,11 +514,12 @@ impl Agent {
     /// threads each compute one part's share of the losses and their gradients, with one
     /// libtorch thread each, and the shares' sum — the whole batch's gradient — makes the one
     /// Adam step here. The update is the same up to the order of floating-point sums (the
-    /// target noise is drawn for the whole batch, [`target_policy_noise`]). Every operation of an update runs on all threads this
-    /// way, where libtorch's own intra-op threads leave its many small operations on one core
-    /// (2-core VM: 1.07× libtorch's two threads alone, and more beside the rest of a cluster;
-    /// BENCHMARKS.md). On a GPU, `threads` is libtorch's intra-op thread count for what runs on
-    /// the CPU, and an update is one part. libtorch's thread count is per process: this sets it.
+    /// target noise is drawn for the whole batch, [`target_policy_noise`]). Every operation of
+    /// an update runs on all threads this way, where libtorch's own intra-op threads leave its
+    /// many small operations on one core (2-core VM: 1.07× libtorch's two threads alone, and
+    /// more beside the rest of a cluster; BENCHMARKS.md). On a GPU, `threads` is libtorch's
+    /// intra-op thread count for what runs on the CPU, and an update is one part. libtorch's
+    /// thread count is per process: this sets it.
     pub fn set_threads(&mut self, threads: usize) -> std::io::Result<()> {
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, usize::from) } else { threads };
         self.helpers.clear();

@@ -608,8 +608,8 @@ impl Agent {
     /// Counts as an update.
     pub fn critic_step(&mut self, batch: &Batch) -> Losses {
         let rows = batch.rows() as f64;
-        let [batch_rows, dims] = batch.action.size()[..] else { unreachable!("actions are [B, dims]") };
-        let noise = target_policy_noise(self.noise_seed, self.updates, batch_rows, dims, self.config.target_policy_noise, batch.action.device());
+        let (seed, sigma) = (self.noise_seed, self.config.target_policy_noise);
+        let noise = target_policy_noise(seed, self.updates, batch.rows(), sim::ACTION_DIM as i64, sigma, batch.action.device());
         let mut parts = self.parts(batch, Some(&noise)).into_iter();
         let (own, own_noise) = parts.next().expect("a batch has a part");
         let helpers = parts.len();

@@ -14,7 +14,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail, ensure};
 use serde::{Deserialize, Serialize};
 
-use crate::td3fd::{Td3fdConfig, bc_lambda};
+use crate::td3fd::{BcMean, Td3fdConfig, bc_lambda};
 
 /// Most episodes one evaluation during training flies.
 pub const MAX_EVAL_EPISODES: usize = 1000;
@@ -94,6 +94,21 @@ pub struct TrainConfig {
     /// λ never falls below this: the BC term stays at `bc_lambda_min · w` after N_decay. Not in
     /// the paper (0).
     pub bc_lambda_min: f64,
+    /// What L_BC's sum is divided by: `demo_rows` (the cloned rows) or `batch` (|B|, as the
+    /// paper writes eq. (6)–(7), so that the term's weight follows the demos' share of the batch).
+    pub bc_mean_over: BcMean,
+    /// Share of every batch drawn from the demonstrations held, the rest from the actors'
+    /// transitions (RLPD's symmetric sampling); 0: uniform over everything held (the paper).
+    pub demo_share: f64,
+    /// A LayerNorm before each hidden ReLU of both critics (RLPD). Not in the paper (false).
+    pub critic_layer_norm: bool,
+    /// Bound the critics' TD target from below by the discounted return the demonstrator got
+    /// from each demonstration step on (the replay server computes it with `gamma`). Not in the
+    /// paper (false).
+    pub demo_return_bound: bool,
+    /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
+    /// 1 lets the critic's targets follow every critic step while nothing interacts.
+    pub imitation_policy_delay: u64,
     /// Env steps of the reinforcement phase (training ends when the actors have taken them).
     pub total_timesteps: u64,
     /// Updates per env step (the replay server's samples-per-insert ratio).
@@ -145,6 +160,11 @@ impl Default for TrainConfig {
             bc_on_all_transitions: t.bc_on_all_transitions,
             bc_q_filter: false,
             bc_lambda_min: 0.0,
+            bc_mean_over: t.bc_mean_over,
+            demo_share: 0.0,
+            critic_layer_norm: t.critic_layer_norm,
+            demo_return_bound: t.demo_return_bound,
+            imitation_policy_delay: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
             policy_broadcast_interval: 100,
@@ -207,6 +227,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1], got {}", self.gamma);
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
+        ensure!((0.0..=1.0).contains(&self.demo_share), "demo_share must be in [0, 1], got {}", self.demo_share);
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
@@ -268,6 +289,9 @@ impl TrainConfig {
             bc_weight: if self.algorithm == Algorithm::Td3 { 0.0 } else { self.bc_weight },
             bc_decay_steps: self.bc_decay_steps,
             bc_on_all_transitions: self.bc_on_all_transitions,
+            bc_mean_over: self.bc_mean_over,
+            critic_layer_norm: self.critic_layer_norm,
+            demo_return_bound: self.demo_return_bound && self.algorithm.uses_demonstrations(),
         }
     }
 
@@ -299,6 +323,24 @@ impl TrainConfig {
             (Algorithm::Bc, _) => 1.0,
             _ => bc_lambda(reinforcement_updates, self.bc_decay_steps).max(self.bc_lambda_min),
         }
+    }
+
+    /// Critic updates per actor and target update in `phase`.
+    pub fn policy_delay_in(&self, phase: Phase) -> u64 {
+        match phase {
+            Phase::Imitation if self.imitation_policy_delay > 0 => self.imitation_policy_delay,
+            _ => self.policy_delay,
+        }
+    }
+
+    /// γ of the return bound the learner asks the replay server for (0: none).
+    pub fn return_discount(&self) -> f64 {
+        if self.demo_return_bound && self.algorithm.uses_demonstrations() { self.gamma } else { 0.0 }
+    }
+
+    /// The demonstrations' share of every sampled batch (`td3` has none to draw).
+    pub fn sampled_demo_share(&self) -> f64 {
+        if self.algorithm.uses_demonstrations() { self.demo_share } else { 0.0 }
     }
 
     /// Updates the schedule plans: imitation updates plus one per reinforcement env step.

@@ -41,6 +41,23 @@ pub struct Td3fdConfig {
     pub bc_decay_steps: u64,
     /// Apply L_BC to every sampled transition, not only demonstrations (the authors' code).
     pub bc_on_all_transitions: bool,
+    /// What the summed L_BC is divided by ([`BcMean`]).
+    pub bc_mean_over: BcMean,
+    /// A LayerNorm before each hidden ReLU of the critics ([`policy::Critic::with_layer_norm`]).
+    pub critic_layer_norm: bool,
+    /// Bound the TD target from below by each row's `return_bound` ([`bounded_td_target`]).
+    pub demo_return_bound: bool,
+}
+
+/// The denominator of L_BC = Σ (a − π(s))² over the cloned rows of a batch B.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BcMean {
+    /// The cloned rows: the BC term's weight is w whatever share of the batch they are.
+    DemoRows,
+    /// |B|, as the paper writes eq. (6)–(7): the term's weight is w times the cloned rows'
+    /// share of the batch.
+    Batch,
 }
 
 impl Default for Td3fdConfig {
@@ -55,6 +72,9 @@ impl Default for Td3fdConfig {
             bc_weight: 20.0,
             bc_decay_steps: 5000,
             bc_on_all_transitions: false,
+            bc_mean_over: BcMean::DemoRows,
+            critic_layer_norm: false,
+            demo_return_bound: false,
         }
     }
 }
@@ -98,6 +118,16 @@ pub fn td_target(reward: &Tensor, terminated: &Tensor, q1: &Tensor, q2: &Tensor,
     reward + (1.0 - terminated) * gamma * q1.minimum(q2)
 }
 
+/// The TD target bounded from below, `max(y, G)`, with `G` a lower bound of Q(s, a) per row
+/// (−∞ where there is none): for a demonstration that reached its episode's end, the return
+/// the demonstrator achieved from (s, a) on, which the optimal Q is at least (the calibration
+/// of Cal-QL, Nakamoto et al. 2023, applied to the target as in lower-bound Q-learning). A
+/// critic that has not yet propagated the demonstrations' returns back through its own
+/// bootstrapping then values their actions at least as high as they paid.
+pub fn bounded_td_target(y: &Tensor, bound: &Tensor) -> Tensor {
+    y.maximum(bound)
+}
+
 /// Mean behaviour-cloning loss `(a − π(s))²` over the rows selected by `mask` (`[B, 1]`, 0/1);
 /// 0 when no row is selected.
 pub fn bc_loss(policy_action: &Tensor, action: &Tensor, mask: &Tensor) -> Tensor {
@@ -137,6 +167,9 @@ pub struct Batch {
     pub terminated: Tensor,
     /// 1 for demonstration rows `[B, 1]`.
     pub is_demo: Tensor,
+    /// A lower bound of Q(s, a) per row `[B, 1]` (−∞ where none is known; all −∞ when the
+    /// sample carried none).
+    pub return_bound: Tensor,
 }
 
 impl Batch {
@@ -157,6 +190,7 @@ impl Batch {
             next_state: cut(&self.next_state),
             terminated: cut(&self.terminated),
             is_demo: cut(&self.is_demo),
+            return_bound: cut(&self.return_bound),
         }
     }
 
@@ -175,6 +209,11 @@ impl Batch {
             next_state: Tensor::from_slice(&b.next_state).reshape([n, sim::STATE_DIM as i64]).to(device),
             terminated: flag(&b.terminated).to(device),
             is_demo: flag(&b.is_demo).to(device),
+            return_bound: if b.return_bound.len() == b.len() {
+                Tensor::from_slice(&b.return_bound).reshape([n, 1]).to(device)
+            } else {
+                Tensor::full([n, 1], f64::NEG_INFINITY, (tch::Kind::Float, device))
+            },
         }
     }
 }
@@ -253,11 +292,12 @@ impl Networks {
         let mut actor_target_vs = nn::VarStore::new(device);
         let mut critic_target_vs = nn::VarStore::new(device);
         let actor = Actor::new(&(actor_vs.root() / "actor"));
-        let critic1 = Critic::new(&(critic_vs.root() / "critic1"));
-        let critic2 = Critic::new(&(critic_vs.root() / "critic2"));
+        let critic = |vs: &nn::VarStore, name: &str| Critic::with_layer_norm(&(vs.root() / name), config.critic_layer_norm);
+        let critic1 = critic(&critic_vs, "critic1");
+        let critic2 = critic(&critic_vs, "critic2");
         let actor_target = Actor::new(&(actor_target_vs.root() / "actor"));
-        let critic1_target = Critic::new(&(critic_target_vs.root() / "critic1"));
-        let critic2_target = Critic::new(&(critic_target_vs.root() / "critic2"));
+        let critic1_target = critic(&critic_target_vs, "critic1");
+        let critic2_target = critic(&critic_target_vs, "critic2");
         actor_target_vs.freeze();
         critic_target_vs.freeze();
         let actor_params = pack(0, &actor_vs);
@@ -313,7 +353,8 @@ impl Networks {
             let next_action = smoothed_target_action(&pi, noise, c.target_noise_clip);
             let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
             let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
-            td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma)
+            let y = td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma);
+            if c.demo_return_bound { bounded_td_target(&y, &part.return_bound) } else { y }
         });
         let [q1_features, q2_features]: [Tensor; 2] =
             DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &part.depth, &part.state).try_into().expect("two encoders");
@@ -484,6 +525,8 @@ pub struct Agent {
     noise_seed: u64,
     /// Whether L_BC is Q-filtered ([`Agent::set_q_filter`]).
     q_filter: bool,
+    /// Critic updates per actor and target update now ([`Agent::set_policy_delay`]).
+    policy_delay: u64,
     /// Threads computing the other parts of each batch on the CPU ([`Agent::set_threads`]).
     helpers: Vec<Helper>,
 }
@@ -500,7 +543,17 @@ impl Agent {
         let networks = Networks::new(config, device)?;
         let actor_opt = Adam::new(networks.actor_params.shallow_clone(), config.learning_rate);
         let critic_opt = Adam::new(networks.critic_params.shallow_clone(), config.learning_rate);
-        Ok(Agent { config, networks, actor_opt, critic_opt, updates: 0, noise_seed: 0, q_filter: false, helpers: Vec::new() })
+        Ok(Agent {
+            config,
+            networks,
+            actor_opt,
+            critic_opt,
+            updates: 0,
+            noise_seed: 0,
+            q_filter: false,
+            policy_delay: config.policy_delay,
+            helpers: Vec::new(),
+        })
     }
 
     /// Seeds the target policy noise (0 until called): update `k`'s ε is
@@ -545,6 +598,13 @@ impl Agent {
     /// seen nothing but the demonstrations.
     pub fn set_q_filter(&mut self, on: bool) {
         self.q_filter = on;
+    }
+
+    /// Moves the actor and the targets every `delay` updates from now on (the configuration's
+    /// `policy_delay` until called): the trainer sets the imitation phase's own delay, so that
+    /// the critic's targets can follow every critic step while there is no interaction.
+    pub fn set_policy_delay(&mut self, delay: u64) {
+        self.policy_delay = delay.max(1);
     }
 
     /// Updates performed.
@@ -626,7 +686,7 @@ impl Agent {
 
     /// Whether the update just counted is one that also moves the actor (policy delay).
     pub fn actor_due(&self) -> bool {
-        self.updates.is_multiple_of(self.config.policy_delay.max(1))
+        self.updates.is_multiple_of(self.policy_delay)
     }
 
     /// Eq. (6)/(7): one actor step on −Q₁(s, π(s)) + λ·w·L_BC, then Polyak averaging of the
@@ -647,7 +707,10 @@ impl Agent {
         }
         let own_pass = self.networks.actor_pass(&own, &own_mask.expect("cut alike"), filtered);
         let masked: f64 = own_pass.masked_rows() + self.helpers[..helpers].iter().map(Helper::masked_rows).sum::<f64>();
-        let bc_rows = masked.max(1.0);
+        let bc_rows = match c.bc_mean_over {
+            BcMean::DemoRows => masked.max(1.0),
+            BcMean::Batch => rows,
+        };
         for helper in &self.helpers[..helpers] {
             helper.send(Job::Actor { lambda_w, rows, bc_rows });
         }
@@ -810,6 +873,7 @@ mod tests {
             next_state: Tensor::rand([n, 6], opts),
             terminated: Tensor::zeros([n, 1], opts),
             is_demo: Tensor::ones([n, 1], opts),
+            return_bound: Tensor::full([n, 1], f64::NEG_INFINITY, opts),
         }
     }
 
@@ -941,6 +1005,70 @@ mod tests {
             fresh.load_state(&|name| policy::weights::tensor_from(&start, name)).unwrap();
             assert!(!same(&stores1[0], &snapshot(fresh.actor_vs())));
         }
+    }
+
+    /// max(y, G): rows with a bound above the target take the bound, the others keep y; −∞
+    /// changes nothing.
+    #[test]
+    fn the_return_bound_lifts_only_targets_below_it() {
+        let y = t(&[1.0, 5.0, -2.0], 3);
+        let bound = t(&[3.0, 4.0, f32::NEG_INFINITY], 3);
+        assert_eq!(values(&bounded_td_target(&y, &bound)), vec![3.0, 5.0, -2.0]);
+    }
+
+    /// With the bound on, a critic step moves Q(s, a) towards G where G is above the target.
+    #[test]
+    fn the_critic_learns_the_return_bound() {
+        tch::manual_seed(6);
+        let config = Td3fdConfig { demo_return_bound: true, ..Td3fdConfig::default() };
+        let mut agent = Agent::new(config, Device::Cpu).unwrap();
+        let mut b = batch(16);
+        b.return_bound = Tensor::full([16, 1], 50.0, (Kind::Float, Device::Cpu));
+        let q = |agent: &Agent, b: &Batch| tch::no_grad(|| agent.networks.critic1.forward(&b.depth, &b.state, &b.action).mean(Kind::Float).double_value(&[]));
+        let before = q(&agent, &b);
+        for _ in 0..200 {
+            agent.critic_step(&b);
+        }
+        let after = q(&agent, &b);
+        assert!(after > before + 20.0, "Q went from {before} to {after}, the bound is 50");
+    }
+
+    /// L_BC over the batch (the paper's 1/|B| Σ) is L_BC over the demonstration rows times
+    /// their share of the batch, computed by the actor step itself, on one thread or two.
+    #[test]
+    fn bc_mean_over_the_batch_is_the_demo_rows_mean_times_their_share() {
+        let mut b = batch(8);
+        b.is_demo = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], 8);
+        let expected_sum = tch::no_grad(|| {
+            tch::manual_seed(4);
+            let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+            let pi = agent.actor().forward(&b.depth, &b.state);
+            ((pi - &b.action).square().sum_dim_intlist(1, true, Kind::Float) * &b.is_demo).sum(Kind::Float).double_value(&[])
+        });
+        for threads in [1, 2] {
+            let bc = |mean_over| {
+                tch::manual_seed(4);
+                let mut agent = Agent::new(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+                agent.set_threads(threads).unwrap();
+                agent.actor_step(&b, 1.0).1
+            };
+            assert_relative_eq!(bc(BcMean::DemoRows), expected_sum / 2.0, max_relative = 1e-5);
+            assert_relative_eq!(bc(BcMean::Batch), expected_sum / 8.0, max_relative = 1e-5);
+        }
+    }
+
+    /// The policy delay set for a phase decides which updates move the actor and the targets.
+    #[test]
+    fn the_policy_delay_can_change_between_phases() {
+        tch::manual_seed(5);
+        let mut agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let b = batch(4);
+        agent.set_policy_delay(1);
+        let moved: Vec<bool> = (0..3).map(|_| agent.update(&b, 1.0).actor.is_some()).collect();
+        assert_eq!(moved, [true, true, true]);
+        agent.set_policy_delay(2);
+        let moved: Vec<bool> = (0..4).map(|_| agent.update(&b, 1.0).actor.is_some()).collect();
+        assert_eq!(moved, [true, false, true, false], "updates 4…7 with a delay of 2");
     }
 
     /// ε of eq. (1): the same for the same seed and update, another for another update or

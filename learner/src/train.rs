@@ -179,7 +179,9 @@ pub async fn run(
     );
     info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), security = %options.security.describe(), "learner listening");
 
-    tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), options.config.batch_size, device, mode_rx, batch_tx));
+    let c = &options.config;
+    let sampling = Sampling { batch_size: c.batch_size, demo_share: c.sampled_demo_share() as f32, return_discount: c.return_discount() as f32, device };
+    tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), sampling, mode_rx, batch_tx));
     tokio::spawn(stats_loop(options.replay_url.clone(), options.credentials.clone(), view, closing.clone()));
 
     let handle = tokio::runtime::Handle::current();
@@ -241,16 +243,25 @@ impl TrainerTime {
     }
 }
 
+/// What the learner samples: batch size, the demonstrations' share, the device of its tensors.
+#[derive(Debug, Clone, Copy)]
+struct Sampling {
+    batch_size: usize,
+    demo_share: f32,
+    return_discount: f32,
+    device: Device,
+}
+
 /// Keeps one sample stream open in the mode the trainer asks for, and hands its batches on as
-/// tensors on `device`.
+/// tensors on the device.
 async fn sample_loop(
     url: String,
     credentials: proto::security::Credentials,
-    batch_size: usize,
-    device: Device,
+    sampling: Sampling,
     mut mode: watch::Receiver<Option<bool>>,
     out: mpsc::Sender<Sampled>,
 ) {
+    let Sampling { batch_size, demo_share, return_discount, device } = sampling;
     let mut backoff = Duration::from_millis(100);
     loop {
         let Some(imitation) = *mode.borrow_and_update() else {
@@ -261,7 +272,7 @@ async fn sample_loop(
         };
         let opened = async {
             let mut client = proto::clients::replay(&url, &credentials).await?;
-            let spec = SampleStreamSpec { batch_size, prefetch: 4, max_batches: None, imitation };
+            let spec = SampleStreamSpec { batch_size, prefetch: 4, max_batches: None, imitation, demo_share, return_discount };
             anyhow::Ok(client.sample_stream(v1::SampleStreamRequest::from(spec)).await?.into_inner())
         };
         let mut stream = match opened.await {
@@ -540,6 +551,7 @@ impl Trainer {
         let resumed_or_moved = self.phase.is_some() || self.agent.updates() > 0;
         self.phase = Some(phase);
         self.agent.set_q_filter(self.config.bc_q_filter && phase == Phase::Reinforcement);
+        self.agent.set_policy_delay(self.config.policy_delay_in(phase));
         match phase {
             Phase::Imitation => {
                 let _ = self.mode.send(Some(true));

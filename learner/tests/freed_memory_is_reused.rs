@@ -27,6 +27,7 @@ fn sample(round: u8) -> sim::SampleBatch {
         terminated: vec![false; n],
         truncated: vec![false; n],
         is_demo: vec![true; n],
+        return_bound: Vec::new(),
     }
 }
 

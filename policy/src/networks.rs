@@ -9,6 +9,10 @@
 //! critic: features ⊕ action ─ FC 64 ─ReLU─ FC 64 ─ReLU─ FC 1             → Q(s, a)
 //! ```
 //!
+//! A critic may put a LayerNorm between each hidden layer and its ReLU
+//! ([`Critic::with_layer_norm`]; RLPD, Ball et al. 2023): it bounds how far Q can extrapolate to
+//! actions the data never showed (`mlp.ln1.*`, `mlp.ln2.*`).
+//!
 //! Parameter names are stable: they are the safetensors names actors receive and checkpoints
 //! hold, and they match a PyTorch module with the same attribute names
 //! (`encoder.conv1.weight`, …, `mlp.fc1.weight`, `mlp.fc2.weight`, `mlp.head.weight`), under the
@@ -181,25 +185,31 @@ fn normalised(depth: &Tensor) -> Tensor {
     if depth.kind() == Kind::Uint8 { depth / 255.0 } else { depth.shallow_clone() }
 }
 
-/// Two hidden ReLU layers and a linear head.
+/// Two hidden ReLU layers and a linear head, optionally with a LayerNorm before each ReLU.
 #[derive(Debug)]
 struct Mlp {
     fc1: nn::Linear,
     fc2: nn::Linear,
     head: nn::Linear,
+    norms: Option<[nn::LayerNorm; 2]>,
 }
 
 impl Mlp {
-    fn new(p: &nn::Path<'_>, inputs: usize, outputs: usize) -> Self {
+    fn new(p: &nn::Path<'_>, inputs: usize, outputs: usize, layer_norm: bool) -> Self {
+        let norm = |name: &str, width: usize| nn::layer_norm(p / name, vec![width as i64], Default::default());
         Mlp {
             fc1: nn::linear(p / "fc1", inputs as i64, HIDDEN[0] as i64, Default::default()),
             fc2: nn::linear(p / "fc2", HIDDEN[0] as i64, HIDDEN[1] as i64, Default::default()),
             head: nn::linear(p / "head", HIDDEN[1] as i64, outputs as i64, Default::default()),
+            norms: layer_norm.then(|| [norm("ln1", HIDDEN[0]), norm("ln2", HIDDEN[1])]),
         }
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        relu_in_place(relu_in_place(x.apply(&self.fc1)).apply(&self.fc2)).apply(&self.head)
+        match &self.norms {
+            None => relu_in_place(relu_in_place(x.apply(&self.fc1)).apply(&self.fc2)).apply(&self.head),
+            Some([ln1, ln2]) => x.apply(&self.fc1).apply(ln1).relu().apply(&self.fc2).apply(ln2).relu().apply(&self.head),
+        }
     }
 }
 
@@ -213,7 +223,7 @@ pub struct Actor {
 impl Actor {
     /// Builds the actor under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Actor { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM) }
+        Actor { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM, false) }
     }
 
     /// Actions `[B, ACTION_DIM]` for depth `[B, 1, H, W]` and state `[B, STATE_DIM]`.
@@ -242,7 +252,12 @@ pub struct Critic {
 impl Critic {
     /// Builds the critic under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Critic { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1) }
+        Critic::with_layer_norm(p, false)
+    }
+
+    /// [`Critic::new`], with a LayerNorm before each hidden ReLU when `layer_norm` is set.
+    pub fn with_layer_norm(p: &nn::Path<'_>, layer_norm: bool) -> Self {
+        Critic { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1, layer_norm) }
     }
 
     /// Q-values `[B, 1]`.
@@ -294,6 +309,41 @@ mod tests {
         assert_eq!(a.size(), [5, ACTION_DIM as i64]);
         assert!(a.abs().max().double_value(&[]) <= 1.0);
         assert_eq!(critic.forward(&depth, &state, &a).size(), [5, 1]);
+    }
+
+    /// With LayerNorm, each hidden layer is `relu(γ ⊙ (h − mean h) / √(var h + 1e-5) + β)` over
+    /// its 64 units, and the critic has `mlp.ln1.*`, `mlp.ln2.*` besides the plain critic's.
+    #[test]
+    fn critic_layer_norm_normalises_each_hidden_layer() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let critic = Critic::with_layer_norm(&(vs.root() / "critic1"), true);
+        let plain_vs = nn::VarStore::new(Device::Cpu);
+        let _plain = Critic::new(&(plain_vs.root() / "critic1"));
+        let mut extra: Vec<String> = vs.variables().into_keys().filter(|k| !plain_vs.variables().contains_key(k)).collect();
+        extra.sort();
+        assert_eq!(extra, ["critic1.mlp.ln1.bias", "critic1.mlp.ln1.weight", "critic1.mlp.ln2.bias", "critic1.mlp.ln2.weight"]);
+        let v = vs.variables();
+        // Scales and shifts away from LayerNorm's initial 1 and 0, so that they are tested too.
+        tch::no_grad(|| {
+            for (k, t) in &v {
+                if k.contains(".ln") {
+                    t.shallow_clone().copy_(&(Tensor::rand(t.size(), (Kind::Float, Device::Cpu)) + 0.5));
+                }
+            }
+        });
+        let (depth, state) = random_inputs(7);
+        let action = Tensor::rand([7, ACTION_DIM as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let got = critic.forward(&depth, &state, &action);
+        let norm = |h: Tensor, name: &str| {
+            let mean = h.mean_dim(-1, true, Kind::Float);
+            let var = (&h - &mean).square().mean_dim(-1, true, Kind::Float);
+            ((&h - mean) / (var + 1e-5).sqrt() * &v[&format!("critic1.mlp.{name}.weight")] + &v[&format!("critic1.mlp.{name}.bias")]).relu()
+        };
+        let linear = |x: &Tensor, name: &str| x.matmul(&v[&format!("critic1.mlp.{name}.weight")].tr()) + &v[&format!("critic1.mlp.{name}.bias")];
+        let x = Tensor::cat(&[critic.encoder().forward(&depth, &state), action], 1);
+        let expected = linear(&norm(linear(&norm(linear(&x, "fc1"), "ln1"), "fc2"), "ln2"), "head");
+        let diff = (got - expected).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "LayerNorm critic differs from the formula by {diff}");
     }
 
     #[test]

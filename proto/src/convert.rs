@@ -214,6 +214,8 @@ impl From<SampleSpec> for v1::SampleRequest {
             batch_size: s.batch_size as u32,
             timeout_ms: s.timeout.map_or(0, |t| t.as_millis().clamp(1, u32::MAX as u128) as u32),
             imitation: s.imitation,
+            demo_share: s.demo_share,
+            return_discount: s.return_discount,
         }
     }
 }
@@ -226,6 +228,8 @@ impl TryFrom<v1::SampleRequest> for SampleSpec {
             batch_size: validate_batch_size(r.batch_size)?,
             timeout: (r.timeout_ms > 0).then(|| Duration::from_millis(r.timeout_ms.into())),
             imitation: r.imitation,
+            demo_share: validate_unit("demo_share", r.demo_share)?,
+            return_discount: validate_unit("return_discount", r.return_discount)?,
         })
     }
 }
@@ -237,6 +241,8 @@ impl From<SampleStreamSpec> for v1::SampleStreamRequest {
             prefetch: s.prefetch as u32,
             max_batches: s.max_batches.unwrap_or(0),
             imitation: s.imitation,
+            demo_share: s.demo_share,
+            return_discount: s.return_discount,
         }
     }
 }
@@ -254,8 +260,14 @@ impl TryFrom<v1::SampleStreamRequest> for SampleStreamSpec {
             prefetch,
             max_batches: (r.max_batches > 0).then_some(r.max_batches),
             imitation: r.imitation,
+            demo_share: validate_unit("demo_share", r.demo_share)?,
+            return_discount: validate_unit("return_discount", r.return_discount)?,
         })
     }
+}
+
+fn validate_unit(field: &str, value: f32) -> Result<f32, InvalidField> {
+    if (0.0..=1.0).contains(&value) { Ok(value) } else { Err(InvalidField::new(field, format!("{value}, must be a number in [0, 1]"))) }
 }
 
 fn validate_batch_size(n: u32) -> Result<usize, InvalidField> {
@@ -282,6 +294,7 @@ impl From<&SampleBatch> for v1::SampleBatch {
             terminated: flags(&b.terminated),
             truncated: flags(&b.truncated),
             is_demo: flags(&b.is_demo),
+            return_bound: b.return_bound.clone(),
         }
     }
 }
@@ -310,6 +323,7 @@ impl TryFrom<v1::SampleBatch> for SampleBatch {
             terminated: flags_from_wire(&b.terminated, "terminated")?,
             truncated: flags_from_wire(&b.truncated, "truncated")?,
             is_demo: flags_from_wire(&b.is_demo, "is_demo")?,
+            return_bound: b.return_bound,
         };
         batch.validate()?;
         Ok(batch)
@@ -524,13 +538,13 @@ mod tests {
 
     #[test]
     fn sample_requests_round_trip() {
-        let s = SampleSpec { batch_size: 128, timeout: Some(Duration::from_millis(250)), imitation: true };
+        let s = SampleSpec { batch_size: 128, timeout: Some(Duration::from_millis(250)), imitation: true, demo_share: 0.25, return_discount: 0.99 };
         assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
-        let s = SampleSpec { batch_size: 1, timeout: None, imitation: false };
+        let s = SampleSpec { batch_size: 1, timeout: None, imitation: false, demo_share: 0.0, return_discount: 0.0 };
         assert_eq!(SampleSpec::try_from(through_wire(v1::SampleRequest::from(s))).unwrap(), s);
-        let s = SampleStreamSpec { batch_size: 256, prefetch: 4, max_batches: Some(10), imitation: true };
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 4, max_batches: Some(10), imitation: true, demo_share: 0.5, return_discount: 1.0 };
         assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
-        let s = SampleStreamSpec { batch_size: 256, prefetch: 1, max_batches: None, imitation: false };
+        let s = SampleStreamSpec { batch_size: 256, prefetch: 1, max_batches: None, imitation: false, demo_share: 0.0, return_discount: 0.0 };
         assert_eq!(SampleStreamSpec::try_from(through_wire(v1::SampleStreamRequest::from(s))).unwrap(), s);
     }
 
@@ -656,6 +670,13 @@ mod tests {
         assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: too_big, ..Default::default() }), "batch_size");
         let r = v1::SampleStreamRequest { batch_size: 128, prefetch: MAX_PREFETCH as u32 + 1, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "prefetch");
+        for share in [-0.1, 1.5, f32::NAN, f32::INFINITY] {
+            assert_eq!(rejected_field::<SampleSpec, _>(v1::SampleRequest { batch_size: 8, demo_share: share, ..Default::default() }), "demo_share");
+            let r = v1::SampleStreamRequest { batch_size: 8, demo_share: share, ..Default::default() };
+            assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "demo_share");
+            let r = v1::SampleStreamRequest { batch_size: 8, return_discount: share, ..Default::default() };
+            assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "return_discount");
+        }
         let r = v1::SampleStreamRequest { batch_size: 0, prefetch: 2, ..Default::default() };
         assert_eq!(rejected_field::<SampleStreamSpec, _>(r), "batch_size");
     }

@@ -55,8 +55,8 @@ pub struct InsertAck {
     pub duplicate: bool,
 }
 
-/// A request for one uniformly sampled mini-batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// A request for one sampled mini-batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SampleSpec {
     /// Transitions in the batch, 1..=[`MAX_SAMPLE_BATCH`].
     pub batch_size: usize,
@@ -64,10 +64,14 @@ pub struct SampleSpec {
     pub timeout: Option<Duration>,
     /// Imitation-phase sampling: not counted against the samples-per-insert ratio.
     pub imitation: bool,
+    /// Share of the rows drawn from the demonstrations, in [0, 1] (0: uniform over everything).
+    pub demo_share: f32,
+    /// γ of the batch's `return_bound`, in (0, 1]; 0: the batch carries none.
+    pub return_discount: f32,
 }
 
 /// A request for a stream of mini-batches prepared ahead of the consumer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SampleStreamSpec {
     /// Transitions per batch, 1..=[`MAX_SAMPLE_BATCH`].
     pub batch_size: usize,
@@ -77,6 +81,10 @@ pub struct SampleStreamSpec {
     pub max_batches: Option<u64>,
     /// Imitation-phase sampling: not counted against the samples-per-insert ratio.
     pub imitation: bool,
+    /// Share of each batch's rows drawn from the demonstrations, in [0, 1] (0: uniform).
+    pub demo_share: f32,
+    /// γ of each batch's `return_bound`, in (0, 1]; 0: none.
+    pub return_discount: f32,
 }
 
 /// One version of the policy network's weights.

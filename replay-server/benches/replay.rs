@@ -169,7 +169,11 @@ fn measure(durability: &str, dir: &std::path::Path, with_sampling: bool) -> serd
         if !with_sampling {
             return (None, stats);
         }
-        let mut stream = c.sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true }).await.unwrap().into_inner();
+        let mut stream = c
+            .sample_stream(v1::SampleStreamRequest { batch_size: 128, prefetch: 8, max_batches: 0, imitation: true, ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner();
         let _ = stream.next().await;
         let start = Instant::now();
         let mut n = 0u64;

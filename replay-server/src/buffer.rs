@@ -3,6 +3,10 @@
 //! - **FIFO**: at capacity the oldest transition goes (the paper: "overwriting oldest transition").
 //!   Demonstrations are ordinary transitions unless `pin_demos` is set, in which case they live in
 //!   a separate region that is never evicted (and counts towards capacity).
+//! - **Demonstration share**: a batch may take a fixed share of its rows from the demonstrations
+//!   held and the rest from everything else ([`ReplayBuffer::sample_with_demo_share`]; RLPD's
+//!   symmetric sampling), so that the demos' weight in an update does not fall as the ring fills.
+//!   Demos in the ring are found by their insert ordinals, kept in order beside it.
 //! - **Frames once**: s' of step t is s of step t+1. Each writer (an actor, or the demonstration
 //!   preload) remembers the last s' frame it stored; when the next transition's s has the same
 //!   bytes the frame is shared, not copied. A frame is freed when no transition holds it.
@@ -225,8 +229,11 @@ pub struct ReplayBuffer {
     /// Stores so far (the clock of `last_used`).
     stores: u64,
     frames: Arc<FramePool>,
-    /// Demonstrations in `ring` (kept as a count so stats never scan the ring).
-    demos_in_ring: usize,
+    /// Insert ordinals of the demonstrations in `ring`, oldest first: the ring's element `i`
+    /// has ordinal `ring_pushed − ring.len() + i`, so these locate them without a scan.
+    demo_ordinals: VecDeque<u64>,
+    /// Transitions ever pushed into `ring`.
+    ring_pushed: u64,
     inserts_total: u64,
     duplicates_total: u64,
 }
@@ -243,7 +250,8 @@ impl ReplayBuffer {
             max_writers: MAX_WRITERS,
             stores: 0,
             frames: Arc::default(),
-            demos_in_ring: 0,
+            demo_ordinals: VecDeque::new(),
+            ring_pushed: 0,
             inserts_total: 0,
             duplicates_total: 0,
         }
@@ -271,7 +279,7 @@ impl ReplayBuffer {
 
     /// Demonstration transitions held.
     pub fn demos_held(&self) -> usize {
-        self.pinned.len() + self.demos_in_ring
+        self.pinned.len() + self.demo_ordinals.len()
     }
 
     /// Transitions stored since start (retries excluded).
@@ -418,14 +426,69 @@ impl ReplayBuffer {
         }
         while self.len() >= self.capacity {
             match self.ring.pop_front() {
-                Some(evicted) => self.demos_in_ring -= usize::from(evicted.is_demo),
+                Some(evicted) => {
+                    if evicted.is_demo {
+                        self.demo_ordinals.pop_front();
+                    }
+                }
                 None => break,
             }
         }
         if self.len() < self.capacity {
-            self.demos_in_ring += usize::from(s.is_demo);
+            if s.is_demo {
+                self.demo_ordinals.push_back(self.ring_pushed);
+            }
             self.ring.push_back(s);
+            self.ring_pushed += 1;
         }
+    }
+
+    /// The `k`-th demonstration held (pinned ones first), `k < demos_held()`.
+    fn demo(&self, k: usize) -> &Stored {
+        if k < self.pinned.len() {
+            return &self.pinned[k];
+        }
+        let first_ordinal = self.ring_pushed - self.ring.len() as u64;
+        &self.ring[(self.demo_ordinals[k - self.pinned.len()] - first_ordinal) as usize]
+    }
+
+    /// The index among the demonstrations held of the transition held at `k`, which is one.
+    fn demo_index(&self, k: usize) -> usize {
+        if k < self.pinned.len() {
+            return k;
+        }
+        let ordinal = self.ring_pushed - self.ring.len() as u64 + (k - self.pinned.len()) as u64;
+        self.pinned.len() + self.demo_ordinals.binary_search(&ordinal).expect("a demonstration's ordinal is listed")
+    }
+
+    /// For each demonstration held, in order, the discounted return of the rest of its episode,
+    /// `G_t = r_t + γ G_{t+1}` back from a terminal step (`G = r` there): under the
+    /// demonstrator's own actions that is what the episode achieved, so Q*(s, a) ≥ G. An
+    /// episode that ended by truncation, or whose end is not held, has no such bound (−∞).
+    /// Demonstrations are held in the order they were inserted, each episode's steps
+    /// consecutive; the ring evicts an episode's first steps first, which leaves the later
+    /// steps' returns as they were.
+    pub fn demo_returns(&self, gamma: f64) -> Vec<f32> {
+        let demos = self.demos_held();
+        let mut returns = vec![f32::NEG_INFINITY; demos];
+        let mut next = f64::NEG_INFINITY;
+        for k in (0..demos).rev() {
+            let s = self.demo(k);
+            next = if s.terminated {
+                f64::from(s.reward)
+            } else if s.truncated {
+                f64::NEG_INFINITY
+            } else {
+                f64::from(s.reward) + gamma * next
+            };
+            returns[k] = next as f32;
+        }
+        returns
+    }
+
+    /// The `k`-th transition held (pinned ones first), `k < len()`.
+    fn held(&self, k: usize) -> &Stored {
+        if k < self.pinned.len() { &self.pinned[k] } else { &self.ring[k - self.pinned.len()] }
     }
 
     /// `batch_size` transitions drawn uniformly with replacement.
@@ -433,13 +496,59 @@ impl ReplayBuffer {
     /// # Panics
     /// If the buffer is empty.
     pub fn sample(&self, batch_size: usize, rng: &mut ChaCha8Rng) -> SampleBatch {
+        self.sample_with_demo_share(batch_size, 0.0, 0.0, rng)
+    }
+
+    /// `batch_size` transitions with replacement: `round(batch_size · demo_share)` of them
+    /// drawn uniformly from the demonstrations held, the rest uniformly from the other
+    /// transitions, demonstration rows first. Where one of the two groups is empty every row
+    /// comes from the other; a share of 0 is [`sample`](Self::sample)'s uniform draw over
+    /// everything held. With a `return_discount` γ > 0 the batch carries `return_bound`
+    /// ([`ReplayBuffer::demo_returns`] for demonstration rows, −∞ for the others).
+    ///
+    /// # Panics
+    /// If the buffer is empty.
+    pub fn sample_with_demo_share(&self, batch_size: usize, demo_share: f64, return_discount: f64, rng: &mut ChaCha8Rng) -> SampleBatch {
         let n = self.len();
         assert!(n > 0, "sample from an empty buffer");
+        let demos = self.demos_held();
+        let returns = (return_discount > 0.0).then(|| self.demo_returns(return_discount));
         let mut batch = SampleBatch::with_capacity(batch_size);
-        for _ in 0..batch_size {
-            let k = rng.gen_range(0..n);
-            let s = if k < self.pinned.len() { &self.pinned[k] } else { &self.ring[k - self.pinned.len()] };
+        // Each row with the index of its demonstration among those held, if it is one.
+        let mut push = |s: &Stored, demo: Option<usize>| {
             batch.push_parts(s.depth.bytes(), &s.state, &s.action, s.reward, s.next_depth.bytes(), &s.next_state, s.terminated, s.truncated, s.is_demo);
+            if let Some(returns) = &returns {
+                batch.return_bound.push(demo.map_or(f32::NEG_INFINITY, |k| returns[k]));
+            }
+        };
+        if demo_share <= 0.0 {
+            for _ in 0..batch_size {
+                let k = rng.gen_range(0..n);
+                let s = self.held(k);
+                push(s, s.is_demo.then(|| self.demo_index(k)));
+            }
+        } else {
+            let others = n - demos;
+            let from_demos = match (demos, others) {
+                (0, _) => 0,
+                (_, 0) => batch_size,
+                _ => ((batch_size as f64 * demo_share.min(1.0)).round() as usize).min(batch_size),
+            };
+            for _ in 0..from_demos {
+                let k = rng.gen_range(0..demos);
+                push(self.demo(k), Some(k));
+            }
+            for _ in from_demos..batch_size {
+                // Uniform over the non-demonstrations: draws that hit a demonstration are
+                // redrawn (at least one non-demonstration is held here).
+                let s = loop {
+                    let s = self.held(rng.gen_range(0..n));
+                    if !s.is_demo {
+                        break s;
+                    }
+                };
+                push(s, None);
+            }
         }
         debug_assert_eq!(batch.action.len(), batch_size * ACTION_DIM);
         batch
@@ -704,5 +813,113 @@ pub(crate) mod tests {
         assert!((1800..2200).contains(&demos), "{demos} demos of 4000");
         let t = batch.get(0);
         assert_eq!(t.next_observation.depth.len(), DEPTH_FRAME_BYTES);
+    }
+
+    /// A demo share of 0.25 gives 32 of 128 rows from the demonstrations in every batch (±2 %
+    /// over many batches, exact per batch), uniform within each group, pinned or in the ring,
+    /// and after the ring has evicted some demonstrations.
+    #[test]
+    fn a_demo_share_fixes_the_demonstrations_part_of_every_batch() {
+        for pin in [false, true] {
+            let mut b = ReplayBuffer::new(60, pin);
+            b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 20, true));
+            b.insert_batch(&w("a"), 1, &episode(2, 30, false));
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut counts = HashMap::new();
+            let batches = 400;
+            for _ in 0..batches {
+                let batch = b.sample_with_demo_share(128, 0.25, 0.0, &mut rng);
+                batch.validate().unwrap();
+                assert_eq!(batch.is_demo.iter().filter(|d| **d).count(), 32, "pinned {pin}");
+                for k in 0..batch.len() {
+                    *counts.entry((batch.is_demo[k], batch.reward[k].to_bits())).or_insert(0u32) += 1;
+                }
+            }
+            let demo_rows: u32 = counts.iter().filter(|((d, _), _)| *d).map(|(_, c)| c).sum();
+            let share = f64::from(demo_rows) / f64::from(batches * 128);
+            assert!((share - 0.25).abs() <= 0.02 * 0.25, "share {share}");
+            // 20 distinct demonstrations and 30 other transitions, each drawn about equally often.
+            for (is_demo, group) in [(true, 20.0), (false, 30.0)] {
+                let rows = if is_demo { f64::from(demo_rows) } else { f64::from(batches * 128 - demo_rows) };
+                let seen: Vec<u32> = counts.iter().filter(|((d, _), _)| *d == is_demo).map(|(_, c)| *c).collect();
+                assert_eq!(seen.len() as f64, group, "distinct rows drawn, demos {is_demo}");
+                for c in seen {
+                    assert!((f64::from(c) - rows / group).abs() < 0.25 * rows / group, "{c} draws of one row; expected {}", rows / group);
+                }
+            }
+        }
+        // Unpinned demonstrations leave the ring first; the share comes from those still held.
+        let mut b = ReplayBuffer::new(30, false);
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 20, true));
+        b.insert_batch(&w("a"), 1, &episode(2, 25, false));
+        assert_eq!(b.demos_held(), 5);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let batch = b.sample_with_demo_share(64, 0.5, 0.0, &mut rng);
+        assert_eq!(batch.is_demo.iter().filter(|d| **d).count(), 32);
+        let held: Vec<u32> = b.transitions().iter().filter(|t| t.is_demo).map(|t| t.reward.to_bits()).collect();
+        assert!((0..64).filter(|&k| batch.is_demo[k]).all(|k| held.contains(&batch.reward[k].to_bits())), "a demo row that was evicted");
+        // With no other transitions (the imitation phase), every row is a demonstration; with no
+        // demonstrations (TD3), none is.
+        let mut only_demos = ReplayBuffer::new(100, false);
+        only_demos.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 10, true));
+        assert!(only_demos.sample_with_demo_share(50, 0.25, 0.0, &mut rng).is_demo.iter().all(|d| *d));
+        let mut no_demos = ReplayBuffer::new(100, false);
+        no_demos.insert_batch(&w("a"), 1, &episode(1, 10, false));
+        assert!(no_demos.sample_with_demo_share(50, 0.25, 0.0, &mut rng).is_demo.iter().all(|d| !*d));
+    }
+
+    /// The return bound of a demonstration row is Σ γ^k r_{t+k} to its episode's terminal step;
+    /// rows of a truncated episode, of an episode whose end is not held, and of actors get −∞.
+    #[test]
+    fn demonstration_returns_bound_q_from_below() {
+        let gamma = 0.9_f64;
+        // Rewards k = 0, 1, 2, 3 with a terminal last step: G_3 = 3, G_2 = 2 + 0.9·3, …
+        let mut terminal = episode(1, 4, true);
+        let mut cut = episode(2, 3, true);
+        cut.last_mut().unwrap().terminated = false;
+        cut.last_mut().unwrap().truncated = true;
+        terminal.extend(cut);
+        let expected = |t: usize| (t..4).map(|k| gamma.powi((k - t) as i32) * k as f64).sum::<f64>() as f32;
+        for pin in [false, true] {
+            let mut b = ReplayBuffer::new(100, pin);
+            b.insert_batch(&WriterKey::demonstrations(), 1, &terminal);
+            b.insert_batch(&w("a"), 1, &episode(3, 5, false));
+            let returns = b.demo_returns(gamma);
+            assert_eq!(returns.len(), 7);
+            for (t, g) in returns[..4].iter().enumerate() {
+                assert!((*g - expected(t)).abs() <= 1e-5 * expected(t).abs().max(1.0), "G_{t} = {g}, expected {}", expected(t));
+            }
+            assert!(returns[4..].iter().all(|g| *g == f32::NEG_INFINITY), "a truncated episode has no bound: {returns:?}");
+            // In sampled batches: each demo row carries its own return (rewards identify rows).
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            for share in [0.0, 0.5] {
+                let batch = b.sample_with_demo_share(200, share, gamma, &mut rng);
+                batch.validate().unwrap();
+                assert_eq!(batch.return_bound.len(), 200);
+                for k in 0..200 {
+                    let (demo, r, bound) = (batch.is_demo[k], batch.reward[k], batch.return_bound[k]);
+                    // The truncated episode's rows are tagged 2 in their frames.
+                    let truncated_episode = batch.depth[k * DEPTH_FRAME_BYTES] == 2u8.wrapping_mul(31).wrapping_add(r as u8);
+                    if demo && !truncated_episode {
+                        assert!(
+                            (bound - expected(r as usize)).abs() <= 1e-5 * bound.abs().max(1.0),
+                            "row {k}: bound {bound}, expected {}",
+                            expected(r as usize)
+                        );
+                    } else {
+                        assert_eq!(bound, f32::NEG_INFINITY, "row {k}: demo {demo}, reward {r}");
+                    }
+                }
+            }
+            assert!(b.sample_with_demo_share(10, 0.5, 0.0, &mut rng).return_bound.is_empty(), "no bound asked, none sent");
+        }
+        // The ring evicts the first steps of the episode: the rest keep their returns.
+        let mut b = ReplayBuffer::new(3, false);
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 4, true));
+        let returns = b.demo_returns(gamma);
+        assert_eq!(returns.len(), 3);
+        for (i, g) in returns.iter().enumerate() {
+            assert!((*g - expected(i + 1)).abs() <= 1e-5 * g.abs().max(1.0), "G_{} = {g} after eviction", i + 1);
+        }
     }
 }

@@ -489,7 +489,8 @@ impl Replay {
         Ok(())
     }
 
-    /// Draws one uniformly sampled batch once the rate limiter allows it.
+    /// Draws one batch (uniform, or with the spec's demonstration share) once the rate limiter
+    /// allows it.
     pub async fn sample(&self, spec: SampleSpec) -> Result<SampleBatch, ReplayError> {
         let deadline = tokio::time::Instant::now() + spec.timeout.unwrap_or(self.config.default_timeout);
         loop {
@@ -500,7 +501,7 @@ impl Replay {
                 let mut s = self.lock();
                 if s.limiter.can_sample(s.buffer.len(), spec.imitation) {
                     let State { buffer, rng, .. } = &mut *s;
-                    let batch = buffer.sample(spec.batch_size, rng);
+                    let batch = buffer.sample_with_demo_share(spec.batch_size, f64::from(spec.demo_share), f64::from(spec.return_discount), rng);
                     s.limiter.record_sample(spec.imitation);
                     s.samples_total += 1;
                     s.sample_rate.record(1);
@@ -669,7 +670,7 @@ mod tests {
     }
 
     fn spec(imitation: bool, timeout_ms: u64) -> SampleSpec {
-        SampleSpec { batch_size: 8, timeout: Some(Duration::from_millis(timeout_ms)), imitation }
+        SampleSpec { batch_size: 8, timeout: Some(Duration::from_millis(timeout_ms)), imitation, demo_share: 0.0, return_discount: 0.0 }
     }
 
     /// A sampler blocks (without spinning) until inserts reach the minimum size, then proceeds.

@@ -209,7 +209,13 @@ impl ReplayService for ReplayGrpc {
             let _held = (memory, slot);
             let mut sent = 0u64;
             while spec.max_batches.is_none_or(|m| sent < m) {
-                let one = SampleSpec { batch_size: spec.batch_size, timeout: None, imitation: spec.imitation };
+                let one = SampleSpec {
+                    batch_size: spec.batch_size,
+                    timeout: None,
+                    imitation: spec.imitation,
+                    demo_share: spec.demo_share,
+                    return_discount: spec.return_discount,
+                };
                 // A client that hangs up ends the stream at once (its memory and slot given back),
                 // not at the next batch or deadline.
                 let sampled = tokio::select! {

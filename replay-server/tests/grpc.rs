@@ -201,7 +201,11 @@ async fn unary_and_streaming_sampling() {
     let batch = c.sample(v1::SampleRequest { batch_size: 128, ..Default::default() }).await.unwrap().into_inner();
     let batch = sim::SampleBatch::try_from(batch).unwrap();
     assert_eq!(batch.len(), 128);
-    let mut stream = c.sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true }).await.unwrap().into_inner();
+    let mut stream = c
+        .sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true, ..Default::default() })
+        .await
+        .unwrap()
+        .into_inner();
     let mut n = 0;
     while let Some(b) = stream.next().await {
         assert_eq!(sim::SampleBatch::try_from(b.unwrap()).unwrap().len(), 64);
@@ -391,7 +395,8 @@ async fn send_in_place(writer: &mut replay_client::ShmWriter, previous: &mut rep
 
 /// Every sampled transition's frames are the ones its actor wrote: s' = s + 1, byte for byte.
 async fn assert_frames_intact(replay: &Replay) {
-    let batch = replay.sample(proto::domain::SampleSpec { batch_size: 256, timeout: None, imitation: true }).await.unwrap();
+    let batch =
+        replay.sample(proto::domain::SampleSpec { batch_size: 256, timeout: None, imitation: true, demo_share: 0.0, return_discount: 0.0 }).await.unwrap();
     for (s, next) in batch.depth.chunks_exact(DEPTH_FRAME_BYTES).zip(batch.next_depth.chunks_exact(DEPTH_FRAME_BYTES)) {
         assert!(s.iter().all(|&b| b == s[0]) && next.iter().all(|&b| b == next[0]), "a frame was overwritten");
         assert_eq!(next[0], s[0].wrapping_add(1), "s' is the step after s");

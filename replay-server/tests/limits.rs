@@ -58,7 +58,7 @@ async fn sampling_memory_is_bounded_per_stream_and_in_total() {
     let e = open_stream(&mut c, 1000, 2).await.unwrap_err();
     assert_refused(e, Code::ResourceExhausted, "--max-sample-mib");
     // A unary Sample of the same size counts too.
-    let e = c.sample(v1::SampleRequest { batch_size: 4000, timeout_ms: 100, imitation: false }).await.unwrap_err();
+    let e = c.sample(v1::SampleRequest { batch_size: 4000, timeout_ms: 100, imitation: false, ..Default::default() }).await.unwrap_err();
     assert_refused(e, Code::ResourceExhausted, "--max-sample-mib");
 
     // A stream that ends gives its memory back.
@@ -115,15 +115,15 @@ async fn streams_beyond_the_per_connection_limit_wait_on_that_connection_only() 
 async fn a_unary_sample_waits_at_most_the_cap_and_shutdown_ends_the_wait() {
     let (mut server, url) = start(&["--max-sample-wait-s", "30"]).await;
     let mut c = client(&url).await;
-    let e = c.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 86_400_000, imitation: false }).await.unwrap_err();
+    let e = c.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 86_400_000, imitation: false, ..Default::default() }).await.unwrap_err();
     assert_refused(e, Code::ResourceExhausted, "--max-sample-wait-s");
     // Within the cap, an empty buffer is a deadline, as before.
-    let e = c.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 200, imitation: false }).await.unwrap_err();
+    let e = c.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 200, imitation: false, ..Default::default() }).await.unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
 
     // A call waiting (up to 25 s) when the server is told to stop ends then, and the server exits.
     let mut waiting = c.clone();
-    let call = tokio::spawn(async move { waiting.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 25_000, imitation: false }).await });
+    let call = tokio::spawn(async move { waiting.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 25_000, imitation: false, ..Default::default() }).await });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let stopped = Instant::now();
     let status = tokio::task::spawn_blocking(move || server.sigterm_status()).await.unwrap();

@@ -280,6 +280,10 @@ pub struct SampleBatch {
     pub truncated: Vec<bool>,
     /// `len` flags.
     pub is_demo: Vec<bool>,
+    /// Empty, or `len` lower bounds of Q(s, a): the discounted return of the rest of a
+    /// demonstration episode that ended in termination, −∞ for every other row (see the
+    /// replay server's `sample_with_demo_share`).
+    pub return_bound: Vec<f32>,
 }
 
 impl SampleBatch {
@@ -295,6 +299,7 @@ impl SampleBatch {
             terminated: Vec::with_capacity(capacity),
             truncated: Vec::with_capacity(capacity),
             is_demo: Vec::with_capacity(capacity),
+            return_bound: Vec::new(),
         }
     }
 
@@ -391,6 +396,12 @@ impl SampleBatch {
         expect("terminated", self.terminated.len(), 1)?;
         expect("truncated", self.truncated.len(), 1)?;
         expect("is_demo", self.is_demo.len(), 1)?;
+        if !self.return_bound.is_empty() {
+            expect("return_bound", self.return_bound.len(), 1)?;
+            if let Some((i, b)) = self.return_bound.iter().enumerate().find(|(_, b)| !(b.is_finite() || **b == f32::NEG_INFINITY)) {
+                return Err(InvalidField::new("return_bound", format!("entry {i} is {b}, neither a finite number nor -inf")));
+            }
+        }
         check_finite("state", &self.state)?;
         check_finite("next_state", &self.next_state)?;
         check_finite("action", &self.action)?;

@@ -106,6 +106,11 @@ pub struct TrainConfig {
     /// from each demonstration step on (the replay server computes it with `gamma`). Not in the
     /// paper (false).
     pub demo_return_bound: bool,
+    /// Keep the actor of the end of imitation, frozen, and mix it in (IBRL, Hu et al. 2023):
+    /// the TD target bootstraps from whichever of its action and the RL actor's the target
+    /// critics value higher, and the actors and evaluations fly whichever critic 1 values
+    /// higher. Not in the paper (false); `td3fd` only.
+    pub ibrl: bool,
     /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
     /// 1 lets the critic's targets follow every critic step while nothing interacts.
     pub imitation_policy_delay: u64,
@@ -164,6 +169,7 @@ impl Default for TrainConfig {
             demo_share: 0.0,
             critic_layer_norm: t.critic_layer_norm,
             demo_return_bound: t.demo_return_bound,
+            ibrl: t.ibrl,
             imitation_policy_delay: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
@@ -292,6 +298,7 @@ impl TrainConfig {
             bc_mean_over: self.bc_mean_over,
             critic_layer_norm: self.critic_layer_norm,
             demo_return_bound: self.demo_return_bound && self.algorithm.uses_demonstrations(),
+            ibrl: self.ibrl && self.algorithm == Algorithm::Td3fd,
         }
     }
 

@@ -47,6 +47,12 @@ pub struct Td3fdConfig {
     pub critic_layer_norm: bool,
     /// Bound the TD target from below by each row's `return_bound` ([`bounded_td_target`]).
     pub demo_return_bound: bool,
+    /// Keep the actor of the end of imitation, frozen, beside the RL actor once
+    /// [`Agent::freeze_imitation_policy`] is called (IBRL, Hu et al. 2023): the TD target
+    /// bootstraps from whichever of the two actions the target critics value higher
+    /// ([`mixed_td_target`]), and the broadcast policy flies whichever critic 1 values higher
+    /// ([`policy::choose_by_q`]).
+    pub ibrl: bool,
 }
 
 /// The denominator of L_BC = Σ (a − π(s))² over the cloned rows of a batch B.
@@ -75,6 +81,7 @@ impl Default for Td3fdConfig {
             bc_mean_over: BcMean::DemoRows,
             critic_layer_norm: false,
             demo_return_bound: false,
+            ibrl: false,
         }
     }
 }
@@ -126,6 +133,14 @@ pub fn td_target(reward: &Tensor, terminated: &Tensor, q1: &Tensor, q2: &Tensor,
 /// bootstrapping then values their actions at least as high as they paid.
 pub fn bounded_td_target(y: &Tensor, bound: &Tensor) -> Tensor {
     y.maximum(bound)
+}
+
+/// IBRL's TD target: `max(y_rl, y_il)`, the targets of eq. (2) for the target policy's smoothed
+/// action and for the frozen imitation actor's action at s'. Each is `r + γ(1 − d)·min(Q₁', Q₂')`
+/// with γ(1 − d) ≥ 0, so the larger target is the one of the action with the larger clipped
+/// double-Q value: the bootstrap takes whichever proposal the target critics value higher.
+pub fn mixed_td_target(y_rl: &Tensor, y_il: &Tensor) -> Tensor {
+    y_rl.maximum(y_il)
 }
 
 /// Mean behaviour-cloning loss `(a − π(s))²` over the rows selected by `mask` (`[B, 1]`, 0/1);
@@ -249,6 +264,9 @@ struct Networks {
     critic2: Critic,
     critic1_target: Critic,
     critic2_target: Critic,
+    /// The imitation phase's actor, frozen (IBRL; built only when `config.ibrl`). Its store
+    /// has the actor's names (`actor.*`); files name it under [`policy::IMITATION_PREFIX`].
+    imitation: Option<(nn::VarStore, Actor, FlatParameters)>,
     /// Packed alike (same names, same order) online and target: Polyak averaging is one
     /// operation per store, and gradients come back as one tensor per store.
     actor_params: FlatParameters,
@@ -304,6 +322,13 @@ impl Networks {
         let critic_params = pack(1, &critic_vs);
         let actor_target_params = pack(2, &actor_target_vs);
         let critic_target_params = pack(3, &critic_target_vs);
+        let imitation = config.ibrl.then(|| {
+            let mut vs = nn::VarStore::new(device);
+            let actor = Actor::new(&(vs.root() / "actor"));
+            vs.freeze();
+            let params = pack(4, &vs);
+            (vs, actor, params)
+        });
         debug_assert_eq!(actor_target_params.names(), actor_params.names());
         debug_assert_eq!(critic_target_params.names(), critic_params.names());
         Networks {
@@ -322,6 +347,7 @@ impl Networks {
             critic_params,
             actor_target_params,
             critic_target_params,
+            imitation,
         }
     }
 
@@ -335,27 +361,16 @@ impl Networks {
 
     /// The same networks again, their parameters views into this one's buffers.
     fn replica(&self) -> Networks {
-        let shared = [&self.actor_params, &self.critic_params, &self.actor_target_params, &self.critic_target_params];
-        Networks::build(self.config, self.actor_vs.device(), |i, vs| shared[i].share_into(vs))
+        let imitation = self.imitation.as_ref().map(|(_, _, params)| params);
+        let shared = [Some(&self.actor_params), Some(&self.critic_params), Some(&self.actor_target_params), Some(&self.critic_target_params), imitation];
+        Networks::build(self.config, self.actor_vs.device(), |i, vs| shared[i].expect("a store in both").share_into(vs))
     }
 
     /// Eq. (1)–(3) on a part of a batch of `rows`, with the part's rows of the target policy
-    /// noise ε: its share of `Σᵢ mean (Qᵢ(s, a) − y)²`, and of mean Q₁(s, a).
-    fn critic_contribution(&self, part: &Batch, noise: &Tensor, rows: f64) -> Contribution {
-        let c = self.config;
-        // The three target networks see the same s', and the two critics the same s: each
-        // group's encoders run as one pass (`DepthEncoder::forward_together`).
-        let y = tch::no_grad(|| {
-            let encoders = [self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
-            let [pi_features, q1_features, q2_features]: [Tensor; 3] =
-                DepthEncoder::forward_together(&encoders, &part.next_depth, &part.next_state).try_into().expect("three encoders");
-            let pi = self.actor_target.action_from_features(&pi_features);
-            let next_action = smoothed_target_action(&pi, noise, c.target_noise_clip);
-            let q1 = self.critic1_target.q_from_features(&q1_features, &next_action);
-            let q2 = self.critic2_target.q_from_features(&q2_features, &next_action);
-            let y = td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma);
-            if c.demo_return_bound { bounded_td_target(&y, &part.return_bound) } else { y }
-        });
+    /// noise ε: its share of `Σᵢ mean (Qᵢ(s, a) − y)²`, and of mean Q₁(s, a). With `mixed`, the
+    /// target also considers the frozen imitation actor's action ([`mixed_td_target`]).
+    fn critic_contribution(&self, part: &Batch, noise: &Tensor, rows: f64, mixed: bool) -> Contribution {
+        let y = self.td_targets(part, noise, mixed);
         let [q1_features, q2_features]: [Tensor; 2] =
             DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &part.depth, &part.state).try_into().expect("two encoders");
         let q1 = self.critic1.q_from_features(&q1_features, &part.action);
@@ -363,6 +378,34 @@ impl Networks {
         let loss = ((&q1 - &y).square() + (&q2 - &y).square()).sum(Kind::Float) / rows;
         let mean_q = tch::no_grad(|| q1.sum(Kind::Float).double_value(&[])) / rows;
         Contribution::of(&self.critic_params, &loss, mean_q)
+    }
+
+    /// The TD targets y of a part (eq. (1)–(2), no graph): from the smoothed target action, or
+    /// with `mixed` from the better of it and the frozen imitation actor's action; bounded
+    /// below by the demonstrations' returns with `demo_return_bound`.
+    fn td_targets(&self, part: &Batch, noise: &Tensor, mixed: bool) -> Tensor {
+        let c = self.config;
+        let imitation = self.imitation.as_ref().filter(|_| mixed).map(|(_, actor, _)| actor);
+        // The target networks see the same s' (the critics, in `critic_contribution`, the same
+        // s): their encoders run as one pass (`DepthEncoder::forward_together`).
+        tch::no_grad(|| {
+            let mut encoders = vec![self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
+            encoders.extend(imitation.map(Actor::encoder));
+            let features = DepthEncoder::forward_together(&encoders, &part.next_depth, &part.next_state);
+            let (q1_features, q2_features) = (&features[1], &features[2]);
+            let target = |action: &Tensor| {
+                let q1 = self.critic1_target.q_from_features(q1_features, action);
+                let q2 = self.critic2_target.q_from_features(q2_features, action);
+                td_target(&part.reward, &part.terminated, &q1, &q2, c.gamma)
+            };
+            let pi = self.actor_target.action_from_features(&features[0]);
+            let y = target(&smoothed_target_action(&pi, noise, c.target_noise_clip));
+            let y = match imitation {
+                Some(actor) => mixed_td_target(&y, &target(&actor.action_from_features(&features[3]))),
+                None => y,
+            };
+            if c.demo_return_bound { bounded_td_target(&y, &part.return_bound) } else { y }
+        })
     }
 
     /// The first half of an actor step on a part of a batch: π(s) with its graph, critic 1's
@@ -421,6 +464,7 @@ enum Job {
         part: Batch,
         noise: Tensor,
         rows: f64,
+        mixed: bool,
     },
     /// The first half of an actor step ([`Networks::actor_pass`]); the helper keeps the pass.
     ActorPass {
@@ -462,7 +506,7 @@ impl Helper {
             let mut kept: Option<(Batch, ActorPass)> = None;
             while let Ok(job) = inbox.recv() {
                 let answer = match job {
-                    Job::Critic { part, noise, rows } => Answer::Contribution(replica.critic_contribution(&part, &noise, rows)),
+                    Job::Critic { part, noise, rows, mixed } => Answer::Contribution(replica.critic_contribution(&part, &noise, rows, mixed)),
                     Job::ActorPass { part, base_mask, filtered } => {
                         let pass = replica.actor_pass(&part, &base_mask, filtered);
                         let rows = pass.masked_rows();
@@ -527,6 +571,8 @@ pub struct Agent {
     q_filter: bool,
     /// Critic updates per actor and target update now ([`Agent::set_policy_delay`]).
     policy_delay: u64,
+    /// Whether the imitation actor has been frozen ([`Agent::freeze_imitation_policy`]).
+    imitation_frozen: bool,
     /// Threads computing the other parts of each batch on the CPU ([`Agent::set_threads`]).
     helpers: Vec<Helper>,
 }
@@ -552,6 +598,7 @@ impl Agent {
             noise_seed: 0,
             q_filter: false,
             policy_delay: config.policy_delay,
+            imitation_frozen: false,
             helpers: Vec::new(),
         })
     }
@@ -605,6 +652,26 @@ impl Agent {
     /// the critic's targets can follow every critic step while there is no interaction.
     pub fn set_policy_delay(&mut self, delay: u64) {
         self.policy_delay = delay.max(1);
+    }
+
+    /// IBRL: keeps a frozen copy of the actor as it is now (the end of imitation) and, from
+    /// the next update on, bootstraps from it and broadcasts the mixed policy. Nothing
+    /// happens unless the configuration has `ibrl`, or when a copy is already kept (a resumed
+    /// run keeps the one of its checkpoint). Returns whether it froze one now.
+    pub fn freeze_imitation_policy(&mut self) -> bool {
+        let Some((_, _, params)) = &self.networks.imitation else { return false };
+        if self.imitation_frozen {
+            return false;
+        }
+        debug_assert_eq!(params.names(), self.networks.actor_params.names());
+        tch::no_grad(|| params.buffer().shallow_clone().copy_(self.networks.actor_params.buffer()));
+        self.imitation_frozen = true;
+        true
+    }
+
+    /// Whether the imitation actor is frozen and mixed in (IBRL).
+    pub fn mixes_imitation_policy(&self) -> bool {
+        self.imitation_frozen
     }
 
     /// Updates performed.
@@ -673,10 +740,11 @@ impl Agent {
         let mut parts = self.parts(batch, Some(&noise)).into_iter();
         let (own, own_noise) = parts.next().expect("a batch has a part");
         let helpers = parts.len();
+        let mixed = self.imitation_frozen;
         for ((part, noise), helper) in parts.zip(&self.helpers) {
-            helper.send(Job::Critic { part, noise: noise.expect("cut alike"), rows });
+            helper.send(Job::Critic { part, noise: noise.expect("cut alike"), rows, mixed });
         }
-        let mut contributions = vec![self.networks.critic_contribution(&own, &own_noise.expect("cut alike"), rows)];
+        let mut contributions = vec![self.networks.critic_contribution(&own, &own_noise.expect("cut alike"), rows, mixed)];
         contributions.extend(self.helpers[..helpers].iter().map(Helper::contribution));
         let total = Contribution::total(contributions);
         let stepped = total.gradient.as_ref().is_some_and(|g| self.critic_opt.step_if_finite(g));
@@ -742,21 +810,39 @@ impl Agent {
         tch::no_grad(|| self.networks.actor_vs.variables().values().all(|t| t.isfinite().all().int64_value(&[]) != 0))
     }
 
-    /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md (`actor.encoder.conv1.weight`, …).
+    /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md
+    /// (`actor.encoder.conv1.weight`, …); once the imitation actor is frozen (IBRL), the mixed
+    /// policy: also `imitation.actor.*` and critic 1 (`critic1.*`), which chooses between them.
     pub fn policy_safetensors(&self) -> anyhow::Result<Vec<u8>> {
-        policy::weights::export_safetensors(&self.networks.actor_vs)
+        let n = &self.networks;
+        match &n.imitation {
+            Some((vs, _, _)) if self.imitation_frozen => {
+                let mut tensors: Vec<(String, Tensor)> = n.actor_vs.variables().into_iter().collect();
+                tensors.extend(vs.variables().into_iter().map(|(name, t)| (format!("{}.{name}", policy::IMITATION_PREFIX), t)));
+                tensors.extend(n.critic_vs.variables().into_iter().filter(|(name, _)| name.starts_with("critic1.")));
+                policy::weights::to_safetensors(&tensors, None)
+            }
+            _ => policy::weights::export_safetensors(&n.actor_vs),
+        }
     }
 
-    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+    fn stores(&self) -> Vec<(String, &nn::VarStore)> {
         let n = &self.networks;
-        [("", &n.actor_vs), ("", &n.critic_vs), ("target.", &n.actor_target_vs), ("target.", &n.critic_target_vs)]
+        let mut stores =
+            vec![(String::new(), &n.actor_vs), (String::new(), &n.critic_vs), ("target.".into(), &n.actor_target_vs), ("target.".into(), &n.critic_target_vs)];
+        stores.extend(n.imitation.as_ref().map(|(vs, _, _)| (format!("{}.", policy::IMITATION_PREFIX), vs)));
+        stores
     }
 
     /// Everything a resumed learner needs, as named tensors: the networks (`actor.*`,
-    /// `critic1.*`, `critic2.*`), the targets (`target.…`), both optimisers' moments and steps
-    /// (`adam.actor.…`, `adam.critic.…`) and the update counter (`updates`).
+    /// `critic1.*`, `critic2.*`), the targets (`target.…`), with IBRL the imitation actor
+    /// (`imitation.actor.*`) and whether it is frozen (`imitation_frozen`), both optimisers'
+    /// moments and steps (`adam.actor.…`, `adam.critic.…`) and the update counter (`updates`).
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![("updates".to_string(), Tensor::from_slice(&[self.updates as i64]))];
+        if self.networks.imitation.is_some() {
+            out.push(("imitation_frozen".to_string(), Tensor::from_slice(&[i64::from(self.imitation_frozen)])));
+        }
         for (prefix, vs) in self.stores() {
             out.extend(vs.variables().into_iter().map(|(name, t)| (format!("{prefix}{name}"), t)));
         }
@@ -768,6 +854,9 @@ impl Agent {
     /// Restores what [`Agent::state`] wrote; `get` looks a tensor up by name.
     pub fn load_state(&mut self, get: &dyn Fn(&str) -> anyhow::Result<Tensor>) -> anyhow::Result<()> {
         self.updates = crate::checkpoint::counter(&get("updates")?, "updates")?;
+        if self.networks.imitation.is_some() {
+            self.imitation_frozen = crate::checkpoint::counter(&get("imitation_frozen")?, "imitation_frozen")? != 0;
+        }
         tch::no_grad(|| {
             for (prefix, vs) in self.stores() {
                 for (name, mut var) in vs.variables() {
@@ -802,6 +891,7 @@ mod tests {
     use approx::assert_relative_eq;
 
     use super::*;
+    use policy::LoadedPolicy;
 
     fn t(v: &[f32], rows: i64) -> Tensor {
         Tensor::from_slice(v).reshape([rows, -1])
@@ -1014,6 +1104,78 @@ mod tests {
         let y = t(&[1.0, 5.0, -2.0], 3);
         let bound = t(&[3.0, 4.0, f32::NEG_INFINITY], 3);
         assert_eq!(values(&bounded_td_target(&y, &bound)), vec![3.0, 5.0, -2.0]);
+    }
+
+    /// IBRL's target takes, per row, the larger of the two proposals' targets.
+    #[test]
+    fn the_mixed_target_bootstraps_from_the_better_proposal() {
+        let y_rl = t(&[1.0, 5.0, -2.0], 3);
+        let y_il = t(&[3.0, 4.0, -2.0], 3);
+        assert_eq!(values(&mixed_td_target(&y_rl, &y_il)), vec![3.0, 5.0, -2.0]);
+    }
+
+    /// With IBRL, freezing keeps the actor as it was: later actor steps leave the copy alone;
+    /// the TD target is then the larger of the RL actor's and the copy's (computed here from
+    /// the target networks directly); the broadcast is the mixed policy (`imitation.actor.*`,
+    /// `critic1.*`) and the checkpoint restores the copy and that it is frozen. Without IBRL
+    /// nothing is frozen and the broadcast is the actor alone.
+    #[test]
+    fn ibrl_freezes_the_imitation_actor_and_bootstraps_from_the_better_action() {
+        tch::manual_seed(9);
+        let mut plain = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        assert!(!plain.freeze_imitation_policy() && !plain.mixes_imitation_policy());
+        assert!(!LoadedPolicy::from_bytes(&plain.policy_safetensors().unwrap(), Device::Cpu).unwrap().is_mixed());
+
+        let config = Td3fdConfig { ibrl: true, policy_delay: 1, ..Td3fdConfig::default() };
+        let mut agent = Agent::new(config, Device::Cpu).unwrap();
+        let b = batch(32);
+        for _ in 0..20 {
+            agent.update(&b, 1.0);
+        }
+        assert!(!LoadedPolicy::from_bytes(&agent.policy_safetensors().unwrap(), Device::Cpu).unwrap().is_mixed(), "not before freezing");
+        assert!(agent.freeze_imitation_policy() && agent.mixes_imitation_policy());
+        assert!(!agent.freeze_imitation_policy(), "frozen once");
+        let frozen = |agent: &Agent| {
+            let (vs, _, _) = agent.networks.imitation.as_ref().unwrap();
+            policy::weights::export_safetensors(vs).unwrap()
+        };
+        let at_freeze = frozen(&agent);
+        assert_eq!(at_freeze, policy::weights::export_safetensors(agent.actor_vs()).unwrap(), "a copy of the actor");
+        for _ in 0..20 {
+            agent.update(&b, 0.0);
+        }
+        assert_eq!(frozen(&agent), at_freeze, "the copy does not train");
+        assert_ne!(policy::weights::export_safetensors(agent.actor_vs()).unwrap(), at_freeze, "the RL actor does");
+
+        let noise = target_policy_noise(1, 0, 32, sim::ACTION_DIM as i64, 0.2, Device::Cpu);
+        let n = &agent.networks;
+        let (y_rl, y_mixed) = (n.td_targets(&b, &noise, false), n.td_targets(&b, &noise, true));
+        let y_il = tch::no_grad(|| {
+            let a_il = n.imitation.as_ref().unwrap().1.forward(&b.next_depth, &b.next_state);
+            let q1 = n.critic1_target.forward(&b.next_depth, &b.next_state, &a_il);
+            let q2 = n.critic2_target.forward(&b.next_depth, &b.next_state, &a_il);
+            td_target(&b.reward, &b.terminated, &q1, &q2, config.gamma)
+        });
+        let (y_rl, y_il, y_mixed) = (values(&y_rl), values(&y_il), values(&y_mixed));
+        for k in 0..32 {
+            assert!((y_mixed[k] - y_rl[k].max(y_il[k])).abs() < 1e-4, "row {k}: {} vs max({}, {})", y_mixed[k], y_rl[k], y_il[k]);
+        }
+        assert!((0..32).any(|k| y_il[k] > y_rl[k] + 1e-4), "the imitation action is the better one somewhere: {y_rl:?} {y_il:?}");
+
+        let bytes = agent.policy_safetensors().unwrap();
+        let names: Vec<String> = safetensors::SafeTensors::deserialize(&bytes).unwrap().names().into_iter().cloned().collect();
+        assert!(names.iter().any(|n| n.starts_with("imitation.actor.")) && names.iter().any(|n| n.starts_with("critic1.")));
+        assert!(!names.iter().any(|n| n.starts_with("critic2.")), "critic 1 chooses: {names:?}");
+        assert!(LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap().is_mixed());
+
+        let state = policy::weights::to_safetensors(&agent.state(), None).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&state).unwrap();
+        let mut restored = Agent::new(config, Device::Cpu).unwrap();
+        restored.load_state(&|name| policy::weights::tensor_from(&st, name)).unwrap();
+        assert!(restored.mixes_imitation_policy());
+        let (vs, _, _) = restored.networks.imitation.as_ref().unwrap();
+        assert_eq!(policy::weights::export_safetensors(vs).unwrap(), at_freeze);
+        assert_eq!(restored.policy_safetensors().unwrap(), bytes);
     }
 
     /// With the bound on, a critic step moves Q(s, a) towards G where G is above the target.

@@ -562,6 +562,9 @@ impl Trainer {
             }
             Phase::Reinforcement => {
                 let _ = self.mode.send(Some(false));
+                if self.agent.freeze_imitation_policy() {
+                    info!(update_step = self.agent.updates(), "imitation policy frozen; actors fly the mixed policy (IBRL)");
+                }
                 self.publish_policy(false)?;
             }
             Phase::Finished => {

@@ -1,8 +1,13 @@
 //! A policy version ready to fly: the actor network (batched, no_grad inference) or,
 //! during TD3's warm-up, uniform random actions. Actors, `td3fd eval` and the evaluation during
 //! training all load policies here.
+//!
+//! A policy file that also holds a frozen imitation actor (`imitation.actor.*`) and the first
+//! critic (`critic1.*`) is a mixed policy (IBRL, Hu et al. 2023): in every state it flies
+//! whichever of the two actors' actions the critic values higher ([`choose_by_q`]), so the
+//! imitation policy is never thrown away while the RL actor is still worse than it.
 
-use crate::Actor;
+use crate::{Actor, Critic};
 use anyhow::{Context, Result};
 use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
@@ -12,12 +17,30 @@ use tch::{Device, Kind, Tensor, nn};
 pub struct LoadedPolicy {
     /// Version the learner gave it.
     pub version: u64,
-    network: Option<(nn::VarStore, Actor)>,
+    network: Option<Network>,
+}
+
+/// The networks of a loaded policy (one store holds them all).
+struct Network {
+    vs: nn::VarStore,
+    actor: Actor,
+    /// The frozen imitation actor and the critic that chooses between the two (a mixed policy).
+    imitation: Option<(Actor, Critic)>,
+}
+
+/// Where the mixed policy's imitation actor lives in a policy file (`imitation.actor.*`).
+pub const IMITATION_PREFIX: &str = "imitation";
+
+/// Per row of a batch, the RL actor's action where the critic values it at least as high as
+/// the imitation actor's, else the imitation actor's: `a_rl` / `a_il` are `[B, A]`, `q_rl` /
+/// `q_il` their values `[B, 1]` (IBRL's greedy choice between the two proposals).
+pub fn choose_by_q(a_rl: &Tensor, q_rl: &Tensor, a_il: &Tensor, q_il: &Tensor) -> Tensor {
+    a_rl.where_self(&q_rl.ge_tensor(q_il), a_il)
 }
 
 impl std::fmt::Debug for LoadedPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("LoadedPolicy").field("version", &self.version).field("random", &self.network.is_none()).finish()
+        f.debug_struct("LoadedPolicy").field("version", &self.version).field("random", &self.network.is_none()).field("mixed", &self.is_mixed()).finish()
     }
 }
 
@@ -47,9 +70,23 @@ impl LoadedPolicy {
         self.network.is_none()
     }
 
+    /// Whether this is a mixed policy (an RL actor, a frozen imitation actor and a critic).
+    pub fn is_mixed(&self) -> bool {
+        self.network.as_ref().is_some_and(|n| n.imitation.is_some())
+    }
+
+    /// The RL actor alone: a mixed policy without its imitation actor and critic (to evaluate
+    /// what reinforcement learned by itself); any other policy unchanged.
+    pub fn rl_actor_only(mut self) -> LoadedPolicy {
+        if let Some(network) = &mut self.network {
+            network.imitation = None;
+        }
+        self
+    }
+
     /// Deterministic actions for a batch of observations (`None` for the random policy).
     pub fn act_batch(&self, observations: &[&Observation]) -> Option<Vec<Action>> {
-        let (vs, actor) = self.network.as_ref()?;
+        let Network { vs, actor, imitation } = self.network.as_ref()?;
         let n = observations.len() as i64;
         let device = vs.device();
         let depth: Vec<u8> = observations.iter().flat_map(|o| o.depth.iter().copied()).collect();
@@ -57,7 +94,17 @@ impl LoadedPolicy {
         let out = tch::no_grad(|| {
             let depth = Tensor::from_slice(&depth).reshape([n, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]).to(device).to_kind(Kind::Float) / 255.0;
             let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
-            actor.forward(&depth, &state).to_device(Device::Cpu)
+            let action = actor.forward(&depth, &state);
+            match imitation {
+                None => action,
+                Some((imitation, critic)) => {
+                    let imitated = imitation.forward(&depth, &state);
+                    let features = critic.encoder().forward(&depth, &state);
+                    let (q_rl, q_il) = (critic.q_from_features(&features, &action), critic.q_from_features(&features, &imitated));
+                    choose_by_q(&action, &q_rl, &imitated, &q_il)
+                }
+            }
+            .to_device(Device::Cpu)
         });
         let mut flat = Vec::<f32>::try_from(out.flatten(0, -1)).expect("float actions");
         // Weights are checked finite at load, but finite weights can still overflow on an odd
@@ -71,9 +118,16 @@ impl LoadedPolicy {
     }
 }
 
-fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
+fn load_network(bytes: &[u8], device: Device) -> Result<Network> {
+    let names: Vec<String> =
+        safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?.names().into_iter().cloned().collect();
+    let has = |prefix: &str| names.iter().any(|n| n.starts_with(prefix));
     let mut vs = nn::VarStore::new(device);
     let actor = Actor::new(&(vs.root() / "actor"));
+    let imitation = has(&format!("{IMITATION_PREFIX}.actor.")).then(|| {
+        let imitation = Actor::new(&(vs.root() / IMITATION_PREFIX / "actor"));
+        (imitation, Critic::with_layer_norm(&(vs.root() / "critic1"), has("critic1.mlp.ln1.")))
+    });
     crate::weights::load_safetensors(&vs, bytes)?;
     // Inference only: untracked parameters also pick the inference form of the first convolution.
     vs.freeze();
@@ -84,7 +138,7 @@ fn load_network(bytes: &[u8], device: Device) -> Result<(nn::VarStore, Actor)> {
         let non_finite = tch::no_grad(|| tensor.isfinite().logical_not().sum(Kind::Int64).int64_value(&[]));
         anyhow::ensure!(non_finite == 0, "tensor {name} has {non_finite} non-finite values (NaN or infinite)");
     }
-    Ok((vs, actor))
+    Ok(Network { vs, actor, imitation })
 }
 
 /// A learned policy as a [`sim::Policy`] (no noise), for `td3fd eval` and evaluations.
@@ -114,6 +168,74 @@ impl sim::Policy for NetworkPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each row takes the action of the proposal the critic values higher; a tie goes to the RL
+    /// actor.
+    #[test]
+    fn the_mixed_policy_flies_the_action_the_critic_values_higher() {
+        let a_rl = Tensor::from_slice(&[1.0f32, 1.0, 2.0, 2.0, 3.0, 3.0]).reshape([3, 2]);
+        let a_il = Tensor::from_slice(&[-1.0f32, -1.0, -2.0, -2.0, -3.0, -3.0]).reshape([3, 2]);
+        let q_rl = Tensor::from_slice(&[5.0f32, 1.0, 2.0]).reshape([3, 1]);
+        let q_il = Tensor::from_slice(&[4.0f32, 3.0, 2.0]).reshape([3, 1]);
+        let chosen = Vec::<f32>::try_from(choose_by_q(&a_rl, &q_rl, &a_il, &q_il).flatten(0, -1)).unwrap();
+        assert_eq!(chosen, [1.0, 1.0, -2.0, -2.0, 3.0, 3.0]);
+    }
+
+    /// A file with `imitation.actor.*` and `critic1.*` loads as a mixed policy whose actions are
+    /// the critic's choice between its two actors', row by row; without them, or as the RL actor
+    /// alone, it flies the RL actor.
+    #[test]
+    fn a_file_with_an_imitation_actor_and_a_critic_flies_the_mix() {
+        for layer_norm in [false, true] {
+            tch::manual_seed(3);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let actor = Actor::new(&(vs.root() / "actor"));
+            let imitation = Actor::new(&(vs.root() / IMITATION_PREFIX / "actor"));
+            let critic = Critic::with_layer_norm(&(vs.root() / "critic1"), layer_norm);
+            let bytes = crate::weights::export_safetensors(&vs).unwrap();
+            let mixed = LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap();
+            assert!(mixed.is_mixed());
+            let observations: Vec<Observation> = (0..16)
+                .map(|k| Observation {
+                    depth: (0..DEPTH_HEIGHT * DEPTH_WIDTH).map(|i| ((i * 7 + k * 31) % 256) as u8).collect(),
+                    state: std::array::from_fn(|i| ((k + i) as f32 * 0.37).sin()),
+                })
+                .collect();
+            let refs: Vec<&Observation> = observations.iter().collect();
+            let got = mixed.act_batch(&refs).unwrap();
+            let (depth, state) = {
+                let depth: Vec<u8> = observations.iter().flat_map(|o| o.depth.iter().copied()).collect();
+                let state: Vec<f32> = observations.iter().flat_map(|o| o.state).collect();
+                (
+                    Tensor::from_slice(&depth).reshape([16, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]).to_kind(Kind::Float) / 255.0,
+                    Tensor::from_slice(&state).reshape([16, STATE_DIM as i64]),
+                )
+            };
+            let (rl, il, q_rl, q_il) = tch::no_grad(|| {
+                let (rl, il) = (actor.forward(&depth, &state), imitation.forward(&depth, &state));
+                (rl.shallow_clone(), il.shallow_clone(), critic.forward(&depth, &state, &rl), critic.forward(&depth, &state, &il))
+            });
+            let rows = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap().chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+            let (rl, il) = (rows(&rl), rows(&il));
+            let (q_rl, q_il) = (Vec::<f32>::try_from(q_rl.flatten(0, -1)).unwrap(), Vec::<f32>::try_from(q_il.flatten(0, -1)).unwrap());
+            for k in 0..16 {
+                let expected = if q_rl[k] >= q_il[k] { rl[k] } else { il[k] };
+                for d in 0..ACTION_DIM {
+                    assert!((got[k][d] - expected[d]).abs() < 1e-5, "row {k}: {:?}, expected {expected:?}", got[k]);
+                }
+            }
+            let chose_imitation = (0..16).filter(|&k| q_il[k] > q_rl[k]).count();
+            assert!(chose_imitation > 0 && chose_imitation < 16, "a random critic prefers each actor somewhere ({chose_imitation} of 16)");
+            let alone = LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap().rl_actor_only();
+            assert!(!alone.is_mixed());
+            let got_alone = alone.act_batch(&refs).unwrap();
+            for k in 0..16 {
+                for d in 0..ACTION_DIM {
+                    assert!((got_alone[k][d] - rl[k][d]).abs() < 1e-5);
+                }
+            }
+        }
+    }
 
     /// A policy file with one NaN tensor is refused, naming the tensor (it used to load and make
     /// `td3fd eval` panic on the first NaN action).

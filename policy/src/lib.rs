@@ -15,5 +15,5 @@ mod inference;
 pub mod networks;
 pub mod weights;
 
-pub use inference::{LoadedPolicy, NetworkPolicy};
+pub use inference::{IMITATION_PREFIX, LoadedPolicy, NetworkPolicy, choose_by_q};
 pub use networks::{Actor, Critic, DepthEncoder};

@@ -131,6 +131,10 @@ struct Eval {
     /// Name of the learned policy in the table and the plot (default: `learned (<path>)`).
     #[arg(long, requires = "weights")]
     label: Option<String>,
+    /// Of a mixed policy (`ibrl`: an RL actor, the frozen imitation actor and a critic that
+    /// chooses between them), fly the RL actor alone.
+    #[arg(long, requires = "weights")]
+    rl_actor_only: bool,
     /// Add the actors' exploration noise, N(0, σ) clipped to [-1, 1], to every action (seeded
     /// from --seed): how the policy's noisy twin flies the same episodes. 0 = none (the paper's
     /// evaluation).
@@ -264,19 +268,24 @@ pub(crate) fn evaluate_policy(world: &Arc<World>, policy: &mut dyn Policy, episo
     EvalReport::new(world.name(), policy.name(), records)
 }
 
-/// [`evaluate_policy`] for a learned policy file, shown as `label`.
-pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, episodes: usize, first_seed: u64) -> Result<EvalReport> {
+/// [`evaluate_policy`] for a learned policy file, shown as `label` (of a mixed policy, the RL
+/// actor alone with `rl_actor_only`).
+pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, rl_actor_only: bool, episodes: usize, first_seed: u64) -> Result<EvalReport> {
     let policy = policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+    let policy = if rl_actor_only { policy.rl_actor_only() } else { policy };
     Ok(evaluate_policy(world, &mut policy::NetworkPolicy::new(policy, label), episodes, first_seed))
 }
 
 fn eval(args: &Eval) -> Result<()> {
     let world = Arc::new(args.world.load()?);
     let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
-        (Some(path), _) => Box::new(policy::NetworkPolicy::new(
-            policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?,
-            args.label.clone().unwrap_or_else(|| format!("learned ({})", path.display())),
-        )),
+        (Some(path), _) => {
+            let loaded = policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+            anyhow::ensure!(!args.rl_actor_only || loaded.is_mixed(), "--rl-actor-only: {} is not a mixed policy (it has no imitation actor)", path.display());
+            let loaded = if args.rl_actor_only { loaded.rl_actor_only() } else { loaded };
+            let what = if args.rl_actor_only { "RL actor of " } else { "" };
+            Box::new(policy::NetworkPolicy::new(loaded, args.label.clone().unwrap_or_else(|| format!("learned ({what}{})", path.display()))))
+        }
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),
         (None, PolicyChoice::StraightLine) => Box::new(StraightLine),
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),

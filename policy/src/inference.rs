@@ -7,7 +7,7 @@
 //! whichever of the two actors' actions the critic values higher ([`choose_by_q`]), so the
 //! imitation policy is never thrown away while the RL actor is still worse than it.
 
-use crate::{Actor, Critic};
+use crate::{Actor, Critic, DepthEncoder};
 use anyhow::{Context, Result};
 use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
@@ -94,13 +94,13 @@ impl LoadedPolicy {
         let out = tch::no_grad(|| {
             let depth = Tensor::from_slice(&depth).reshape([n, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]).to(device).to_kind(Kind::Float) / 255.0;
             let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
-            let action = actor.forward(&depth, &state);
             match imitation {
-                None => action,
+                None => actor.forward(&depth, &state),
                 Some((imitation, critic)) => {
-                    let imitated = imitation.forward(&depth, &state);
-                    let features = critic.encoder().forward(&depth, &state);
-                    let (q_rl, q_il) = (critic.q_from_features(&features, &action), critic.q_from_features(&features, &imitated));
+                    // The three encoders see the same s: one pass (`forward_together`).
+                    let f = DepthEncoder::forward_together(&[actor.encoder(), imitation.encoder(), critic.encoder()], &depth, &state);
+                    let (action, imitated) = (actor.action_from_features(&f[0]), imitation.action_from_features(&f[1]));
+                    let (q_rl, q_il) = (critic.q_from_features(&f[2], &action), critic.q_from_features(&f[2], &imitated));
                     choose_by_q(&action, &q_rl, &imitated, &q_il)
                 }
             }

@@ -123,7 +123,8 @@ async fn a_unary_sample_waits_at_most_the_cap_and_shutdown_ends_the_wait() {
 
     // A call waiting (up to 25 s) when the server is told to stop ends then, and the server exits.
     let mut waiting = c.clone();
-    let call = tokio::spawn(async move { waiting.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 25_000, imitation: false, ..Default::default() }).await });
+    let call =
+        tokio::spawn(async move { waiting.sample(v1::SampleRequest { batch_size: 8, timeout_ms: 25_000, imitation: false, ..Default::default() }).await });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let stopped = Instant::now();
     let status = tokio::task::spawn_blocking(move || server.sigterm_status()).await.unwrap();

@@ -5,20 +5,22 @@
 # evaluations of 20 noiseless episodes every 2 500 steps), one after another, and at the end
 # every run's evaluation curve side by side with its area under the curve.
 #
-# Usage: bench/screen.sh <td3fd binary> <work dir> [--steps N] [--seeds "0 1"] [--port P] <name>=<k=v,k=v>...
+# Usage: bench/screen.sh <td3fd binary> <work dir> [--steps N] [--seeds "0 1"] [--port P] [--keep DIR] <name>=<k=v,k=v>...
 #   e.g. bench/screen.sh ./td3fd-screen runs/screen --steps 15000 paper= share=demo_share=0.5
 # Two screens can run side by side with different --port (the replay server's; the learner's is
-# the next one; default 50071). A run whose `policies/evaluations.jsonl` reaches the budget is kept (the script resumes).
+# the next one; default 50071). --keep DIR copies each run's record (run.json, config.toml,
+# policies/evaluations.jsonl, eval.md) to DIR/<name>-seed<k>/, small enough to commit. A run whose `policies/evaluations.jsonl` reaches the budget is kept (the script resumes).
 # Copy the binary out of target/ first, so that a rebuild does not change a run under way.
 set -euo pipefail
 bin=${1:?a td3fd binary}; work=${2:?a work directory}; shift 2
-steps=15000; seeds=(0); port=50071
+steps=15000; seeds=(0); port=50071; keep=
 variants=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --steps) steps=$2; shift 2 ;;
     --seeds) read -r -a seeds <<<"$2"; shift 2 ;;
     --port) port=$2; shift 2 ;;
+    --keep) keep=$2; shift 2 ;;
     *) variants+=("$1"); shift ;;
   esac
 done
@@ -43,6 +45,15 @@ for seed in "${seeds[@]}"; do
       >"$dir.out" 2>"$dir.err" || { echo "[screen] $name seed $seed failed; see $dir.err" >&2; exit 1; }
   done
 done
+if [ -n "$keep" ]; then
+  for seed in "${seeds[@]}"; do
+    for variant in "${variants[@]}"; do
+      name=${variant%%=*}; dir="$work/$name-seed$seed"; out="$keep/$name-seed$seed"
+      mkdir -p "$out"
+      cp "$dir/run.json" "$dir/config.toml" "$dir/policies/evaluations.jsonl" "$dir/eval.md" "$out/"
+    done
+  done
+fi
 python3 - "$work" "$steps" "${seeds[*]}" "${variants[@]}" <<'PY'
 import json, sys, pathlib
 work, steps, seeds, variants = pathlib.Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3].split(), sys.argv[4:]

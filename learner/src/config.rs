@@ -111,6 +111,10 @@ pub struct TrainConfig {
     /// critics value higher, and the actors and evaluations fly whichever critic 1 values
     /// higher. Not in the paper (false); `td3fd` only.
     pub ibrl: bool,
+    /// α of Cal-QL's calibrated conservative penalty on the demonstration rows of every critic
+    /// step: `α · Σ (max(Q(s, π(s)), G) − Q(s, a))`, G the demonstrator's return-to-go (sampled
+    /// with `demo_return_bound`'s return discount). Not in the paper (0: none).
+    pub cal_ql_alpha: f64,
     /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
     /// 1 lets the critic's targets follow every critic step while nothing interacts.
     pub imitation_policy_delay: u64,
@@ -170,6 +174,7 @@ impl Default for TrainConfig {
             critic_layer_norm: t.critic_layer_norm,
             demo_return_bound: t.demo_return_bound,
             ibrl: t.ibrl,
+            cal_ql_alpha: t.cal_ql_alpha,
             imitation_policy_delay: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
@@ -234,6 +239,7 @@ impl TrainConfig {
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "tau must be in (0, 1], got {}", self.tau);
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
         ensure!((0.0..=1.0).contains(&self.demo_share), "demo_share must be in [0, 1], got {}", self.demo_share);
+        ensure!(self.cal_ql_alpha.is_finite() && self.cal_ql_alpha >= 0.0, "cal_ql_alpha must be ≥ 0, got {}", self.cal_ql_alpha);
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
@@ -299,6 +305,7 @@ impl TrainConfig {
             critic_layer_norm: self.critic_layer_norm,
             demo_return_bound: self.demo_return_bound && self.algorithm.uses_demonstrations(),
             ibrl: self.ibrl && self.algorithm == Algorithm::Td3fd,
+            cal_ql_alpha: if self.algorithm.uses_demonstrations() { self.cal_ql_alpha } else { 0.0 },
         }
     }
 
@@ -342,7 +349,8 @@ impl TrainConfig {
 
     /// γ of the return bound the learner asks the replay server for (0: none).
     pub fn return_discount(&self) -> f64 {
-        if self.demo_return_bound && self.algorithm.uses_demonstrations() { self.gamma } else { 0.0 }
+        let wanted = self.demo_return_bound || self.cal_ql_alpha > 0.0;
+        if wanted && self.algorithm.uses_demonstrations() { self.gamma } else { 0.0 }
     }
 
     /// The demonstrations' share of every sampled batch (`td3` has none to draw).

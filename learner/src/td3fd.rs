@@ -53,6 +53,9 @@ pub struct Td3fdConfig {
     /// ([`mixed_td_target`]), and the broadcast policy flies whichever critic 1 values higher
     /// ([`policy::choose_by_q`]).
     pub ibrl: bool,
+    /// α of the calibrated conservative penalty on demonstration rows ([`calibrated_penalty`];
+    /// Cal-QL, Nakamoto et al. 2023); 0: none.
+    pub cal_ql_alpha: f64,
 }
 
 /// The denominator of L_BC = Σ (a − π(s))² over the cloned rows of a batch B.
@@ -82,6 +85,7 @@ impl Default for Td3fdConfig {
             critic_layer_norm: false,
             demo_return_bound: false,
             ibrl: false,
+            cal_ql_alpha: 0.0,
         }
     }
 }
@@ -133,6 +137,15 @@ pub fn td_target(reward: &Tensor, terminated: &Tensor, q1: &Tensor, q2: &Tensor,
 /// bootstrapping then values their actions at least as high as they paid.
 pub fn bounded_td_target(y: &Tensor, bound: &Tensor) -> Tensor {
     y.maximum(bound)
+}
+
+/// Cal-QL's regulariser on the rows selected by `mask` (`[B, 1]`, 0/1), summed over them:
+/// `Σ mask · (max(Q(s, π(s)), G) − Q(s, a))`. Minimised, it pulls down the value of the policy's
+/// own action where it is above the demonstrator's return G (CQL's conservatism, calibrated so
+/// that it never goes below a value the data showed), and pushes up the recorded action's.
+/// The bound carries no gradient; where Q(s, π(s)) < G the first term is constant.
+pub fn calibrated_penalty(q_policy: &Tensor, q_data: &Tensor, bound: &Tensor, mask: &Tensor) -> Tensor {
+    ((q_policy.maximum(bound) - q_data) * mask).sum(Kind::Float)
 }
 
 /// IBRL's TD target: `max(y_rl, y_il)`, the targets of eq. (2) for the target policy's smoothed
@@ -375,7 +388,14 @@ impl Networks {
             DepthEncoder::forward_together(&[self.critic1.encoder(), self.critic2.encoder()], &part.depth, &part.state).try_into().expect("two encoders");
         let q1 = self.critic1.q_from_features(&q1_features, &part.action);
         let q2 = self.critic2.q_from_features(&q2_features, &part.action);
-        let loss = ((&q1 - &y).square() + (&q2 - &y).square()).sum(Kind::Float) / rows;
+        let mut loss = ((&q1 - &y).square() + (&q2 - &y).square()).sum(Kind::Float) / rows;
+        if self.config.cal_ql_alpha > 0.0 {
+            // The online actor's action at s, as a constant: this step trains the critics only.
+            let pi = tch::no_grad(|| self.actor.forward(&part.depth, &part.state));
+            let penalty = calibrated_penalty(&self.critic1.q_from_features(&q1_features, &pi), &q1, &part.return_bound, &part.is_demo)
+                + calibrated_penalty(&self.critic2.q_from_features(&q2_features, &pi), &q2, &part.return_bound, &part.is_demo);
+            loss += penalty * (self.config.cal_ql_alpha / rows);
+        }
         let mean_q = tch::no_grad(|| q1.sum(Kind::Float).double_value(&[])) / rows;
         Contribution::of(&self.critic_params, &loss, mean_q)
     }
@@ -1104,6 +1124,42 @@ mod tests {
         let y = t(&[1.0, 5.0, -2.0], 3);
         let bound = t(&[3.0, 4.0, f32::NEG_INFINITY], 3);
         assert_eq!(values(&bounded_td_target(&y, &bound)), vec![3.0, 5.0, -2.0]);
+    }
+
+    /// The calibrated penalty: max(Q(s, π(s)), G) − Q(s, a) over the masked rows; its gradient
+    /// reaches Q(s, π(s)) only where that is above G, and Q(s, a) on every masked row.
+    #[test]
+    fn the_calibrated_penalty_stops_at_the_demonstrators_return() {
+        let q_policy = t(&[5.0, 1.0, 4.0, 9.0], 4).set_requires_grad(true);
+        let q_data = t(&[2.0, 2.0, 2.0, 2.0], 4).set_requires_grad(true);
+        let bound = t(&[3.0, 3.0, f32::NEG_INFINITY, 3.0], 4);
+        let mask = t(&[1.0, 1.0, 1.0, 0.0], 4);
+        let penalty = calibrated_penalty(&q_policy, &q_data, &bound, &mask);
+        // (5 − 2) + (3 − 2) + (4 − 2); the unmasked row counts nothing.
+        assert_relative_eq!(penalty.double_value(&[]), 6.0);
+        penalty.backward();
+        assert_eq!(values(&q_policy.grad()), vec![1.0, 0.0, 1.0, 0.0]);
+        assert_eq!(values(&q_data.grad()), vec![-1.0, -1.0, -1.0, 0.0]);
+    }
+
+    /// With α > 0 critic steps on demonstration rows lower Q(s, π(s)) relative to Q(s, a).
+    #[test]
+    fn the_calibrated_penalty_makes_the_critic_prefer_the_recorded_action() {
+        let gap = |alpha: f64| {
+            tch::manual_seed(8);
+            let mut agent = Agent::new(Td3fdConfig { cal_ql_alpha: alpha, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+            let b = batch(16);
+            for _ in 0..100 {
+                agent.critic_step(&b);
+            }
+            let n = &agent.networks;
+            tch::no_grad(|| {
+                let pi = n.actor.forward(&b.depth, &b.state);
+                (n.critic1.forward(&b.depth, &b.state, &b.action) - n.critic1.forward(&b.depth, &b.state, &pi)).mean(Kind::Float).double_value(&[])
+            })
+        };
+        let (without, with) = (gap(0.0), gap(5.0));
+        assert!(with > without + 0.5, "Q(s, a) − Q(s, π(s)): {without} without the penalty, {with} with it");
     }
 
     /// IBRL's target takes, per row, the larger of the two proposals' targets.

@@ -579,7 +579,7 @@ impl RunRecord {
             s.outcome = "killed".into();
         }
         record.sessions.push(RunSession {
-            command: std::env::args().collect(),
+            command: crate::invocation(),
             commit: env!("TD3FD_COMMIT").into(),
             host: std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_default(),
             cores: std::thread::available_parallelism().map_or(1, usize::from),

@@ -253,6 +253,12 @@ pub(crate) fn record_demonstrations(world: &Arc<World>, episodes: u64, first_see
 /// demonstrations' 0… and the evaluations during training, 20 000…).
 pub(crate) const EVAL_FIRST_SEED: u64 = 10_000;
 
+/// This invocation as run records keep it: the program as `td3fd` (not the path it was started
+/// from, which names a directory of one machine), then its arguments.
+pub(crate) fn invocation() -> Vec<String> {
+    std::iter::once("td3fd".to_string()).chain(std::env::args().skip(1)).collect()
+}
+
 /// Flies `policy` for `episodes` noiseless episodes from `first_seed` on, with a progress bar.
 pub(crate) fn evaluate_policy(world: &Arc<World>, policy: &mut dyn Policy, episodes: usize, first_seed: u64) -> EvalReport {
     let mut env = Env::new(world.clone(), EnvConfig::default());

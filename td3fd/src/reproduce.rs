@@ -176,7 +176,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     std::fs::create_dir_all(&variant_dir).with_context(|| format!("creating {}", variant_dir.display()))?;
     let experiment = Experiment {
         variant: args.variant.clone(),
-        command: std::env::args().collect(),
+        command: crate::invocation(),
         commit: env!("TD3FD_COMMIT").into(),
         overrides: args.overrides.clone(),
         algorithms: args.algorithms.clone(),

@@ -234,6 +234,10 @@ pub struct ReplayBuffer {
     demo_ordinals: VecDeque<u64>,
     /// Transitions ever pushed into `ring`.
     ring_pushed: u64,
+    /// [`ReplayBuffer::demo_returns`] for the last γ asked, until the demonstrations held
+    /// change: the returns are a scan of every demonstration, and every batch that carries a
+    /// return bound needs them.
+    demo_returns_cache: Mutex<Option<(u64, Arc<Vec<f32>>)>>,
     inserts_total: u64,
     duplicates_total: u64,
 }
@@ -252,6 +256,7 @@ impl ReplayBuffer {
             frames: Arc::default(),
             demo_ordinals: VecDeque::new(),
             ring_pushed: 0,
+            demo_returns_cache: Mutex::new(None),
             inserts_total: 0,
             duplicates_total: 0,
         }
@@ -421,6 +426,7 @@ impl ReplayBuffer {
         if self.pin_demos && s.is_demo {
             if self.pinned.len() < self.capacity {
                 self.pinned.push(s);
+                self.forget_demo_returns();
             }
             return;
         }
@@ -429,6 +435,7 @@ impl ReplayBuffer {
                 Some(evicted) => {
                     if evicted.is_demo {
                         self.demo_ordinals.pop_front();
+                        self.forget_demo_returns();
                     }
                 }
                 None => break,
@@ -437,9 +444,29 @@ impl ReplayBuffer {
         if self.len() < self.capacity {
             if s.is_demo {
                 self.demo_ordinals.push_back(self.ring_pushed);
+                self.forget_demo_returns();
             }
             self.ring.push_back(s);
             self.ring_pushed += 1;
+        }
+    }
+
+    /// The demonstrations held changed: their returns are computed again when next asked.
+    fn forget_demo_returns(&mut self) {
+        *self.demo_returns_cache.get_mut().unwrap_or_else(std::sync::PoisonError::into_inner) = None;
+    }
+
+    /// [`ReplayBuffer::demo_returns`], computed once per γ while the demonstrations held stay
+    /// the same.
+    fn cached_demo_returns(&self, gamma: f64) -> Arc<Vec<f32>> {
+        let mut cache = self.demo_returns_cache.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        match &*cache {
+            Some((bits, returns)) if *bits == gamma.to_bits() => returns.clone(),
+            _ => {
+                let returns = Arc::new(self.demo_returns(gamma));
+                *cache = Some((gamma.to_bits(), returns.clone()));
+                returns
+            }
         }
     }
 
@@ -512,7 +539,7 @@ impl ReplayBuffer {
         let n = self.len();
         assert!(n > 0, "sample from an empty buffer");
         let demos = self.demos_held();
-        let returns = (return_discount > 0.0).then(|| self.demo_returns(return_discount));
+        let returns = (return_discount > 0.0).then(|| self.cached_demo_returns(return_discount));
         let mut batch = SampleBatch::with_capacity(batch_size);
         // Each row with the index of its demonstration among those held, if it is one.
         let mut push = |s: &Stored, demo: Option<usize>| {
@@ -913,6 +940,15 @@ pub(crate) mod tests {
             }
             assert!(b.sample_with_demo_share(10, 0.5, 0.0, &mut rng).return_bound.is_empty(), "no bound asked, none sent");
         }
+        // Batches after more demonstrations arrive carry the new returns, not the earlier ones.
+        let mut b = ReplayBuffer::new(100, false);
+        b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 2, true));
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        assert!(b.sample_with_demo_share(20, 1.0, gamma, &mut rng).return_bound.iter().all(|g| *g <= 1.0), "G of a 2-step episode is at most 1");
+        b.insert_batch(&WriterKey::demonstrations(), 2, &episode(1, 4, true));
+        assert_eq!(b.demo_returns(gamma).len(), 6);
+        let bounds = b.sample_with_demo_share(200, 1.0, gamma, &mut rng).return_bound;
+        assert!(bounds.iter().any(|g| (*g - expected(0)).abs() <= 1e-5 * expected(0)), "the second episode's first step: {bounds:?}");
         // The ring evicts the first steps of the episode: the rest keep their returns.
         let mut b = ReplayBuffer::new(3, false);
         b.insert_batch(&WriterKey::demonstrations(), 1, &episode(1, 4, true));

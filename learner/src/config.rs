@@ -115,6 +115,11 @@ pub struct TrainConfig {
     /// step: `α · Σ (max(Q(s, π(s)), G) − Q(s, a))`, G the demonstrator's return-to-go (sampled
     /// with `demo_return_bound`'s return discount). Not in the paper (0: none).
     pub cal_ql_alpha: f64,
+    /// α of TD3+BC's normalised actor loss (Fujimoto & Gu 2021): the actor's Q term is scaled to
+    /// `α / mean |Q|` of the batch, so that λ·w (with `bc_lambda_min`, the weight L_BC keeps)
+    /// weighs imitation against Q on a fixed scale whatever the rewards. Not in the paper (0:
+    /// the raw Q of eq. (6)–(7)).
+    pub td3bc_alpha: f64,
     /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
     /// 1 lets the critic's targets follow every critic step while nothing interacts.
     pub imitation_policy_delay: u64,
@@ -175,6 +180,7 @@ impl Default for TrainConfig {
             demo_return_bound: t.demo_return_bound,
             ibrl: t.ibrl,
             cal_ql_alpha: t.cal_ql_alpha,
+            td3bc_alpha: t.td3bc_alpha,
             imitation_policy_delay: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
@@ -240,6 +246,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.bc_lambda_min), "bc_lambda_min must be in [0, 1], got {}", self.bc_lambda_min);
         ensure!((0.0..=1.0).contains(&self.demo_share), "demo_share must be in [0, 1], got {}", self.demo_share);
         ensure!(self.cal_ql_alpha.is_finite() && self.cal_ql_alpha >= 0.0, "cal_ql_alpha must be ≥ 0, got {}", self.cal_ql_alpha);
+        ensure!(self.td3bc_alpha.is_finite() && self.td3bc_alpha >= 0.0, "td3bc_alpha must be ≥ 0, got {}", self.td3bc_alpha);
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
@@ -306,6 +313,7 @@ impl TrainConfig {
             demo_return_bound: self.demo_return_bound && self.algorithm.uses_demonstrations(),
             ibrl: self.ibrl && self.algorithm == Algorithm::Td3fd,
             cal_ql_alpha: if self.algorithm.uses_demonstrations() { self.cal_ql_alpha } else { 0.0 },
+            td3bc_alpha: if self.algorithm.uses_demonstrations() { self.td3bc_alpha } else { 0.0 },
         }
     }
 

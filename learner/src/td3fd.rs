@@ -56,6 +56,11 @@ pub struct Td3fdConfig {
     /// α of the calibrated conservative penalty on demonstration rows ([`calibrated_penalty`];
     /// Cal-QL, Nakamoto et al. 2023); 0: none.
     pub cal_ql_alpha: f64,
+    /// α of TD3+BC's normalisation of the actor's Q term (Fujimoto & Gu 2021): the term is
+    /// `α / mean |Q₁(s, π(s))|` times mean Q₁(s, π(s)), the mean taken over the batch without
+    /// a gradient ([`normalised_q_scale`]), so that λ·w weighs L_BC against Q on a fixed scale
+    /// whatever the rewards; 0: the raw Q of eq. (6)–(7).
+    pub td3bc_alpha: f64,
 }
 
 /// The denominator of L_BC = Σ (a − π(s))² over the cloned rows of a batch B.
@@ -86,6 +91,7 @@ impl Default for Td3fdConfig {
             demo_return_bound: false,
             ibrl: false,
             cal_ql_alpha: 0.0,
+            td3bc_alpha: 0.0,
         }
     }
 }
@@ -96,6 +102,16 @@ pub fn bc_lambda(t: u64, decay_steps: u64) -> f64 {
         return 0.0;
     }
     (1.0 - t as f64 / decay_steps as f64).max(0.0)
+}
+
+/// The factor of the actor's mean Q term under TD3+BC's normalisation: `alpha / mean |Q|`,
+/// with `abs_q_sum` = Σ |Q₁(s, π(s))| over the batch's `rows` (the mean floored at 1e-6 so that
+/// a critic at zero does not blow the step up); 1 when `alpha` is 0 (no normalisation).
+pub fn normalised_q_scale(alpha: f64, abs_q_sum: f64, rows: f64) -> f64 {
+    if alpha == 0.0 {
+        return 1.0;
+    }
+    alpha / (abs_q_sum / rows.max(1.0)).max(1e-6)
 }
 
 /// Eq. (1): smoothed target action from the target policy's action and a noise sample.
@@ -437,6 +453,11 @@ impl Networks {
         let pi = self.actor.forward(&part.depth, &part.state);
         // The critic's encoder does not see the action: its features of s need no graph.
         let critic_features = tch::no_grad(|| self.critic1.encoder().forward(&part.depth, &part.state));
+        let abs_q_sum = if self.config.td3bc_alpha > 0.0 {
+            tch::no_grad(|| self.critic1.q_from_features(&critic_features, &pi.detach()).abs().sum(Kind::Float).double_value(&[]))
+        } else {
+            0.0
+        };
         let mask = if filtered {
             tch::no_grad(|| {
                 let recorded = self.critic1.q_from_features(&critic_features, &part.action);
@@ -445,19 +466,21 @@ impl Networks {
         } else {
             base_mask.shallow_clone()
         };
-        ActorPass { pi, critic_features, mask }
+        ActorPass { pi, critic_features, mask, abs_q_sum }
     }
 
     /// Eq. (6)/(7) on a part of a batch of `rows`, after its [`Networks::actor_pass`]: its
-    /// share of `−mean Q₁(s, π(s)) + λw·L_BC`, with L_BC over the masked rows of the whole batch
-    /// (`bc_rows` of them, at least 1), and of L_BC.
-    fn actor_contribution(&mut self, part: &Batch, pass: &ActorPass, lambda_w: f64, rows: f64, bc_rows: f64) -> Contribution {
+    /// share of `−q_scale·mean Q₁(s, π(s)) + λw·L_BC`, with L_BC over the masked rows of the
+    /// whole batch (`bc_rows` of them, at least 1), and of L_BC; `q_scale` is 1 but under
+    /// TD3+BC's normalisation ([`normalised_q_scale`]).
+    fn actor_contribution(&mut self, part: &Batch, pass: &ActorPass, step: ActorWeights) -> Contribution {
+        let ActorWeights { lambda_w, rows, bc_rows, q_scale } = step;
         // The actor step must not move the critics: with their parameters untracked, the
         // gradient flows through critic 1's MLP to the action only.
         self.critic_vs.freeze();
         let q = self.critic1.q_from_features(&pass.critic_features, &pass.pi).sum(Kind::Float) / rows;
         let bc = bc_loss_sum(&pass.pi, &part.action, &pass.mask) / bc_rows;
-        let loss = -q + &bc * lambda_w;
+        let loss = -q * q_scale + &bc * lambda_w;
         let contribution = Contribution::of(&self.actor_params, &loss, bc.double_value(&[]));
         self.critic_vs.unfreeze();
         contribution
@@ -469,13 +492,42 @@ struct ActorPass {
     pi: Tensor,
     critic_features: Tensor,
     mask: Tensor,
+    /// Σ |Q₁(s, π(s))| over the part's rows when TD3+BC's normalisation is on, else 0.
+    abs_q_sum: f64,
 }
 
 impl ActorPass {
-    /// Rows of the part whose action is cloned.
-    fn masked_rows(&self) -> f64 {
-        self.mask.sum(Kind::Float).double_value(&[])
+    /// What the whole batch's actor step needs from this part: its cloned rows and Σ |Q|.
+    fn totals(&self) -> PassTotals {
+        PassTotals { masked_rows: self.mask.sum(Kind::Float).double_value(&[]), abs_q_sum: self.abs_q_sum }
     }
+}
+
+/// The sums over a part of a batch that weigh every part's actor loss alike.
+#[derive(Debug, Clone, Copy, Default)]
+struct PassTotals {
+    masked_rows: f64,
+    abs_q_sum: f64,
+}
+
+impl std::ops::Add for PassTotals {
+    type Output = PassTotals;
+    fn add(self, other: PassTotals) -> PassTotals {
+        PassTotals { masked_rows: self.masked_rows + other.masked_rows, abs_q_sum: self.abs_q_sum + other.abs_q_sum }
+    }
+}
+
+/// The weights of one actor step's terms, the same for every part of its batch.
+#[derive(Debug, Clone, Copy)]
+struct ActorWeights {
+    /// λ·w.
+    lambda_w: f64,
+    /// The batch's rows (the Q term's mean).
+    rows: f64,
+    /// L_BC's denominator ([`BcMean`]).
+    bc_rows: f64,
+    /// The Q term's factor ([`normalised_q_scale`]).
+    q_scale: f64,
 }
 
 /// Work for a helper thread: one part of a batch.
@@ -493,18 +545,14 @@ enum Job {
         filtered: bool,
     },
     /// The second half, on the pass kept.
-    Actor {
-        lambda_w: f64,
-        rows: f64,
-        bc_rows: f64,
-    },
+    Actor(ActorWeights),
 }
 
 /// A helper's answer to a job.
 enum Answer {
     Contribution(Contribution),
-    /// After an actor pass: the part's masked rows.
-    MaskedRows(f64),
+    /// After an actor pass: the part's sums.
+    Pass(PassTotals),
 }
 
 /// A thread that computes one part of every update's gradients on a replica of the networks
@@ -529,13 +577,13 @@ impl Helper {
                     Job::Critic { part, noise, rows, mixed } => Answer::Contribution(replica.critic_contribution(&part, &noise, rows, mixed)),
                     Job::ActorPass { part, base_mask, filtered } => {
                         let pass = replica.actor_pass(&part, &base_mask, filtered);
-                        let rows = pass.masked_rows();
+                        let totals = pass.totals();
                         kept = Some((part, pass));
-                        Answer::MaskedRows(rows)
+                        Answer::Pass(totals)
                     }
-                    Job::Actor { lambda_w, rows, bc_rows } => {
+                    Job::Actor(weights) => {
                         let (part, pass) = kept.take().expect("an actor pass before its step");
-                        Answer::Contribution(replica.actor_contribution(&part, &pass, lambda_w, rows, bc_rows))
+                        Answer::Contribution(replica.actor_contribution(&part, &pass, weights))
                     }
                 };
                 if outbox.send(answer).is_err() {
@@ -557,14 +605,14 @@ impl Helper {
     fn contribution(&self) -> Contribution {
         match self.answer() {
             Answer::Contribution(c) => c,
-            Answer::MaskedRows(_) => unreachable!("a contribution answers a critic or actor job"),
+            Answer::Pass(_) => unreachable!("a contribution answers a critic or actor job"),
         }
     }
 
-    fn masked_rows(&self) -> f64 {
+    fn pass_totals(&self) -> PassTotals {
         match self.answer() {
-            Answer::MaskedRows(rows) => rows,
-            Answer::Contribution(_) => unreachable!("masked rows answer an actor pass"),
+            Answer::Pass(totals) => totals,
+            Answer::Contribution(_) => unreachable!("sums answer an actor pass"),
         }
     }
 }
@@ -794,15 +842,16 @@ impl Agent {
             helper.send(Job::ActorPass { part, base_mask: base_mask.expect("cut alike"), filtered });
         }
         let own_pass = self.networks.actor_pass(&own, &own_mask.expect("cut alike"), filtered);
-        let masked: f64 = own_pass.masked_rows() + self.helpers[..helpers].iter().map(Helper::masked_rows).sum::<f64>();
+        let totals = self.helpers[..helpers].iter().map(Helper::pass_totals).fold(own_pass.totals(), |a, b| a + b);
         let bc_rows = match c.bc_mean_over {
-            BcMean::DemoRows => masked.max(1.0),
+            BcMean::DemoRows => totals.masked_rows.max(1.0),
             BcMean::Batch => rows,
         };
+        let weights = ActorWeights { lambda_w, rows, bc_rows, q_scale: normalised_q_scale(c.td3bc_alpha, totals.abs_q_sum, rows) };
         for helper in &self.helpers[..helpers] {
-            helper.send(Job::Actor { lambda_w, rows, bc_rows });
+            helper.send(Job::Actor(weights));
         }
-        let mut contributions = vec![self.networks.actor_contribution(&own, &own_pass, lambda_w, rows, bc_rows)];
+        let mut contributions = vec![self.networks.actor_contribution(&own, &own_pass, weights)];
         contributions.extend(self.helpers[..helpers].iter().map(Helper::contribution));
         let total = Contribution::total(contributions);
         let stepped = total.gradient.as_ref().is_some_and(|g| self.actor_opt.step_if_finite(g));
@@ -1272,6 +1321,34 @@ mod tests {
             };
             assert_relative_eq!(bc(BcMean::DemoRows), expected_sum / 2.0, max_relative = 1e-5);
             assert_relative_eq!(bc(BcMean::Batch), expected_sum / 8.0, max_relative = 1e-5);
+        }
+    }
+
+    /// TD3+BC's normalisation: the actor's Q term is α · mean Q / mean |Q| over the whole
+    /// batch, on one thread or two (each part's |Q| is summed before any part's loss); off, it
+    /// is the raw mean Q. λ = 0, so the loss is the Q term alone.
+    #[test]
+    fn td3bc_alpha_scales_the_q_term_by_the_batch_mean_of_its_magnitude() {
+        assert_eq!(normalised_q_scale(0.0, 123.0, 4.0), 1.0, "off: the raw Q");
+        assert_relative_eq!(normalised_q_scale(2.5, 20.0, 4.0), 0.5);
+        assert!(normalised_q_scale(2.5, 0.0, 4.0).is_finite(), "a critic at zero");
+        let b = batch(8);
+        let q = tch::no_grad(|| {
+            tch::manual_seed(6);
+            let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+            let n = &agent.networks;
+            n.critic1.forward(&b.depth, &b.state, &n.actor.forward(&b.depth, &b.state))
+        });
+        let (mean, mean_abs) = (q.mean(Kind::Float).double_value(&[]), q.abs().mean(Kind::Float).double_value(&[]));
+        for threads in [1, 2] {
+            let loss = |alpha| {
+                tch::manual_seed(6);
+                let mut agent = Agent::new(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+                agent.set_threads(threads).unwrap();
+                agent.actor_step(&b, 0.0).0
+            };
+            assert_relative_eq!(loss(0.0), -mean, max_relative = 1e-4);
+            assert_relative_eq!(loss(2.5), -2.5 * mean / mean_abs, max_relative = 1e-4);
         }
     }
 

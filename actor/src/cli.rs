@@ -4,6 +4,7 @@ use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use anyhow::Result;
+use sim::suite::{LayoutPool, Layouts};
 use sim::{World, WorldKind};
 
 /// How an actor sends its transitions to the replay server.
@@ -37,9 +38,17 @@ pub struct Args {
     /// Built-in world to fly in.
     #[arg(long, env = "TD3FD_WORLD", default_value = "world1")]
     pub world: WorldKind,
-    /// Seed the world is generated from (the learner's world must match the actors').
-    #[arg(long, default_value_t = 0)]
+    /// Seed the world is generated from, when every episode flies one layout (no --world-seeds).
+    #[arg(long, default_value_t = 0, conflicts_with = "world_seeds")]
     pub world_seed: u64,
+    /// Train on a pool of layouts: each episode flies the layout of one of these seeds (a list
+    /// such as "1..1001" or "3,5,8..12"), drawn from the episode's seed. Seeds reserved for
+    /// evaluation (1000000..2000000) are refused.
+    #[arg(long, env = "TD3FD_WORLD_SEEDS")]
+    pub world_seeds: Option<String>,
+    /// With --world-seeds: the world kinds of the pool, comma-separated (default: --world).
+    #[arg(long, env = "TD3FD_WORLD_KINDS", requires = "world_seeds")]
+    pub world_kinds: Option<String>,
     /// Environments stepped together (one batched forward pass per step).
     #[arg(long, env = "TD3FD_ENVS", default_value_t = 4)]
     pub envs: usize,
@@ -69,6 +78,17 @@ pub struct Args {
     pub config: Option<std::path::PathBuf>,
 }
 
+/// The layouts the actor's episodes fly: `--world` at `--world-seed`, or the pool of
+/// `--world-kinds` × `--world-seeds` (checked: no reserved seed).
+pub fn layouts(world: WorldKind, world_seed: u64, world_seeds: Option<&str>, world_kinds: Option<&str>, run_seed: u64) -> Result<Layouts> {
+    let Some(seeds) = world_seeds else {
+        return Ok(Layouts::Fixed(Arc::new(World::generate(world, world_seed))));
+    };
+    let pool = LayoutPool::from_lists(world_kinds, world, seeds).map_err(anyhow::Error::msg)?;
+    tracing::info!(layouts = pool.len(), kinds = ?pool.kinds().iter().map(|k| k.name()).collect::<Vec<_>>(), "training on a pool of layouts");
+    Ok(Layouts::pool(pool, run_seed))
+}
+
 /// The section of the cluster file this service reads.
 pub const CONFIG_SECTION: &str = "actor";
 
@@ -84,6 +104,7 @@ pub fn main(args: Args) -> Result<()> {
         actor_id.hash(&mut h);
         h.finish()
     });
+    let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), seed)?;
     let transport = match args.transport {
         TransportKind::Iceoryx2 => crate::Transport::Iceoryx2(args.iceoryx2_service),
         TransportKind::Grpc => crate::Transport::Grpc(args.replay),
@@ -102,7 +123,6 @@ pub fn main(args: Args) -> Result<()> {
         env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..sim::EnvConfig::default() },
         acked_log: args.acked_log,
     };
-    let world = Arc::new(World::generate(args.world, args.world_seed));
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's
     // main future; the policy and report tasks run on the worker threads.
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
@@ -112,7 +132,7 @@ pub fn main(args: Args) -> Result<()> {
             service_runtime::shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
-        crate::run::run(world, options, stop).await
+        crate::run::run(layouts, options, stop).await
     })?;
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())

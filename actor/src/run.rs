@@ -17,7 +17,8 @@ use proto::v1;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use replay_client::{PendingSteps, Writer};
-use sim::{Env, EnvConfig, World};
+use sim::suite::Layouts;
+use sim::{Env, EnvConfig};
 use tch::Device;
 use tokio::sync::watch;
 use tracing::{info, warn};
@@ -100,7 +101,7 @@ struct Slot {
 }
 
 /// Runs the actor until `stop` turns true (or `max_env_steps`).
-pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
+pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::Receiver<bool>) -> Result<ActorSummary> {
     let mut writer = match &options.transport {
         Transport::Grpc(url) => Writer::Grpc(replay_client::ReplayWriter::new(url, options.credentials.clone(), &options.actor_id)?),
         Transport::Iceoryx2(name) => Writer::Iceoryx2(replay_client::ShmWriter::new(name, &options.actor_id)?),
@@ -116,8 +117,8 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
     let mut rng = ChaCha8Rng::seed_from_u64(mix(options.seed));
     let mut slots: Vec<Slot> = (0..options.envs.max(1))
         .map(|k| {
-            let mut env = Env::new(world.clone(), options.env);
             let seed = episode_seed(options.seed, k, 0);
+            let mut env = Env::new(layouts.world_for(seed), options.env);
             let mut pending = PendingSteps::default();
             writer.begin(&mut pending, env.reset(seed));
             Slot { env, pending, episode: 0, seed, reward: 0.0 }
@@ -167,6 +168,7 @@ pub async fn run(world: Arc<World>, options: ActorOptions, mut stop: watch::Rece
                 summary.episodes += 1;
                 slot.episode += 1;
                 slot.seed = episode_seed(options.seed, index, slot.episode);
+                slot.env.set_world(layouts.world_for(slot.seed));
                 writer.begin(&mut slot.pending, slot.env.reset(slot.seed));
                 slot.reward = 0.0;
             }

@@ -80,7 +80,7 @@ impl NativeEnv {
 
 #[pymethods]
 impl NativeEnv {
-    /// A built-in world (`world1`, `world2`, `rocks`, `neighborhood`) generated from
+    /// A built-in world (`world1`, `world2`, `rocks`, `neighborhood`, `forest`, `walls`, `poles`) generated from
     /// `world_seed`, or the scene file `scene`; `max_steps` overrides the step limit.
     #[new]
     #[pyo3(signature = (world = "world1", world_seed = 0, scene = None, max_steps = None))]

@@ -5,7 +5,8 @@
     observation, info = env.reset(seed=0)
 
 Environments (one per built-in world, and one from a scene file):
-``td3fd/World1-v0``, ``td3fd/World2-v0``, ``td3fd/Rocks-v0``, ``td3fd/Neighborhood-v0``,
+``td3fd/World1-v0``, ``td3fd/World2-v0``, ``td3fd/Rocks-v0``, ``td3fd/Neighborhood-v0`` (the
+paper's), ``td3fd/Forest-v0``, ``td3fd/Walls-v0``, ``td3fd/Poles-v0`` (obstacles above the ceiling),
 ``td3fd/Scene-v0`` (``gymnasium.make("td3fd/Scene-v0", scene="my.toml")``). Each has a native
 vectorised form: ``gymnasium.make_vec("td3fd/World1-v0", num_envs=16)`` steps all of them in
 Rust with the GIL released. ``td3fd.ExpertPolicy(env)`` is the classical planner that records
@@ -20,7 +21,15 @@ from .envs import ExpertPolicy, Td3fdEnv, Td3fdVectorEnv
 __all__ = ["ACTION_DIM", "DEPTH_HEIGHT", "DEPTH_WIDTH", "STATE_DIM", "ExpertPolicy", "Td3fdEnv", "Td3fdVectorEnv", "load_demos", "WORLDS"]
 
 #: Gymnasium id → built-in world.
-WORLDS = {"td3fd/World1-v0": "world1", "td3fd/World2-v0": "world2", "td3fd/Rocks-v0": "rocks", "td3fd/Neighborhood-v0": "neighborhood"}
+WORLDS = {
+    "td3fd/World1-v0": "world1",
+    "td3fd/World2-v0": "world2",
+    "td3fd/Rocks-v0": "rocks",
+    "td3fd/Neighborhood-v0": "neighborhood",
+    "td3fd/Forest-v0": "forest",
+    "td3fd/Walls-v0": "walls",
+    "td3fd/Poles-v0": "poles",
+}
 
 for _id, _world in WORLDS.items():
     if _id not in gymnasium.registry:

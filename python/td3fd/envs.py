@@ -32,8 +32,8 @@ def _seed_from(rng: np.random.Generator) -> int:
 class Td3fdEnv(gymnasium.Env):
     """One UAV with a depth camera flying to a goal through a world's obstacles.
 
-    ``world``: a built-in world (``world1``, ``world2``, ``rocks``, ``neighborhood``, generated
-    from ``world_seed``) or ``scene``: a scene file (TOML or JSON, ``td3fd export-scene``).
+    ``world``: a built-in world (``world1``, ``world2``, ``rocks``, ``neighborhood``, ``forest``,
+    ``walls``, ``poles``, generated from ``world_seed``) or ``scene``: a scene file (TOML or JSON, ``td3fd export-scene``).
     ``terminated`` is a success or a crash, ``truncated`` the step limit (``max_steps``).
     ``render()`` returns the depth image (``render_mode="depth_array"``, u8[80, 100]) or the
     same as grey RGB (``"rgb_array"``).

@@ -26,8 +26,9 @@ use std::path::Path;
 
 use safetensors::tensor::{Dtype, TensorView};
 
-use crate::env::Env;
+use crate::env::{Env, EnvConfig};
 use crate::policy::{EpisodeRecord, Policy, run_episode};
+use crate::suite::Layouts;
 use crate::transition::{ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, Observation, STATE_DIM, Transition};
 
 /// Value of the `format` metadata key.
@@ -70,11 +71,61 @@ pub enum DemoError {
 impl Demonstrations {
     /// Flies `policy` (normally the [`crate::Expert`]) for one episode per seed and keeps every
     /// transition; `on_episode` is called after each episode (progress display).
-    pub fn record(env: &mut Env, policy: &mut dyn Policy, seeds: &[u64], mut on_episode: impl FnMut(&EpisodeRecord)) -> Demonstrations {
+    pub fn record(env: &mut Env, policy: &mut dyn Policy, seeds: &[u64], on_episode: impl FnMut(&EpisodeRecord)) -> Demonstrations {
+        let world = env.world().name().to_string();
+        Demonstrations::record_with(env, policy, seeds, |_, _| {}, on_episode, world)
+    }
+
+    /// [`Demonstrations::record`] across a pool of layouts: each episode flies the layout
+    /// `layouts` gives its seed (what the actors of a run on the same pool would fly), and the
+    /// metadata's `layouts` key lists them (`kind:seed`, one per episode).
+    pub fn record_layouts(
+        layouts: &mut Layouts,
+        config: EnvConfig,
+        policy: &mut dyn Policy,
+        seeds: &[u64],
+        on_episode: impl FnMut(&EpisodeRecord),
+    ) -> Demonstrations {
+        let mut env = Env::new(layouts.world_for(seeds.first().copied().unwrap_or(0)), config);
+        let mut flown = Vec::with_capacity(seeds.len());
+        let demos = Demonstrations::record_with(
+            &mut env,
+            policy,
+            seeds,
+            |env, seed| {
+                let world = layouts.world_for(seed);
+                flown.push(world.name().to_string());
+                env.set_world(world);
+            },
+            on_episode,
+            String::new(),
+        );
+        let mut kinds: Vec<&str> = flown.iter().map(String::as_str).collect();
+        kinds.sort_unstable();
+        kinds.dedup();
+        let mut demos = demos;
+        // `world` names every kind flown, e.g. `forest+world1`.
+        demos.metadata.insert("world".into(), kinds.join("+"));
+        if let Layouts::Pool { pool, run_seed, .. } = layouts {
+            let list: Vec<String> = seeds.iter().map(|&s| pool.layout_for_episode(*run_seed, s)).map(|(k, seed)| format!("{}:{seed}", k.name())).collect();
+            demos.metadata.insert("layouts".into(), list.join(","));
+        }
+        demos
+    }
+
+    fn record_with(
+        env: &mut Env,
+        policy: &mut dyn Policy,
+        seeds: &[u64],
+        mut before: impl FnMut(&mut Env, u64),
+        mut on_episode: impl FnMut(&EpisodeRecord),
+        world: String,
+    ) -> Demonstrations {
         let mut transitions = Vec::new();
         let mut episode = Vec::new();
         let mut successes = 0;
         for (k, &seed) in seeds.iter().enumerate() {
+            before(env, seed);
             let record = run_episode(env, policy, seed, |s, a, result| {
                 transitions.push(Transition {
                     observation: s.clone(),
@@ -92,7 +143,7 @@ impl Demonstrations {
         }
         let seed_list = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(",");
         let metadata = HashMap::from([
-            ("world".to_string(), env.world().name().to_string()),
+            ("world".to_string(), world),
             ("episodes".to_string(), seeds.len().to_string()),
             ("seeds".to_string(), seed_list),
             ("policy".to_string(), policy.name().to_string()),

@@ -183,6 +183,13 @@ impl Env {
         &self.world
     }
 
+    /// Moves the environment to another world (a layout drawn from a pool); takes effect at the
+    /// next [`Env::reset`], which must come before the next step.
+    pub fn set_world(&mut self, world: Arc<World>) {
+        self.world = world;
+        self.done = true;
+    }
+
     /// The parameters.
     pub fn config(&self) -> &EnvConfig {
         &self.config

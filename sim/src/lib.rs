@@ -8,7 +8,8 @@
 //!   their validation ([`InvalidField`] names the offending field).
 //! - [`math`]: the scalar type and vector aliases (nalgebra).
 //! - [`shapes`]: obstacle shapes, analytic ray casts, parry3d colliders.
-//! - [`world`]: the four built-in worlds and scene files.
+//! - [`world`]: the built-in worlds (the paper's four and three above the ceiling) and scene files.
+//! - [`suite`]: layout seeds, training pools and the held-out evaluation suite.
 //! - [`camera`]: the level depth camera and its fast renderer.
 //! - [`env`]: the Gymnasium-like environment (dynamics, collisions, reward, episode end).
 //! - [`policy`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
@@ -23,6 +24,7 @@ pub mod files;
 pub mod math;
 pub mod policy;
 pub mod shapes;
+pub mod suite;
 pub mod transition;
 pub mod world;
 

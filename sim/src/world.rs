@@ -1,6 +1,7 @@
 //! Worlds: obstacles plus where goals lie. Generated from a seed, or loaded from a scene file.
 //!
-//! The four built-in worlds follow the paper's evaluation environments:
+//! The first four built-in worlds follow the paper's evaluation environments; the other three
+//! stand above the 15 m ceiling, so that climbing over everything solves none of them:
 //!
 //! | world | obstacles | goals |
 //! |---|---|---|
@@ -8,6 +9,12 @@
 //! | `world2` | `world1` plus a tall building (taller than the 15 m ceiling) | circle, r = 40 m |
 //! | `rocks` | irregular convex rocks | circle, r = 60 m |
 //! | `neighborhood` | houses with roofs, trees, garden fences | 10 fixed goals |
+//! | `forest` | a dense stand of tall trunks (18–30 m), some with low branches | circle, r = 40 m |
+//! | `walls` | three rings of long, thin, tall walls (17–25 m) with gaps that do not line up | circle, r = 40 m |
+//! | `poles` | thin masts (6–18 cm radius, a pixel or two of the depth image at 10 m), most above the ceiling | circle, r = 40 m |
+//!
+//! A world's layout is a function of its kind and a layout seed; the same kind makes as many
+//! layouts as there are seeds, which is what training on a pool of layouts draws from.
 //!
 //! Every world keeps a clear disc around the take-off point. A scene file is the same data as
 //! TOML or JSON (see [`SceneFile`]); `td3fd export-scene` writes one to start from.
@@ -36,11 +43,21 @@ pub enum WorldKind {
     Rocks,
     /// Houses, trees and fences; 10 fixed goals.
     Neighborhood,
+    /// Tall trunks, above the ceiling.
+    Forest,
+    /// Long tall walls with gaps.
+    Walls,
+    /// Thin masts, mostly above the ceiling.
+    Poles,
 }
 
 impl WorldKind {
-    /// All built-in worlds, in the paper's order.
-    pub const ALL: [WorldKind; 4] = [WorldKind::World1, WorldKind::World2, WorldKind::Rocks, WorldKind::Neighborhood];
+    /// Every built-in world: the paper's four, then the three that stand above the ceiling.
+    pub const ALL: [WorldKind; 7] =
+        [WorldKind::World1, WorldKind::World2, WorldKind::Rocks, WorldKind::Neighborhood, WorldKind::Forest, WorldKind::Walls, WorldKind::Poles];
+
+    /// The paper's evaluation worlds, in its order.
+    pub const PAPER: [WorldKind; 4] = [WorldKind::World1, WorldKind::World2, WorldKind::Rocks, WorldKind::Neighborhood];
 
     /// The name used on the command line and in files.
     pub fn name(self) -> &'static str {
@@ -49,7 +66,15 @@ impl WorldKind {
             WorldKind::World2 => "world2",
             WorldKind::Rocks => "rocks",
             WorldKind::Neighborhood => "neighborhood",
+            WorldKind::Forest => "forest",
+            WorldKind::Walls => "walls",
+            WorldKind::Poles => "poles",
         }
+    }
+
+    /// Every name, comma-separated (for error messages and help).
+    pub fn names() -> String {
+        WorldKind::ALL.map(WorldKind::name).join(", ")
     }
 }
 
@@ -60,7 +85,7 @@ impl std::str::FromStr for WorldKind {
         WorldKind::ALL
             .into_iter()
             .find(|k| k.name() == s)
-            .ok_or_else(|| WorldError::Invalid(format!("unknown world {s:?} (expected world1, world2, rocks or neighborhood)")))
+            .ok_or_else(|| WorldError::Invalid(format!("unknown world {s:?} (expected one of {})", WorldKind::names())))
     }
 }
 
@@ -209,6 +234,9 @@ impl World {
             }
             WorldKind::Rocks => (GoalSpec::Circle { radius: 60.0 }, rock_field(&mut rng)),
             WorldKind::Neighborhood => neighborhood(&mut rng),
+            WorldKind::Forest => (GoalSpec::Circle { radius: 40.0 }, tall_forest(&mut rng)),
+            WorldKind::Walls => (GoalSpec::Circle { radius: 40.0 }, walls_with_gaps(&mut rng)),
+            WorldKind::Poles => (GoalSpec::Circle { radius: 40.0 }, thin_poles(&mut rng)),
         };
         let scene = SceneFile {
             format_version: SCENE_FORMAT_VERSION,
@@ -352,6 +380,72 @@ fn rock_field(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
     })
 }
 
+/// forest: trunks of 0.25–0.7 m radius, 18–30 m tall (above the 15 m ceiling); a quarter carry
+/// a crown at 7–12 m whose branches reach 1.5–3 m out, so that the way between trunks also
+/// changes with altitude.
+fn tall_forest(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
+    let trunks = scatter(rng, 320, 2.2, |rng| {
+        let (x, y) = point_in_annulus(rng, CLEAR_RADIUS + 1.0, 52.0);
+        let spec = ObstacleSpec::Cylinder { center: [x, y], radius: rng.gen_range(0.25..0.7), z_min: 0.0, z_max: rng.gen_range(18.0..30.0) };
+        Obstacle::new(spec).expect("generated dimensions are valid")
+    });
+    let mut obstacles = Vec::with_capacity(trunks.len() * 5 / 4);
+    for trunk in trunks {
+        let (x, y, _) = trunk.footprint();
+        if rng.gen_bool(0.25) {
+            let (z, reach) = (rng.gen_range(7.0..12.0), rng.gen_range(1.5..3.0));
+            // A crown must not reach into the take-off disc.
+            if x.hypot(y) - reach >= CLEAR_RADIUS {
+                obstacles.push(Obstacle::new(ObstacleSpec::Ball { center: [x, y, z], radius: reach }).expect("crown is valid"));
+            }
+        }
+        obstacles.push(trunk);
+    }
+    obstacles
+}
+
+/// walls: three rings of long, thin, tall walls (17–25 m, above the ceiling) at about 14, 24
+/// and 34 m from take-off, each ring straight segments 9–20 m long with 4–7 m gaps between
+/// them at random places, so that the way out runs through gaps that do not line up.
+fn walls_with_gaps(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
+    let mut obstacles = Vec::new();
+    for ring in [14.0, 24.0, 34.0] {
+        let radius: Real = ring + rng.gen_range(-1.5..1.5);
+        let mut angle: Real = rng.gen_range(0.0..std::f32::consts::TAU);
+        let end = angle + std::f32::consts::TAU;
+        loop {
+            let (wall, gap) = (rng.gen_range(9.0..20.0) / radius, rng.gen_range(4.0..7.0) / radius);
+            // The last wall stops a gap short of the first.
+            let wall = wall.min(end - angle - gap);
+            if wall < 3.0 / radius {
+                break;
+            }
+            let middle = angle + wall / 2.0;
+            let (s, c) = middle.sin_cos();
+            let (length, height) = (2.0 * radius * (wall / 2.0).sin(), rng.gen_range(17.0..25.0));
+            let spec = ObstacleSpec::Box {
+                center: [radius * c, radius * s, height / 2.0],
+                half_extents: [rng.gen_range(0.15..0.4), length / 2.0, height / 2.0],
+                yaw_deg: middle.to_degrees(),
+            };
+            obstacles.push(Obstacle::new(spec).expect("generated dimensions are valid"));
+            angle += wall + gap;
+        }
+    }
+    obstacles
+}
+
+/// poles: masts of 6–18 cm radius (at 10 m a pole spans one or two of the camera's 0.9°
+/// columns), 85 % of them 16–25 m tall (above the ceiling), the rest 6–12 m.
+fn thin_poles(rng: &mut ChaCha8Rng) -> Vec<Obstacle> {
+    scatter(rng, 480, 1.6, |rng| {
+        let (x, y) = point_in_annulus(rng, CLEAR_RADIUS, 50.0);
+        let height = if rng.gen_bool(0.85) { rng.gen_range(16.0..25.0) } else { rng.gen_range(6.0..12.0) };
+        let spec = ObstacleSpec::Cylinder { center: [x, y], radius: rng.gen_range(0.06..0.18), z_min: 0.0, z_max: height };
+        Obstacle::new(spec).expect("generated dimensions are valid")
+    })
+}
+
 /// neighborhood: a grid of blocks with houses (box + gabled roof), trees (trunk + crown) and low
 /// garden fences, streets along the grid lines, and 10 goals on the streets 30–45 m out.
 fn neighborhood(rng: &mut ChaCha8Rng) -> (GoalSpec, Vec<Obstacle>) {
@@ -464,7 +558,9 @@ mod tests {
     fn worlds_keep_take_off_clear_and_have_obstacles() {
         for kind in WorldKind::ALL {
             let w = World::generate(kind, 1);
-            assert!(w.obstacles().len() > 60, "{} has {} obstacles", kind.name(), w.obstacles().len());
+            // Walls are few and long; everything else is a field of many obstacles.
+            let least = if kind == WorldKind::Walls { 12 } else { 60 };
+            assert!(w.obstacles().len() > least, "{} has {} obstacles", kind.name(), w.obstacles().len());
             // The vertical line through take-off keeps CLEAR_RADIUS from every obstacle.
             let mast = parry3d::shape::Segment::new(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.0, 0.0, 30.0));
             for o in w.obstacles() {
@@ -480,6 +576,29 @@ mod tests {
         let w = World::generate(WorldKind::World2, 1);
         assert!(w.obstacles().iter().any(|o| o.z_range().1 > 15.0));
         assert!(World::generate(WorldKind::World1, 1).obstacles().iter().all(|o| o.z_range().1 < 13.0));
+    }
+
+    /// The kinds above the ceiling: climbing does not clear them (most obstacles, and all
+    /// walls, stand above 15 m), the walls are long and the poles thin; in every layout.
+    #[test]
+    fn the_tall_kinds_stand_above_the_ceiling() {
+        for seed in [0, 1, 1_000_000] {
+            let share_above = |kind| {
+                let w = World::generate(kind, seed);
+                w.obstacles().iter().filter(|o| o.z_range().1 > 15.0).count() as f64 / w.obstacles().len() as f64
+            };
+            assert!(share_above(WorldKind::Forest) > 0.75, "forest {seed}: {}", share_above(WorldKind::Forest));
+            assert_eq!(share_above(WorldKind::Walls), 1.0, "walls {seed}");
+            assert!(share_above(WorldKind::Poles) > 0.6, "poles {seed}: {}", share_above(WorldKind::Poles));
+            for o in World::generate(WorldKind::Walls, seed).obstacles() {
+                let ObstacleSpec::Box { half_extents, .. } = o.spec() else { panic!("walls are boxes: {:?}", o.spec()) };
+                assert!(half_extents[1] >= 1.5 && half_extents[0] <= 0.4, "{half_extents:?}");
+            }
+            for o in World::generate(WorldKind::Poles, seed).obstacles() {
+                let ObstacleSpec::Cylinder { radius, .. } = o.spec() else { panic!("poles are cylinders: {:?}", o.spec()) };
+                assert!(*radius <= 0.18, "{radius}");
+            }
+        }
     }
 
     #[test]

@@ -266,9 +266,38 @@ fn actor_world(cluster: &ClusterConfig) -> Result<(WorldKind, u64)> {
     Ok((world, seed))
 }
 
+/// The name (without extension) of the demonstration file of `episodes` expert episodes in
+/// `world`, or across `pool`: a pool's file is named by its kinds and a digest of its seeds, so
+/// that another pool records its own.
+pub(crate) fn demo_file_stem(pool: Option<&sim::suite::LayoutPool>, world: WorldKind, episodes: u64) -> String {
+    match pool {
+        Some(pool) => {
+            let kinds: Vec<&str> = pool.kinds().iter().map(|k| k.name()).collect();
+            let digest = pool.seeds().iter().fold(pool.seeds().len() as u64, |h, &s| sim::suite::splitmix64(h ^ s));
+            format!("pool-{}-{:08x}-{episodes}", kinds.join("+"), digest as u32)
+        }
+        None => format!("{}-{episodes}", world.name()),
+    }
+}
+
+/// The actors' pool of layouts, when `[actor] world_seeds` names one (with `world_kinds`,
+/// default `[actor] world`).
+fn actor_pool(cluster: &ClusterConfig, world: WorldKind) -> Result<Option<sim::suite::LayoutPool>> {
+    let actor = cluster.section("actor");
+    let text = |key: &str| -> Result<Option<String>> {
+        // One seed may come as a number.
+        let shown = |v: &toml::Value| v.as_str().map(str::to_string).or_else(|| v.as_integer().map(|i| i.to_string()));
+        actor.get(key).map(|v| shown(v).with_context(|| format!("{} [actor] {key} must be a string such as \"1..1001\"", cluster.shown()))).transpose()
+    };
+    let Some(seeds) = text("world_seeds")? else { return Ok(None) };
+    let kinds = text("world_kinds")?;
+    sim::suite::LayoutPool::from_lists(kinds.as_deref(), world, &seeds).map(Some).map_err(|e| anyhow::anyhow!("{} [actor]: {e}", cluster.shown()))
+}
+
 pub(crate) fn train(args: &Train) -> Result<()> {
     let (cluster, config) = run_configuration(args)?;
     let (world_kind, world_seed) = actor_world(&cluster)?;
+    let pool = actor_pool(&cluster, world_kind)?;
     let run_dir = args
         .run_dir
         .clone()
@@ -286,11 +315,16 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let (grpc_actors, shm_actors) = if config.algorithm == Algorithm::Bc { (0, 0) } else { (args.actors, args.iceoryx2_actors) };
     info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = world_kind.name(), seed = config.seed, actors = grpc_actors, iceoryx2_actors = shm_actors, "starting the local cluster");
 
-    let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{}-{demo_episodes}.safetensors", world_kind.name())));
+    let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes);
+    let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{demo_name}.safetensors")));
     if config.algorithm.uses_demonstrations() && !demos.exists() {
         // The demonstrations are the expert's on seeds 0…: the same for every run seed, as the
-        // paper's one set of 10 episodes.
-        crate::record_demonstrations(&world, demo_episodes, 0, &demos)?;
+        // paper's one set of 10 episodes (across the actors' pool of layouts when they train on one).
+        let layouts = match &pool {
+            Some(pool) => sim::suite::Layouts::pool(pool.clone(), 0),
+            None => sim::suite::Layouts::Fixed(world.clone()),
+        };
+        crate::record_demonstrations(layouts, demo_episodes, 0, &demos)?;
     }
 
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));

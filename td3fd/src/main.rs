@@ -3,6 +3,7 @@
 //! ```text
 //! td3fd record-demos --world world1 --episodes 10 --out demos.safetensors
 //! td3fd eval --world world2 --policy expert --episodes 50 --markdown eval.md --json eval.json --plot traj.png
+//! td3fd eval --suite --weights runs/train/policy.safetensors --markdown suite.md   # held-out layouts
 //! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
 //! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
 //! td3fd status            # the learner's status (--json for scripts)
@@ -16,6 +17,7 @@ mod cluster;
 mod plot;
 mod profile;
 mod reproduce;
+mod suite;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -66,7 +68,7 @@ enum Command {
 /// Which world to fly in.
 #[derive(Debug, Args)]
 struct WorldArgs {
-    /// Built-in world: world1, world2, rocks or neighborhood.
+    /// Built-in world: world1, world2, rocks, neighborhood (the paper's), forest, walls or poles.
     #[arg(long, default_value = "world1", conflicts_with = "scene")]
     world: WorldKind,
     /// Seed the built-in world is generated from.
@@ -93,6 +95,13 @@ struct RecordDemos {
     /// Episodes to fly (the paper: 10).
     #[arg(long, default_value_t = 10)]
     episodes: u64,
+    /// Record across a pool of layouts instead of one: each episode flies the layout its seed
+    /// draws from these layout seeds ("1..1001", "3,5,8..12"; never a reserved evaluation seed).
+    #[arg(long, conflicts_with = "scene")]
+    world_seeds: Option<String>,
+    /// With --world-seeds: the kinds of the pool, comma-separated (default: --world).
+    #[arg(long, requires = "world_seeds")]
+    world_kinds: Option<String>,
     /// Seed of the first episode; episode k uses seed + k.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -153,8 +162,19 @@ struct Eval {
     #[arg(long)]
     markdown: Option<PathBuf>,
     /// Write a top-down trajectory plot (PNG) here.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "suite")]
     plot: Option<PathBuf>,
+    /// Fly the held-out suite instead of one world: every suite kind (world2, forest, walls,
+    /// poles) on 20 layouts no training pool may hold × 5 episodes, with the expert,
+    /// straight-line and climb-then-straight beside the policy; --json and --markdown write it.
+    #[arg(long, conflicts_with_all = ["scene", "action_noise_sigma"])]
+    suite: bool,
+    /// With --suite: fly the policy alone, without the three baselines.
+    #[arg(long, requires = "suite")]
+    no_baselines: bool,
+    /// With --suite: worker threads (default: every core).
+    #[arg(long, requires = "suite")]
+    threads: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -223,19 +243,23 @@ fn record_demos(args: &RecordDemos) -> Result<()> {
         info!(path = %args.out.display(), transitions = demos.transitions.len(), "demonstrations already recorded");
         return Ok(());
     }
-    let world = Arc::new(args.world.load()?);
-    record_demonstrations(&world, args.episodes, args.seed, &args.out)
+    let layouts = match &args.world_seeds {
+        Some(seeds) => {
+            sim::suite::Layouts::pool(sim::suite::LayoutPool::from_lists(args.world_kinds.as_deref(), args.world.world, seeds).map_err(anyhow::Error::msg)?, 0)
+        }
+        None => sim::suite::Layouts::Fixed(Arc::new(args.world.load()?)),
+    };
+    record_demonstrations(layouts, args.episodes, args.seed, &args.out)
 }
 
 /// Flies the expert for `episodes` episodes (seeds `first_seed`, `first_seed + 1`, …) with a
 /// progress bar and writes the demonstrations to `path` (atomically, parent folders made).
-pub(crate) fn record_demonstrations(world: &Arc<World>, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
-    let mut env = Env::new(world.clone(), EnvConfig::default());
+pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
     let mut expert = Expert::default();
     let seeds: Vec<u64> = (first_seed..first_seed + episodes).collect();
     let bar = progress(episodes, "recording");
     let mut successes = 0;
-    let demos = Demonstrations::record(&mut env, &mut expert, &seeds, |record| {
+    let demos = Demonstrations::record_layouts(&mut layouts, EnvConfig::default(), &mut expert, &seeds, |record| {
         successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
         bar.set_prefix(format!("({successes} successful)"));
         bar.inc(1);
@@ -245,7 +269,7 @@ pub(crate) fn record_demonstrations(world: &Arc<World>, episodes: u64, first_see
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     demos.save(path)?;
-    info!(path = %path.display(), world = world.name(), episodes, transitions = demos.transitions.len(), successes, "demonstrations written");
+    info!(path = %path.display(), world = demos.metadata["world"], episodes, transitions = demos.transitions.len(), successes, "demonstrations written");
     Ok(())
 }
 
@@ -282,7 +306,52 @@ pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, rl_
     Ok(evaluate_policy(world, &mut policy::NetworkPolicy::new(policy, label), episodes, first_seed))
 }
 
+/// `td3fd eval --suite`.
+fn eval_suite(args: &Eval) -> Result<()> {
+    let policy: suite::PolicyFactory = match (&args.weights, args.policy) {
+        (Some(path), _) => {
+            let what = if args.rl_actor_only { "RL actor of " } else { "" };
+            let label = args.label.clone().unwrap_or_else(|| format!("learned ({what}{})", path.display()));
+            anyhow::ensure!(
+                !args.rl_actor_only || policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?.is_mixed(),
+                "--rl-actor-only: {} is not a mixed policy (it has no imitation actor)",
+                path.display()
+            );
+            suite::learned(path, &label, args.rl_actor_only)?
+        }
+        (None, PolicyChoice::Expert) => suite::baselines().remove(0),
+        (None, PolicyChoice::StraightLine) => suite::baselines().remove(1),
+        (None, PolicyChoice::ClimbThenStraight) => suite::baselines().remove(2),
+        (None, PolicyChoice::Random) => {
+            let seed = args.seed;
+            Arc::new(move || Box::new(sim::UniformRandom::new(seed)) as Box<dyn Policy>)
+        }
+    };
+    let mut policies = vec![policy];
+    if !args.no_baselines && args.weights.is_some() {
+        policies.extend(suite::baselines());
+    } else if !args.no_baselines {
+        // A scripted policy was asked for: the others beside it, each once.
+        let asked = policies[0]().name().to_string();
+        policies.extend(suite::baselines().into_iter().filter(|make| make().name() != asked));
+    }
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)).max(1);
+    let reports = suite::fly(&sim::suite::SuiteSpec::held_out(), &policies, threads);
+    let table = suite::markdown(&reports);
+    println!("{table}");
+    if let Some(path) = &args.markdown {
+        write(path, table.as_bytes())?;
+    }
+    if let Some(path) = &args.json {
+        suite::write_json(&reports, path)?;
+    }
+    Ok(())
+}
+
 fn eval(args: &Eval) -> Result<()> {
+    if args.suite {
+        return eval_suite(args);
+    }
     let world = Arc::new(args.world.load()?);
     let mut policy: Box<dyn Policy> = match (&args.weights, args.policy) {
         (Some(path), _) => {

@@ -15,7 +15,13 @@
 //! raw/<variant>/runs/<run>/                  run.json, config.toml, evaluations.jsonl,
 //!                                            scalars.csv, policy.safetensors, best.safetensors
 //! raw/<variant>/eval/<run>/<final|best>-<world>.json (+ .trajectories.csv for the plotted ones)
+//! raw/suite/baselines/<policy>.json          the expert and the scripts on the held-out suite
+//! raw/<variant>/suite/<run>.json             each final policy on the held-out suite
 //! ```
+//!
+//! `--world-seeds` (and `--world-kinds`) train a variant on a pool of layouts instead of the
+//! training world's layout 0, with the demonstrations recorded across the pool; the README's
+//! "Held-out suite" table shows every variant's policies on layouts none of them trained on.
 //!
 //! It resumes where it stopped: a run with results in `raw/` is not trained again, a run
 //! directory with a checkpoint is resumed by `td3fd train`, an evaluation already written is
@@ -34,6 +40,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use sim::policy::EpisodeRecord;
+use sim::suite::SuiteReport;
 use sim::{ClimbThenStraight, Expert, Policy, StraightLine, World, WorldKind};
 use tracing::info;
 
@@ -101,6 +108,13 @@ pub(crate) struct Reproduce {
     /// Expert episodes of the demonstrations (the paper: 10).
     #[arg(long, default_value_t = 10)]
     demo_episodes: u64,
+    /// Train on a pool of layouts (`[actor] world_seeds`, e.g. "1..1001") instead of the
+    /// training world's layout 0; the demonstrations are recorded across the pool.
+    #[arg(long)]
+    world_seeds: Option<String>,
+    /// With --world-seeds: the pool's kinds, comma-separated (default: the training world).
+    #[arg(long, requires = "world_seeds")]
+    world_kinds: Option<String>,
     /// Worlds every final policy is evaluated in (the first is the training world).
     #[arg(long, value_delimiter = ',', default_value = "world1,world2,rocks,neighborhood")]
     worlds: Vec<WorldKind>,
@@ -134,6 +148,11 @@ struct Experiment {
     train_world: String,
     worlds: Vec<String>,
     eval_episodes: usize,
+    /// The pool of layouts trained on (`None`: the training world's layout 0).
+    #[serde(default)]
+    world_seeds: Option<String>,
+    #[serde(default)]
+    world_kinds: Option<String>,
 }
 
 /// The summary fields of an evaluation file (a [`sim::EvalReport`] as JSON), read as f64: the
@@ -184,6 +203,12 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         train_world: train_world.name().into(),
         worlds: args.worlds.iter().map(|w| w.name().to_string()).collect(),
         eval_episodes: args.eval_episodes,
+        world_seeds: args.world_seeds.clone(),
+        world_kinds: args.world_kinds.clone(),
+    };
+    let pool = match &args.world_seeds {
+        Some(seeds) => Some(sim::suite::LayoutPool::from_lists(args.world_kinds.as_deref(), train_world, seeds).map_err(anyhow::Error::msg)?),
+        None => None,
     };
     write_json(&variant_dir.join("experiment.json"), &experiment)?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -210,9 +235,14 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         }
     }
     run_evaluations(jobs, args.eval_episodes, &stop)?;
+    let suite = raw.join("suite");
+    for make in crate::suite::baselines() {
+        let out = suite.join("baselines").join(format!("{}.json", make().name()));
+        fly_suite(make, &out, &stop)?;
+    }
     report(&args.out)?;
 
-    let demos = args.work.join("demos").join(format!("{}-{}.safetensors", train_world.name(), args.demo_episodes));
+    let demos = args.work.join("demos").join(format!("{}.safetensors", crate::cluster::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes)));
     let runs: Vec<(u64, &String)> = (0..args.seeds).flat_map(|seed| args.algorithms.iter().map(move |a| (seed, a))).collect();
     for (k, (seed, algorithm)) in runs.iter().enumerate() {
         let name = format!("{algorithm}-seed{seed}");
@@ -245,9 +275,27 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
             }
         }
         run_evaluations(jobs, args.eval_episodes, &stop)?;
+        let label = format!("{algorithm} (final)");
+        fly_suite(crate::suite::learned(&kept.join("policy.safetensors"), &label, false)?, &variant_dir.join("suite").join(format!("{name}.json")), &stop)?;
         report(&args.out)?;
     }
     Ok(())
+}
+
+/// Flies the held-out suite with the policy `make` builds into `out` (a [`SuiteReport`] as
+/// JSON), unless it is there.
+fn fly_suite(make: crate::suite::PolicyFactory, out: &Path, stop: &AtomicBool) -> Result<()> {
+    let name = make().name().to_string();
+    if out.exists() {
+        return Ok(());
+    }
+    if stop.load(Ordering::SeqCst) {
+        bail!("stopped; rerun the same command to go on");
+    }
+    eprintln!("td3fd reproduce: the held-out suite for {name} ({})", out.display());
+    let threads = std::thread::available_parallelism().map_or(1, usize::from);
+    let reports = crate::suite::fly(&sim::suite::SuiteSpec::held_out(), &[make], threads);
+    write_json(out, &reports[0])
 }
 
 /// `td3fd train` for one run, in a child process (this executable); resumes a run directory
@@ -278,7 +326,9 @@ fn train(args: &Reproduce, world: WorldKind, algorithm: &str, seed: u64, run_dir
         format!("eval_interval={}", args.eval_interval),
         format!("eval_episodes={}", args.eval_episodes_during_training),
     ];
-    for s in settings.iter().chain(&args.overrides) {
+    let pool = [("world_seeds", &args.world_seeds), ("world_kinds", &args.world_kinds)];
+    let pool: Vec<String> = pool.iter().filter_map(|(key, v)| v.as_ref().map(|v| format!("actor.{key}={v}"))).collect();
+    for s in settings.iter().chain(&pool).chain(&args.overrides) {
         command.args(["--set", s]);
     }
     let started = Instant::now();
@@ -430,12 +480,16 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 struct Raw {
     /// (policy, world) → evaluation.
     baselines: BTreeMap<(String, String), EvalSummary>,
+    /// The expert and the scripts on the held-out suite.
+    suite_baselines: Vec<SuiteReport>,
     variants: Vec<VariantData>,
 }
 
 struct VariantData {
     experiment: Experiment,
     runs: Vec<RunData>,
+    /// Run name → its final policy on the held-out suite.
+    suites: BTreeMap<String, SuiteReport>,
 }
 
 struct RunData {
@@ -481,11 +535,22 @@ fn read_raw(out: &Path) -> Result<Raw> {
             runs.push(RunData { name, algorithm, seed, record, evaluations, evals, eval_dir });
         }
         runs.sort_by(|a, b| (a.seed, &a.algorithm).cmp(&(b.seed, &b.algorithm)));
-        variants.push(VariantData { experiment, runs });
+        let mut suites = BTreeMap::new();
+        for file in list(&dir.join("suite"))?.into_iter().filter(|f| f.extension().is_some_and(|e| e == "json")) {
+            let name = file.file_stem().unwrap_or_default().to_string_lossy().to_string();
+            suites.insert(name, read_json::<SuiteReport>(&file)?);
+        }
+        variants.push(VariantData { experiment, runs, suites });
     }
+    let mut suite_baselines = Vec::new();
+    for file in list(&raw.join("suite").join("baselines"))?.into_iter().filter(|f| f.extension().is_some_and(|e| e == "json")) {
+        suite_baselines.push(read_json::<SuiteReport>(&file)?);
+    }
+    // In the order of BASELINES.
+    suite_baselines.sort_by_key(|r| BASELINES.iter().position(|b| *b == r.policy).unwrap_or(usize::MAX));
     // The paper's configuration first, then the ablations by name.
     variants.sort_by_key(|v| (v.experiment.variant != "paper", v.experiment.variant.clone()));
-    Ok(Raw { baselines, variants })
+    Ok(Raw { baselines, suite_baselines, variants })
 }
 
 /// The entries of a folder, sorted; a missing folder is empty.
@@ -602,6 +667,7 @@ pub(crate) fn report(out: &Path) -> Result<()> {
         }
     }
     md.push_str(&targets(&raw, &worlds));
+    md.push_str(&suite_table(&raw));
     if let Some(paper_variant) = raw.variants.iter().find(|v| v.experiment.variant == "paper").or(raw.variants.first()) {
         let title = format!("noiseless evaluation in {} during training (mean and min-max over seeds)", paper_variant.experiment.train_world);
         let lines: Vec<(&VariantData, &str)> = ["td3fd", "td3", "bc"].into_iter().map(|a| (paper_variant, a)).collect();
@@ -732,6 +798,54 @@ fn targets(raw: &Raw, worlds: &[String]) -> String {
         let below: Vec<String> = shared.iter().filter(|(_, a, b)| a <= b).map(|(x, a, b)| format!("{x} ({:.0} vs {:.0} %)", 100.0 * a, 100.0 * b)).collect();
         let measured = if below.is_empty() { format!("above at all {} points", shared.len()) } else { format!("not above at {}", below.join(", ")) };
         md.push_str(&format!("| TD3fD's mean evaluation curve above TD3's at every point | {measured} | {} |\n", verdict(below.is_empty())));
+    }
+    md
+}
+
+/// The held-out suite: success per kind and overall of every final policy (mean over seeds and
+/// the worst seed) beside the expert and the scripts.
+fn suite_table(raw: &Raw) -> String {
+    let Some(spec) = raw.suite_baselines.first().map(|r| &r.spec).or_else(|| raw.variants.iter().flat_map(|v| v.suites.values()).map(|r| &r.spec).next())
+    else {
+        return String::new();
+    };
+    let kinds: Vec<&str> = spec.kinds.iter().map(|k| k.name()).collect();
+    let mut md = format!(
+        "\n## Held-out suite\n\nEvery kind on {} layouts that no training run may draw (layout seeds {}…{}) × {} noiseless episodes from fixed seeds:          success, mean over seeds (worst seed); the scripts' and the expert's with their 95 % Wilson interval.          `td3fd eval --suite --weights <policy>` flies it for any policy.\n\n| policy | trained on | seeds | {} | overall | worst seed, overall |\n|---|---|---|{}---|---|\n",
+        spec.layout_seeds.len(),
+        spec.layout_seeds.first().unwrap_or(&0),
+        spec.layout_seeds.last().unwrap_or(&0),
+        spec.episodes_per_layout,
+        kinds.join(" | "),
+        "---|".repeat(kinds.len())
+    );
+    for r in &raw.suite_baselines {
+        let cells: Vec<String> = r.kinds.iter().map(|(_, o)| o.success.shown()).collect();
+        md.push_str(&format!("| {} | – | – | {} | {} | – |\n", r.policy, cells.join(" | "), r.overall.success.shown()));
+    }
+    for v in &raw.variants {
+        let trained_on = match &v.experiment.world_seeds {
+            Some(seeds) => format!("pool: {} × layouts {seeds}", v.experiment.world_kinds.clone().unwrap_or_else(|| v.experiment.train_world.clone())),
+            None => format!("{} layout 0", v.experiment.train_world),
+        };
+        for algorithm in algorithms_of(v) {
+            let reports: Vec<&SuiteReport> = v.runs.iter().filter(|r| r.algorithm == algorithm).filter_map(|r| v.suites.get(&r.name)).collect();
+            if reports.is_empty() {
+                continue;
+            }
+            let cell = |rates: Vec<f64>| Spread::of(&rates).map_or("–".into(), |s| format!("{:.0} % ({:.0})", 100.0 * s.mean, 100.0 * s.min));
+            let cells: Vec<String> =
+                (0..kinds.len()).map(|k| cell(reports.iter().filter_map(|r| r.kinds.get(k)).map(|(_, o)| o.success.rate).collect())).collect();
+            let overall = Spread::of(&reports.iter().map(|r| r.overall.success.rate).collect::<Vec<_>>()).expect("reports");
+            let label = if v.experiment.variant == "paper" { algorithm.clone() } else { format!("{algorithm}, {}", v.experiment.variant) };
+            md.push_str(&format!(
+                "| {label} | {trained_on} | {} | {} | {:.0} % | {:.0} % |\n",
+                reports.len(),
+                cells.join(" | "),
+                100.0 * overall.mean,
+                100.0 * overall.min
+            ));
+        }
     }
     md
 }

@@ -48,7 +48,16 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     check.arg(root.join("python/tests/check_package.py")).arg(&scene).arg(&demos_path).env("MINARI_DATASETS_PATH", tmp.path().join("minari"));
     let out = ok(run_bounded(check, Duration::from_secs(600), "check_package.py"), "check_package.py");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
-    for id in ["td3fd/World1-v0", "td3fd/World2-v0", "td3fd/Rocks-v0", "td3fd/Neighborhood-v0", "td3fd/Scene-v0"] {
+    for id in [
+        "td3fd/World1-v0",
+        "td3fd/World2-v0",
+        "td3fd/Rocks-v0",
+        "td3fd/Neighborhood-v0",
+        "td3fd/Forest-v0",
+        "td3fd/Walls-v0",
+        "td3fd/Poles-v0",
+        "td3fd/Scene-v0",
+    ] {
         assert_eq!(v["check_env"][id], "passed", "{id}: {v}");
     }
     assert_eq!(v["vector"], "passed");

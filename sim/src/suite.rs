@@ -230,6 +230,15 @@ impl SuiteSpec {
         }
     }
 
+    /// A smaller suite for quick checks: the first `layouts` layouts of each kind, `episodes`
+    /// episodes on each (at most the full suite's; the layouts are the same, the episode seeds
+    /// follow [`SuiteSpec::episode_seed`]).
+    pub fn with_size(mut self, layouts: u64, episodes: u64) -> Self {
+        self.layout_seeds.truncate(layouts.max(1) as usize);
+        self.episodes_per_layout = episodes.clamp(1, self.episodes_per_layout);
+        self
+    }
+
     /// The seed of episode `k` on the `layout`-th layout of a kind: the same numbers for every
     /// kind and every policy, so that policies fly the same episodes.
     pub fn episode_seed(&self, layout: usize, k: u64) -> u64 {

@@ -118,6 +118,12 @@ pub(crate) struct Reproduce {
     /// Worlds every final policy is evaluated in (the first is the training world).
     #[arg(long, value_delimiter = ',', default_value = "world1,world2,rocks,neighborhood")]
     worlds: Vec<WorldKind>,
+    /// Held-out layouts per kind of the suite every final policy flies (the suite: 20).
+    #[arg(long, default_value_t = sim::suite::SUITE_LAYOUTS)]
+    suite_layouts: u64,
+    /// Episodes per held-out layout (the suite: 5).
+    #[arg(long, default_value_t = sim::suite::SUITE_EPISODES_PER_LAYOUT)]
+    suite_episodes: u64,
     /// Worlds whose 50 trajectories of each TD3fD run are plotted.
     #[arg(long, value_delimiter = ',', default_value = "world1,world2")]
     trajectory_worlds: Vec<WorldKind>,
@@ -236,9 +242,10 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     }
     run_evaluations(jobs, args.eval_episodes, &stop)?;
     let suite = raw.join("suite");
+    let spec = sim::suite::SuiteSpec::held_out().with_size(args.suite_layouts, args.suite_episodes);
     for make in crate::suite::baselines() {
         let out = suite.join("baselines").join(format!("{}.json", make().name()));
-        fly_suite(make, &out, &stop)?;
+        fly_suite(make, &spec, &out, &stop)?;
     }
     report(&args.out)?;
 
@@ -276,7 +283,12 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         }
         run_evaluations(jobs, args.eval_episodes, &stop)?;
         let label = format!("{algorithm} (final)");
-        fly_suite(crate::suite::learned(&kept.join("policy.safetensors"), &label, false)?, &variant_dir.join("suite").join(format!("{name}.json")), &stop)?;
+        fly_suite(
+            crate::suite::learned(&kept.join("policy.safetensors"), &label, false)?,
+            &spec,
+            &variant_dir.join("suite").join(format!("{name}.json")),
+            &stop,
+        )?;
         report(&args.out)?;
     }
     Ok(())
@@ -284,7 +296,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
 
 /// Flies the held-out suite with the policy `make` builds into `out` (a [`SuiteReport`] as
 /// JSON), unless it is there.
-fn fly_suite(make: crate::suite::PolicyFactory, out: &Path, stop: &AtomicBool) -> Result<()> {
+fn fly_suite(make: crate::suite::PolicyFactory, spec: &sim::suite::SuiteSpec, out: &Path, stop: &AtomicBool) -> Result<()> {
     let name = make().name().to_string();
     if out.exists() {
         return Ok(());
@@ -294,7 +306,7 @@ fn fly_suite(make: crate::suite::PolicyFactory, out: &Path, stop: &AtomicBool) -
     }
     eprintln!("td3fd reproduce: the held-out suite for {name} ({})", out.display());
     let threads = std::thread::available_parallelism().map_or(1, usize::from);
-    let reports = crate::suite::fly(&sim::suite::SuiteSpec::held_out(), &[make], threads);
+    let reports = crate::suite::fly(spec, &[make], threads);
     write_json(out, &reports[0])
 }
 

@@ -120,6 +120,23 @@ fn td3_warms_up_then_trains_to_its_budget_and_stops_cleanly() {
     assert!(!replay_log.contains("held the batch past its deadline"), "the warm-up was not throttled:\n{replay_log}");
 }
 
+/// No training pool may hold a layout kept for evaluation: the commands that draw layouts
+/// refuse such a pool at start-up and name the seed.
+#[test]
+fn a_pool_with_a_held_out_layout_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos.safetensors");
+    for args in [
+        vec!["record-demos", "--world-seeds", "999998..1000002", "--episodes", "1", "--out", out.to_str().unwrap()],
+        vec!["actor", "--world-seeds", "5,1000010", "--max-env-steps", "1"],
+    ] {
+        let o = Command::new(TD3FD).args(&args).current_dir(dir.path()).output().unwrap();
+        assert!(!o.status.success(), "td3fd {} must fail", args.join(" "));
+        assert!(text(&o).contains("reserved for evaluation"), "{}", text(&o));
+    }
+    assert!(!out.exists(), "nothing recorded");
+}
+
 #[test]
 fn reproduce_trains_evaluates_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
@@ -148,6 +165,10 @@ fn reproduce_trains_evaluates_reports_and_resumes() {
         "2",
         "--worlds",
         "world1,world2",
+        "--suite-layouts",
+        "1",
+        "--suite-episodes",
+        "1",
         "--out",
         out.to_str().unwrap(),
         "--work",
@@ -174,6 +195,12 @@ fn reproduce_trains_evaluates_reports_and_resumes() {
     assert!(raw.join("paper/eval/td3-seed0/best-world1.json").exists());
     for baseline in ["expert", "straight-line", "climb-then-straight"] {
         assert!(raw.join(format!("baselines/{baseline}-world2.json")).exists(), "{baseline}");
+        let suite = json(&raw.join(format!("suite/baselines/{baseline}.json")));
+        assert_eq!(suite["episodes"].as_array().unwrap().len(), 4, "{baseline}: one episode on one layout of each suite kind");
+    }
+    for name in ["bc-seed0", "td3fd-seed0", "td3-seed0"] {
+        let suite = json(&raw.join(format!("paper/suite/{name}.json")));
+        assert!(suite["episodes"].as_array().unwrap().iter().all(|e| e["layout_seed"].as_u64() == Some(1_000_000)), "{name}: held-out layouts only");
     }
     let readme = std::fs::read_to_string(out.join("README.md")).unwrap();
     for row in ["| world1 | expert |", "| world1 | bc (final) | 1 | 10.08 | 22 % |", "| world2 | td3fd (final) | 1 | 28.98 | 72 % |", "| world1 | td3 (best) |"]
@@ -181,6 +208,7 @@ fn reproduce_trains_evaluates_reports_and_resumes() {
         assert!(readme.contains(row), "{row} missing from\n{readme}");
     }
     assert!(readme.contains("## Targets") && readme.contains("fig3.png"), "{readme}");
+    assert!(readme.contains("## Held-out suite") && readme.contains("| td3fd | world1 layout 0 | 1 |"), "{readme}");
     for figure in ["fig3.png", "trajectories-paper-td3fd-seed0-world1.png", "trajectories-paper-td3fd-seed0-world2.png"] {
         assert!(std::fs::metadata(out.join(figure)).is_ok_and(|m| m.len() > 1000), "{figure}");
     }

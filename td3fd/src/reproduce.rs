@@ -823,7 +823,10 @@ fn suite_table(raw: &Raw) -> String {
     };
     let kinds: Vec<&str> = spec.kinds.iter().map(|k| k.name()).collect();
     let mut md = format!(
-        "\n## Held-out suite\n\nEvery kind on {} layouts that no training run may draw (layout seeds {}…{}) × {} noiseless episodes from fixed seeds:          success, mean over seeds (worst seed); the scripts' and the expert's with their 95 % Wilson interval.          `td3fd eval --suite --weights <policy>` flies it for any policy.\n\n| policy | trained on | seeds | {} | overall | worst seed, overall |\n|---|---|---|{}---|---|\n",
+        "\n## Held-out suite\n\nEvery kind on {} layouts that no training run may draw (layout seeds {}…{}) × {} noiseless \
+         episodes from fixed seeds: success, mean over seeds (worst seed); the scripts' and the expert's with their 95 % Wilson \
+         interval. `td3fd eval --suite --weights <policy>` flies it for any policy.\n\n\
+         | policy | trained on | seeds | {} | overall | worst seed, overall |\n|---|---|---|{}---|---|\n",
         spec.layout_seeds.len(),
         spec.layout_seeds.first().unwrap_or(&0),
         spec.layout_seeds.last().unwrap_or(&0),

@@ -1300,6 +1300,15 @@ mod tests {
         assert!(after > before + 20.0, "Q went from {before} to {after}, the bound is 50");
     }
 
+    /// One actor step with weight factor `lambda` of a fresh agent (`config`, libtorch seeded
+    /// `seed`) on `threads` update threads: (actor loss, L_BC, stepped).
+    fn actor_step_of(config: Td3fdConfig, seed: i64, threads: usize, b: &Batch, lambda: f64) -> (f64, f64, bool) {
+        tch::manual_seed(seed);
+        let mut agent = Agent::new(config, Device::Cpu).unwrap();
+        agent.set_threads(threads).unwrap();
+        agent.actor_step(b, lambda)
+    }
+
     /// L_BC over the batch (the paper's 1/|B| Σ) is L_BC over the demonstration rows times
     /// their share of the batch, computed by the actor step itself, on one thread or two.
     #[test]
@@ -1313,12 +1322,7 @@ mod tests {
             ((pi - &b.action).square().sum_dim_intlist(1, true, Kind::Float) * &b.is_demo).sum(Kind::Float).double_value(&[])
         });
         for threads in [1, 2] {
-            let bc = |mean_over| {
-                tch::manual_seed(4);
-                let mut agent = Agent::new(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
-                agent.set_threads(threads).unwrap();
-                agent.actor_step(&b, 1.0).1
-            };
+            let bc = |mean_over| actor_step_of(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, 4, threads, &b, 1.0).1;
             assert_relative_eq!(bc(BcMean::DemoRows), expected_sum / 2.0, max_relative = 1e-5);
             assert_relative_eq!(bc(BcMean::Batch), expected_sum / 8.0, max_relative = 1e-5);
         }
@@ -1341,12 +1345,7 @@ mod tests {
         });
         let (mean, mean_abs) = (q.mean(Kind::Float).double_value(&[]), q.abs().mean(Kind::Float).double_value(&[]));
         for threads in [1, 2] {
-            let loss = |alpha| {
-                tch::manual_seed(6);
-                let mut agent = Agent::new(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
-                agent.set_threads(threads).unwrap();
-                agent.actor_step(&b, 0.0).0
-            };
+            let loss = |alpha| actor_step_of(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, 6, threads, &b, 0.0).0;
             assert_relative_eq!(loss(0.0), -mean, max_relative = 1e-4);
             assert_relative_eq!(loss(2.5), -2.5 * mean / mean_abs, max_relative = 1e-4);
         }

@@ -72,8 +72,9 @@ impl Demonstrations {
     /// Flies `policy` (normally the [`crate::Expert`]) for one episode per seed and keeps every
     /// transition; `on_episode` is called after each episode (progress display).
     pub fn record(env: &mut Env, policy: &mut dyn Policy, seeds: &[u64], on_episode: impl FnMut(&EpisodeRecord)) -> Demonstrations {
-        let world = env.world().name().to_string();
-        Demonstrations::record_with(env, policy, seeds, |_, _| {}, on_episode, world)
+        let mut demos = Demonstrations::record_with(env, policy, seeds, |_, _| {}, on_episode);
+        demos.metadata.insert("world".into(), env.world().name().to_string());
+        demos
     }
 
     /// [`Demonstrations::record`] across a pool of layouts: each episode flies the layout
@@ -98,7 +99,6 @@ impl Demonstrations {
                 env.set_world(world);
             },
             on_episode,
-            String::new(),
         );
         let mut kinds: Vec<&str> = flown.iter().map(String::as_str).collect();
         kinds.sort_unstable();
@@ -113,13 +113,14 @@ impl Demonstrations {
         demos
     }
 
+    /// The episodes of [`Demonstrations::record`], `before` called with each seed before its
+    /// episode; the caller adds the `world` metadata key.
     fn record_with(
         env: &mut Env,
         policy: &mut dyn Policy,
         seeds: &[u64],
         mut before: impl FnMut(&mut Env, u64),
         mut on_episode: impl FnMut(&EpisodeRecord),
-        world: String,
     ) -> Demonstrations {
         let mut transitions = Vec::new();
         let mut episode = Vec::new();
@@ -143,7 +144,6 @@ impl Demonstrations {
         }
         let seed_list = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(",");
         let metadata = HashMap::from([
-            ("world".to_string(), world),
             ("episodes".to_string(), seeds.len().to_string()),
             ("seeds".to_string(), seed_list),
             ("policy".to_string(), policy.name().to_string()),

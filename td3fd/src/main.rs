@@ -312,11 +312,6 @@ fn eval_suite(args: &Eval) -> Result<()> {
         (Some(path), _) => {
             let what = if args.rl_actor_only { "RL actor of " } else { "" };
             let label = args.label.clone().unwrap_or_else(|| format!("learned ({what}{})", path.display()));
-            anyhow::ensure!(
-                !args.rl_actor_only || policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?.is_mixed(),
-                "--rl-actor-only: {} is not a mixed policy (it has no imitation actor)",
-                path.display()
-            );
             suite::learned(path, &label, args.rl_actor_only)?
         }
         (None, PolicyChoice::Expert) => suite::baselines().remove(0),

@@ -22,10 +22,12 @@ pub(crate) fn baselines() -> Vec<PolicyFactory> {
 }
 
 /// A learned policy file as a factory (each worker loads its own copy; libtorch uses one
-/// intra-op thread per worker, the workers are the parallelism).
+/// intra-op thread per worker, the workers are the parallelism); with `rl_actor_only`, the RL
+/// actor of a mixed policy alone.
 pub(crate) fn learned(path: &Path, label: &str, rl_actor_only: bool) -> Result<PolicyFactory> {
     // Fail here, with the file's name, rather than in a worker.
-    policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+    let loaded = policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
+    anyhow::ensure!(!rl_actor_only || loaded.is_mixed(), "--rl-actor-only: {} is not a mixed policy (it has no imitation actor)", path.display());
     let (path, label) = (path.to_path_buf(), label.to_string());
     Ok(Arc::new(move || {
         let loaded = policy::LoadedPolicy::from_file(&path, tch::Device::Cpu).expect("the policy file loaded a moment ago");

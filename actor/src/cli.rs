@@ -67,6 +67,9 @@ pub struct Args {
     /// Subtracted from the reward of a crashing step (the paper: none, 0).
     #[arg(long, env = "TD3FD_CRASH_PENALTY", default_value_t = 0.0)]
     pub crash_penalty: f32,
+    /// Domain randomisation of the actors' episodes and layouts.
+    #[command(flatten)]
+    pub randomisation: RandomisationArgs,
     /// Append one JSON line per batch the replay server acknowledged (actor, incarnation,
     /// sequence, a digest of each transition) to this file: an audit of what the server promised
     /// to keep, to check against what it holds.
@@ -78,13 +81,116 @@ pub struct Args {
     pub config: Option<std::path::PathBuf>,
 }
 
+/// Domain randomisation (`sim::randomise`), every switch off by default: the same flags for the
+/// actors, `td3fd record-demos` and `td3fd eval`, and the same names as `[actor]` keys.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RandomisationArgs {
+    /// σ of the depth camera's error relative to the depth (0.02: 20 cm at 10 m).
+    #[arg(long, env = "TD3FD_DEPTH_NOISE", default_value_t = 0.0)]
+    pub depth_noise: f32,
+    /// Probability that a 4×4 patch of the depth image reads "no return", as the holes of a
+    /// stereo or time-of-flight camera.
+    #[arg(long, env = "TD3FD_DEPTH_DROPOUT", default_value_t = 0.0)]
+    pub depth_dropout: f32,
+    /// Take-off anywhere in a disc of this radius around the world centre, metres (≤ 4).
+    #[arg(long, env = "TD3FD_TAKEOFF_OFFSET", default_value_t = 0.0)]
+    pub takeoff_offset: f32,
+    /// Take-off altitude within ± this of 5 m, metres (the goal stays at 5 m).
+    #[arg(long, env = "TD3FD_TAKEOFF_ALTITUDE_SPREAD", default_value_t = 0.0)]
+    pub takeoff_altitude_spread: f32,
+    /// A goal on a circle lies at its radius × U(1 − s, 1 + s).
+    #[arg(long, env = "TD3FD_GOAL_DISTANCE_SPREAD", default_value_t = 0.0)]
+    pub goal_distance_spread: f32,
+    /// With a pool of layouts: each layout's obstacles are U(1 − s, 1 + s) as wide.
+    #[arg(long, env = "TD3FD_OBSTACLE_SIZE_SPREAD", default_value_t = 0.0)]
+    pub obstacle_size_spread: f32,
+    /// With a pool of layouts: each layout loses up to this share of its obstacles.
+    #[arg(long, env = "TD3FD_OBSTACLE_THINNING", default_value_t = 0.0)]
+    pub obstacle_thinning: f32,
+}
+
+impl RandomisationArgs {
+    /// The `[actor]` keys (and flags, without `--`) these arguments read.
+    pub const KEYS: [&'static str; 7] =
+        ["depth_noise", "depth_dropout", "takeoff_offset", "takeoff_altitude_spread", "goal_distance_spread", "obstacle_size_spread", "obstacle_thinning"];
+
+    /// The arguments whose keys `value` gives (the rest off); `value(key)` is `None` when unset.
+    pub fn from_keys(mut value: impl FnMut(&str) -> Result<Option<f32>>) -> Result<Self> {
+        let mut get = |key: &str| value(key).map(Option::unwrap_or_default);
+        Ok(RandomisationArgs {
+            depth_noise: get("depth_noise")?,
+            depth_dropout: get("depth_dropout")?,
+            takeoff_offset: get("takeoff_offset")?,
+            takeoff_altitude_spread: get("takeoff_altitude_spread")?,
+            goal_distance_spread: get("goal_distance_spread")?,
+            obstacle_size_spread: get("obstacle_size_spread")?,
+            obstacle_thinning: get("obstacle_thinning")?,
+        })
+    }
+
+    /// The episode randomisation, checked against the default environment; the error names the flag.
+    pub fn episodes(&self) -> Result<sim::Randomisation> {
+        let r = sim::Randomisation {
+            depth_noise: self.depth_noise,
+            depth_dropout: self.depth_dropout,
+            takeoff_offset: self.takeoff_offset,
+            takeoff_altitude_spread: self.takeoff_altitude_spread,
+            goal_distance_spread: self.goal_distance_spread,
+        };
+        r.validate(sim::EnvConfig::default().takeoff_altitude).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+        Ok(r)
+    }
+
+    /// The layouts' obstacle variation, checked; the error names the flag.
+    pub fn obstacles(&self) -> Result<sim::ObstacleVariation> {
+        let v = sim::ObstacleVariation { size_spread: self.obstacle_size_spread, thinning: self.obstacle_thinning };
+        v.validate().map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+        Ok(v)
+    }
+
+    /// The environment configuration with this randomisation.
+    pub fn env_config(&self) -> Result<sim::EnvConfig> {
+        Ok(sim::EnvConfig { randomisation: self.episodes()?, ..sim::EnvConfig::default() })
+    }
+
+    /// Whether any switch is on.
+    pub fn is_active(&self) -> Result<bool> {
+        Ok(self.episodes()?.is_active() || self.obstacles()?.is_active())
+    }
+
+    /// A short digest of the switches (0 when all are off), to tell apart files recorded with
+    /// different randomisation.
+    pub fn digest(&self) -> u64 {
+        [
+            self.depth_noise,
+            self.depth_dropout,
+            self.takeoff_offset,
+            self.takeoff_altitude_spread,
+            self.goal_distance_spread,
+            self.obstacle_size_spread,
+            self.obstacle_thinning,
+        ]
+        .iter()
+        .fold(0, |h, x| if *x == 0.0 && h == 0 { 0 } else { sim::suite::splitmix64(h ^ u64::from(x.to_bits())) })
+    }
+}
+
 /// The layouts the actor's episodes fly: `--world` at `--world-seed`, or the pool of
-/// `--world-kinds` × `--world-seeds` (checked: no reserved seed).
-pub fn layouts(world: WorldKind, world_seed: u64, world_seeds: Option<&str>, world_kinds: Option<&str>, run_seed: u64) -> Result<Layouts> {
+/// `--world-kinds` × `--world-seeds` (checked: no reserved seed), its layouts varied by
+/// `obstacles` (which needs a pool: one layout has one variant).
+pub fn layouts(
+    world: WorldKind,
+    world_seed: u64,
+    world_seeds: Option<&str>,
+    world_kinds: Option<&str>,
+    obstacles: sim::ObstacleVariation,
+    run_seed: u64,
+) -> Result<Layouts> {
     let Some(seeds) = world_seeds else {
+        anyhow::ensure!(!obstacles.is_active(), "--obstacle-size-spread and --obstacle-thinning vary the layouts of a pool: give --world-seeds");
         return Ok(Layouts::Fixed(Arc::new(World::generate(world, world_seed))));
     };
-    let pool = LayoutPool::from_lists(world_kinds, world, seeds).map_err(anyhow::Error::msg)?;
+    let pool = LayoutPool::from_lists(world_kinds, world, seeds).map_err(anyhow::Error::msg)?.with_variation(obstacles);
     tracing::info!(layouts = pool.len(), kinds = ?pool.kinds().iter().map(|k| k.name()).collect::<Vec<_>>(), "training on a pool of layouts");
     Ok(Layouts::pool(pool, run_seed))
 }
@@ -104,7 +210,7 @@ pub fn main(args: Args) -> Result<()> {
         actor_id.hash(&mut h);
         h.finish()
     });
-    let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), seed)?;
+    let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), args.randomisation.obstacles()?, seed)?;
     let transport = match args.transport {
         TransportKind::Iceoryx2 => crate::Transport::Iceoryx2(args.iceoryx2_service),
         TransportKind::Grpc => crate::Transport::Grpc(args.replay),
@@ -120,7 +226,7 @@ pub fn main(args: Args) -> Result<()> {
         batch_transitions: args.batch_transitions.max(1),
         device: tch::Device::Cpu,
         max_env_steps: args.max_env_steps,
-        env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..sim::EnvConfig::default() },
+        env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..args.randomisation.env_config()? },
         acked_log: args.acked_log,
     };
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's

@@ -14,7 +14,8 @@
 //!   `truncated` after 400 steps. Exactly one of the two is set on the last step.
 //!
 //! Same world, same seed ⇒ the same episode, bit for bit: the seed draws the goal and the initial
-//! heading; nothing else is random.
+//! heading, and, when [`EnvConfig::randomisation`] switches it on, the take-off pose, the goal
+//! distance and each frame's depth error and holes ([`crate::randomise`]); nothing else is random.
 
 use std::sync::Arc;
 
@@ -26,6 +27,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::camera::{CameraConfig, DepthCamera};
 use crate::math::{Real, Vec3, wrap_angle};
+use crate::randomise::Randomisation;
 use crate::transition::{ACTION_DIM, Action, EpisodeOutcome, Observation, STATE_DIM};
 use crate::world::{GoalSpec, World};
 
@@ -70,6 +72,8 @@ pub struct EnvConfig {
     pub initial_heading_spread_deg: Real,
     /// The depth camera.
     pub camera: CameraConfig,
+    /// Domain randomisation of each episode (none by default).
+    pub randomisation: Randomisation,
 }
 
 impl Default for EnvConfig {
@@ -93,6 +97,7 @@ impl Default for EnvConfig {
             max_yaw_acceleration_deg: 90.0,
             initial_heading_spread_deg: 45.0,
             camera: CameraConfig::default(),
+            randomisation: Randomisation::default(),
         }
     }
 }
@@ -154,6 +159,8 @@ pub struct Env {
     path_length: Real,
     done: bool,
     seed: u64,
+    /// Draws the episode's randomisation ([`Randomisation::episode_rng`]).
+    randomisation_rng: ChaCha8Rng,
 }
 
 impl Env {
@@ -175,6 +182,7 @@ impl Env {
             path_length: 0.0,
             done: true,
             seed: 0,
+            randomisation_rng: Randomisation::episode_rng(0),
         }
     }
 
@@ -217,12 +225,16 @@ impl Env {
     }
 
     /// Starts an episode: hover at take-off altitude over the world centre, goal and heading drawn
-    /// from `seed`.
+    /// from `seed` (and, with [`EnvConfig::randomisation`], the take-off pose and goal distance).
     pub fn reset(&mut self, seed: u64) -> Observation {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let start = Vec3::new(0.0, 0.0, self.config.takeoff_altitude);
+        self.randomisation_rng = Randomisation::episode_rng(seed);
+        let randomisation = self.config.randomisation;
+        let (dx, dy, dz) = randomisation.draw_takeoff(&mut self.randomisation_rng);
+        let goal_scale = randomisation.draw_goal_scale(&mut self.randomisation_rng);
+        let start = Vec3::new(dx, dy, self.config.takeoff_altitude + dz);
         self.goal = match self.world.goals() {
-            GoalSpec::Circle { radius } => self.clear_goal_on_circle(&mut rng, *radius),
+            GoalSpec::Circle { radius } => self.clear_goal_on_circle(&mut rng, *radius * goal_scale),
             GoalSpec::Fixed { points } => Vec3::from(points[rng.gen_range(0..points.len())]),
         };
         let to_goal = self.goal - start;
@@ -378,6 +390,9 @@ impl Env {
     fn observe(&mut self) -> Observation {
         let v = self.vehicle;
         self.camera.render(self.world.obstacles(), &v.position, v.yaw, &mut self.depth_m);
+        if self.config.randomisation.touches_depth() {
+            self.config.randomisation.corrupt_depth(&mut self.randomisation_rng, &self.config.camera, &mut self.depth_m);
+        }
         let mut depth = vec![0u8; self.depth_m.len()];
         self.camera.encode(&self.depth_m, &mut depth);
         Observation { depth, state: self.state_vector() }
@@ -606,5 +621,35 @@ mod tests {
             .collect();
         assert!(counts.iter().all(|&n| n >= 5), "{counts:?}");
         assert!(counts.iter().all(|&n| n <= 35), "{counts:?}");
+    }
+
+    #[test]
+    fn randomised_episodes_are_seeded_and_leave_the_goal_draw_alone() {
+        let world = Arc::new(World::generate(WorldKind::World1, 0));
+        let randomisation =
+            Randomisation { depth_noise: 0.05, depth_dropout: 0.1, takeoff_offset: 3.0, takeoff_altitude_spread: 1.0, goal_distance_spread: 0.25 };
+        let mut plain = Env::new(world.clone(), EnvConfig::default());
+        let mut varied = Env::new(world.clone(), EnvConfig { randomisation, ..Default::default() });
+        let mut twin = Env::new(world, EnvConfig { randomisation, ..Default::default() });
+        let forward = plain.action_for(2.0, 0.0, 0.1);
+        let (mut moved, mut scaled) = (0, 0);
+        for seed in 0..20 {
+            let (p, v, t) = (plain.reset(seed), varied.reset(seed), twin.reset(seed));
+            assert_eq!(v, t, "seed {seed}: same seed, same observation");
+            assert_ne!(p.depth, v.depth, "seed {seed}: the camera's error shows");
+            // The goal keeps its bearing and altitude; its distance and the take-off point move.
+            let (g0, g1) = (plain.goal(), varied.goal());
+            assert_relative_eq!(g0.z, g1.z);
+            let (r0, r1) = (g0.xy().norm(), g1.xy().norm());
+            assert!((30.0..=50.0).contains(&r1), "seed {seed}: goal at {r1} m");
+            scaled += usize::from((r1 - r0).abs() > 0.5);
+            let start = varied.vehicle().position;
+            assert!(start.xy().norm() <= 3.0 && (start.z - 5.0).abs() <= 1.0);
+            moved += usize::from(start.xy().norm() > 0.1);
+            for _ in 0..5 {
+                assert_eq!(varied.step(&forward), twin.step(&forward), "seed {seed}");
+            }
+        }
+        assert!(moved >= 18 && scaled >= 15, "moved {moved}, scaled {scaled}");
     }
 }

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, EnvConfig};
 use crate::policy::{EpisodeRecord, Policy, run_episode};
+use crate::randomise::ObstacleVariation;
 use crate::transition::EpisodeOutcome;
 use crate::world::{World, WorldKind};
 
@@ -88,6 +89,7 @@ pub fn parse_kinds(text: &str) -> Result<Vec<WorldKind>, crate::world::WorldErro
 pub struct LayoutPool {
     kinds: Vec<WorldKind>,
     seeds: Vec<u64>,
+    variation: ObstacleVariation,
 }
 
 impl LayoutPool {
@@ -99,7 +101,24 @@ impl LayoutPool {
         if let Some(&seed) = seeds.iter().find(|s| RESERVED_LAYOUT_SEEDS.contains(s)) {
             return Err(PoolError::Reserved(seed));
         }
-        Ok(LayoutPool { kinds, seeds })
+        Ok(LayoutPool { kinds, seeds, variation: ObstacleVariation::default() })
+    }
+
+    /// The pool with each layout's obstacles varied by `variation` (drawn from the layout's seed).
+    pub fn with_variation(mut self, variation: ObstacleVariation) -> Self {
+        self.variation = variation;
+        self
+    }
+
+    /// How each layout's obstacles are varied.
+    pub fn variation(&self) -> &ObstacleVariation {
+        &self.variation
+    }
+
+    /// The world of `layout` (`kind`, `seed`), varied as the pool says.
+    pub fn world(&self, (kind, seed): (WorldKind, u64)) -> World {
+        let world = World::generate(kind, seed);
+        if self.variation.is_active() { self.variation.apply(&world, seed) } else { world }
     }
 
     /// The pool that a command line or a cluster file names: `seeds` a seed list
@@ -189,7 +208,7 @@ impl Layouts {
                     if recent.len() == RECENT_LAYOUTS {
                         recent.remove(0);
                     }
-                    recent.push((layout, Arc::new(World::generate(layout.0, layout.1))));
+                    recent.push((layout, Arc::new(pool.world(layout))));
                 }
                 recent.last().expect("just pushed").1.clone()
             }
@@ -461,6 +480,23 @@ mod tests {
         assert_ne!(draws(3), draws(4));
         let distinct: std::collections::HashSet<_> = draws(3).into_iter().collect();
         assert!(distinct.len() > 90, "{} of 100 layouts drawn in 400 episodes", distinct.len());
+    }
+
+    /// A varied pool gives each layout its own variant, the same every time it is drawn.
+    #[test]
+    fn a_varied_pool_varies_each_layout_by_its_seed() {
+        let variation = ObstacleVariation { size_spread: 0.2, thinning: 0.3 };
+        let plain = LayoutPool::new(vec![WorldKind::Forest], vec![4, 5]).unwrap();
+        let varied = plain.clone().with_variation(variation);
+        let layout = (WorldKind::Forest, 4);
+        assert_eq!(varied.world(layout), varied.world(layout));
+        assert_eq!(varied.world(layout), variation.apply(&plain.world(layout), 4));
+        assert_ne!(varied.world(layout), plain.world(layout));
+        let mut layouts = Layouts::pool(varied.clone(), 1);
+        for episode in 0..20 {
+            let world = layouts.world_for(episode);
+            assert_eq!(*world, varied.world(varied.layout_for_episode(1, episode)));
+        }
     }
 
     /// The suite's episode seeds are fixed numbers: the same spec twice gives the same seeds, and

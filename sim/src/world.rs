@@ -302,6 +302,14 @@ impl World {
     }
 }
 
+/// Horizontal distance from the vertical line through the take-off point (0 to 30 m up) to
+/// `obstacle`: at least [`CLEAR_RADIUS`] for every obstacle of a built-in world.
+pub fn take_off_clearance(obstacle: &Obstacle) -> Real {
+    let mast = parry3d::shape::Segment::new(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.0, 0.0, 30.0));
+    let (pose, shape) = obstacle.collider();
+    parry3d::query::distance(&nalgebra::Isometry3::identity(), &mast, pose, shape.as_ref()).unwrap_or(0.0)
+}
+
 /// True when two obstacles' footprints come within `margin` of each other.
 fn overlaps(a: &Obstacle, b: &Obstacle, margin: Real) -> bool {
     let (ax, ay, ar) = a.footprint();
@@ -562,10 +570,8 @@ mod tests {
             let least = if kind == WorldKind::Walls { 12 } else { 60 };
             assert!(w.obstacles().len() > least, "{} has {} obstacles", kind.name(), w.obstacles().len());
             // The vertical line through take-off keeps CLEAR_RADIUS from every obstacle.
-            let mast = parry3d::shape::Segment::new(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.0, 0.0, 30.0));
             for o in w.obstacles() {
-                let (pose, shape) = o.collider();
-                let d = parry3d::query::distance(&nalgebra::Isometry3::identity(), &mast, pose, shape.as_ref()).unwrap();
+                let d = take_off_clearance(o);
                 assert!(d >= CLEAR_RADIUS - 1e-3, "{kind:?}: {:?} is {d} m from take-off", o.spec());
             }
         }

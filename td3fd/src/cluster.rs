@@ -269,15 +269,38 @@ fn actor_world(cluster: &ClusterConfig) -> Result<(WorldKind, u64)> {
 /// The name (without extension) of the demonstration file of `episodes` expert episodes in
 /// `world`, or across `pool`: a pool's file is named by its kinds and a digest of its seeds, so
 /// that another pool records its own.
-pub(crate) fn demo_file_stem(pool: Option<&sim::suite::LayoutPool>, world: WorldKind, episodes: u64) -> String {
-    match pool {
+/// With domain randomisation the name ends in `-dr<digest>`.
+pub(crate) fn demo_file_stem(pool: Option<&sim::suite::LayoutPool>, world: WorldKind, episodes: u64, randomisation: &actor::cli::RandomisationArgs) -> String {
+    let stem = match pool {
         Some(pool) => {
             let kinds: Vec<&str> = pool.kinds().iter().map(|k| k.name()).collect();
             let digest = pool.seeds().iter().fold(pool.seeds().len() as u64, |h, &s| sim::suite::splitmix64(h ^ s));
             format!("pool-{}-{:08x}-{episodes}", kinds.join("+"), digest as u32)
         }
         None => format!("{}-{episodes}", world.name()),
+    };
+    match randomisation.digest() {
+        0 => stem,
+        digest => format!("{stem}-dr{:08x}", digest as u32),
     }
+}
+
+/// The actors' domain randomisation, from the `[actor]` keys of the same names.
+fn actor_randomisation(cluster: &ClusterConfig) -> Result<actor::cli::RandomisationArgs> {
+    let actor = cluster.section("actor");
+    let args = actor::cli::RandomisationArgs::from_keys(|key| {
+        actor
+            .get(key)
+            .map(|v| {
+                v.as_float()
+                    .or_else(|| v.as_integer().map(|i| i as f64))
+                    .map(|x| x as f32)
+                    .with_context(|| format!("{} [actor] {key} must be a number", cluster.shown()))
+            })
+            .transpose()
+    })?;
+    args.is_active().with_context(|| format!("{} [actor]", cluster.shown()))?;
+    Ok(args)
 }
 
 /// The actors' pool of layouts, when `[actor] world_seeds` names one (with `world_kinds`,
@@ -297,7 +320,13 @@ fn actor_pool(cluster: &ClusterConfig, world: WorldKind) -> Result<Option<sim::s
 pub(crate) fn train(args: &Train) -> Result<()> {
     let (cluster, config) = run_configuration(args)?;
     let (world_kind, world_seed) = actor_world(&cluster)?;
-    let pool = actor_pool(&cluster, world_kind)?;
+    let randomisation = actor_randomisation(&cluster)?;
+    let pool = actor_pool(&cluster, world_kind)?.map(|pool| pool.with_variation(randomisation.obstacles().expect("checked by actor_randomisation")));
+    anyhow::ensure!(
+        pool.is_some() || !randomisation.obstacles()?.is_active(),
+        "{} [actor] obstacle_size_spread and obstacle_thinning vary the layouts of a pool: set [actor] world_seeds",
+        cluster.shown()
+    );
     let run_dir = args
         .run_dir
         .clone()
@@ -315,7 +344,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let (grpc_actors, shm_actors) = if config.algorithm == Algorithm::Bc { (0, 0) } else { (args.actors, args.iceoryx2_actors) };
     info!(run_dir = %run_dir.display(), algorithm = config.algorithm.name(), world = world_kind.name(), seed = config.seed, actors = grpc_actors, iceoryx2_actors = shm_actors, "starting the local cluster");
 
-    let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes);
+    let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes, &randomisation);
     let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{demo_name}.safetensors")));
     if config.algorithm.uses_demonstrations() && !demos.exists() {
         // The demonstrations are the expert's on seeds 0…: the same for every run seed, as the
@@ -324,7 +353,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
             Some(pool) => sim::suite::Layouts::pool(pool.clone(), 0),
             None => sim::suite::Layouts::Fixed(world.clone()),
         };
-        crate::record_demonstrations(layouts, demo_episodes, 0, &demos)?;
+        crate::record_demonstrations(layouts, randomisation.env_config()?, demo_episodes, 0, &demos)?;
     }
 
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));

@@ -102,6 +102,9 @@ struct RecordDemos {
     /// With --world-seeds: the kinds of the pool, comma-separated (default: --world).
     #[arg(long, requires = "world_seeds")]
     world_kinds: Option<String>,
+    /// Domain randomisation of the expert's episodes (the actors' flags of the same names).
+    #[command(flatten)]
+    randomisation: actor::cli::RandomisationArgs,
     /// Seed of the first episode; episode k uses seed + k.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -175,6 +178,10 @@ struct Eval {
     /// With --suite: worker threads (default: every core).
     #[arg(long, requires = "suite")]
     threads: Option<usize>,
+    /// Domain randomisation of the episodes (the actors' flags of the same names; the obstacle
+    /// variation needs a pool, so not here): how a policy copes with a noisier camera.
+    #[command(flatten)]
+    randomisation: actor::cli::RandomisationArgs,
 }
 
 #[derive(Debug, Args)]
@@ -243,28 +250,45 @@ fn record_demos(args: &RecordDemos) -> Result<()> {
         info!(path = %args.out.display(), transitions = demos.transitions.len(), "demonstrations already recorded");
         return Ok(());
     }
+    let obstacles = args.randomisation.obstacles()?;
     let layouts = match &args.world_seeds {
-        Some(seeds) => {
-            sim::suite::Layouts::pool(sim::suite::LayoutPool::from_lists(args.world_kinds.as_deref(), args.world.world, seeds).map_err(anyhow::Error::msg)?, 0)
+        Some(seeds) => sim::suite::Layouts::pool(
+            sim::suite::LayoutPool::from_lists(args.world_kinds.as_deref(), args.world.world, seeds).map_err(anyhow::Error::msg)?.with_variation(obstacles),
+            0,
+        ),
+        None => {
+            anyhow::ensure!(!obstacles.is_active(), "--obstacle-size-spread and --obstacle-thinning vary the layouts of a pool: give --world-seeds");
+            sim::suite::Layouts::Fixed(Arc::new(args.world.load()?))
         }
-        None => sim::suite::Layouts::Fixed(Arc::new(args.world.load()?)),
     };
-    record_demonstrations(layouts, args.episodes, args.seed, &args.out)
+    record_demonstrations(layouts, args.randomisation.env_config()?, args.episodes, args.seed, &args.out)
 }
 
-/// Flies the expert for `episodes` episodes (seeds `first_seed`, `first_seed + 1`, …) with a
-/// progress bar and writes the demonstrations to `path` (atomically, parent folders made).
-pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
+/// Flies the expert for `episodes` episodes (seeds `first_seed`, `first_seed + 1`, …) in
+/// environments configured by `env` with a progress bar and writes the demonstrations to
+/// `path` (atomically, parent folders made).
+pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvConfig, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
     let mut expert = Expert::default();
     let seeds: Vec<u64> = (first_seed..first_seed + episodes).collect();
     let bar = progress(episodes, "recording");
     let mut successes = 0;
-    let demos = Demonstrations::record_layouts(&mut layouts, EnvConfig::default(), &mut expert, &seeds, |record| {
+    let variation = match &layouts {
+        sim::suite::Layouts::Pool { pool, .. } => *pool.variation(),
+        sim::suite::Layouts::Fixed(_) => sim::ObstacleVariation::default(),
+    };
+    let demos = Demonstrations::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
         successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
         bar.set_prefix(format!("({successes} successful)"));
         bar.inc(1);
     });
     bar.finish();
+    let mut demos = demos;
+    if env.randomisation.is_active() {
+        demos.metadata.insert("randomisation".into(), serde_json::to_string(&env.randomisation)?);
+    }
+    if variation.is_active() {
+        demos.metadata.insert("obstacle_variation".into(), serde_json::to_string(&variation)?);
+    }
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -285,7 +309,12 @@ pub(crate) fn invocation() -> Vec<String> {
 
 /// Flies `policy` for `episodes` noiseless episodes from `first_seed` on, with a progress bar.
 pub(crate) fn evaluate_policy(world: &Arc<World>, policy: &mut dyn Policy, episodes: usize, first_seed: u64) -> EvalReport {
-    let mut env = Env::new(world.clone(), EnvConfig::default());
+    evaluate_policy_in(world, EnvConfig::default(), policy, episodes, first_seed)
+}
+
+/// [`evaluate_policy`] in environments configured by `config` (domain randomisation).
+fn evaluate_policy_in(world: &Arc<World>, config: EnvConfig, policy: &mut dyn Policy, episodes: usize, first_seed: u64) -> EvalReport {
+    let mut env = Env::new(world.clone(), config);
     let bar = progress(episodes as u64, "evaluating");
     let records = (0..episodes as u64)
         .map(|k| {
@@ -308,6 +337,7 @@ pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, rl_
 
 /// `td3fd eval --suite`.
 fn eval_suite(args: &Eval) -> Result<()> {
+    anyhow::ensure!(!args.randomisation.is_active()?, "--suite flies the held-out suite as defined, without domain randomisation");
     let policy: suite::PolicyFactory = match (&args.weights, args.policy) {
         (Some(path), _) => {
             let what = if args.rl_actor_only { "RL actor of " } else { "" };
@@ -365,7 +395,11 @@ fn eval(args: &Eval) -> Result<()> {
     if args.action_noise_sigma > 0.0 {
         policy = Box::new(NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
     }
-    let report = evaluate_policy(&world, policy.as_mut(), args.episodes, args.seed);
+    anyhow::ensure!(
+        !args.randomisation.obstacles()?.is_active(),
+        "--obstacle-size-spread and --obstacle-thinning vary the layouts of a training pool; eval flies one world"
+    );
+    let report = evaluate_policy_in(&world, args.randomisation.env_config()?, policy.as_mut(), args.episodes, args.seed);
     let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
     println!("{table}");
     if let Some(path) = &args.markdown {

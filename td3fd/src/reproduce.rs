@@ -249,7 +249,16 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     }
     report(&args.out)?;
 
-    let demos = args.work.join("demos").join(format!("{}.safetensors", crate::cluster::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes)));
+    // `--set actor.depth_noise=…` and the like randomise the expert's episodes too: their
+    // demonstrations are a file of their own.
+    let randomisation = actor::cli::RandomisationArgs::from_keys(|key| {
+        let prefix = format!("actor.{key}=");
+        let value = args.overrides.iter().rev().find_map(|o| o.strip_prefix(&prefix));
+        value.map(|v| v.trim().parse::<f32>().with_context(|| format!("--set actor.{key}: {v:?} is not a number"))).transpose()
+    })?;
+    let pool = pool.map(|pool| randomisation.obstacles().map(|v| pool.with_variation(v))).transpose()?;
+    let demo_stem = crate::cluster::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation);
+    let demos = args.work.join("demos").join(format!("{demo_stem}.safetensors"));
     let runs: Vec<(u64, &String)> = (0..args.seeds).flat_map(|seed| args.algorithms.iter().map(move |a| (seed, a))).collect();
     for (k, (seed, algorithm)) in runs.iter().enumerate() {
         let name = format!("{algorithm}-seed{seed}");

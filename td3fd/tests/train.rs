@@ -137,6 +137,44 @@ fn a_pool_with_a_held_out_layout_is_refused() {
     assert!(!out.exists(), "nothing recorded");
 }
 
+/// Domain randomisation is one set of flags for the expert, the actors and `eval`: an
+/// out-of-range value is refused and named, obstacle variation needs a pool, and the expert's
+/// episodes under randomisation are recorded (and differ from the plain ones).
+#[test]
+fn randomisation_flags_are_checked_and_randomise_the_expert() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("plain.safetensors");
+    let noisy = dir.path().join("noisy.safetensors");
+    let p = plain.to_str().unwrap();
+    for (args, named) in [
+        (vec!["record-demos", "--episodes", "1", "--depth-noise", "0.9", "--out", p], "--depth-noise must be within"),
+        (vec!["record-demos", "--episodes", "1", "--takeoff-offset", "5", "--out", p], "--takeoff-offset must be within"),
+        (vec!["record-demos", "--episodes", "1", "--obstacle-thinning", "0.2", "--out", p], "give --world-seeds"),
+        (vec!["eval", "--episodes", "1", "--obstacle-size-spread", "0.2"], "eval flies one world"),
+        (vec!["eval", "--suite", "--depth-dropout", "0.1"], "without domain randomisation"),
+        (vec!["actor", "--obstacle-size-spread", "0.2", "--max-env-steps", "1"], "give --world-seeds"),
+    ] {
+        let o = Command::new(TD3FD).args(&args).current_dir(dir.path()).output().unwrap();
+        assert!(!o.status.success(), "td3fd {} must fail", args.join(" "));
+        assert!(text(&o).contains(named), "td3fd {}: {}", args.join(" "), text(&o));
+    }
+    assert!(!plain.exists(), "nothing recorded");
+    let pool = ["--world-seeds", "1..5", "--world-kinds", "forest,walls", "--episodes", "2"];
+    run(&[&["record-demos"][..], &pool, &["--out", p]].concat(), dir.path());
+    let randomised =
+        ["--depth-noise", "0.03", "--depth-dropout", "0.05", "--takeoff-offset", "2", "--goal-distance-spread", "0.2", "--obstacle-size-spread", "0.2"];
+    run(&[&["record-demos"][..], &pool, &randomised, &["--out", noisy.to_str().unwrap()]].concat(), dir.path());
+    let (a, b) = (sim::Demonstrations::load(&plain).unwrap(), sim::Demonstrations::load(&noisy).unwrap());
+    assert_ne!(a.transitions[0].observation, b.transitions[0].observation, "the first frame shows the randomisation");
+    // The same flags record the same file.
+    let again = dir.path().join("again.safetensors");
+    run(&[&["record-demos"][..], &pool, &randomised, &["--out", again.to_str().unwrap()]].concat(), dir.path());
+    let again = sim::Demonstrations::load(&again).unwrap();
+    assert_eq!(b.transitions, again.transitions);
+    assert!(b.metadata["randomisation"].contains("\"depth_noise\":0.03"), "{:?}", b.metadata);
+    assert!(!a.metadata.contains_key("randomisation"));
+}
+
 #[test]
 fn reproduce_trains_evaluates_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();

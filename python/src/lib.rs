@@ -32,8 +32,15 @@ fn world_of(world: &str, world_seed: u64, scene: Option<PathBuf>) -> PyResult<Ar
     }
 }
 
-fn env_config(max_steps: Option<u32>) -> PyResult<EnvConfig> {
+/// The environment's configuration: the default, with `max_steps` and the domain randomisation
+/// `randomisation` names (a JSON object of `sim::Randomisation`'s fields) when given.
+fn env_config(max_steps: Option<u32>, randomisation: Option<&str>) -> PyResult<EnvConfig> {
     let mut config = EnvConfig::default();
+    if let Some(json) = randomisation {
+        let r: sim::Randomisation = serde_json::from_str(json).map_err(|e| PyValueError::new_err(format!("randomisation: {e}")))?;
+        r.validate(config.takeoff_altitude).map_err(|e| PyValueError::new_err(format!("randomisation: {e}")))?;
+        config.randomisation = r;
+    }
     if let Some(steps) = max_steps {
         if steps == 0 {
             return Err(PyValueError::new_err("max_steps: must be at least 1"));
@@ -81,11 +88,13 @@ impl NativeEnv {
 #[pymethods]
 impl NativeEnv {
     /// A built-in world (`world1`, `world2`, `rocks`, `neighborhood`, `forest`, `walls`, `poles`) generated from
-    /// `world_seed`, or the scene file `scene`; `max_steps` overrides the step limit.
+    /// `world_seed`, or the scene file `scene`; `max_steps` overrides the step limit;
+    /// `randomisation` (JSON: `depth_noise`, `depth_dropout`, `takeoff_offset`,
+    /// `takeoff_altitude_spread`, `goal_distance_spread`) randomises every episode.
     #[new]
-    #[pyo3(signature = (world = "world1", world_seed = 0, scene = None, max_steps = None))]
-    fn new(world: &str, world_seed: u64, scene: Option<PathBuf>, max_steps: Option<u32>) -> PyResult<Self> {
-        let env = Env::new(world_of(world, world_seed, scene)?, env_config(max_steps)?);
+    #[pyo3(signature = (world = "world1", world_seed = 0, scene = None, max_steps = None, randomisation = None))]
+    fn new(world: &str, world_seed: u64, scene: Option<PathBuf>, max_steps: Option<u32>, randomisation: Option<&str>) -> PyResult<Self> {
+        let env = Env::new(world_of(world, world_seed, scene)?, env_config(max_steps, randomisation)?);
         Ok(NativeEnv { env, expert: Expert::new(ExpertConfig::default()), observation: None, done: true })
     }
 
@@ -233,8 +242,16 @@ impl NativeVecEnv {
     /// `n` environments of one world (as [`NativeEnv`]'s arguments), stepped on `threads`
     /// threads (default: one per core, at most `n`).
     #[new]
-    #[pyo3(signature = (n, world = "world1", world_seed = 0, scene = None, max_steps = None, threads = None))]
-    fn new(n: usize, world: &str, world_seed: u64, scene: Option<PathBuf>, max_steps: Option<u32>, threads: Option<usize>) -> PyResult<Self> {
+    #[pyo3(signature = (n, world = "world1", world_seed = 0, scene = None, max_steps = None, threads = None, randomisation = None))]
+    fn new(
+        n: usize,
+        world: &str,
+        world_seed: u64,
+        scene: Option<PathBuf>,
+        max_steps: Option<u32>,
+        threads: Option<usize>,
+        randomisation: Option<&str>,
+    ) -> PyResult<Self> {
         if n == 0 {
             return Err(PyValueError::new_err("n: at least one environment"));
         }
@@ -242,7 +259,7 @@ impl NativeVecEnv {
             return Err(PyValueError::new_err("threads: at least one"));
         }
         let world = world_of(world, world_seed, scene)?;
-        let config = env_config(max_steps)?;
+        let config = env_config(max_steps, randomisation)?;
         let slot = |_| Slot {
             env: Env::new(world.clone(), config),
             ended: false,

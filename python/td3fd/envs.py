@@ -14,7 +14,7 @@ from . import _native
 def _spaces():
     observation = spaces.Dict(
         {
-            # Row-major depth image: 0 = at the camera, 255 = at its far limit or beyond.
+            # Row-major depth image: 255 = at the camera, 0 = at its 20 m limit or beyond (or a hole).
             "depth": spaces.Box(0, 255, (_native.DEPTH_HEIGHT, _native.DEPTH_WIDTH), np.uint8),
             # Normalised state: goal direction and distance, altitude, velocity, yaw rate.
             "state": spaces.Box(-np.inf, np.inf, (_native.STATE_DIM,), np.float32),
@@ -23,6 +23,12 @@ def _spaces():
     # Forward speed, climb rate, yaw rate, each in [-1, 1].
     action = spaces.Box(-1.0, 1.0, (_native.ACTION_DIM,), np.float32)
     return observation, action
+
+
+def _json(randomisation: Optional[dict]) -> Optional[str]:
+    import json
+
+    return None if randomisation is None else json.dumps(randomisation)
 
 
 def _seed_from(rng: np.random.Generator) -> int:
@@ -35,16 +41,27 @@ class Td3fdEnv(gymnasium.Env):
     ``world``: a built-in world (``world1``, ``world2``, ``rocks``, ``neighborhood``, ``forest``,
     ``walls``, ``poles``, generated from ``world_seed``) or ``scene``: a scene file (TOML or JSON, ``td3fd export-scene``).
     ``terminated`` is a success or a crash, ``truncated`` the step limit (``max_steps``).
+    ``randomisation``: domain randomisation of every episode, a dict of ``depth_noise``,
+    ``depth_dropout``, ``takeoff_offset``, ``takeoff_altitude_spread``, ``goal_distance_spread``
+    (as the actors' flags of those names; none by default).
     ``render()`` returns the depth image (``render_mode="depth_array"``, u8[80, 100]) or the
     same as grey RGB (``"rgb_array"``).
     """
 
     metadata = {"render_modes": ["depth_array", "rgb_array"], "render_fps": 10}
 
-    def __init__(self, world: str = "world1", world_seed: int = 0, scene: Optional[str] = None, max_steps: Optional[int] = None, render_mode: Optional[str] = "depth_array"):
+    def __init__(
+        self,
+        world: str = "world1",
+        world_seed: int = 0,
+        scene: Optional[str] = None,
+        max_steps: Optional[int] = None,
+        render_mode: Optional[str] = "depth_array",
+        randomisation: Optional[dict] = None,
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r}: one of {self.metadata['render_modes']}")
-        self._env = _native.Env(world, world_seed, scene, max_steps)
+        self._env = _native.Env(world, world_seed, scene, max_steps, _json(randomisation))
         self.observation_space, self.action_space = _spaces()
         self.render_mode = render_mode
 
@@ -112,10 +129,11 @@ class Td3fdVectorEnv(VectorEnv):
         max_steps: Optional[int] = None,
         threads: Optional[int] = None,
         render_mode: Optional[str] = None,
+        randomisation: Optional[dict] = None,
     ):
         if render_mode is not None:
             raise ValueError("the vector environment does not render; render one Td3fdEnv instead")
-        self._envs = _native.VecEnv(num_envs, world, world_seed, scene, max_steps, threads)
+        self._envs = _native.VecEnv(num_envs, world, world_seed, scene, max_steps, threads, _json(randomisation))
         self.num_envs = num_envs
         self.single_observation_space, self.single_action_space = _spaces()
         self.observation_space = batch_space(self.single_observation_space, num_envs)

@@ -65,6 +65,21 @@ try:
 except RuntimeError:
     pass
 
+# Domain randomisation: the same seed, the same noisy episode; another camera than the plain one;
+# an unknown or out-of-range switch is refused by name.
+noisy = gymnasium.make("td3fd/World1-v0", randomisation={"depth_noise": 0.05, "depth_dropout": 0.1, "takeoff_offset": 2.0})
+x, _ = noisy.reset(seed=7)
+y, _ = noisy.reset(seed=7)
+assert np.array_equal(x["depth"], y["depth"]), "randomisation is seeded"
+assert not np.array_equal(x["depth"], a["depth"]), "the randomised camera differs from the plain one"
+for bad, named in [({"depth_nose": 0.1}, "depth_nose"), ({"depth_noise": 2.0}, "depth_noise")]:
+    try:
+        gymnasium.make("td3fd/World1-v0", randomisation=bad)
+        raise AssertionError(f"{bad} was accepted")
+    except ValueError as e:
+        assert named in str(e), e
+report["randomisation"] = "passed"
+
 # The native vector environment: stacked observations, next-step autoreset.
 vec = gymnasium.make_vec("td3fd/World1-v0", num_envs=4, vectorization_mode="vector_entry_point")
 assert type(vec).__name__ == "Td3fdVectorEnv", type(vec)

@@ -1,7 +1,7 @@
 //! The Python package (`python/`, issue: meet users where they are): built into a wheel with
 //! maturin, installed with pip into a clean virtual environment (offline, from the wheelhouse
 //! `scripts/setup.sh` downloads), where `python/tests/check_package.py` runs Gymnasium's
-//! `env_checker.check_env` on every environment, the expert, the native vector environment,
+//! `env_checker.check_env` on every environment, the expert, domain randomisation, the native vector environment,
 //! reads a demonstration file this side recorded (its figures are compared with Rust's), and
 //! exports it as a Minari dataset that Minari loads and shows and that holds it exactly.
 
@@ -61,6 +61,7 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
         assert_eq!(v["check_env"][id], "passed", "{id}: {v}");
     }
     assert_eq!(v["vector"], "passed");
+    assert_eq!(v["randomisation"], "passed");
     assert!(v["expert"]["outcome"].is_string(), "the expert's episode ended: {v}");
 
     // The demonstrations, as NumPy arrays, are the transitions recorded here.

@@ -706,14 +706,16 @@ pub(crate) fn report(out: &Path) -> Result<()> {
         let mut lines: Vec<(&VariantData, &str)> = paper_variant.map(|p| (p, "td3fd")).into_iter().collect();
         lines.extend(algorithms_of(v).iter().filter_map(|a| ["td3fd", "td3", "bc"].into_iter().find(|k| k == a)).map(|a| (v, a)));
         let file = format!("fig3-{}.png", v.experiment.variant);
-        let title = format!("ablation {}: {}", v.experiment.variant, v.experiment.overrides.join(", "));
+        // What sets the variant apart: its keys, and its pool of layouts when it trains on one.
+        let mut settings = v.experiment.overrides.clone();
+        if let Some(seeds) = &v.experiment.world_seeds {
+            let kinds = v.experiment.world_kinds.clone().unwrap_or_else(|| v.experiment.train_world.clone());
+            settings.insert(0, format!("pool of {kinds} × layouts {seeds}"));
+        }
+        let settings = settings.join(", ");
+        let title = format!("ablation {}: {settings}", v.experiment.variant);
         if curves(&lines, &raw, &title, &out.join(&file))? {
-            md.push_str(&format!(
-                "\n### Ablation `{}` ({})\n\n![{} against the paper's recipe]({file})\n",
-                v.experiment.variant,
-                v.experiment.overrides.join(", "),
-                v.experiment.variant
-            ));
+            md.push_str(&format!("\n### Ablation `{}` ({settings})\n\n![{} against the paper's recipe]({file})\n", v.experiment.variant, v.experiment.variant));
         }
     }
     let mut plots = Vec::new();

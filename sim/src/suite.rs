@@ -38,8 +38,8 @@ pub const SUITE_EPISODES_PER_LAYOUT: u64 = 5;
 /// evaluations 20 000… and `td3fd eval`'s 10 000…).
 pub const SUITE_FIRST_EPISODE_SEED: u64 = 30_000;
 
-/// The default training pool: layout seeds 1 to 1 000 of every training kind (seed 0 stays the
-/// paper's single layout, reserved seeds stay out).
+/// The pool `td3fd train --pool` trains on: layout seeds 1 to 1 000 of every kind (seed 0 stays
+/// the paper's single layout, reserved seeds stay out).
 pub const DEFAULT_POOL_SEEDS: Range<u64> = 1..1001;
 
 /// Why a pool of layout seeds was refused.

@@ -42,6 +42,9 @@ use crate::profile::CpuProfile;
 const QUICK: [&str; 6] =
     ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
 
+/// Expert episodes recorded for `--pool`: one layout's 10 would cover 10 of its 7 000 layouts.
+const POOL_DEMO_EPISODES: u64 = 50;
+
 #[derive(Debug, Args)]
 pub(crate) struct Train {
     /// The cluster configuration file (td3fd.toml, e.g. deploy/td3fd.toml): every process of the
@@ -57,6 +60,13 @@ pub(crate) struct Train {
     /// episodes) instead of the paper's.
     #[arg(long)]
     quick: bool,
+    /// Train for layouts never seen: every actor episode flies a new layout drawn from every
+    /// built-in kind × layout seeds 1…1000 (sets `[actor] world_seeds` and `world_kinds`), and the
+    /// demonstrations are 50 expert episodes across that pool (unless --demo-episodes says
+    /// otherwise): what flies best on the held-out suite (results/ANALYSIS.md). `--set
+    /// actor.world_seeds=…` and `--set actor.world_kinds=…` still win.
+    #[arg(long)]
+    pool: bool,
     /// Run directory (default: runs/<unix time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -217,6 +227,12 @@ fn run_configuration(args: &Train) -> Result<(ClusterConfig, TrainConfig)> {
             set(&mut cluster, o)?;
         }
     }
+    if args.pool {
+        let seeds = sim::suite::DEFAULT_POOL_SEEDS;
+        cluster.set("actor", "world_seeds", toml::Value::String(format!("{}..{}", seeds.start, seeds.end)));
+        let kinds: Vec<&str> = WorldKind::ALL.iter().map(|k| k.name()).collect();
+        cluster.set("actor", "world_kinds", toml::Value::String(kinds.join(",")));
+    }
     if let Some(world) = args.world {
         cluster.set("learner", "world", toml::Value::String(world.name().into()));
         cluster.set("actor", "world", toml::Value::String(world.name().into()));
@@ -338,7 +354,7 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let config_arg = config_path.display().to_string();
     let mut record = RunRecord::start(&run_dir, &config)?;
     let world = Arc::new(World::generate(world_kind, world_seed));
-    let demo_episodes = args.demo_episodes.unwrap_or(10);
+    let demo_episodes = args.demo_episodes.unwrap_or(if args.pool { POOL_DEMO_EPISODES } else { 10 });
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     // `bc` learns from the demonstrations alone: no actor would be used.
     let (grpc_actors, shm_actors) = if config.algorithm == Algorithm::Bc { (0, 0) } else { (args.actors, args.iceoryx2_actors) };
@@ -867,6 +883,28 @@ fn evaluation_json(e: &v1::Evaluation) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(clap::Parser)]
+    struct TrainCommand {
+        #[command(flatten)]
+        train: Train,
+    }
+
+    fn configured(args: &[&str]) -> ClusterConfig {
+        let parsed = <TrainCommand as clap::Parser>::try_parse_from(std::iter::once("train").chain(args.iter().copied())).unwrap();
+        run_configuration(&parsed.train).unwrap().0
+    }
+
+    #[test]
+    fn pool_trains_on_every_kind_of_the_default_pool_and_set_still_wins() {
+        let pool = actor_pool(&configured(&["--pool"]), WorldKind::World1).unwrap().expect("a pool");
+        assert_eq!(pool.kinds(), WorldKind::ALL);
+        assert_eq!(pool.seeds(), sim::suite::DEFAULT_POOL_SEEDS.collect::<Vec<_>>());
+        assert!(pool.len() >= 7000);
+        let narrowed = actor_pool(&configured(&["--pool", "--set", "actor.world_kinds=forest"]), WorldKind::World1).unwrap().unwrap();
+        assert_eq!(narrowed.kinds(), [WorldKind::Forest]);
+        assert!(actor_pool(&configured(&[]), WorldKind::World1).unwrap().is_none(), "one layout by default");
+    }
 
     #[test]
     fn metrics_ports_follow_the_grpc_ports_or_are_off() {

@@ -211,6 +211,9 @@ pub fn main(args: Args) -> Result<()> {
         h.finish()
     });
     let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), args.randomisation.obstacles()?, seed)?;
+    if args.randomisation.is_active()? {
+        tracing::info!(randomisation = ?args.randomisation, "domain randomisation on");
+    }
     let transport = match args.transport {
         TransportKind::Iceoryx2 => crate::Transport::Iceoryx2(args.iceoryx2_service),
         TransportKind::Grpc => crate::Transport::Grpc(args.replay),

@@ -85,5 +85,8 @@ data:
     action_noise_sigma = 0.1
     # Subtracted from the training reward of a crashing step (the paper: 0).
     crash_penalty = 0.0
+    # Domain randomisation, all off (README): depth_noise, depth_dropout, takeoff_offset,
+    # takeoff_altitude_spread, goal_distance_spread; with world_seeds, obstacle_size_spread and
+    # obstacle_thinning.
     # Transitions per insert batch.
     batch_transitions = 64

@@ -267,13 +267,12 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
 
     // Ask for another snapshot and kill the process as soon as its staging file appears; if a
     // write finishes before the poll sees it, ask again.
-    let tmp = replay_server::snapshot::tmp_path(&snap);
     let mut killed_mid_write = false;
     for _attempt in 0..10 {
         let mut client = c.clone();
         let pending = tokio::spawn(async move { client.snapshot(v1::SnapshotRequest {}).await });
         while !pending.is_finished() {
-            if tmp.exists() {
+            if !sim::files::staging_files(&snap).is_empty() {
                 killed_mid_write = true;
                 break;
             }

@@ -20,7 +20,36 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<u64> {
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
+    remove_orphaned_staging_files(path);
     Ok(bytes.len() as u64)
+}
+
+/// The staging files of `path` in its directory, any writer's ([`staging_path`]'s form).
+pub fn staging_files(path: &Path) -> Vec<PathBuf> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let Some(name) = path.file_name().and_then(|n| n.to_str()) else { return Vec::new() };
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries.filter_map(Result::ok).map(|e| e.path()).filter(|p| staging_pid(name, p).is_some()).collect()
+}
+
+/// The writer's pid of `candidate`, when it is a staging file of the file `name`.
+fn staging_pid(name: &str, candidate: &Path) -> Option<u32> {
+    let file = candidate.file_name()?.to_str()?;
+    file.strip_prefix(name)?.strip_prefix('.')?.strip_suffix(".tmp")?.parse().ok()
+}
+
+/// Removes the staging files of `path` that a writer killed mid-way left behind: those whose
+/// process is gone (a snapshot's can be hundreds of MB; nothing ever reads them).
+fn remove_orphaned_staging_files(path: &Path) {
+    let Some(name) = path.file_name().and_then(|n| n.to_str()) else { return };
+    for stale in staging_files(path) {
+        if let Some(pid) = staging_pid(name, &stale)
+            && pid != std::process::id()
+            && !Path::new(&format!("/proc/{pid}")).exists()
+        {
+            let _ = std::fs::remove_file(stale);
+        }
+    }
 }
 
 /// Where [`write_atomic`] stages `path` before the rename: `<path>.<pid>.tmp`, so that two
@@ -54,6 +83,24 @@ mod tests {
         let back = std::fs::read(&path).unwrap();
         assert!(back == [1u8; 1 << 16] || back == [2u8; 1 << 16], "a torn file");
         assert!(!staging_path(&path).exists());
+    }
+
+    #[test]
+    fn a_dead_writers_staging_file_goes_with_the_next_write_and_a_live_ones_stays() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay.snap");
+        // No process has pid 0x7fff_fff0 (above Linux's pid_max); pid 1 is always alive.
+        let dead = dir.path().join(format!("replay.snap.{}.tmp", 0x7fff_fff0u32));
+        let live = dir.path().join("replay.snap.1.tmp");
+        let other = dir.path().join("replay.snapshot.5.tmp");
+        for f in [&dead, &live, &other] {
+            std::fs::write(f, b"partial").unwrap();
+        }
+        assert_eq!(staging_files(&path).len(), 2, "{:?}", staging_files(&path));
+        write_atomic(&path, b"whole").unwrap();
+        assert!(!dead.exists(), "a killed writer's staging file is removed");
+        assert!(live.exists() && other.exists(), "a live writer's, and another file's, stay");
+        assert_eq!(std::fs::read(&path).unwrap(), b"whole");
     }
 
     /// Run by the test above as a second process.

@@ -110,10 +110,6 @@ pub struct RandomisationArgs {
 }
 
 impl RandomisationArgs {
-    /// The `[actor]` keys (and flags, without `--`) these arguments read.
-    pub const KEYS: [&'static str; 7] =
-        ["depth_noise", "depth_dropout", "takeoff_offset", "takeoff_altitude_spread", "goal_distance_spread", "obstacle_size_spread", "obstacle_thinning"];
-
     /// The arguments whose keys `value` gives (the rest off); `value(key)` is `None` when unset.
     pub fn from_keys(mut value: impl FnMut(&str) -> Result<Option<f32>>) -> Result<Self> {
         let mut get = |key: &str| value(key).map(Option::unwrap_or_default);
@@ -148,6 +144,18 @@ impl RandomisationArgs {
         Ok(v)
     }
 
+    /// [`RandomisationArgs::obstacles`] for a command that flies a pool of layouts (`pool`) or
+    /// one layout, which has one variant: there, any variation is an error.
+    pub fn obstacles_for(&self, pool: bool) -> Result<sim::ObstacleVariation> {
+        let v = self.obstacles()?;
+        anyhow::ensure!(
+            pool || !v.is_active(),
+            "--obstacle-size-spread and --obstacle-thinning ([actor] obstacle_size_spread, obstacle_thinning) vary the layouts of a pool: \
+             give --world-seeds ([actor] world_seeds)"
+        );
+        Ok(v)
+    }
+
     /// The environment configuration with this randomisation.
     pub fn env_config(&self) -> Result<sim::EnvConfig> {
         Ok(sim::EnvConfig { randomisation: self.episodes()?, ..sim::EnvConfig::default() })
@@ -176,18 +184,18 @@ impl RandomisationArgs {
 }
 
 /// The layouts the actor's episodes fly: `--world` at `--world-seed`, or the pool of
-/// `--world-kinds` × `--world-seeds` (checked: no reserved seed), its layouts varied by
-/// `obstacles` (which needs a pool: one layout has one variant).
+/// `--world-kinds` × `--world-seeds` (checked: no reserved seed), its layouts varied as
+/// `randomisation` says (which needs a pool: one layout has one variant).
 pub fn layouts(
     world: WorldKind,
     world_seed: u64,
     world_seeds: Option<&str>,
     world_kinds: Option<&str>,
-    obstacles: sim::ObstacleVariation,
+    randomisation: &RandomisationArgs,
     run_seed: u64,
 ) -> Result<Layouts> {
+    let obstacles = randomisation.obstacles_for(world_seeds.is_some())?;
     let Some(seeds) = world_seeds else {
-        anyhow::ensure!(!obstacles.is_active(), "--obstacle-size-spread and --obstacle-thinning vary the layouts of a pool: give --world-seeds");
         return Ok(Layouts::Fixed(Arc::new(World::generate(world, world_seed))));
     };
     let pool = LayoutPool::from_lists(world_kinds, world, seeds).map_err(anyhow::Error::msg)?.with_variation(obstacles);
@@ -210,7 +218,7 @@ pub fn main(args: Args) -> Result<()> {
         actor_id.hash(&mut h);
         h.finish()
     });
-    let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), args.randomisation.obstacles()?, seed)?;
+    let layouts = layouts(args.world, args.world_seed, args.world_seeds.as_deref(), args.world_kinds.as_deref(), &args.randomisation, seed)?;
     if args.randomisation.is_active()? {
         tracing::info!(randomisation = ?args.randomisation, "domain randomisation on");
     }

@@ -66,14 +66,23 @@ pub fn staging_path(path: &Path) -> PathBuf {
 mod tests {
     use super::*;
 
+    /// Two processes write one file at once: this test, and this test binary again (started with
+    /// `TD3FD_SHARED_FILE`, it writes 2s and exits), while this one writes 1s.
     #[test]
     fn writers_of_one_file_side_by_side_each_leave_it_whole() {
+        const TEST: &str = "files::tests::writers_of_one_file_side_by_side_each_leave_it_whole";
+        if let Some(path) = std::env::var_os("TD3FD_SHARED_FILE") {
+            for _ in 0..50 {
+                write_atomic(Path::new(&path), &[2u8; 1 << 16]).unwrap();
+            }
+            return;
+        }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("shared.bin");
-        // This process writes 1s while a second one (this test binary again) writes 2s.
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "files::tests::helper_writes_the_shared_file", "--ignored", "--nocapture"])
+            .args(["--exact", TEST, "--test-threads", "1"])
             .env("TD3FD_SHARED_FILE", &path)
+            .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap();
         for _ in 0..50 {
@@ -82,7 +91,7 @@ mod tests {
         assert!(child.wait().unwrap().success());
         let back = std::fs::read(&path).unwrap();
         assert!(back == [1u8; 1 << 16] || back == [2u8; 1 << 16], "a torn file");
-        assert!(!staging_path(&path).exists());
+        assert!(staging_files(&path).is_empty(), "{:?}", staging_files(&path));
     }
 
     #[test]
@@ -101,16 +110,5 @@ mod tests {
         assert!(!dead.exists(), "a killed writer's staging file is removed");
         assert!(live.exists() && other.exists(), "a live writer's, and another file's, stay");
         assert_eq!(std::fs::read(&path).unwrap(), b"whole");
-    }
-
-    /// Run by the test above as a second process.
-    #[test]
-    #[ignore = "a helper process of writers_of_one_file_side_by_side_each_leave_it_whole"]
-    fn helper_writes_the_shared_file() {
-        if let Some(path) = std::env::var_os("TD3FD_SHARED_FILE") {
-            for _ in 0..50 {
-                write_atomic(Path::new(&path), &[2u8; 1 << 16]).unwrap();
-            }
-        }
     }
 }

@@ -156,11 +156,12 @@ impl ObstacleVariation {
         Ok(())
     }
 
-    /// `world` varied as the layout of `seed`: the same seed gives the same variant. An
-    /// obstacle that a larger scale would push into the take-off disc keeps its size.
-    pub fn apply(&self, world: &World, seed: u64) -> World {
+    /// `world` varied as the layout of `seed` (unchanged when nothing is switched on): the same
+    /// seed gives the same variant. An obstacle that a larger scale would push into the take-off
+    /// disc keeps its size.
+    pub fn apply(&self, world: World, seed: u64) -> World {
         if !self.is_active() {
-            return world.clone();
+            return world;
         }
         let mut rng = ChaCha8Rng::seed_from_u64(crate::suite::splitmix64(seed ^ 0x0B57_AC1E));
         let scale = if self.size_spread > 0.0 { rng.gen_range(1.0 - self.size_spread..=1.0 + self.size_spread) } else { 1.0 };
@@ -227,7 +228,7 @@ mod tests {
         r.corrupt_depth(&mut rng, &camera, &mut depth);
         assert_eq!(depth, before);
         let world = World::generate(WorldKind::Forest, 4);
-        assert_eq!(ObstacleVariation::default().apply(&world, 9), world);
+        assert_eq!(ObstacleVariation::default().apply(world.clone(), 9), world);
     }
 
     #[test]
@@ -329,19 +330,19 @@ mod tests {
             let world = World::generate(kind, 5);
             // A variant never comes closer to take-off than the layout it varies.
             let clear = world.obstacles().iter().map(take_off_clearance).fold(CLEAR_RADIUS, Real::min);
-            assert_eq!(v.apply(&world, 11), v.apply(&world, 11), "{kind:?}: same seed, same variant");
-            let counts: Vec<usize> = (0..8).map(|seed| v.apply(&world, seed).obstacles().len()).collect();
+            assert_eq!(v.apply(world.clone(), 11), v.apply(world.clone(), 11), "{kind:?}: same seed, same variant");
+            let counts: Vec<usize> = (0..8).map(|seed| v.apply(world.clone(), seed).obstacles().len()).collect();
             assert!(counts.iter().all(|&c| c <= world.obstacles().len()), "{kind:?}: thinning adds nothing");
             assert!(counts.iter().any(|&c| c < world.obstacles().len()), "{kind:?}: some layout is thinned");
             for seed in 0..8 {
-                for o in v.apply(&world, seed).obstacles() {
+                for o in v.apply(world.clone(), seed).obstacles() {
                     assert!(take_off_clearance(o) >= clear - 1e-3, "{kind:?} seed {seed}: an obstacle in the take-off disc");
                 }
             }
         }
         // Scaling alone keeps every obstacle and changes their widths by one factor per layout.
         let world = World::generate(WorldKind::Poles, 5);
-        let sized = ObstacleVariation { size_spread: 0.3, thinning: 0.0 }.apply(&world, 3);
+        let sized = ObstacleVariation { size_spread: 0.3, thinning: 0.0 }.apply(world.clone(), 3);
         assert_eq!(sized.obstacles().len(), world.obstacles().len());
         // (Those near the take-off disc may keep their size.)
         let far = |o: &&Obstacle| o.footprint().0.hypot(o.footprint().1) > CLEAR_RADIUS + 2.0;

@@ -117,8 +117,7 @@ impl LayoutPool {
 
     /// The world of `layout` (`kind`, `seed`), varied as the pool says.
     pub fn world(&self, (kind, seed): (WorldKind, u64)) -> World {
-        let world = World::generate(kind, seed);
-        if self.variation.is_active() { self.variation.apply(&world, seed) } else { world }
+        self.variation.apply(World::generate(kind, seed), seed)
     }
 
     /// The pool that a command line or a cluster file names: `seeds` a seed list
@@ -490,7 +489,7 @@ mod tests {
         let varied = plain.clone().with_variation(variation);
         let layout = (WorldKind::Forest, 4);
         assert_eq!(varied.world(layout), varied.world(layout));
-        assert_eq!(varied.world(layout), variation.apply(&plain.world(layout), 4));
+        assert_eq!(varied.world(layout), variation.apply(plain.world(layout), 4));
         assert_ne!(varied.world(layout), plain.world(layout));
         let mut layouts = Layouts::pool(varied.clone(), 1);
         for episode in 0..20 {

@@ -337,12 +337,9 @@ pub(crate) fn train(args: &Train) -> Result<()> {
     let (cluster, config) = run_configuration(args)?;
     let (world_kind, world_seed) = actor_world(&cluster)?;
     let randomisation = actor_randomisation(&cluster)?;
-    let pool = actor_pool(&cluster, world_kind)?.map(|pool| pool.with_variation(randomisation.obstacles().expect("checked by actor_randomisation")));
-    anyhow::ensure!(
-        pool.is_some() || !randomisation.obstacles()?.is_active(),
-        "{} [actor] obstacle_size_spread and obstacle_thinning vary the layouts of a pool: set [actor] world_seeds",
-        cluster.shown()
-    );
+    let pool = actor_pool(&cluster, world_kind)?;
+    let obstacles = randomisation.obstacles_for(pool.is_some()).with_context(|| format!("{} [actor]", cluster.shown()))?;
+    let pool = pool.map(|pool| pool.with_variation(obstacles));
     let run_dir = args
         .run_dir
         .clone()

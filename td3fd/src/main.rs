@@ -250,16 +250,13 @@ fn record_demos(args: &RecordDemos) -> Result<()> {
         info!(path = %args.out.display(), transitions = demos.transitions.len(), "demonstrations already recorded");
         return Ok(());
     }
-    let obstacles = args.randomisation.obstacles()?;
+    let obstacles = args.randomisation.obstacles_for(args.world_seeds.is_some())?;
     let layouts = match &args.world_seeds {
         Some(seeds) => sim::suite::Layouts::pool(
             sim::suite::LayoutPool::from_lists(args.world_kinds.as_deref(), args.world.world, seeds).map_err(anyhow::Error::msg)?.with_variation(obstacles),
             0,
         ),
-        None => {
-            anyhow::ensure!(!obstacles.is_active(), "--obstacle-size-spread and --obstacle-thinning vary the layouts of a pool: give --world-seeds");
-            sim::suite::Layouts::Fixed(Arc::new(args.world.load()?))
-        }
+        None => sim::suite::Layouts::Fixed(Arc::new(args.world.load()?)),
     };
     record_demonstrations(layouts, args.randomisation.env_config()?, args.episodes, args.seed, &args.out)
 }
@@ -276,13 +273,12 @@ pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvCo
         sim::suite::Layouts::Pool { pool, .. } => *pool.variation(),
         sim::suite::Layouts::Fixed(_) => sim::ObstacleVariation::default(),
     };
-    let demos = Demonstrations::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
+    let mut demos = Demonstrations::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
         successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
         bar.set_prefix(format!("({successes} successful)"));
         bar.inc(1);
     });
     bar.finish();
-    let mut demos = demos;
     if env.randomisation.is_active() {
         demos.metadata.insert("randomisation".into(), serde_json::to_string(&env.randomisation)?);
     }
@@ -395,10 +391,7 @@ fn eval(args: &Eval) -> Result<()> {
     if args.action_noise_sigma > 0.0 {
         policy = Box::new(NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
     }
-    anyhow::ensure!(
-        !args.randomisation.obstacles()?.is_active(),
-        "--obstacle-size-spread and --obstacle-thinning vary the layouts of a training pool; eval flies one world"
-    );
+    args.randomisation.obstacles_for(false)?;
     let report = evaluate_policy_in(&world, args.randomisation.env_config()?, policy.as_mut(), args.episodes, args.seed);
     let table = format!("{}\n{}\n", EvalReport::MARKDOWN_HEADER, report.markdown_row());
     println!("{table}");

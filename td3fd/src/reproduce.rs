@@ -256,7 +256,8 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         let value = args.overrides.iter().rev().find_map(|o| o.strip_prefix(&prefix));
         value.map(|v| v.trim().parse::<f32>().with_context(|| format!("--set actor.{key}: {v:?} is not a number"))).transpose()
     })?;
-    let pool = pool.map(|pool| randomisation.obstacles().map(|v| pool.with_variation(v))).transpose()?;
+    let obstacles = randomisation.obstacles_for(pool.is_some())?;
+    let pool = pool.map(|pool| pool.with_variation(obstacles));
     let demo_stem = crate::cluster::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation);
     let demos = args.work.join("demos").join(format!("{demo_stem}.safetensors"));
     let runs: Vec<(u64, &String)> = (0..args.seeds).flat_map(|seed| args.algorithms.iter().map(move |a| (seed, a))).collect();

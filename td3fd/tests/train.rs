@@ -150,7 +150,7 @@ fn randomisation_flags_are_checked_and_randomise_the_expert() {
         (vec!["record-demos", "--episodes", "1", "--depth-noise", "0.9", "--out", p], "--depth-noise must be within"),
         (vec!["record-demos", "--episodes", "1", "--takeoff-offset", "5", "--out", p], "--takeoff-offset must be within"),
         (vec!["record-demos", "--episodes", "1", "--obstacle-thinning", "0.2", "--out", p], "give --world-seeds"),
-        (vec!["eval", "--episodes", "1", "--obstacle-size-spread", "0.2"], "eval flies one world"),
+        (vec!["eval", "--episodes", "1", "--obstacle-size-spread", "0.2"], "give --world-seeds"),
         (vec!["eval", "--suite", "--depth-dropout", "0.1"], "without domain randomisation"),
         (vec!["actor", "--obstacle-size-spread", "0.2", "--max-env-steps", "1"], "give --world-seeds"),
     ] {

@@ -1300,11 +1300,26 @@ mod tests {
         assert!(after > before + 20.0, "Q went from {before} to {after}, the bound is 50");
     }
 
-    /// One actor step with weight factor `lambda` of a fresh agent (`config`, libtorch seeded
-    /// `seed`) on `threads` update threads: (actor loss, L_BC, stepped).
-    fn actor_step_of(config: Td3fdConfig, seed: i64, threads: usize, b: &Batch, lambda: f64) -> (f64, f64, bool) {
+    /// A fresh agent's state (libtorch seeded `seed`), as bytes to start other agents from: tests
+    /// beside this one draw from libtorch's one generator too, so two agents built from the same
+    /// seed need not be the same.
+    fn start_state(seed: i64) -> Vec<u8> {
         tch::manual_seed(seed);
+        policy::weights::to_safetensors(&Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap().state(), None).unwrap()
+    }
+
+    /// An agent of `config` that starts from `state` ([`start_state`]).
+    fn agent_from(config: Td3fdConfig, state: &[u8]) -> Agent {
+        let state = safetensors::SafeTensors::deserialize(state).unwrap();
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
+        agent.load_state(&|name| policy::weights::tensor_from(&state, name)).unwrap();
+        agent
+    }
+
+    /// One actor step with weight factor `lambda` of an agent (`config`) started from `state`,
+    /// on `threads` update threads: (actor loss, L_BC, stepped).
+    fn actor_step_of(config: Td3fdConfig, state: &[u8], threads: usize, b: &Batch, lambda: f64) -> (f64, f64, bool) {
+        let mut agent = agent_from(config, state);
         agent.set_threads(threads).unwrap();
         agent.actor_step(b, lambda)
     }
@@ -1315,14 +1330,14 @@ mod tests {
     fn bc_mean_over_the_batch_is_the_demo_rows_mean_times_their_share() {
         let mut b = batch(8);
         b.is_demo = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], 8);
+        let state = start_state(4);
         let expected_sum = tch::no_grad(|| {
-            tch::manual_seed(4);
-            let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+            let agent = agent_from(Td3fdConfig::default(), &state);
             let pi = agent.actor().forward(&b.depth, &b.state);
             ((pi - &b.action).square().sum_dim_intlist(1, true, Kind::Float) * &b.is_demo).sum(Kind::Float).double_value(&[])
         });
         for threads in [1, 2] {
-            let bc = |mean_over| actor_step_of(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, 4, threads, &b, 1.0).1;
+            let bc = |mean_over| actor_step_of(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, &state, threads, &b, 1.0).1;
             assert_relative_eq!(bc(BcMean::DemoRows), expected_sum / 2.0, max_relative = 1e-5);
             assert_relative_eq!(bc(BcMean::Batch), expected_sum / 8.0, max_relative = 1e-5);
         }
@@ -1337,15 +1352,15 @@ mod tests {
         assert_relative_eq!(normalised_q_scale(2.5, 20.0, 4.0), 0.5);
         assert!(normalised_q_scale(2.5, 0.0, 4.0).is_finite(), "a critic at zero");
         let b = batch(8);
+        let state = start_state(6);
         let q = tch::no_grad(|| {
-            tch::manual_seed(6);
-            let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+            let agent = agent_from(Td3fdConfig::default(), &state);
             let n = &agent.networks;
             n.critic1.forward(&b.depth, &b.state, &n.actor.forward(&b.depth, &b.state))
         });
         let (mean, mean_abs) = (q.mean(Kind::Float).double_value(&[]), q.abs().mean(Kind::Float).double_value(&[]));
         for threads in [1, 2] {
-            let loss = |alpha| actor_step_of(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, 6, threads, &b, 0.0).0;
+            let loss = |alpha| actor_step_of(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, &state, threads, &b, 0.0).0;
             assert_relative_eq!(loss(0.0), -mean, max_relative = 1e-4);
             assert_relative_eq!(loss(2.5), -2.5 * mean / mean_abs, max_relative = 1e-4);
         }

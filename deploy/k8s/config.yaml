@@ -41,7 +41,7 @@ data:
     snapshot_interval_s = 300
     # The sampler's seed.
     seed = 0
-    # What one caller may hold (RESOURCE_EXHAUSTED past each, naming it; README "Limits"): streams
+    # What one caller may hold (RESOURCE_EXHAUSTED past each, naming it; docs/operating.md, "Limits"): streams
     # open at once, per connection (further calls wait) and in all; HTTP/2 keepalive; connections
     # open at once and how long one may say nothing; a unary Sample's longest wait; sampling memory
     # in flight per SampleStream and in all.
@@ -85,7 +85,7 @@ data:
     action_noise_sigma = 0.1
     # Subtracted from the training reward of a crashing step (the paper: 0).
     crash_penalty = 0.0
-    # Domain randomisation, all off (README): depth_noise, depth_dropout, takeoff_offset,
+    # Domain randomisation, all off (docs/simulator.md): depth_noise, depth_dropout, takeoff_offset,
     # takeoff_altitude_spread, goal_distance_spread; with world_seeds, obstacle_size_spread and
     # obstacle_thinning.
     # Transitions per insert batch.

@@ -1,4 +1,4 @@
-//! The demonstration file is readable from Python with the two lines the README shows.
+//! The demonstration file is readable from Python with the two lines docs/simulator.md shows.
 
 use std::sync::Arc;
 
@@ -13,7 +13,7 @@ fn python_reads_a_recorded_demonstration_file() {
     let path = dir.join("demos.safetensors");
     demos.save(&path).unwrap();
 
-    // The README's lines, then a summary for the Rust side to compare.
+    // The lines of docs/simulator.md, then a summary for the Rust side to compare.
     let code = r#"
 import json, sys
 from safetensors.numpy import load_file

@@ -12,8 +12,8 @@ pooled runs into groups of those sizes; a p-value near 1 says the groups look al
 0.05 that their means differ beyond what relabelling gives).
 
 Usage: bench/learning_spread.py <label>=<run dir or glob>[,<more>...] <label>=...
-  e.g. bench/learning_spread.py 'before=results/throughput/*/before-td3fd-seed*' \
-           'after=results/throughput/*/after-td3fd-seed*'
+  e.g. bench/learning_spread.py 'before=results/throughput/full-schedule/before-td3fd-seed*' \
+           'after=results/throughput/full-schedule/after-td3fd-seed*'
 A run directory counts if it holds `eval.json` (written when `td3fd train` finishes) and
 `run.json` (its seed comes from there); name only runs of one schedule and algorithm. Stdlib
 only.

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Stable-Baselines3's TD3 on our Gymnasium environment beside our cluster's TD3, one after the
-# other in one session: our `td3fd train --set algorithm=td3` (the paper's TD3 baseline budget:
+# other in one run: our `td3fd train --set algorithm=td3` (the paper's TD3 baseline budget:
 # 50 000 env steps with one update each after 1 000 random ones, 2 actors × 4 environments,
 # evaluations every 2 500 steps, the final one over 50 episodes) and
 # `bench/peers/sb3_on_our_env.py` (the same budget and settings on `td3fd/World1-v0`, the same
@@ -48,5 +48,5 @@ print("|---|---|---|---|---|---|")
 f = sb3["final_world1"]
 print(f"| SB3 {sb3.get('sb3', '(version not recorded)')} TD3 on `td3fd/World1-v0`, one process | {fmt(sb3['train_seconds'])} (training) | {sb3['updates']} | {sb3['updates_per_second']:.1f} | {100 * f['success_rate']:.0f} % | {f['average_reward']:.2f} |")
 print(f"| our cluster, `td3` (2 actors × 4 envs, replay server, learner) | {fmt(wall)} (all of `td3fd train`) | {updates} | {updates / wall:.1f} | {100 * final['success_rate']:.0f} % | {final['average_reward']:.2f} |")
-print(f"\nwall-clock SB3 / ours: {sb3['train_seconds'] / wall:.2f}x (this session, one after the other)")
+print(f"\nwall-clock SB3 / ours: {sb3['train_seconds'] / wall:.2f}x (one after the other)")
 PY

@@ -1,4 +1,4 @@
-//! `actor`: the simulator side of the cluster (SPEC §5).
+//! `actor`: the simulator side of the cluster.
 //!
 //! - [`cli`]: the command line (the binary and `td3fd actor`).
 //! - [`run`]: the actor loop: environments, exploration noise, writer (gRPC or iceoryx2), policy

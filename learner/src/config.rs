@@ -4,7 +4,7 @@
 //! Names follow Stable-Baselines3 where SB3 has the knob (`learning_rate`, `learning_starts`,
 //! `batch_size`, `tau`, `gamma`, `gradient_steps`, `policy_delay`, `target_policy_noise`,
 //! `target_noise_clip`, `total_timesteps`, `seed`, `device`); the demonstration terms take the
-//! paper's names. Defaults are the paper's table (SPEC §4). Every key is one the learner reads:
+//! paper's names. Defaults are the paper's table. Every key is one the learner reads:
 //! the replay capacity is the replay server's (`[replay] buffer_size`), the exploration noise and
 //! reward shaping the actors' (`[actor] action_noise_sigma`, `crash_penalty`). Unknown keys are
 //! errors that name the key; `--set key=value` overrides any key.

@@ -8,7 +8,7 @@
 //! (`learner/tests/freed_memory_is_reused.rs`), and 33–37 instead of 43–53 updates/s in the
 //! learner benchmark on the 2-core VM of `BENCHMARKS.md`. [`keep_freed_memory`] raises both
 //! thresholds once at start-up so the blocks are reused instead; the process then holds on to
-//! its peak working set (tens of MB for the networks of SPEC §4).
+//! its peak working set (tens of MB for the paper's networks).
 //!
 //! The same settings can be given to any glibc program without code, as
 //! [`GLIBC_TUNABLES`] (the learner benchmark gives them to its Stable-Baselines3 peer to show

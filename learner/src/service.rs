@@ -22,7 +22,7 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 use tracing::{debug, info};
 
-/// Episodes the status statistics cover (SPEC §4: the last 100).
+/// Episodes the status statistics cover (the last 100, as SB3's `ep_info_buffer`).
 pub const EPISODE_WINDOW: usize = 100;
 
 /// Counters the training loop publishes.

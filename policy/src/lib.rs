@@ -1,7 +1,7 @@
 //! `policy`: the networks of TD3fD and their weight format, the one contract between the learner
 //! (which trains and broadcasts them) and the actors and evaluations (which fly them).
 //!
-//! - [`networks`]: the depth encoder, the actor and the twin critics of SPEC §4, with stable
+//! - [`networks`]: the depth encoder, the actor and the twin critics of the authors' code, with stable
 //!   parameter names (`actor.encoder.conv1.weight`, …).
 //! - [`weights`]: named tensors as safetensors bytes and back (policy broadcasts, policy files,
 //!   the learner's checkpoints).

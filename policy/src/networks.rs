@@ -1,4 +1,4 @@
-//! The policy and value networks of the authors' published TD3fD code (SPEC §4).
+//! The policy and value networks of the authors' published TD3fD code.
 //!
 //! Every network has its own depth encoder (Stable-Baselines3's TD3 default, no sharing):
 //!
@@ -119,7 +119,7 @@ const _: () = assert!(DEPTH_HEIGHT.is_multiple_of(BLOCK) && DEPTH_WIDTH.is_multi
 /// 4×4 pixel blocks, a `[rows, 16, 20, 25]` tensor (channel `4·dy + dx` holds pixel
 /// `(4·by + dy, 4·bx + dx)`, as `pixel_unshuffle(4)` gives) laid out channels-last (the 16
 /// pixels of a block side by side in memory), which oneDNN's convolutions run faster than the
-/// plain frames, forward and backward (BENCHMARKS.md, issue 16). Every [`DepthEncoder`] pass
+/// plain frames, forward and backward (BENCHMARKS.md). Every [`DepthEncoder`] pass
 /// accepts it in place of `[rows, 1, H, W]` frames and gives the same features. Made here in
 /// one pass over the bytes, written straight into the tensor: libtorch's `pixel_unshuffle` is a
 /// strided gather, and its u8 → float division runs several times slower than this table lookup

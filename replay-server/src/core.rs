@@ -50,7 +50,7 @@ impl Durability {
     }
 }
 
-/// Replay-server configuration (SPEC §3 defaults).
+/// Replay-server configuration (defaults: the paper's buffer, Reverb's limiter).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReplayConfig {
     /// FIFO capacity in transitions (the paper: 50 000).

@@ -620,7 +620,7 @@ async fn writers_sharing_an_actor_id_or_restarted_lose_nothing() {
     server.stop().await;
 }
 
-/// The reproduction: 300 transitions acknowledged after the last snapshot, then
+/// The loss that the write-ahead log prevents: 300 transitions acknowledged after the last snapshot, then
 /// `kill -9` and a restart with the same `--snapshot`: all 300 are there (from the log).
 #[tokio::test]
 async fn acks_after_the_last_snapshot_survive_kill_9() {

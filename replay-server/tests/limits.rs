@@ -48,7 +48,7 @@ async fn sampling_memory_is_bounded_per_stream_and_in_total() {
     let (_server, url) = start(&["--max-sample-stream-mib", "64", "--max-sample-mib", "100"]).await;
     let mut c = client(&url).await;
 
-    // The example: 4096 × (64 + 1) batches ≈ 4.3 GB.
+    // A hostile client's worst case: 4096 × (64 + 1) batches ≈ 4.3 GB.
     let e = open_stream(&mut c, 4096, 64).await.unwrap_err();
     assert_refused(e, Code::ResourceExhausted, "--max-sample-stream-mib");
 

@@ -31,7 +31,7 @@ use crate::randomise::Randomisation;
 use crate::transition::{ACTION_DIM, Action, EpisodeOutcome, Observation, STATE_DIM};
 use crate::world::{GoalSpec, World};
 
-/// Physical and task parameters of the environment (SPEC §1 defaults).
+/// Physical and task parameters of the environment (the paper's defaults).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EnvConfig {
     /// Control period, seconds (5 Hz).
@@ -398,7 +398,7 @@ impl Env {
         Observation { depth, state: self.state_vector() }
     }
 
-    /// The normalised state vector of SPEC §1.
+    /// The normalised state vector (the paper's six inputs).
     fn state_vector(&self) -> [f32; STATE_DIM] {
         let v = &self.vehicle;
         let c = &self.config;

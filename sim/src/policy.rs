@@ -235,7 +235,7 @@ mod tests {
     use crate::env::EnvConfig;
     use crate::world::{GoalSpec, SCENE_FORMAT_VERSION, SceneFile, World};
 
-    /// The worlds are hard enough that avoidance matters (issue acceptance; 50-episode figures
+    /// The worlds are hard enough that avoidance matters (50-episode figures
     /// are in BENCHMARKS.md): flying straight rarely works, and world2's building blocks a climb.
     #[test]
     fn avoidance_matters_in_every_world() {

@@ -3,7 +3,7 @@
 //!
 //! Every obstacle is convex. The camera uses closed-form ray intersections (slabs for boxes, a
 //! quadratic plus caps for vertical cylinders, a quadratic for balls, plane clipping for convex
-//! hulls): parry's generic GJK ray cast for cylinders is an order of magnitude slower (SPEC §9).
+//! hulls): parry's generic GJK ray cast for cylinders is an order of magnitude slower.
 //! Collisions use parry3d's exact shape casts, so the two paths are independent implementations
 //! of the same geometry and a test checks that they agree.
 

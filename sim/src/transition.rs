@@ -7,7 +7,7 @@
 
 use std::fmt;
 
-/// Depth image width in pixels (SPEC §1: 100 × 80, W × H).
+/// Depth image width in pixels (the paper's camera: 100 × 80, W × H).
 pub const DEPTH_WIDTH: usize = 100;
 /// Depth image height in pixels.
 pub const DEPTH_HEIGHT: usize = 80;

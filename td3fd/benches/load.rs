@@ -1,4 +1,4 @@
-//! The load run of issue 18 (`tests::load`): 64 writers over gRPC and 8 over iceoryx2 (each on its
+//! The load run (`tests::load`): 64 writers over gRPC and 8 over iceoryx2 (each on its
 //! own connection or port and with a policy stream from the learner, as actor processes), against
 //! one replay server with the write-ahead log and one learner training from it, for 5 minutes.
 //! Prints one Markdown row (RELIABILITY.md keeps the latest) and fails if anything acknowledged

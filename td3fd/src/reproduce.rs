@@ -58,8 +58,9 @@ const PAPER_TABLE: [(&str, &str, f64, f64); 10] = [
     ("neighborhood", "td3fd", 34.67, 0.90),
 ];
 
-/// Targets of TD3fD's success rate per test world (issue: the paper's figure, then beyond it).
-const TD3FD_TARGETS: [(&str, f64); 4] = [("world1", 0.95), ("world2", 0.85), ("rocks", 0.90), ("neighborhood", 0.90)];
+/// The success TD3fD's final policies should reach in each test world, on the mean and on the
+/// worst seed: the paper's figure or above it in every world.
+const TD3FD_TARGETS: [(&str, f64); 4] = [("world1", 0.95), ("world2", 0.85), ("rocks", 0.98), ("neighborhood", 0.90)];
 
 /// The scripted and classical policies evaluated beside the learned ones.
 const BASELINES: [&str; 3] = ["expert", "straight-line", "climb-then-straight"];

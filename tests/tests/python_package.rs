@@ -1,4 +1,4 @@
-//! The Python package (`python/`, issue: meet users where they are): built into a wheel with
+//! The Python package (`python/`): built into a wheel with
 //! maturin, installed with pip into a clean virtual environment (offline, from the wheelhouse
 //! `scripts/setup.sh` downloads), where `python/tests/check_package.py` runs Gymnasium's
 //! `env_checker.check_env` on every environment, the expert, domain randomisation, the native vector environment,

@@ -18,8 +18,9 @@ use anyhow::{Result, bail};
 use clap::Args;
 use proto::security::local_ca::{DEFAULT_HOSTS, FILES, generate};
 
+/// `td3fd certs`.
 #[derive(Debug, Args)]
-pub(crate) struct Certs {
+pub struct Certs {
     /// Directory for ca.crt, ca.key, tls.crt and tls.key (created if missing).
     #[arg(long, default_value = "tls")]
     out: PathBuf,
@@ -38,7 +39,8 @@ pub(crate) struct Certs {
     force: bool,
 }
 
-pub(crate) fn certs(args: &Certs) -> Result<()> {
+/// Writes the CA and the certificate `args` ask for.
+pub fn certs(args: &Certs) -> Result<()> {
     let present: Vec<&str> = FILES.iter().copied().filter(|f| args.out.join(f).exists()).collect();
     if !present.is_empty() && !args.force {
         if args.if_missing && present.len() == FILES.len() {

@@ -65,8 +65,9 @@ const TD3FD_TARGETS: [(&str, f64); 4] = [("world1", 0.95), ("world2", 0.85), ("r
 /// The scripted and classical policies evaluated beside the learned ones.
 const BASELINES: [&str; 3] = ["expert", "straight-line", "climb-then-straight"];
 
+/// `td3fd reproduce`.
 #[derive(Debug, Args)]
-pub(crate) struct Reproduce {
+pub struct Reproduce {
     /// Seeds per algorithm (0, 1, …).
     #[arg(long, default_value_t = 3)]
     seeds: u64,
@@ -176,7 +177,8 @@ struct EvalSummary {
     records: Vec<EpisodeRecord>,
 }
 
-pub(crate) fn reproduce(args: &Reproduce) -> Result<()> {
+/// Trains, evaluates and reports what `args` ask for, resuming whatever is done.
+pub fn reproduce(args: &Reproduce) -> Result<()> {
     for a in &args.algorithms {
         learner::config::TrainConfig::load(None, &[format!("algorithm={a}")]).with_context(|| format!("--algorithms: {a:?}"))?;
     }
@@ -202,7 +204,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     std::fs::create_dir_all(&variant_dir).with_context(|| format!("creating {}", variant_dir.display()))?;
     let experiment = Experiment {
         variant: args.variant.clone(),
-        command: crate::invocation(),
+        command: crate::run_record::invocation(),
         commit: env!("TD3FD_COMMIT").into(),
         overrides: args.overrides.clone(),
         algorithms: args.algorithms.clone(),
@@ -259,7 +261,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     })?;
     let obstacles = randomisation.obstacles_for(pool.is_some())?;
     let pool = pool.map(|pool| pool.with_variation(obstacles));
-    let demo_stem = crate::cluster::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation);
+    let demo_stem = crate::train::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation);
     let demos = args.work.join("demos").join(format!("{demo_stem}.safetensors"));
     let runs: Vec<(u64, &String)> = (0..args.seeds).flat_map(|seed| args.algorithms.iter().map(move |a| (seed, a))).collect();
     for (k, (seed, algorithm)) in runs.iter().enumerate() {
@@ -450,7 +452,7 @@ fn evaluate_job(job: &EvalJob, episodes: usize) -> Result<()> {
         PolicySource::Weights(path) => Box::new(policy::NetworkPolicy::new(policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone())),
     };
     let mut env = sim::Env::new(world, sim::EnvConfig::default());
-    let report = sim::evaluate(&mut env, policy.as_mut(), crate::EVAL_FIRST_SEED, episodes);
+    let report = sim::evaluate(&mut env, policy.as_mut(), crate::eval::EVAL_FIRST_SEED, episodes);
     if job.trajectories {
         write_trajectories(&trajectories_path(&job.out), &report.records)?;
     }

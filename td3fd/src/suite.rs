@@ -76,6 +76,6 @@ pub(crate) fn markdown(reports: &[SuiteReport]) -> String {
 /// Writes `reports` as JSON (every episode included) to `path`.
 pub(crate) fn write_json(reports: &[SuiteReport], path: &Path) -> Result<()> {
     let mut json = serde_json::json!({ "reports": reports });
-    json["command"] = serde_json::Value::String(crate::invocation().join(" "));
+    json["command"] = serde_json::Value::String(crate::run_record::invocation().join(" "));
     crate::write(path, serde_json::to_string_pretty(&json).context("suite report as JSON")?.as_bytes())
 }

@@ -146,7 +146,7 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
         }
         summary.policy_version = summary.policy_version.max(version);
         let actions: Vec<[f32; 3]> = match actions {
-            Some(actions) => actions.into_iter().map(|a| sim::policy::add_exploration_noise(a, options.action_noise_sigma, &mut rng)).collect(),
+            Some(actions) => actions.into_iter().map(|a| sim::episode::add_exploration_noise(a, options.action_noise_sigma, &mut rng)).collect(),
             None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {

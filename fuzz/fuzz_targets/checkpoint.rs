@@ -20,6 +20,6 @@ fuzz_target!(|data: &[u8]| {
     std::fs::write(path(), data).unwrap();
     let Ok(checkpoint) = Checkpoint::read(path()) else { return };
     let Ok(config) = learner::config::TrainConfig::from_section(toml::Table::new(), &[], "defaults") else { panic!("the defaults validate") };
-    let mut agent = learner::td3fd::Agent::new(config.update_config(), tch::Device::Cpu).expect("an agent");
+    let mut agent = learner::agent::Agent::new(config.update_config(), tch::Device::Cpu).expect("an agent");
     let _ = agent.load_state(&|name| checkpoint.tensor(name));
 });

@@ -21,7 +21,7 @@
 use std::process::Command;
 use std::time::Instant;
 
-use learner::td3fd::{Agent, Batch, Td3fdConfig};
+use learner::agent::{Agent, Batch, UpdateConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use service_runtime::machine::MachineTicks;
@@ -99,7 +99,7 @@ fn ours(updates: usize, batch_size: usize, threads: i32, device: tch::Device, in
     tch::manual_seed(0);
     let buffer = Replay::filled();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut agent = Agent::new(Td3fdConfig::default(), device).unwrap();
+    let mut agent = Agent::new(UpdateConfig::default(), device).unwrap();
     agent.set_threads(if intra_op { 1 } else { threads as usize }).unwrap();
     if intra_op {
         tch::set_num_threads(threads);

@@ -2,7 +2,7 @@
 //! safetensors file, written atomically.
 //!
 //! The file is ordinary safetensors (PyTorch's `safetensors.torch.load_file` opens it): tensors
-//! named as in [`Agent::state`](crate::td3fd::Agent::state), and the counters as JSON under the
+//! named as in [`Agent::state`](crate::agent::Agent::state), and the counters as JSON under the
 //! metadata key `td3fd` ([`CheckpointMeta`]). safetensors checks the header and every tensor's
 //! extent when it parses; the metadata's `format` and `version` reject foreign files.
 //!

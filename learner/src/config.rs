@@ -14,7 +14,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail, ensure};
 use serde::{Deserialize, Serialize};
 
-use crate::td3fd::{BcMean, Td3fdConfig, bc_lambda};
+use crate::agent::{BcMean, UpdateConfig, bc_lambda};
 
 /// Most episodes one evaluation during training flies.
 pub const MAX_EVAL_EPISODES: usize = 1000;
@@ -157,7 +157,7 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        let t = Td3fdConfig::default();
+        let t = UpdateConfig::default();
         TrainConfig {
             algorithm: Algorithm::Td3fd,
             batch_size: 128,
@@ -297,8 +297,8 @@ impl TrainConfig {
     }
 
     /// The update's hyper-parameters (w = 0 for `td3`).
-    pub fn update_config(&self) -> Td3fdConfig {
-        Td3fdConfig {
+    pub fn update_config(&self) -> UpdateConfig {
+        UpdateConfig {
             gamma: self.gamma,
             tau: self.tau,
             policy_delay: self.policy_delay,

@@ -238,7 +238,7 @@ fn evaluate(setup: &EvaluationSetup, job: &EvaluationJob, best: Option<&Evaluati
         if cancel.load(Ordering::SeqCst) {
             return Ok(None);
         }
-        let r = sim::policy::run_episode(&mut env, &mut policy, seed, |_, _, _| {});
+        let r = sim::episode::run_episode(&mut env, &mut policy, seed, |_, _, _| {});
         reward += f64::from(r.total_reward);
         match r.outcome {
             EpisodeOutcome::Success => success += 1,

@@ -1,6 +1,6 @@
 //! `learner`: TD3fD on libtorch (tch), training the networks of the `policy` crate.
 //!
-//! - [`td3fd`]: the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
+//! - [`agent`]: the networks under training and the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
 //!   term, Polyak targets), and the BC baseline's update.
 //! - [`adam`]: Adam with readable state (checkpoints hold the moments).
 //! - [`flat`]: a store's parameters packed into one buffer (Adam and Polyak averaging in a few operations).
@@ -14,6 +14,7 @@
 //! - [`train`]: the learner process: sampler, trainer thread, checkpoints, resume.
 
 pub mod adam;
+pub mod agent;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;
@@ -22,5 +23,4 @@ pub mod flat;
 pub mod memory;
 pub mod scalars;
 pub mod service;
-pub mod td3fd;
 pub mod train;

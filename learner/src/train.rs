@@ -29,12 +29,12 @@ use tch::Device;
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 
+use crate::agent::{Agent, Batch, Losses};
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::config::{Algorithm, Phase, TrainConfig};
 use crate::evaluation::{EvaluationJob, EvaluationSetup, Evaluator};
 use crate::scalars::{COLUMNS, Row, ScalarLog};
 use crate::service::{Progress, Shared};
-use crate::td3fd::{Agent, Batch, Losses};
 
 /// Where the learner keeps its files inside the run directory.
 #[derive(Debug, Clone)]

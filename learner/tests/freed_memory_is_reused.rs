@@ -2,7 +2,7 @@
 //! faults. Its own test binary: the setting is process-wide, and is made while no other thread
 //! allocates.
 
-use learner::td3fd::{Agent, Batch, Td3fdConfig};
+use learner::agent::{Agent, Batch, UpdateConfig};
 use tch::Device;
 
 /// Minor page faults of this process so far (`/proc/self/stat`, field 10).
@@ -51,7 +51,7 @@ fn freed_tensor_memory_is_reused_without_page_faults() {
     // allocator arena, whose freed blocks glibc's defaults hand back to the kernel.
     tch::set_num_threads(2);
     tch::manual_seed(0);
-    let mut agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+    let mut agent = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
     let _ = faults_per_update(&mut agent);
     let with_defaults = faults_per_update(&mut agent);
     assert!(learner::memory::keep_freed_memory(), "glibc refused a setting");

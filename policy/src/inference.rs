@@ -7,7 +7,7 @@
 //! whichever of the two actors' actions the critic values higher ([`choose_by_q`]), so the
 //! imitation policy is never thrown away while the RL actor is still worse than it.
 
-use crate::{Actor, Critic, DepthEncoder};
+use crate::{ActorNetwork, CriticNetwork, DepthEncoder};
 use anyhow::{Context, Result};
 use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
@@ -23,9 +23,9 @@ pub struct LoadedPolicy {
 /// The networks of a loaded policy (one store holds them all).
 struct Network {
     vs: nn::VarStore,
-    actor: Actor,
+    actor: ActorNetwork,
     /// The frozen imitation actor and the critic that chooses between the two (a mixed policy).
-    imitation: Option<(Actor, Critic)>,
+    imitation: Option<(ActorNetwork, CriticNetwork)>,
 }
 
 /// Where the mixed policy's imitation actor lives in a policy file (`imitation.actor.*`).
@@ -123,10 +123,10 @@ fn load_network(bytes: &[u8], device: Device) -> Result<Network> {
         safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?.names().into_iter().cloned().collect();
     let has = |prefix: &str| names.iter().any(|n| n.starts_with(prefix));
     let mut vs = nn::VarStore::new(device);
-    let actor = Actor::new(&(vs.root() / "actor"));
+    let actor = ActorNetwork::new(&(vs.root() / "actor"));
     let imitation = has(&format!("{IMITATION_PREFIX}.actor.")).then(|| {
-        let imitation = Actor::new(&(vs.root() / IMITATION_PREFIX / "actor"));
-        (imitation, Critic::with_layer_norm(&(vs.root() / "critic1"), has("critic1.mlp.ln1.")))
+        let imitation = ActorNetwork::new(&(vs.root() / IMITATION_PREFIX / "actor"));
+        (imitation, CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), has("critic1.mlp.ln1.")))
     });
     crate::weights::load_safetensors(&vs, bytes)?;
     // Inference only: untracked parameters also pick the inference form of the first convolution.
@@ -189,9 +189,9 @@ mod tests {
         for layer_norm in [false, true] {
             tch::manual_seed(3);
             let vs = nn::VarStore::new(Device::Cpu);
-            let actor = Actor::new(&(vs.root() / "actor"));
-            let imitation = Actor::new(&(vs.root() / IMITATION_PREFIX / "actor"));
-            let critic = Critic::with_layer_norm(&(vs.root() / "critic1"), layer_norm);
+            let actor = ActorNetwork::new(&(vs.root() / "actor"));
+            let imitation = ActorNetwork::new(&(vs.root() / IMITATION_PREFIX / "actor"));
+            let critic = CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), layer_norm);
             let bytes = crate::weights::export_safetensors(&vs).unwrap();
             let mixed = LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap();
             assert!(mixed.is_mixed());
@@ -243,7 +243,7 @@ mod tests {
     fn a_policy_with_a_non_finite_tensor_is_refused_by_name() {
         tch::manual_seed(1);
         let vs = nn::VarStore::new(Device::Cpu);
-        let _actor = Actor::new(&(vs.root() / "actor"));
+        let _actor = ActorNetwork::new(&(vs.root() / "actor"));
         let weights = || crate::weights::export_safetensors(&vs).unwrap();
         assert!(LoadedPolicy::from_bytes(&weights(), Device::Cpu).is_ok());
         let mut names: Vec<String> = vs.variables().into_keys().collect();

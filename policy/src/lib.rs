@@ -16,4 +16,4 @@ pub mod networks;
 pub mod weights;
 
 pub use inference::{IMITATION_PREFIX, LoadedPolicy, NetworkPolicy, choose_by_q};
-pub use networks::{Actor, Critic, DepthEncoder};
+pub use networks::{ActorNetwork, CriticNetwork, DepthEncoder};

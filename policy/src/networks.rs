@@ -10,7 +10,7 @@
 //! ```
 //!
 //! A critic may put a LayerNorm between each hidden layer and its ReLU
-//! ([`Critic::with_layer_norm`]; RLPD, Ball et al. 2023): it bounds how far Q can extrapolate to
+//! ([`CriticNetwork::with_layer_norm`]; RLPD, Ball et al. 2023): it bounds how far Q can extrapolate to
 //! actions the data never showed (`mlp.ln1.*`, `mlp.ln2.*`).
 //!
 //! Parameter names are stable: they are the safetensors names actors receive and checkpoints
@@ -215,15 +215,15 @@ impl Mlp {
 
 /// The deterministic policy π(s) → a ∈ [-1, 1]^3.
 #[derive(Debug)]
-pub struct Actor {
+pub struct ActorNetwork {
     encoder: DepthEncoder,
     mlp: Mlp,
 }
 
-impl Actor {
+impl ActorNetwork {
     /// Builds the actor under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Actor { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM, false) }
+        ActorNetwork { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT, ACTION_DIM, false) }
     }
 
     /// Actions `[B, ACTION_DIM]` for depth `[B, 1, H, W]` and state `[B, STATE_DIM]`.
@@ -236,7 +236,7 @@ impl Actor {
         &self.encoder
     }
 
-    /// The MLP half of [`Actor::forward`], on the encoder's features.
+    /// The MLP half of [`ActorNetwork::forward`], on the encoder's features.
     pub fn action_from_features(&self, features: &Tensor) -> Tensor {
         self.mlp.forward(features).tanh()
     }
@@ -244,20 +244,20 @@ impl Actor {
 
 /// A state-action value network Q(s, a).
 #[derive(Debug)]
-pub struct Critic {
+pub struct CriticNetwork {
     encoder: DepthEncoder,
     mlp: Mlp,
 }
 
-impl Critic {
+impl CriticNetwork {
     /// Builds the critic under `p` (`p / "encoder"`, `p / "mlp"`).
     pub fn new(p: &nn::Path<'_>) -> Self {
-        Critic::with_layer_norm(p, false)
+        CriticNetwork::with_layer_norm(p, false)
     }
 
-    /// [`Critic::new`], with a LayerNorm before each hidden ReLU when `layer_norm` is set.
+    /// [`CriticNetwork::new`], with a LayerNorm before each hidden ReLU when `layer_norm` is set.
     pub fn with_layer_norm(p: &nn::Path<'_>, layer_norm: bool) -> Self {
-        Critic { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1, layer_norm) }
+        CriticNetwork { encoder: DepthEncoder::new(&(p / "encoder")), mlp: Mlp::new(&(p / "mlp"), DepthEncoder::OUT + ACTION_DIM, 1, layer_norm) }
     }
 
     /// Q-values `[B, 1]`.
@@ -270,19 +270,19 @@ impl Critic {
         &self.encoder
     }
 
-    /// The MLP half of [`Critic::forward`], on the encoder's features.
+    /// The MLP half of [`CriticNetwork::forward`], on the encoder's features.
     pub fn q_from_features(&self, features: &Tensor, action: &Tensor) -> Tensor {
         self.mlp.forward(&Tensor::cat(&[features.shallow_clone(), action.shallow_clone()], 1))
     }
 }
 
-impl Module for Actor {
+impl Module for ActorNetwork {
     /// Convenience for a packed input `[B, H*W + STATE_DIM]` of floats (depth already in [0, 1]).
     fn forward(&self, xs: &Tensor) -> Tensor {
         let b = xs.size()[0];
         let depth = xs.narrow(1, 0, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64).reshape([b, 1, DEPTH_HEIGHT as i64, DEPTH_WIDTH as i64]);
         let state = xs.narrow(1, (DEPTH_HEIGHT * DEPTH_WIDTH) as i64, STATE_DIM as i64);
-        Actor::forward(self, &depth, &state)
+        ActorNetwork::forward(self, &depth, &state)
     }
 }
 
@@ -302,8 +302,8 @@ mod tests {
     #[test]
     fn shapes_and_ranges() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let actor = Actor::new(&(vs.root() / "actor"));
-        let critic = Critic::new(&(vs.root() / "critic1"));
+        let actor = ActorNetwork::new(&(vs.root() / "actor"));
+        let critic = CriticNetwork::new(&(vs.root() / "critic1"));
         let (depth, state) = random_inputs(5);
         let a = actor.forward(&depth, &state);
         assert_eq!(a.size(), [5, ACTION_DIM as i64]);
@@ -316,9 +316,9 @@ mod tests {
     #[test]
     fn critic_layer_norm_normalises_each_hidden_layer() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let critic = Critic::with_layer_norm(&(vs.root() / "critic1"), true);
+        let critic = CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), true);
         let plain_vs = nn::VarStore::new(Device::Cpu);
-        let _plain = Critic::new(&(plain_vs.root() / "critic1"));
+        let _plain = CriticNetwork::new(&(plain_vs.root() / "critic1"));
         let mut extra: Vec<String> = vs.variables().into_keys().filter(|k| !plain_vs.variables().contains_key(k)).collect();
         extra.sort();
         assert_eq!(extra, ["critic1.mlp.ln1.bias", "critic1.mlp.ln1.weight", "critic1.mlp.ln2.bias", "critic1.mlp.ln2.weight"]);
@@ -349,7 +349,7 @@ mod tests {
     #[test]
     fn parameter_names_are_stable() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let _actor = Actor::new(&(vs.root() / "actor"));
+        let _actor = ActorNetwork::new(&(vs.root() / "actor"));
         let mut names: Vec<_> = vs.variables().into_keys().collect();
         names.sort();
         let expected: Vec<String> = ["conv1", "conv2", "conv3", "fc"]
@@ -430,7 +430,7 @@ mod tests {
     fn encoder_matches_the_textbook_layers() {
         tch::manual_seed(11);
         let vs = nn::VarStore::new(Device::Cpu);
-        let actor = Actor::new(&(vs.root() / "actor"));
+        let actor = ActorNetwork::new(&(vs.root() / "actor"));
         let (depth, state) = random_inputs(4);
         let e = &actor.encoder;
         let textbook = || {
@@ -484,7 +484,7 @@ mod tests {
     fn adam_step_on_cpu_reduces_the_loss() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let actor = Actor::new(&(vs.root() / "actor"));
+        let actor = ActorNetwork::new(&(vs.root() / "actor"));
         let mut opt = nn::Adam::default().build(&vs, 3e-4).unwrap();
         let (depth, state) = random_inputs(16);
         let target = Tensor::full([16, ACTION_DIM as i64], 0.5, (Kind::Float, Device::Cpu));

@@ -15,8 +15,8 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{debug, warn};
 
 use crate::buffer::WriterKey;
-use crate::core::{Replay, ReplayError};
 use crate::limits::{ReplayLimits, SampleMemory};
+use crate::replay::{Replay, ReplayError};
 
 /// Batches of one insert stream that may wait for the log's sync at once.
 const PIPELINE: usize = 32;

@@ -7,7 +7,7 @@
 //!   `proto::limits`).
 //! - [`snapshot`]: atomic, checksummed, versioned snapshots.
 //! - [`wal`]: the write-ahead log with group commit that makes an ack durable.
-//! - [`core`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
+//! - [`replay`]: the shared core every intake and sampler uses ([`Replay`]), with deadlines.
 //! - [`grpc`]: `td3fd.v1.ReplayService` over tonic.
 //! - [`shm`]: same-host intake over iceoryx2 shared memory into the same core, frames stored in
 //!   place from the actors' arenas.
@@ -21,10 +21,10 @@
 
 pub mod buffer;
 pub mod cli;
-pub mod core;
 pub mod grpc;
 pub mod limiter;
 pub mod limits;
+pub mod replay;
 pub mod shm;
 pub mod snapshot;
 pub mod wal;
@@ -42,9 +42,9 @@ use tokio::net::TcpListener;
 use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
-pub use crate::core::{Durability, Replay, ReplayConfig, ReplayError};
 pub use crate::limiter::RateLimiterConfig;
 pub use crate::limits::ReplayLimits;
+pub use crate::replay::{Durability, Replay, ReplayConfig, ReplayError};
 pub use replay_client::WriterKey;
 
 /// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`

@@ -4,7 +4,7 @@
 //! share, in [`replay_client::shm`] and [`replay_client::arena`]; this is the server's loop:
 //! each batch is validated in place, its frames in slots of the actor's arena stored as they
 //! are (the slot held until the buffer lets the frame go, nothing copied), inline frames copied
-//! once, and admitted into the core ([`crate::core`]) like a gRPC batch: incarnations, sequence
+//! once, and admitted into the core ([`crate::replay`]) like a gRPC batch: incarnations, sequence
 //! numbers, dedupe and durable acks work exactly as there. With the write-ahead log a batch's
 //! frames are copied into the log (compressed) before it is acknowledged.
 
@@ -21,7 +21,7 @@ use replay_client::shm::{DecodeError, FrameSource, IntakeService, ShmAck, open_s
 use tracing::{info, warn};
 
 use crate::buffer::{FrameMaker, Stored};
-use crate::core::{Admission, Replay, ReplayError};
+use crate::replay::{Admission, Replay, ReplayError};
 
 /// A batch read out of shared memory, its frames made by the buffer's [`FrameMaker`].
 #[derive(Debug)]

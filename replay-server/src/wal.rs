@@ -20,7 +20,7 @@
 //! never acknowledged): recovery detects it by its length or checksum and cuts it off. Damage
 //! anywhere else is an error that names the file and offset; the log is never misread.
 //!
-//! The body is opaque here; [`crate::core`] encodes batches into it ([`encode_batch`]).
+//! The body is opaque here; [`crate::replay`] encodes batches into it ([`encode_batch`]).
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufReader, Read, Write};

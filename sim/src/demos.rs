@@ -27,7 +27,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::env::{Env, EnvConfig};
-use crate::policy::{EpisodeRecord, Policy, run_episode};
+use crate::episode::{EpisodeRecord, Policy, run_episode};
 use crate::suite::Layouts;
 use crate::transition::{ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, Observation, STATE_DIM, Transition};
 

@@ -24,8 +24,8 @@
 use std::collections::HashMap;
 
 use crate::env::Env;
+use crate::episode::Policy;
 use crate::math::{Real, Vec3, wrap_angle};
-use crate::policy::Policy;
 use crate::transition::{Action, Observation};
 
 /// Planner parameters (PX4-Avoidance names and defaults where they exist).
@@ -413,7 +413,7 @@ mod tests {
 
     use super::*;
     use crate::env::EnvConfig;
-    use crate::policy::evaluate;
+    use crate::episode::evaluate;
     use crate::world::{World, WorldKind};
 
     /// Regression guard for the acceptance figures (50 episodes each, reported in BENCHMARKS.md):
@@ -433,7 +433,7 @@ mod tests {
         let world = Arc::new(World::generate(WorldKind::Neighborhood, 0));
         let fly = || {
             let mut env = Env::new(world.clone(), EnvConfig::default());
-            let r = crate::policy::run_episode(&mut env, &mut Expert::default(), 3, |_, _, _| {});
+            let r = crate::episode::run_episode(&mut env, &mut Expert::default(), 3, |_, _, _| {});
             r.trajectory.iter().map(|p| p.map(f32::to_bits)).collect::<Vec<_>>()
         };
         assert_eq!(fly(), fly());

@@ -14,17 +14,17 @@
 //! - [`env`]: the Gymnasium-like environment (dynamics, collisions, reward, episode end).
 //! - [`randomise`]: domain randomisation (depth noise and holes, take-off pose, goal distance,
 //!   obstacle size and density), all off by default.
-//! - [`policy`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
+//! - [`episode`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
 //! - [`expert`]: the 3DVFH*-style expert planner that records the demonstrations.
 //! - [`demos`]: recording demonstrations and the safetensors demonstration file.
 
 pub mod camera;
 pub mod demos;
 pub mod env;
+pub mod episode;
 pub mod expert;
 pub mod files;
 pub mod math;
-pub mod policy;
 pub mod randomise;
 pub mod shapes;
 pub mod suite;
@@ -33,8 +33,8 @@ pub mod world;
 
 pub use demos::Demonstrations;
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
+pub use episode::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
 pub use expert::{Expert, ExpertConfig};
-pub use policy::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
 pub use randomise::{ObstacleVariation, Randomisation};
 pub use transition::{
     ACTION_DIM, Action, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition,

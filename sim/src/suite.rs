@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, EnvConfig};
-use crate::policy::{EpisodeRecord, Policy, run_episode};
+use crate::episode::{EpisodeRecord, Policy, run_episode};
 use crate::randomise::ObstacleVariation;
 use crate::transition::EpisodeOutcome;
 use crate::world::{World, WorldKind};
@@ -435,7 +435,7 @@ pub fn run_suite(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::StraightLine;
+    use crate::episode::StraightLine;
 
     #[test]
     fn seed_lists_parse_and_name_what_is_wrong() {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
-use sim::policy::{EvalReport, run_episode};
+use sim::episode::{EvalReport, run_episode};
 use sim::{ClimbThenStraight, Env, EnvConfig, Expert, Policy, StraightLine, World};
 use tracing::info;
 
@@ -219,6 +219,6 @@ impl Policy for NoisyPolicy {
     }
 
     fn act(&mut self, env: &Env, observation: &sim::Observation) -> sim::Action {
-        sim::policy::add_exploration_noise(self.inner.act(env, observation), self.sigma, &mut self.rng)
+        sim::episode::add_exploration_noise(self.inner.act(env, observation), self.sigma, &mut self.rng)
     }
 }

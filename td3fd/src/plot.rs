@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
-use sim::policy::EpisodeRecord;
+use sim::episode::EpisodeRecord;
 use sim::shapes::ObstacleSpec;
 use sim::world::GoalSpec;
 use sim::{EpisodeOutcome, World};

@@ -39,7 +39,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde::{Deserialize, Serialize};
-use sim::policy::EpisodeRecord;
+use sim::episode::EpisodeRecord;
 use sim::suite::SuiteReport;
 use sim::{ClimbThenStraight, Expert, Policy, StraightLine, World, WorldKind};
 use tracing::info;

@@ -219,7 +219,7 @@ impl v1::learner_service_server::LearnerService for PlayedLearner {
 /// written into one entry of one tensor when given.
 fn policy_update(version: u64, poison: Option<f64>) -> v1::PolicyUpdate {
     tch::manual_seed(version as i64);
-    let agent = learner::td3fd::Agent::new(learner::td3fd::Td3fdConfig::default(), tch::Device::Cpu).unwrap();
+    let agent = learner::agent::Agent::new(learner::agent::UpdateConfig::default(), tch::Device::Cpu).unwrap();
     if let Some(value) = poison {
         let mut names: Vec<String> = agent.actor_vs().variables().into_keys().collect();
         names.sort();

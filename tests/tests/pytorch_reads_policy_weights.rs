@@ -1,7 +1,7 @@
 //! The exported policy weights load into an equivalent PyTorch module (the venv's torch), which
 //! gives the same actions as the Rust policy on the same inputs.
 
-use learner::td3fd::{Agent, Td3fdConfig};
+use learner::agent::{Agent, UpdateConfig};
 use tch::{Device, Kind, Tensor};
 
 const TORCH_MODULE: &str = r#"
@@ -52,7 +52,7 @@ print(json.dumps({"max_abs_diff": float((ours - inputs["rust_action"]).abs().max
 #[test]
 fn pytorch_module_gives_the_rust_policys_actions() {
     tch::manual_seed(7);
-    let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+    let agent = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
     let dir = std::env::temp_dir().join(format!("td3fd-torch-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let weights = dir.join("policy.safetensors");

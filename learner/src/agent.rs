@@ -18,11 +18,11 @@ use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::flat::FlatParameters;
-use policy::{Actor, Critic, DepthEncoder};
+use policy::{ActorNetwork, CriticNetwork, DepthEncoder};
 
 /// Hyper-parameters, named as Stable-Baselines3 users know them (paper's values by default).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Td3fdConfig {
+pub struct UpdateConfig {
     /// Discount γ.
     pub gamma: f64,
     /// Polyak coefficient τ.
@@ -43,7 +43,7 @@ pub struct Td3fdConfig {
     pub bc_on_all_transitions: bool,
     /// What the summed L_BC is divided by ([`BcMean`]).
     pub bc_mean_over: BcMean,
-    /// A LayerNorm before each hidden ReLU of the critics ([`policy::Critic::with_layer_norm`]).
+    /// A LayerNorm before each hidden ReLU of the critics ([`policy::CriticNetwork::with_layer_norm`]).
     pub critic_layer_norm: bool,
     /// Bound the TD target from below by each row's `return_bound` ([`bounded_td_target`]).
     pub demo_return_bound: bool,
@@ -74,9 +74,9 @@ pub enum BcMean {
     Batch,
 }
 
-impl Default for Td3fdConfig {
+impl Default for UpdateConfig {
     fn default() -> Self {
-        Td3fdConfig {
+        UpdateConfig {
             gamma: 0.99,
             tau: 0.005,
             policy_delay: 2,
@@ -282,20 +282,20 @@ pub struct Losses {
 /// own, or a replica on a helper thread ([`Agent::set_threads`]) whose parameters are
 /// views into the agent's buffers, so that it always computes with the current networks.
 struct Networks {
-    config: Td3fdConfig,
+    config: UpdateConfig,
     actor_vs: nn::VarStore,
     critic_vs: nn::VarStore,
     actor_target_vs: nn::VarStore,
     critic_target_vs: nn::VarStore,
-    actor: Actor,
-    actor_target: Actor,
-    critic1: Critic,
-    critic2: Critic,
-    critic1_target: Critic,
-    critic2_target: Critic,
+    actor: ActorNetwork,
+    actor_target: ActorNetwork,
+    critic1: CriticNetwork,
+    critic2: CriticNetwork,
+    critic1_target: CriticNetwork,
+    critic2_target: CriticNetwork,
     /// The imitation phase's actor, frozen (IBRL; built only when `config.ibrl`). Its store
     /// has the actor's names (`actor.*`); files name it under [`policy::IMITATION_PREFIX`].
-    imitation: Option<(nn::VarStore, Actor, FlatParameters)>,
+    imitation: Option<(nn::VarStore, ActorNetwork, FlatParameters)>,
     /// Packed alike (same names, same order) online and target: Polyak averaging is one
     /// operation per store, and gradients come back as one tensor per store.
     actor_params: FlatParameters,
@@ -333,16 +333,16 @@ impl Contribution {
 impl Networks {
     /// The six networks built on `device`, each store's parameters packed by `pack` (called
     /// for the actor, critic, target actor and target critic stores, in that order).
-    fn build(config: Td3fdConfig, device: Device, pack: impl Fn(usize, &nn::VarStore) -> FlatParameters) -> Networks {
+    fn build(config: UpdateConfig, device: Device, pack: impl Fn(usize, &nn::VarStore) -> FlatParameters) -> Networks {
         let actor_vs = nn::VarStore::new(device);
         let critic_vs = nn::VarStore::new(device);
         let mut actor_target_vs = nn::VarStore::new(device);
         let mut critic_target_vs = nn::VarStore::new(device);
-        let actor = Actor::new(&(actor_vs.root() / "actor"));
-        let critic = |vs: &nn::VarStore, name: &str| Critic::with_layer_norm(&(vs.root() / name), config.critic_layer_norm);
+        let actor = ActorNetwork::new(&(actor_vs.root() / "actor"));
+        let critic = |vs: &nn::VarStore, name: &str| CriticNetwork::with_layer_norm(&(vs.root() / name), config.critic_layer_norm);
         let critic1 = critic(&critic_vs, "critic1");
         let critic2 = critic(&critic_vs, "critic2");
-        let actor_target = Actor::new(&(actor_target_vs.root() / "actor"));
+        let actor_target = ActorNetwork::new(&(actor_target_vs.root() / "actor"));
         let critic1_target = critic(&critic_target_vs, "critic1");
         let critic2_target = critic(&critic_target_vs, "critic2");
         actor_target_vs.freeze();
@@ -353,7 +353,7 @@ impl Networks {
         let critic_target_params = pack(3, &critic_target_vs);
         let imitation = config.ibrl.then(|| {
             let mut vs = nn::VarStore::new(device);
-            let actor = Actor::new(&(vs.root() / "actor"));
+            let actor = ActorNetwork::new(&(vs.root() / "actor"));
             vs.freeze();
             let params = pack(4, &vs);
             (vs, actor, params)
@@ -381,7 +381,7 @@ impl Networks {
     }
 
     /// Fresh networks; targets start as copies (Algorithm 1, line 2).
-    fn new(config: Td3fdConfig, device: Device) -> Result<Networks, tch::TchError> {
+    fn new(config: UpdateConfig, device: Device) -> Result<Networks, tch::TchError> {
         let mut networks = Networks::build(config, device, |_, vs| FlatParameters::pack(vs));
         networks.actor_target_vs.copy(&networks.actor_vs)?;
         networks.critic_target_vs.copy(&networks.critic_vs)?;
@@ -426,7 +426,7 @@ impl Networks {
         // s): their encoders run as one pass (`DepthEncoder::forward_together`).
         tch::no_grad(|| {
             let mut encoders = vec![self.actor_target.encoder(), self.critic1_target.encoder(), self.critic2_target.encoder()];
-            encoders.extend(imitation.map(Actor::encoder));
+            encoders.extend(imitation.map(ActorNetwork::encoder));
             let features = DepthEncoder::forward_together(&encoders, &part.next_depth, &part.next_state);
             let (q1_features, q2_features) = (&features[1], &features[2]);
             let target = |action: &Tensor| {
@@ -628,7 +628,7 @@ impl Drop for Helper {
 
 /// Networks, targets and optimisers.
 pub struct Agent {
-    config: Td3fdConfig,
+    config: UpdateConfig,
     networks: Networks,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -653,7 +653,7 @@ impl std::fmt::Debug for Agent {
 
 impl Agent {
     /// Fresh networks on `device`; targets start as copies (Algorithm 1, line 2).
-    pub fn new(config: Td3fdConfig, device: Device) -> Result<Agent, tch::TchError> {
+    pub fn new(config: UpdateConfig, device: Device) -> Result<Agent, tch::TchError> {
         let networks = Networks::new(config, device)?;
         let actor_opt = Adam::new(networks.actor_params.shallow_clone(), config.learning_rate);
         let critic_opt = Adam::new(networks.critic_params.shallow_clone(), config.learning_rate);
@@ -748,7 +748,7 @@ impl Agent {
     }
 
     /// The policy network.
-    pub fn actor(&self) -> &Actor {
+    pub fn actor(&self) -> &ActorNetwork {
         &self.networks.actor
     }
 
@@ -1053,7 +1053,7 @@ mod tests {
         tch::manual_seed(0);
         // The target noise is a function of the seed and the update counter: tests drawing from
         // libtorch's generator beside this one cannot change it.
-        let config = Td3fdConfig::default();
+        let config = UpdateConfig::default();
         let mut original = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
         for _ in 0..5 {
@@ -1091,7 +1091,7 @@ mod tests {
     #[test]
     fn policy_delay_and_polyak_step() {
         tch::manual_seed(1);
-        let config = Td3fdConfig { tau: 0.25, ..Default::default() };
+        let config = UpdateConfig { tau: 0.25, ..Default::default() };
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(8);
         let actor0 = snapshot(agent.actor_vs());
@@ -1125,7 +1125,7 @@ mod tests {
     /// computes which part.
     #[test]
     fn the_batch_in_parts_gives_the_same_update() {
-        let config = Td3fdConfig::default();
+        let config = UpdateConfig::default();
         tch::manual_seed(6);
         let b = batch(16);
         let _ = b.is_demo.narrow(0, 0, 5).fill_(0.0);
@@ -1196,7 +1196,7 @@ mod tests {
     fn the_calibrated_penalty_makes_the_critic_prefer_the_recorded_action() {
         let gap = |alpha: f64| {
             tch::manual_seed(8);
-            let mut agent = Agent::new(Td3fdConfig { cal_ql_alpha: alpha, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+            let mut agent = Agent::new(UpdateConfig { cal_ql_alpha: alpha, ..UpdateConfig::default() }, Device::Cpu).unwrap();
             let b = batch(16);
             for _ in 0..100 {
                 agent.critic_step(&b);
@@ -1227,11 +1227,11 @@ mod tests {
     #[test]
     fn ibrl_freezes_the_imitation_actor_and_bootstraps_from_the_better_action() {
         tch::manual_seed(9);
-        let mut plain = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let mut plain = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
         assert!(!plain.freeze_imitation_policy() && !plain.mixes_imitation_policy());
         assert!(!LoadedPolicy::from_bytes(&plain.policy_safetensors().unwrap(), Device::Cpu).unwrap().is_mixed());
 
-        let config = Td3fdConfig { ibrl: true, policy_delay: 1, ..Td3fdConfig::default() };
+        let config = UpdateConfig { ibrl: true, policy_delay: 1, ..UpdateConfig::default() };
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         let b = batch(32);
         for _ in 0..20 {
@@ -1287,7 +1287,7 @@ mod tests {
     #[test]
     fn the_critic_learns_the_return_bound() {
         tch::manual_seed(6);
-        let config = Td3fdConfig { demo_return_bound: true, ..Td3fdConfig::default() };
+        let config = UpdateConfig { demo_return_bound: true, ..UpdateConfig::default() };
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         let mut b = batch(16);
         b.return_bound = Tensor::full([16, 1], 50.0, (Kind::Float, Device::Cpu));
@@ -1305,11 +1305,11 @@ mod tests {
     /// seed need not be the same.
     fn start_state(seed: i64) -> Vec<u8> {
         tch::manual_seed(seed);
-        policy::weights::to_safetensors(&Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap().state(), None).unwrap()
+        policy::weights::to_safetensors(&Agent::new(UpdateConfig::default(), Device::Cpu).unwrap().state(), None).unwrap()
     }
 
     /// An agent of `config` that starts from `state` ([`start_state`]).
-    fn agent_from(config: Td3fdConfig, state: &[u8]) -> Agent {
+    fn agent_from(config: UpdateConfig, state: &[u8]) -> Agent {
         let state = safetensors::SafeTensors::deserialize(state).unwrap();
         let mut agent = Agent::new(config, Device::Cpu).unwrap();
         agent.load_state(&|name| policy::weights::tensor_from(&state, name)).unwrap();
@@ -1318,7 +1318,7 @@ mod tests {
 
     /// One actor step with weight factor `lambda` of an agent (`config`) started from `state`,
     /// on `threads` update threads: (actor loss, L_BC, stepped).
-    fn actor_step_of(config: Td3fdConfig, state: &[u8], threads: usize, b: &Batch, lambda: f64) -> (f64, f64, bool) {
+    fn actor_step_of(config: UpdateConfig, state: &[u8], threads: usize, b: &Batch, lambda: f64) -> (f64, f64, bool) {
         let mut agent = agent_from(config, state);
         agent.set_threads(threads).unwrap();
         agent.actor_step(b, lambda)
@@ -1332,12 +1332,12 @@ mod tests {
         b.is_demo = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], 8);
         let state = start_state(4);
         let expected_sum = tch::no_grad(|| {
-            let agent = agent_from(Td3fdConfig::default(), &state);
+            let agent = agent_from(UpdateConfig::default(), &state);
             let pi = agent.actor().forward(&b.depth, &b.state);
             ((pi - &b.action).square().sum_dim_intlist(1, true, Kind::Float) * &b.is_demo).sum(Kind::Float).double_value(&[])
         });
         for threads in [1, 2] {
-            let bc = |mean_over| actor_step_of(Td3fdConfig { bc_mean_over: mean_over, ..Td3fdConfig::default() }, &state, threads, &b, 1.0).1;
+            let bc = |mean_over| actor_step_of(UpdateConfig { bc_mean_over: mean_over, ..UpdateConfig::default() }, &state, threads, &b, 1.0).1;
             assert_relative_eq!(bc(BcMean::DemoRows), expected_sum / 2.0, max_relative = 1e-5);
             assert_relative_eq!(bc(BcMean::Batch), expected_sum / 8.0, max_relative = 1e-5);
         }
@@ -1354,13 +1354,13 @@ mod tests {
         let b = batch(8);
         let state = start_state(6);
         let q = tch::no_grad(|| {
-            let agent = agent_from(Td3fdConfig::default(), &state);
+            let agent = agent_from(UpdateConfig::default(), &state);
             let n = &agent.networks;
             n.critic1.forward(&b.depth, &b.state, &n.actor.forward(&b.depth, &b.state))
         });
         let (mean, mean_abs) = (q.mean(Kind::Float).double_value(&[]), q.abs().mean(Kind::Float).double_value(&[]));
         for threads in [1, 2] {
-            let loss = |alpha| actor_step_of(Td3fdConfig { td3bc_alpha: alpha, ..Td3fdConfig::default() }, &state, threads, &b, 0.0).0;
+            let loss = |alpha| actor_step_of(UpdateConfig { td3bc_alpha: alpha, ..UpdateConfig::default() }, &state, threads, &b, 0.0).0;
             assert_relative_eq!(loss(0.0), -mean, max_relative = 1e-4);
             assert_relative_eq!(loss(2.5), -2.5 * mean / mean_abs, max_relative = 1e-4);
         }
@@ -1370,7 +1370,7 @@ mod tests {
     #[test]
     fn the_policy_delay_can_change_between_phases() {
         tch::manual_seed(5);
-        let mut agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let mut agent = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
         let b = batch(4);
         agent.set_policy_delay(1);
         let moved: Vec<bool> = (0..3).map(|_| agent.update(&b, 1.0).actor.is_some()).collect();
@@ -1401,7 +1401,7 @@ mod tests {
     #[test]
     fn bc_drives_the_policy_towards_demonstrated_actions() {
         tch::manual_seed(2);
-        let mut agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let mut agent = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
         let b = batch(16);
         let before = agent.bc_update(&b);
         let mut after = before;
@@ -1416,7 +1416,7 @@ mod tests {
     #[test]
     fn a_non_finite_loss_skips_the_step_and_changes_nothing() {
         tch::manual_seed(5);
-        let mut agent = Agent::new(Td3fdConfig { policy_delay: 1, ..Td3fdConfig::default() }, Device::Cpu).unwrap();
+        let mut agent = Agent::new(UpdateConfig { policy_delay: 1, ..UpdateConfig::default() }, Device::Cpu).unwrap();
         let before = agent.policy_safetensors().unwrap();
         let critics = snapshot(agent.critic_vs());
         // A NaN reward poisons the critics' loss only.
@@ -1446,15 +1446,15 @@ mod tests {
     #[test]
     fn policy_weights_round_trip_through_safetensors() {
         tch::manual_seed(3);
-        let agent = Agent::new(Td3fdConfig::default(), Device::Cpu).unwrap();
+        let agent = Agent::new(UpdateConfig::default(), Device::Cpu).unwrap();
         let bytes = agent.policy_safetensors().unwrap();
         let other = nn::VarStore::new(Device::Cpu);
-        let actor = Actor::new(&(other.root() / "actor"));
+        let actor = ActorNetwork::new(&(other.root() / "actor"));
         policy::weights::load_safetensors(&other, &bytes).unwrap();
         let b = batch(4);
         assert!(actor.forward(&b.depth, &b.state).equal(&agent.actor().forward(&b.depth, &b.state)));
         let wrong = nn::VarStore::new(Device::Cpu);
-        let _critic = Critic::new(&(wrong.root() / "critic1"));
+        let _critic = CriticNetwork::new(&(wrong.root() / "critic1"));
         assert!(policy::weights::load_safetensors(&wrong, &bytes).unwrap_err().to_string().contains("missing"));
     }
 

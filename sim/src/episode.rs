@@ -1,4 +1,5 @@
-//! Policies that fly an [`Env`], and the evaluation of a policy over many episodes.
+//! Flying episodes: what flies an [`Env`] (the [`Policy`] trait and the scripted baselines), one
+//! episode's record, and the evaluation of a policy over many episodes.
 //!
 //! A [`Policy`] maps the observation (and, for scripted and classical policies, the vehicle's own
 //! odometry and the goal, which a real flight stack also has) to an action. The learned policy

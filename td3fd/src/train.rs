@@ -45,7 +45,14 @@ const QUICK: [&str; 6] =
     ["imitation_updates=1000", "bc_decay_steps=1500", "total_timesteps=1500", "checkpoint_interval=250", "log_interval=20", "policy_broadcast_interval=25"];
 
 /// Expert episodes recorded for `--pool`: one layout's 10 would cover 10 of its 7 000 layouts.
-const POOL_DEMO_EPISODES: u64 = 50;
+/// BC from them flies 30 % of the held-out suite from 50 episodes, 62 % from 200 and 78 % from
+/// 500, and TD3fD 73 % from 50 and 80–82 % from 500 (results/ANALYSIS.md).
+const POOL_DEMO_EPISODES: u64 = 500;
+
+/// `[replay] buffer_size` under `--pool` (unless the file or `--set` says otherwise): the 500
+/// episodes are ≈ 50 000 transitions, and the FIFO must keep them beside the paper's 50 000
+/// actor transitions instead of evicting them.
+const POOL_BUFFER_SIZE: i64 = 150_000;
 
 /// `td3fd train`.
 #[derive(Debug, Args)]
@@ -64,10 +71,11 @@ pub struct Train {
     #[arg(long)]
     quick: bool,
     /// Train for layouts never seen: every actor episode flies a new layout drawn from every
-    /// built-in kind × layout seeds 1…1000 (sets `[actor] world_seeds` and `world_kinds`), and the
-    /// demonstrations are 50 expert episodes across that pool (unless --demo-episodes says
-    /// otherwise): what flies best on the held-out suite (results/ANALYSIS.md). `--set
-    /// actor.world_seeds=…` and `--set actor.world_kinds=…` still win.
+    /// built-in kind × layout seeds 1…1000 (sets `[actor] world_seeds` and `world_kinds`), the
+    /// demonstrations are 500 expert episodes across that pool (unless --demo-episodes says
+    /// otherwise) and the replay buffer holds 150 000 transitions, so that none of them is
+    /// evicted: what flies best on the held-out suite (results/ANALYSIS.md). `--set …` and the
+    /// file's `[replay] buffer_size` still win.
     #[arg(long)]
     pool: bool,
     /// Run directory (default: runs/<unix time>).
@@ -142,6 +150,9 @@ fn run_configuration(args: &Train) -> Result<(ClusterConfig, TrainConfig)> {
         cluster.set("actor", "world_seeds", toml::Value::String(format!("{}..{}", seeds.start, seeds.end)));
         let kinds: Vec<&str> = WorldKind::ALL.iter().map(|k| k.name()).collect();
         cluster.set("actor", "world_kinds", toml::Value::String(kinds.join(",")));
+        if !cluster.section("replay").contains_key("buffer_size") {
+            cluster.set("replay", "buffer_size", toml::Value::Integer(POOL_BUFFER_SIZE));
+        }
     }
     if let Some(world) = args.world {
         cluster.set("learner", "world", toml::Value::String(world.name().into()));
@@ -523,5 +534,10 @@ mod tests {
         let narrowed = actor_pool(&configured(&["--pool", "--set", "actor.world_kinds=forest"]), WorldKind::World1).unwrap().unwrap();
         assert_eq!(narrowed.kinds(), [WorldKind::Forest]);
         assert!(actor_pool(&configured(&[]), WorldKind::World1).unwrap().is_none(), "one layout by default");
+        let buffer = |args: &[&str]| configured(args).section("replay").get("buffer_size").and_then(|v| v.as_integer());
+        assert_eq!(buffer(&["--pool"]), Some(POOL_BUFFER_SIZE), "the pool's demonstrations are not evicted");
+        assert!(POOL_BUFFER_SIZE as u64 >= 2 * 50_000, "room for ≈ 50 000 demonstration and 50 000 actor transitions");
+        assert_eq!(buffer(&["--pool", "--set", "replay.buffer_size=70000"]), Some(70_000));
+        assert_eq!(buffer(&[]), None, "the paper's buffer without --pool");
     }
 }

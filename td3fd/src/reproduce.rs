@@ -633,23 +633,41 @@ pub(crate) fn report(out: &Path) -> Result<()> {
     if out.join("ANALYSIS.md").exists() {
         md.push_str("The analysis of these numbers, and of every miss, is in [ANALYSIS.md](ANALYSIS.md).\n");
     }
-    let worlds: Vec<String> = {
-        let mut w: Vec<String> = raw.variants.iter().flat_map(|v| v.experiment.worlds.clone()).collect();
-        if w.is_empty() {
-            w = raw.baselines.keys().map(|(_, w)| w.clone()).collect();
+    let worlds = test_worlds(&raw);
+    md.push_str(&table_ii(&raw, &worlds));
+    md.push_str(&targets(&raw, &worlds));
+    md.push_str(&suite_table(&raw));
+    md.push_str(&curve_figures(&raw, out)?);
+    md.push_str(&trajectory_plots(&raw, out)?);
+    md.push_str(&runs_table(&raw));
+    sim::files::write_atomic(&out.join("README.md"), md.as_bytes()).with_context(|| format!("writing {}", out.join("README.md").display()))?;
+    eprintln!("td3fd reproduce: results in {}", out.join("README.md").display());
+    Ok(())
+}
+
+/// The test worlds of every variant, in the order they first appear (the baselines' when no
+/// variant has run).
+fn test_worlds(raw: &Raw) -> Vec<String> {
+    let mut w: Vec<String> = raw.variants.iter().flat_map(|v| v.experiment.worlds.clone()).collect();
+    if w.is_empty() {
+        w = raw.baselines.keys().map(|(_, w)| w.clone()).collect();
+    }
+    let mut seen = Vec::new();
+    for x in w {
+        if !seen.contains(&x) {
+            seen.push(x);
         }
-        let mut seen = Vec::new();
-        for x in w {
-            if !seen.contains(&x) {
-                seen.push(x);
-            }
-        }
-        seen
-    };
+    }
+    seen
+}
+
+/// Table II: every policy in every test world beside the paper's figures.
+fn table_ii(raw: &Raw, worlds: &[String]) -> String {
+    let mut md = String::new();
     md.push_str("\n## Table II, side by side\n\n");
     md.push_str("Success, crash and timeout: mean ± sample standard deviation over seeds, and the worst seed. Paper: 50 episodes, one policy.\n\n");
     md.push_str("| world | policy | seeds | paper: avg reward | paper: success | avg reward | success | worst seed | crash | timeout |\n|---|---|---|---|---|---|---|---|---|---|\n");
-    for world in &worlds {
+    for world in worlds {
         for name in BASELINES {
             if let Some(e) = raw.baselines.get(&(name.to_string(), world.clone())) {
                 let (pr, ps) = paper(world, name);
@@ -691,12 +709,17 @@ pub(crate) fn report(out: &Path) -> Result<()> {
             }
         }
     }
-    md.push_str(&targets(&raw, &worlds));
-    md.push_str(&suite_table(&raw));
+    md
+}
+
+/// Fig. 3 (the paper variant's curves of every algorithm) and each ablation's TD3fD curve beside
+/// the paper recipe's, drawn into `out`; the markdown that shows them.
+fn curve_figures(raw: &Raw, out: &Path) -> Result<String> {
+    let mut md = String::new();
     if let Some(paper_variant) = raw.variants.iter().find(|v| v.experiment.variant == "paper").or(raw.variants.first()) {
         let title = format!("noiseless evaluation in {} during training (mean and min-max over seeds)", paper_variant.experiment.train_world);
         let lines: Vec<(&VariantData, &str)> = ["td3fd", "td3", "bc"].into_iter().map(|a| (paper_variant, a)).collect();
-        if curves(&lines, &raw, &title, &out.join("fig3.png"))? {
+        if curves(&lines, raw, &title, &out.join("fig3.png"))? {
             md.push_str("\n## Fig. 3: noiseless evaluation during training\n\n![success and reward against env steps](fig3.png)\n\n");
             md.push_str(&format!(
                 "Each point: {} fixed-seed episodes in the training world without noise; line: mean over seeds, band: min–max. BC has no env steps: its one evaluation is a line.\n",
@@ -718,10 +741,16 @@ pub(crate) fn report(out: &Path) -> Result<()> {
         }
         let settings = settings.join(", ");
         let title = format!("ablation {}: {settings}", v.experiment.variant);
-        if curves(&lines, &raw, &title, &out.join(&file))? {
+        if curves(&lines, raw, &title, &out.join(&file))? {
             md.push_str(&format!("\n### Ablation `{}` ({settings})\n\n![{} against the paper's recipe]({file})\n", v.experiment.variant, v.experiment.variant));
         }
     }
+    Ok(md)
+}
+
+/// A top-down plot of every evaluation that kept its trajectories, drawn into `out`; the list.
+fn trajectory_plots(raw: &Raw, out: &Path) -> Result<String> {
+    let mut md = String::new();
     let mut plots = Vec::new();
     for v in &raw.variants {
         for r in &v.runs {
@@ -747,10 +776,7 @@ pub(crate) fn report(out: &Path) -> Result<()> {
             md.push_str(&format!("- [{p}]({p})\n"));
         }
     }
-    md.push_str(&runs_table(&raw));
-    sim::files::write_atomic(&out.join("README.md"), md.as_bytes()).with_context(|| format!("writing {}", out.join("README.md").display()))?;
-    eprintln!("td3fd reproduce: results in {}", out.join("README.md").display());
-    Ok(())
+    Ok(md)
 }
 
 fn algorithms_of(v: &VariantData) -> Vec<String> {

@@ -186,7 +186,7 @@ impl Env {
         }
     }
 
-    /// The world.
+    /// The world this environment flies in (shared, never changed by an episode).
     pub fn world(&self) -> &Arc<World> {
         &self.world
     }

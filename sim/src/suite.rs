@@ -142,12 +142,12 @@ impl LayoutPool {
         self.len() == 0
     }
 
-    /// The kinds.
+    /// The world kinds the pool draws from, in the order indices cycle through them.
     pub fn kinds(&self) -> &[WorldKind] {
         &self.kinds
     }
 
-    /// The seeds.
+    /// The layout seeds of every kind, none of them reserved for evaluation.
     pub fn seeds(&self) -> &[u64] {
         &self.seeds
     }
@@ -226,13 +226,14 @@ pub fn splitmix64(x: u64) -> u64 {
 /// What the suite flies: kinds × layouts × episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SuiteSpec {
-    /// The world kinds.
+    /// The world kinds flown, each on every layout seed.
     pub kinds: Vec<WorldKind>,
-    /// The layout seeds of every kind.
+    /// The layout seeds of every kind (the held-out suite: reserved ones only).
     pub layout_seeds: Vec<u64>,
-    /// Episodes per layout.
+    /// Episodes flown on each layout, from consecutive episode seeds.
     pub episodes_per_layout: u64,
-    /// The first episode seed.
+    /// The episode seed of a kind's first layout's first episode; every kind flies the same
+    /// episode seeds ([`SuiteSpec::episode_seed`]).
     pub first_episode_seed: u64,
 }
 
@@ -263,7 +264,7 @@ impl SuiteSpec {
         self.first_episode_seed + layout as u64 * self.episodes_per_layout + k
     }
 
-    /// Episodes per kind.
+    /// Episodes flown in each kind: layouts × episodes per layout.
     pub fn episodes_per_kind(&self) -> u64 {
         self.layout_seeds.len() as u64 * self.episodes_per_layout
     }
@@ -272,9 +273,9 @@ impl SuiteSpec {
 /// One episode of the suite.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SuiteEpisode {
-    /// World kind.
+    /// The kind and layout seed the episode flew in.
     pub kind: WorldKind,
-    /// Layout seed.
+    /// With `kind`, the layout ([`World::generate`]).
     pub layout_seed: u64,
     /// The episode.
     #[serde(flatten)]

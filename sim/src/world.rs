@@ -115,7 +115,7 @@ pub struct SceneFile {
     pub name: String,
     /// Goal placement.
     pub goals: GoalSpec,
-    /// The obstacles.
+    /// Every obstacle, in the scene file's units (metres, radians).
     pub obstacles: Vec<ObstacleSpec>,
 }
 
@@ -257,7 +257,7 @@ impl World {
         &self.goals
     }
 
-    /// The obstacles.
+    /// Every obstacle with its collision shape, as the camera and the collision checks see them.
     pub fn obstacles(&self) -> &[Obstacle] {
         &self.obstacles
     }

@@ -25,6 +25,7 @@ use anyhow::{Context, Result, bail};
 use bytes::Bytes;
 use proto::domain::{PolicyWeights, SampleStreamSpec};
 use proto::v1;
+use service_runtime::grpc::GrpcServer;
 use tch::Device;
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
@@ -148,36 +149,21 @@ pub async fn run(
     // first status already shows the resumed counters.
     let mut trainer = Trainer::new(&options, paths, device, shared.clone(), view.clone(), mode_tx, batch_rx)?;
 
-    let addr = listener.local_addr()?;
-    let incoming = options.limits.incoming(listener).map_err(anyhow::Error::msg)?;
     let (closing_tx, closing) = watch::channel(false);
-    let (reporter, health) = proto::serve::health_reporter();
-    reporter.set_serving::<v1::learner_service_server::LearnerServiceServer<crate::service::LearnerGrpc>>().await;
-    if let Some(metrics) = metrics {
-        info!(addr = %metrics.local_addr()?, "metrics at /metrics");
-        let s = shared.clone();
-        let mut c = closing.clone();
-        let access = service_runtime::MetricsAccess { tls: options.security.metrics_tls()?, token: options.security.metrics_token() };
-        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || s.metrics()), access, async move {
-            let _ = c.wait_for(|v| *v).await;
-        }));
-    }
     let service =
         v1::learner_service_server::LearnerServiceServer::new(crate::service::LearnerGrpc::new(shared.clone(), closing.clone(), options.limits.stream_slots()))
             .max_decoding_message_size(proto::domain::MAX_LEARNER_REQUEST_BYTES)
             .max_encoding_message_size(proto::serve::MAX_MESSAGE_BYTES);
+    let s = shared.clone();
     let mut server_closing = closing.clone();
-    let server = tokio::spawn(
-        proto::serve::server_builder(&options.security, &options.limits)?
-            .add_service(health)
-            .add_service(proto::serve::reflection_service(&options.security))
-            .add_service(proto::serve::reflection_service_v1alpha(&options.security))
-            .add_service(tonic::service::interceptor::InterceptedService::new(service, proto::auth::RequireBearer::new(options.security.token.clone())))
-            .serve_with_incoming_shutdown(incoming, async move {
-                let _ = server_closing.wait_for(|v| *v).await;
-            }),
-    );
-    info!(%addr, replay = %options.replay_url, algorithm = options.config.algorithm.name(), security = %options.security.describe(), "learner listening");
+    let server = tokio::spawn(GrpcServer::new(options.security.clone(), options.limits).metrics(metrics, Arc::new(move || s.metrics())).start(
+        listener,
+        service,
+        async move {
+            let _ = server_closing.wait_for(|v| *v).await;
+        },
+    )?);
+    info!(replay = %options.replay_url, algorithm = options.config.algorithm.name(), "learner training");
 
     let c = &options.config;
     let sampling = Sampling { batch_size: c.batch_size, demo_share: c.sampled_demo_share() as f32, return_discount: c.return_discount() as f32, device };
@@ -201,8 +187,10 @@ pub async fn run(
     };
     let _ = closing_tx.send(true);
     // Graceful shutdown waits for clients to hang up; a stuck client does not hold the exit.
-    if tokio::time::timeout(Duration::from_secs(5), server).await.is_err() {
-        warn!("clients still connected after 5 s; stopping anyway");
+    match tokio::time::timeout(Duration::from_secs(5), server).await {
+        Err(_) => warn!("clients still connected after 5 s; stopping anyway"),
+        Ok(Ok(Err(e))) => warn!(error = %format!("{e:#}"), "the gRPC server failed"),
+        Ok(_) => {}
     }
     let outcome = result.context("the training thread panicked")?;
     info!("learner stopped");

@@ -34,12 +34,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Result;
-use proto::auth::RequireBearer;
 use proto::security::ServerSecurity;
-use proto::serve::{MAX_MESSAGE_BYTES, health_reporter, reflection_service};
+use proto::serve::MAX_MESSAGE_BYTES;
 use proto::v1::replay_service_server::ReplayServiceServer;
+use service_runtime::grpc::GrpcServer;
 use tokio::net::TcpListener;
-use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
 pub use crate::limiter::RateLimiterConfig;
@@ -70,21 +69,9 @@ pub async fn serve(
     limits: ReplayLimits,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
-    let addr = listener.local_addr()?;
-    let incoming = limits.server.incoming(listener).map_err(anyhow::Error::msg)?;
     let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
-    let (reporter, health) = health_reporter();
-    reporter.set_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
-
-    if let Some(metrics) = metrics {
-        info!(addr = %metrics.local_addr()?, "metrics at /metrics");
-        let r = replay.clone();
-        let mut stop = stop_tx.subscribe();
-        let access = service_runtime::MetricsAccess { tls: security.metrics_tls()?, token: security.metrics_token() };
-        tokio::spawn(service_runtime::serve_metrics(metrics, Arc::new(move || r.metrics()), access, async move {
-            let _ = stop.recv().await;
-        }));
-    }
+    let r = replay.clone();
+    let mut server = GrpcServer::new(security, limits.server).metrics(metrics, Arc::new(move || r.metrics()));
     if let Some(period) = replay.config().snapshot_interval.filter(|_| replay.config().snapshot_path.is_some()) {
         let r = replay.clone();
         let mut stop = stop_tx.subscribe();
@@ -120,9 +107,10 @@ pub async fn serve(
             // Health follows the intake: NOT_SERVING until it takes batches and again if its
             // thread ends (an error, a panic) before shutdown, so that probes see a server
             // that runs without the intake it was asked for.
-            reporter.set_not_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
+            server = server.health_set_by_service();
+            server.health().set_not_serving::<ReplayServiceServer<grpc::ReplayGrpc>>().await;
             let (state_tx, state) = tokio::sync::watch::channel(false);
-            tokio::spawn(follow_intake(state, reporter.clone(), shm_stop.clone()));
+            tokio::spawn(follow_intake(state, server.health(), shm_stop.clone()));
             let (r, stop, handle) = (replay.clone(), shm_stop.clone(), tokio::runtime::Handle::current());
             Some(std::thread::Builder::new().name("iceoryx2-intake".into()).spawn(move || {
                 /// Reports the intake gone however its thread ends.
@@ -149,14 +137,7 @@ pub async fn serve(
     let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing, &limits))
         .max_decoding_message_size(proto::domain::MAX_INSERT_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    info!(%addr, security = %security.describe(), "replay server listening");
-    proto::serve::server_builder(&security, &limits.server)?
-        .add_service(health)
-        .add_service(reflection_service(&security))
-        .add_service(proto::serve::reflection_service_v1alpha(&security))
-        .add_service(InterceptedService::new(service, RequireBearer::new(security.token.clone())))
-        .serve_with_incoming_shutdown(incoming, shutdown)
-        .await?;
+    server.serve(listener, service, shutdown).await?;
     let _ = stop_tx.send(());
     shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(thread) = shm {
@@ -207,7 +188,7 @@ mod tests {
     /// replay service's health NOT_SERVING, whatever it was.
     #[tokio::test]
     async fn health_turns_not_serving_when_the_intake_thread_ends() {
-        let (reporter, health) = health_reporter();
+        let (reporter, health) = proto::serve::health_reporter();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         tokio::spawn(tonic::transport::Server::builder().add_service(health).serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)));

@@ -1,14 +1,17 @@
-//! `service_runtime`: what every td3fd process needs around its service, and nothing of the
-//! wire (that is `proto`):
+//! `service_runtime`: what every td3fd process needs around its service (the wire's types and
+//! security are `proto`'s):
 //!
 //! - [`serve_metrics`] and [`prometheus_metric`]: the Prometheus text endpoint (`GET /metrics`)
 //!   each service exposes on its metrics port, and the one way to write a metric into it;
 //! - [`init_logging`]: the `tracing` subscriber (`RUST_LOG`, human-readable or JSON lines);
 //! - [`shutdown_signal`]: SIGTERM or Ctrl-C, which every process answers with a clean shutdown;
+//! - [`grpc`]: [`grpc::GrpcServer`], the one way to serve a gRPC service with TLS, the token,
+//!   limits, health, reflection, metrics and graceful shutdown;
 //! - [`config`]: the cluster's one configuration file, a section per service;
 //! - [`machine`]: the machine's CPU time, steal included (`/proc/stat`), for profiles and benchmarks.
 
 pub mod config;
+pub mod grpc;
 pub mod machine;
 
 /// Who may read `/metrics`: over TLS when `tls` is set (under mTLS its configuration requires a

@@ -222,7 +222,7 @@ async fn policy_loop(options: ActorOptions, policy: Arc<Mutex<Option<LoadedPolic
             let message = tokio::select! { m = stream.message() => m, _ = stop.changed() => return };
             match message {
                 Ok(Some(update)) => match PolicyWeights::try_from(update) {
-                    Ok(weights) => match LoadedPolicy::from_weights(&weights, options.device) {
+                    Ok(weights) => match LoadedPolicy::from_broadcast(weights.version, weights.explore_randomly, &weights.safetensors, options.device) {
                         Ok(loaded) => {
                             have = loaded.version;
                             *policy.lock().expect("policy lock") = Some(loaded);

@@ -9,7 +9,6 @@
 
 use crate::{ActorNetwork, CriticNetwork, DepthEncoder};
 use anyhow::{Context, Result};
-use proto::domain::PolicyWeights;
 use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
 use tch::{Device, Kind, Tensor, nn};
 
@@ -45,12 +44,13 @@ impl std::fmt::Debug for LoadedPolicy {
 }
 
 impl LoadedPolicy {
-    /// Builds the network from broadcast weights (or the random-exploration marker).
-    pub fn from_weights(weights: &PolicyWeights, device: Device) -> Result<LoadedPolicy> {
-        if weights.explore_randomly {
-            return Ok(LoadedPolicy { version: weights.version, network: None });
+    /// Builds the network of one broadcast policy version from the learner's safetensors bytes;
+    /// with `explore_randomly` (TD3's warm-up) there is no network, and the version acts at random.
+    pub fn from_broadcast(version: u64, explore_randomly: bool, safetensors: &[u8], device: Device) -> Result<LoadedPolicy> {
+        if explore_randomly {
+            return Ok(LoadedPolicy { version, network: None });
         }
-        Ok(LoadedPolicy { version: weights.version, network: Some(load_network(&weights.safetensors, device)?) })
+        Ok(LoadedPolicy { version, network: Some(load_network(safetensors, device)?) })
     }
 
     /// Loads a policy file written by the learner (`policy.safetensors` in a run directory, or

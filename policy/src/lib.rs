@@ -8,8 +8,8 @@
 //! - [`LoadedPolicy`] / [`NetworkPolicy`]: a policy version ready to fly (batched inference, or
 //!   TD3's uniform random warm-up), and the same as a [`sim::Policy`].
 //!
-//! Depends on `sim` (the observation and action types) and `proto` (the broadcast's domain
-//! type), never on a service crate.
+//! Depends on `sim` (the observation and action types) only: never on the wire (`proto`) or a
+//! service crate.
 
 mod inference;
 pub mod networks;

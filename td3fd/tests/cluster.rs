@@ -387,7 +387,7 @@ async fn poison_at_every_entry_point_goes_nowhere() {
     {
         let weights = proto::domain::PolicyWeights::try_from(update).unwrap();
         if !weights.explore_randomly {
-            policy::LoadedPolicy::from_weights(&weights, tch::Device::Cpu)
+            policy::LoadedPolicy::from_broadcast(weights.version, weights.explore_randomly, &weights.safetensors, tch::Device::Cpu)
                 .unwrap_or_else(|e| panic!("version {} broadcast non-finite weights: {e:#}", weights.version));
         }
         versions += 1;

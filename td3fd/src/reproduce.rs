@@ -220,15 +220,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
         None => None,
     };
     write_json(&variant_dir.join("experiment.json"), &experiment)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-        std::thread::spawn(move || {
-            rt.block_on(service_runtime::shutdown_signal());
-            stop.store(true, Ordering::SeqCst);
-        });
-    }
+    let stop = crate::stop_on_signal()?;
 
     // The expert and the scripts, once for every variant.
     let mut jobs: Vec<EvalJob> = Vec::new();

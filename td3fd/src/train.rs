@@ -257,7 +257,7 @@ fn actor_pool(cluster: &ClusterConfig, world: WorldKind) -> Result<Option<sim::s
 /// Runs the local cluster `args` describe to the end of its schedule (or until Ctrl-C / SIGTERM).
 pub fn train(args: &Train) -> Result<()> {
     let run = prepare(args)?;
-    let stop = stop_on_signal()?;
+    let stop = crate::stop_on_signal()?;
     let mut record = RunRecord::start(&run.dir, &run.config)?;
     let mut cluster = Cluster::start(args, &run)?;
     eprintln!(
@@ -338,18 +338,6 @@ fn prepare(args: &Train) -> Result<Run> {
         crate::demos::record_demonstrations(layouts, randomisation.env_config()?, demo_episodes, 0, &demos)?;
     }
     Ok(Run { config, dir, logs, config_file: config_path.display().to_string(), world, demos, eval_episodes })
-}
-
-/// A flag that Ctrl-C or SIGTERM sets.
-fn stop_on_signal() -> Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    std::thread::spawn(move || {
-        rt.block_on(service_runtime::shutdown_signal());
-        flag.store(true, Ordering::SeqCst);
-    });
-    Ok(stop)
 }
 
 /// The running processes of a local cluster.

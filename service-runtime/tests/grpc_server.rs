@@ -39,41 +39,28 @@ impl LearnerService for StatusOnly {
     }
 }
 
-/// The service names reflection lists over `protocol` ("v1" or "v1alpha"), or the refusal.
-async fn reflected_services(channel: tonic::transport::Channel, token: Option<&str>, protocol: &str) -> Result<Vec<String>, tonic::Code> {
-    use tonic_reflection::pb::{v1 as r1, v1alpha as r0};
-    let bearer = AttachBearer::new(token).unwrap();
-    if protocol == "v1" {
-        let mut client = r1::server_reflection_client::ServerReflectionClient::with_interceptor(channel, bearer);
-        let request = r1::ServerReflectionRequest {
+/// The service names reflection lists in the protocol module `$pb` (`v1` or `v1alpha`: the same
+/// messages under two packages), or the refusal's code.
+macro_rules! reflected_services {
+    ($pb:ident, $channel:expr, $token:expr) => {{
+        use tonic_reflection::pb::$pb as pb;
+        let mut client = pb::server_reflection_client::ServerReflectionClient::with_interceptor($channel, AttachBearer::new($token).unwrap());
+        let request = pb::ServerReflectionRequest {
             host: String::new(),
-            message_request: Some(r1::server_reflection_request::MessageRequest::ListServices(String::new())),
+            message_request: Some(pb::server_reflection_request::MessageRequest::ListServices(String::new())),
         };
-        let mut answers = client.server_reflection_info(tokio_stream::iter([request])).await.map_err(|s| s.code())?.into_inner();
-        match answers.next().await {
-            Some(Ok(r1::ServerReflectionResponse {
-                message_response: Some(r1::server_reflection_response::MessageResponse::ListServicesResponse(list)),
-                ..
-            })) => Ok(list.service.into_iter().map(|s| s.name).collect()),
-            Some(Err(s)) => Err(s.code()),
-            other => panic!("not a service list: {other:?}"),
+        match client.server_reflection_info(tokio_stream::iter([request])).await {
+            Err(s) => Err(s.code()),
+            Ok(answers) => match answers.into_inner().next().await {
+                Some(Ok(pb::ServerReflectionResponse {
+                    message_response: Some(pb::server_reflection_response::MessageResponse::ListServicesResponse(list)),
+                    ..
+                })) => Ok(list.service.into_iter().map(|s| s.name).collect::<Vec<String>>()),
+                Some(Err(s)) => Err(s.code()),
+                other => panic!("not a service list: {other:?}"),
+            },
         }
-    } else {
-        let mut client = r0::server_reflection_client::ServerReflectionClient::with_interceptor(channel, bearer);
-        let request = r0::ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(r0::server_reflection_request::MessageRequest::ListServices(String::new())),
-        };
-        let mut answers = client.server_reflection_info(tokio_stream::iter([request])).await.map_err(|s| s.code())?.into_inner();
-        match answers.next().await {
-            Some(Ok(r0::ServerReflectionResponse {
-                message_response: Some(r0::server_reflection_response::MessageResponse::ListServicesResponse(list)),
-                ..
-            })) => Ok(list.service.into_iter().map(|s| s.name).collect()),
-            Some(Err(s)) => Err(s.code()),
-            other => panic!("not a service list: {other:?}"),
-        }
-    }
+    }};
 }
 
 #[tokio::test]
@@ -117,12 +104,16 @@ async fn a_service_is_served_with_tls_the_token_health_and_both_reflections() {
     assert_eq!(refused.code(), tonic::Code::Unauthenticated, "{refused:?}");
 
     // Reflection in both protocols lists the API and health, with the token only.
-    for protocol in ["v1", "v1alpha"] {
-        let services = reflected_services(with_token.clone(), Some(TOKEN), protocol).await.unwrap();
+    let listed = [("v1", reflected_services!(v1, with_token.clone(), Some(TOKEN))), ("v1alpha", reflected_services!(v1alpha, with_token.clone(), Some(TOKEN)))];
+    let refused = [("v1", reflected_services!(v1, without.clone(), None)), ("v1alpha", reflected_services!(v1alpha, without.clone(), None))];
+    for (protocol, services) in listed {
+        let services = services.unwrap();
         for expected in ["td3fd.v1.LearnerService", "grpc.health.v1.Health"] {
             assert!(services.iter().any(|s| s == expected), "{protocol} lists {services:?}, not {expected}");
         }
-        assert_eq!(reflected_services(without.clone(), None, protocol).await.unwrap_err(), tonic::Code::Unauthenticated, "{protocol} without the token");
+    }
+    for (protocol, answer) in refused {
+        assert_eq!(answer.unwrap_err(), tonic::Code::Unauthenticated, "{protocol} without the token");
     }
 
     // Plain text to a TLS server gets nowhere.

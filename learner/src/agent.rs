@@ -53,6 +53,9 @@ pub struct UpdateConfig {
     /// ([`mixed_td_target`]), and the broadcast policy flies whichever critic 1 values higher
     /// ([`policy::choose_by_q`]).
     pub ibrl: bool,
+    /// With `ibrl`, the broadcast policy also holds critic 2 and chooses by min(Q₁, Q₂)
+    /// ([`policy::LoadedPolicy`]).
+    pub ibrl_clipped_choice: bool,
     /// α of the calibrated conservative penalty on demonstration rows ([`calibrated_penalty`];
     /// Cal-QL, Nakamoto et al. 2023); 0: none.
     pub cal_ql_alpha: f64,
@@ -90,6 +93,7 @@ impl Default for UpdateConfig {
             critic_layer_norm: false,
             demo_return_bound: false,
             ibrl: false,
+            ibrl_clipped_choice: false,
             cal_ql_alpha: 0.0,
             td3bc_alpha: 0.0,
         }
@@ -881,14 +885,16 @@ impl Agent {
 
     /// The policy's weights as safetensors bytes, named as in ARCHITECTURE.md
     /// (`actor.encoder.conv1.weight`, …); once the imitation actor is frozen (IBRL), the mixed
-    /// policy: also `imitation.actor.*` and critic 1 (`critic1.*`), which chooses between them.
+    /// policy: also `imitation.actor.*` and critic 1 (`critic1.*`), which chooses between them
+    /// (with `ibrl_clipped_choice`, critic 2 too: they choose by the smaller value).
     pub fn policy_safetensors(&self) -> anyhow::Result<Vec<u8>> {
         let n = &self.networks;
         match &n.imitation {
             Some((vs, _, _)) if self.imitation_frozen => {
                 let mut tensors: Vec<(String, Tensor)> = n.actor_vs.variables().into_iter().collect();
                 tensors.extend(vs.variables().into_iter().map(|(name, t)| (format!("{}.{name}", policy::IMITATION_PREFIX), t)));
-                tensors.extend(n.critic_vs.variables().into_iter().filter(|(name, _)| name.starts_with("critic1.")));
+                let choosers: &[&str] = if self.config.ibrl_clipped_choice { &["critic1.", "critic2."] } else { &["critic1."] };
+                tensors.extend(n.critic_vs.variables().into_iter().filter(|(name, _)| choosers.iter().any(|c| name.starts_with(c))));
                 policy::weights::to_safetensors(&tensors, None)
             }
             _ => policy::weights::export_safetensors(&n.actor_vs),
@@ -1281,6 +1287,14 @@ mod tests {
         let (vs, _, _) = restored.networks.imitation.as_ref().unwrap();
         assert_eq!(policy::weights::export_safetensors(vs).unwrap(), at_freeze);
         assert_eq!(restored.policy_safetensors().unwrap(), bytes);
+
+        // Choosing by the clipped double-Q value: the broadcast holds critic 2 as well.
+        let mut clipped = Agent::new(UpdateConfig { ibrl_clipped_choice: true, ..config }, Device::Cpu).unwrap();
+        assert!(clipped.freeze_imitation_policy());
+        let bytes = clipped.policy_safetensors().unwrap();
+        let names: Vec<String> = safetensors::SafeTensors::deserialize(&bytes).unwrap().names().into_iter().cloned().collect();
+        assert!(names.iter().any(|n| n.starts_with("critic1.")) && names.iter().any(|n| n.starts_with("critic2.")), "both critics choose: {names:?}");
+        assert!(LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap().is_mixed());
     }
 
     /// With the bound on, a critic step moves Q(s, a) towards G where G is above the target.

@@ -111,6 +111,10 @@ pub struct TrainConfig {
     /// critics value higher, and the actors and evaluations fly whichever critic 1 values
     /// higher. Not in the paper (false); `td3fd` only.
     pub ibrl: bool,
+    /// With `ibrl`: the actors and evaluations choose by the smaller of the two critics' values
+    /// (TD3's clipped double-Q, which the bootstrap uses too) instead of critic 1's, which the
+    /// RL actor climbs and so over-rates its own actions. Not in IBRL (false).
+    pub ibrl_clipped_choice: bool,
     /// α of Cal-QL's calibrated conservative penalty on the demonstration rows of every critic
     /// step: `α · Σ (max(Q(s, π(s)), G) − Q(s, a))`, G the demonstrator's return-to-go (sampled
     /// with `demo_return_bound`'s return discount). Not in the paper (0: none).
@@ -179,6 +183,7 @@ impl Default for TrainConfig {
             critic_layer_norm: t.critic_layer_norm,
             demo_return_bound: t.demo_return_bound,
             ibrl: t.ibrl,
+            ibrl_clipped_choice: t.ibrl_clipped_choice,
             cal_ql_alpha: t.cal_ql_alpha,
             td3bc_alpha: t.td3bc_alpha,
             imitation_policy_delay: 0,
@@ -247,6 +252,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.demo_share), "demo_share must be in [0, 1], got {}", self.demo_share);
         ensure!(self.cal_ql_alpha.is_finite() && self.cal_ql_alpha >= 0.0, "cal_ql_alpha must be ≥ 0, got {}", self.cal_ql_alpha);
         ensure!(self.td3bc_alpha.is_finite() && self.td3bc_alpha >= 0.0, "td3bc_alpha must be ≥ 0, got {}", self.td3bc_alpha);
+        ensure!(self.ibrl || !self.ibrl_clipped_choice, "ibrl_clipped_choice chooses between IBRL's two actors: it needs ibrl = true");
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
         }
@@ -312,6 +318,7 @@ impl TrainConfig {
             critic_layer_norm: self.critic_layer_norm,
             demo_return_bound: self.demo_return_bound && self.algorithm.uses_demonstrations(),
             ibrl: self.ibrl && self.algorithm == Algorithm::Td3fd,
+            ibrl_clipped_choice: self.ibrl_clipped_choice,
             cal_ql_alpha: if self.algorithm.uses_demonstrations() { self.cal_ql_alpha } else { 0.0 },
             td3bc_alpha: if self.algorithm.uses_demonstrations() { self.td3bc_alpha } else { 0.0 },
         }
@@ -438,6 +445,9 @@ mod tests {
         assert!(e.contains("`batch_size`"), "a key outside the sections is refused: {e}");
         let e = format!("{:#}", TrainConfig::load(None, &["gamma=1.5".into()]).unwrap_err());
         assert!(e.contains("gamma"), "{e}");
+        let e = format!("{:#}", TrainConfig::load(None, &["ibrl_clipped_choice=true".into()]).unwrap_err());
+        assert!(e.contains("ibrl_clipped_choice") && e.contains("ibrl = true"), "{e}");
+        assert!(TrainConfig::load(None, &["ibrl_clipped_choice=true".into(), "ibrl=true".into()]).unwrap().update_config().ibrl_clipped_choice);
         let e = format!("{:#}", TrainConfig::load(None, &["algorithm=ppo".into()]).unwrap_err());
         assert!(e.contains("ppo") || e.contains("algorithm"), "{e}");
     }

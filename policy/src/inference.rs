@@ -5,7 +5,10 @@
 //! A policy file that also holds a frozen imitation actor (`imitation.actor.*`) and the first
 //! critic (`critic1.*`) is a mixed policy (IBRL, Hu et al. 2023): in every state it flies
 //! whichever of the two actors' actions the critic values higher ([`choose_by_q`]), so the
-//! imitation policy is never thrown away while the RL actor is still worse than it.
+//! imitation policy is never thrown away while the RL actor is still worse than it. A file that
+//! holds the second critic too (`critic2.*`) values each action by the smaller of the two
+//! critics' values (TD3's clipped double-Q estimate), which the RL actor, fitted to critic 1
+//! alone, cannot inflate.
 
 use crate::{ActorNetwork, CriticNetwork, DepthEncoder};
 use anyhow::{Context, Result};
@@ -23,8 +26,9 @@ pub struct LoadedPolicy {
 struct Network {
     vs: nn::VarStore,
     actor: ActorNetwork,
-    /// The frozen imitation actor and the critic that chooses between the two (a mixed policy).
-    imitation: Option<(ActorNetwork, CriticNetwork)>,
+    /// The frozen imitation actor and the critics (one or two) that choose between the two
+    /// actors (a mixed policy).
+    imitation: Option<(ActorNetwork, Vec<CriticNetwork>)>,
 }
 
 /// Where the mixed policy's imitation actor lives in a policy file (`imitation.actor.*`).
@@ -96,12 +100,18 @@ impl LoadedPolicy {
             let state = Tensor::from_slice(&state).reshape([n, STATE_DIM as i64]).to(device);
             match imitation {
                 None => actor.forward(&depth, &state),
-                Some((imitation, critic)) => {
-                    // The three encoders see the same s: one pass (`forward_together`).
-                    let f = DepthEncoder::forward_together(&[actor.encoder(), imitation.encoder(), critic.encoder()], &depth, &state);
+                Some((imitation, critics)) => {
+                    // The encoders all see the same s: one pass (`forward_together`).
+                    let mut encoders = vec![actor.encoder(), imitation.encoder()];
+                    encoders.extend(critics.iter().map(|c| c.encoder()));
+                    let f = DepthEncoder::forward_together(&encoders, &depth, &state);
                     let (action, imitated) = (actor.action_from_features(&f[0]), imitation.action_from_features(&f[1]));
-                    let (q_rl, q_il) = (critic.q_from_features(&f[2], &action), critic.q_from_features(&f[2], &imitated));
-                    choose_by_q(&action, &q_rl, &imitated, &q_il)
+                    let value = |a: &Tensor| {
+                        let mut q = critics.iter().zip(&f[2..]).map(|(c, features)| c.q_from_features(features, a));
+                        let first = q.next().expect("a mixed policy has a critic");
+                        q.fold(first, |low, q| low.minimum(&q))
+                    };
+                    choose_by_q(&action, &value(&action), &imitated, &value(&imitated))
                 }
             }
             .to_device(Device::Cpu)
@@ -126,7 +136,8 @@ fn load_network(bytes: &[u8], device: Device) -> Result<Network> {
     let actor = ActorNetwork::new(&(vs.root() / "actor"));
     let imitation = has(&format!("{IMITATION_PREFIX}.actor.")).then(|| {
         let imitation = ActorNetwork::new(&(vs.root() / IMITATION_PREFIX / "actor"));
-        (imitation, CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), has("critic1.mlp.ln1.")))
+        let critics = ["critic1", "critic2"].into_iter().filter(|name| *name == "critic1" || has(&format!("{name}.")));
+        (imitation, critics.map(|name| CriticNetwork::with_layer_norm(&(vs.root() / name), has(&format!("{name}.mlp.ln1.")))).collect())
     });
     crate::weights::load_safetensors(&vs, bytes)?;
     // Inference only: untracked parameters also pick the inference form of the first convolution.
@@ -182,16 +193,18 @@ mod tests {
     }
 
     /// A file with `imitation.actor.*` and `critic1.*` loads as a mixed policy whose actions are
-    /// the critic's choice between its two actors', row by row; without them, or as the RL actor
-    /// alone, it flies the RL actor.
+    /// the critic's choice between its two actors', row by row (with `critic2.*` too, the choice
+    /// by the smaller of the two critics' values); without them, or as the RL actor alone, it
+    /// flies the RL actor.
     #[test]
     fn a_file_with_an_imitation_actor_and_a_critic_flies_the_mix() {
-        for layer_norm in [false, true] {
+        for (layer_norm, two_critics) in [(false, false), (true, false), (false, true)] {
             tch::manual_seed(3);
             let vs = nn::VarStore::new(Device::Cpu);
             let actor = ActorNetwork::new(&(vs.root() / "actor"));
             let imitation = ActorNetwork::new(&(vs.root() / IMITATION_PREFIX / "actor"));
             let critic = CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), layer_norm);
+            let critic2 = two_critics.then(|| CriticNetwork::new(&(vs.root() / "critic2")));
             let bytes = crate::weights::export_safetensors(&vs).unwrap();
             let mixed = LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap();
             assert!(mixed.is_mixed());
@@ -213,7 +226,11 @@ mod tests {
             };
             let (rl, il, q_rl, q_il) = tch::no_grad(|| {
                 let (rl, il) = (actor.forward(&depth, &state), imitation.forward(&depth, &state));
-                (rl.shallow_clone(), il.shallow_clone(), critic.forward(&depth, &state, &rl), critic.forward(&depth, &state, &il))
+                let value = |a: &Tensor| {
+                    let q = critic.forward(&depth, &state, a);
+                    critic2.as_ref().map_or(q.shallow_clone(), |c2| q.minimum(&c2.forward(&depth, &state, a)))
+                };
+                (rl.shallow_clone(), il.shallow_clone(), value(&rl), value(&il))
             });
             let rows = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap().chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
             let (rl, il) = (rows(&rl), rows(&il));
@@ -226,6 +243,18 @@ mod tests {
             }
             let chose_imitation = (0..16).filter(|&k| q_il[k] > q_rl[k]).count();
             assert!(chose_imitation > 0 && chose_imitation < 16, "a random critic prefers each actor somewhere ({chose_imitation} of 16)");
+            if two_critics {
+                // The second critic changes the choice somewhere, so the test sees it used.
+                let by_critic1 = tch::no_grad(|| {
+                    critic.forward(&depth, &state, &actor.forward(&depth, &state)).ge_tensor(&critic.forward(
+                        &depth,
+                        &state,
+                        &imitation.forward(&depth, &state),
+                    ))
+                });
+                let by_critic1 = Vec::<bool>::try_from(by_critic1.flatten(0, -1)).unwrap();
+                assert!((0..16).any(|k| by_critic1[k] != (q_rl[k] >= q_il[k])), "critic 2 never changes the choice");
+            }
             let alone = LoadedPolicy::from_bytes(&bytes, Device::Cpu).unwrap().rl_actor_only();
             assert!(!alone.is_mixed());
             let got_alone = alone.act_batch(&refs).unwrap();

@@ -350,10 +350,11 @@ async fn the_python_client_generated_from_the_proto_reads_stats_and_samples() {
     assert_eq!(v["batch"]["reward_sum"], -4.0, "16 rewards of -0.25");
 }
 
-/// `buf curl` (the Buf CLI, written in Go, from PyPI's `buf-bin`: a gRPC client written
-/// elsewhere, standing in for grpcurl, which this machine cannot install) with the local CA, a
-/// client certificate and the token lists the services through reflection (v1 and v1alpha) and
-/// calls `Stats`; without the token, without a client certificate, or without TLS it is refused.
+/// `buf curl` (the Buf CLI, written in Go, from PyPI's `buf-bin`: a second gRPC client written
+/// elsewhere, beside grpcurl in `td3fd/tests/grpcurl.rs`, that also speaks reflection v1alpha)
+/// with the local CA, a client certificate and the token lists the services through reflection
+/// (v1 and v1alpha) and calls `Stats`; without the token, without a client certificate, or
+/// without TLS it is refused.
 #[tokio::test]
 async fn buf_curl_is_served_over_mtls_with_the_token_and_refused_otherwise() {
     let pki = Pki::new();

@@ -358,11 +358,24 @@ fn load_demos<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict
 }
 
 /// The native module.
+/// Writes the policy file `weights` as an ONNX model at `onnx` and its card beside it
+/// (`.json`); returns the card as JSON text. `rl_actor_only`: of a mixed (IBRL) policy, the RL
+/// actor alone.
+#[pyfunction]
+#[pyo3(signature = (weights, onnx, rl_actor_only = false))]
+fn export_onnx(weights: PathBuf, onnx: PathBuf, rl_actor_only: bool) -> PyResult<String> {
+    let flies = if rl_actor_only { policy_onnx::Flies::RlActorOnly } else { policy_onnx::Flies::AsTrained };
+    let card = policy_onnx::export_file(&weights, &onnx, flies).map_err(|e| PyValueError::new_err(format!("{e:#}")))?;
+    std::fs::read_to_string(&card).map_err(|e| PyValueError::new_err(format!("reading {}: {e}", card.display())))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeEnv>()?;
     m.add_class::<NativeVecEnv>()?;
     m.add_function(wrap_pyfunction!(load_demos, m)?)?;
+    m.add_function(wrap_pyfunction!(export_onnx, m)?)?;
+    m.add("DEPTH_MAX_RANGE", sim::EnvConfig::default().camera.max_range)?;
     m.add("DEPTH_HEIGHT", DEPTH_HEIGHT)?;
     m.add("DEPTH_WIDTH", DEPTH_WIDTH)?;
     m.add("STATE_DIM", STATE_DIM)?;

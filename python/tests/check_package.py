@@ -3,7 +3,10 @@ the expert, the native vector environment, a demonstration file read as NumPy ar
 same file exported as a Minari dataset that Minari loads (and its CLI shows) and that holds the
 demonstrations exactly.
 
-    MINARI_DATASETS_PATH=DIR python python/tests/check_package.py SCENE_FILE DEMOS_FILE
+    MINARI_DATASETS_PATH=DIR python python/tests/check_package.py SCENE_FILE DEMOS_FILE POLICY_FILE OUT_DIR
+
+It also exports POLICY_FILE as an ONNX model into OUT_DIR (td3fd/tests/onnx_export.rs runs such
+models in ONNX Runtime) and checks that depth_to_metres gives the metres the model's input takes.
 
 Prints one JSON object (what it checked and measured) for the caller to compare; exits non-zero
 on the first failed check. `cargo test -p tests --test python_package` runs it in a clean venv.
@@ -21,7 +24,7 @@ from gymnasium.utils.env_checker import check_env
 
 import td3fd
 
-scene, demos_path = sys.argv[1:3]
+scene, demos_path, policy_path, out_dir = sys.argv[1:5]
 report = {"check_env": {}}
 
 for env_id in list(td3fd.WORLDS) + ["td3fd/Scene-v0"]:
@@ -131,4 +134,22 @@ assert dataset.recover_environment().spec.id == "td3fd/World1-v0"
 shown = subprocess.run([os.path.join(os.path.dirname(sys.executable), "minari"), "show", "td3fd/world1/check-v0"], capture_output=True, text=True)
 assert shown.returncode == 0 and "Total Episodes" in shown.stdout, shown.stdout + shown.stderr
 report["minari"] = {"episodes": dataset.total_episodes, "steps": dataset.total_steps, "exact": True}
+
+# A trained policy as ONNX, from Python; its card; the depth conversion its input expects.
+onnx_path = os.path.join(out_dir, "policy.onnx")
+card = td3fd.export_onnx(policy_path, onnx_path)
+with open(os.path.join(out_dir, "policy.json")) as f:
+    assert json.load(f) == card
+frame = d["depth"][0]
+metres = td3fd.depth_to_metres(frame)
+assert metres.dtype == np.float32 and metres.shape == (80, 100)
+assert np.array_equal(np.isnan(metres), frame == 0), "no return is NaN"
+back = np.where(np.isnan(metres), 0, np.clip(np.round(255 * (1 - metres / td3fd.DEPTH_MAX_RANGE)), 1, 255)).astype(np.uint8)
+assert np.array_equal(back, frame), "the model's in-graph encoding gives the frame back"
+try:
+    td3fd.export_onnx(demos_path, os.path.join(out_dir, "not-a-policy.onnx"))
+    raise AssertionError("a demonstration file exported as a policy")
+except ValueError as e:
+    refused = str(e)
+report["onnx"] = {"bytes": os.path.getsize(onnx_path), "inputs": card["inputs"]["depth"]["shape"], "opset": card["opset"], "refused": refused}
 print(json.dumps(report))

@@ -6,6 +6,7 @@
 //! td3fd eval --world world2 --policy expert --episodes 50 --markdown eval.md --json eval.json --plot traj.png
 //! td3fd eval --suite --weights runs/train/policy.safetensors --markdown suite.md   # held-out layouts
 //! td3fd export-scene --world rocks --out rocks.toml --obj rocks.obj
+//! td3fd export --weights runs/train/policy.safetensors --onnx policy.onnx   # for the drone (+ policy.json)
 //! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
 //! td3fd status            # the learner's status (--json for scripts)
 //! td3fd certs --out tls   # a local CA and a certificate for TLS/mTLS between the services
@@ -16,6 +17,7 @@
 pub mod certs;
 pub mod demos;
 pub mod eval;
+pub mod export;
 mod final_eval;
 mod plot;
 mod profile;

@@ -3,7 +3,7 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use td3fd::{certs, demos, eval, reproduce, scene, status, train};
+use td3fd::{certs, demos, eval, export, reproduce, scene, status, train};
 
 #[derive(Debug, Parser)]
 #[command(name = "td3fd", version, about = "TD3 from demonstrations for depth-camera UAV obstacle avoidance")]
@@ -23,6 +23,8 @@ enum Command {
     Eval(eval::Eval),
     /// Write a world as a scene file (TOML or JSON) and optionally as an OBJ mesh.
     ExportScene(scene::ExportScene),
+    /// Write a trained policy as an ONNX model (opset 17) with its card, for the drone.
+    Export(export::Export),
     /// Run the local cluster: demonstrations, replay server, learner and actors.
     Train(train::Train),
     /// The paper's experiments: BC, TD3fD and TD3 over seeds, every policy in every test world,
@@ -48,6 +50,7 @@ fn main() -> Result<()> {
         Command::RecordDemos(args) => demos::record_demos(&args),
         Command::Eval(args) => eval::eval(&args),
         Command::ExportScene(args) => scene::export_scene(&args),
+        Command::Export(args) => export::export(&args),
         Command::Train(args) => train::train(&args),
         Command::Status(args) => status::status(&args),
         Command::Certs(args) => certs::certs(&args),

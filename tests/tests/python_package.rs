@@ -3,7 +3,8 @@
 //! `scripts/setup.sh` downloads), where `python/tests/check_package.py` runs Gymnasium's
 //! `env_checker.check_env` on every environment, the expert, domain randomisation, the native vector environment,
 //! reads a demonstration file this side recorded (its figures are compared with Rust's), and
-//! exports it as a Minari dataset that Minari loads and shows and that holds it exactly.
+//! exports it as a Minari dataset that Minari loads and shows and that holds it exactly; and
+//! exports a trained policy as ONNX from Python.
 
 use std::process::Command;
 use std::sync::Arc;
@@ -45,7 +46,14 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     demos.save(&demos_path).unwrap();
 
     let mut check = Command::new(venv.join("bin/python"));
-    check.arg(root.join("python/tests/check_package.py")).arg(&scene).arg(&demos_path).env("MINARI_DATASETS_PATH", tmp.path().join("minari"));
+    let policy = root.join("results/raw/pool-demos500/runs/td3fd-seed0/policy.safetensors");
+    check
+        .arg(root.join("python/tests/check_package.py"))
+        .arg(&scene)
+        .arg(&demos_path)
+        .arg(&policy)
+        .arg(tmp.path())
+        .env("MINARI_DATASETS_PATH", tmp.path().join("minari"));
     let out = ok(run_bounded(check, Duration::from_secs(600), "check_package.py"), "check_package.py");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
     for id in [
@@ -87,4 +95,8 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     assert_eq!(v["minari"]["episodes"], 2);
     assert_eq!(v["minari"]["steps"], n);
     assert_eq!(v["minari"]["exact"], true);
+    // A trained policy exported as ONNX from Python (onnx_export.rs runs such models).
+    assert!(v["onnx"]["bytes"].as_u64().unwrap() > 50_000, "{v}");
+    assert_eq!((v["onnx"]["inputs"].clone(), v["onnx"]["opset"].clone()), (serde_json::json!(["batch", 1, 80, 100]), serde_json::json!(17)));
+    assert!(v["onnx"]["refused"].as_str().unwrap().contains("no actor"), "a demonstration file is not a policy: {v}");
 }

@@ -15,12 +15,13 @@ use sim::{Action, Env, EnvConfig, Expert, Observation, Policy, World, WorldKind}
 use tch::{Device, Tensor};
 use tests::process::run_bounded;
 
-/// Trained policies shipped in `results/`: an actor, a mixed policy chosen by critic 1, and
-/// one chosen by min(critic 1, critic 2).
-const POLICIES: [&str; 3] = [
+/// Trained policies shipped in `results/`: an actor, a mixed policy chosen by critic 1, one
+/// chosen by min(critic 1, critic 2), and one whose critics have LayerNorms.
+const POLICIES: [&str; 4] = [
     "results/raw/pool-demos500/runs/td3fd-seed0/policy.safetensors",
     "results/raw/pool-screen/demos500-ibrl-tdbc1-seed0/policy.safetensors",
     "results/raw/pool-screen/ibrl-clip-seed0/policy.safetensors",
+    "results/raw/pool-screen/ibrl-clip-ln-seed0/policy.safetensors",
 ];
 const FLIGHT_EPISODES: usize = 20;
 const FIRST_EPISODE_SEED: u64 = 10_000;

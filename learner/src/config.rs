@@ -124,6 +124,9 @@ pub struct TrainConfig {
     /// weighs imitation against Q on a fixed scale whatever the rewards. Not in the paper (0:
     /// the raw Q of eq. (6)–(7)).
     pub td3bc_alpha: f64,
+    /// DrQ's random shift of every sampled frame (s and s', each its own offset) by up to this
+    /// many pixels, edges repeated ([`crate::augment`]); 0: none (the paper).
+    pub random_shift: u32,
     /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
     /// 1 lets the critic's targets follow every critic step while nothing interacts.
     pub imitation_policy_delay: u64,
@@ -186,6 +189,7 @@ impl Default for TrainConfig {
             ibrl_clipped_choice: t.ibrl_clipped_choice,
             cal_ql_alpha: t.cal_ql_alpha,
             td3bc_alpha: t.td3bc_alpha,
+            random_shift: 0,
             imitation_policy_delay: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
@@ -252,6 +256,7 @@ impl TrainConfig {
         ensure!((0.0..=1.0).contains(&self.demo_share), "demo_share must be in [0, 1], got {}", self.demo_share);
         ensure!(self.cal_ql_alpha.is_finite() && self.cal_ql_alpha >= 0.0, "cal_ql_alpha must be ≥ 0, got {}", self.cal_ql_alpha);
         ensure!(self.td3bc_alpha.is_finite() && self.td3bc_alpha >= 0.0, "td3bc_alpha must be ≥ 0, got {}", self.td3bc_alpha);
+        ensure!(self.random_shift <= 16, "random_shift must be at most 16 pixels, got {}", self.random_shift);
         ensure!(self.ibrl || !self.ibrl_clipped_choice, "ibrl_clipped_choice chooses between IBRL's two actors: it needs ibrl = true");
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");

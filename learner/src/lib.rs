@@ -2,6 +2,7 @@
 //!
 //! - [`agent`]: the networks under training and the TD3fD update of Algorithm 1 (critics, delayed actor with the decaying BC
 //!   term, Polyak targets), and the BC baseline's update.
+//! - [`augment`]: DrQ's random shift of the sampled frames (`random_shift`).
 //! - [`adam`]: Adam with readable state (checkpoints hold the moments).
 //! - [`flat`]: a store's parameters packed into one buffer (Adam and Polyak averaging in a few operations).
 //! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
@@ -15,6 +16,7 @@
 
 pub mod adam;
 pub mod agent;
+pub mod augment;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;

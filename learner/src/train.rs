@@ -166,7 +166,14 @@ pub async fn run(
     info!(replay = %options.replay_url, algorithm = options.config.algorithm.name(), "learner training");
 
     let c = &options.config;
-    let sampling = Sampling { batch_size: c.batch_size, demo_share: c.sampled_demo_share() as f32, return_discount: c.return_discount() as f32, device };
+    let sampling = Sampling {
+        batch_size: c.batch_size,
+        demo_share: c.sampled_demo_share() as f32,
+        return_discount: c.return_discount() as f32,
+        random_shift: c.random_shift as usize,
+        seed: c.seed,
+        device,
+    };
     tokio::spawn(sample_loop(options.replay_url.clone(), options.credentials.clone(), sampling, mode_rx, batch_tx));
     tokio::spawn(stats_loop(options.replay_url.clone(), options.credentials.clone(), view, closing.clone()));
 
@@ -237,6 +244,9 @@ struct Sampling {
     batch_size: usize,
     demo_share: f32,
     return_discount: f32,
+    /// DrQ's random shift in pixels (0: none) and the seed of its offsets.
+    random_shift: usize,
+    seed: u64,
     device: Device,
 }
 
@@ -249,8 +259,9 @@ async fn sample_loop(
     mut mode: watch::Receiver<Option<bool>>,
     out: mpsc::Sender<Sampled>,
 ) {
-    let Sampling { batch_size, demo_share, return_discount, device } = sampling;
+    let Sampling { batch_size, demo_share, return_discount, random_shift, seed, device } = sampling;
     let mut backoff = Duration::from_millis(100);
+    let mut batches = 0u64;
     loop {
         let Some(imitation) = *mode.borrow_and_update() else {
             if mode.changed().await.is_err() {
@@ -278,8 +289,16 @@ async fn sample_loop(
                 message = stream.message() => match message {
                     Ok(Some(wire)) => match sim::SampleBatch::try_from(wire) {
                         // The conversion is a few milliseconds of CPU: not on a runtime worker.
-                        Ok(sample) => match tokio::task::spawn_blocking(move || Batch::from_sample(&sample, device)).await {
-                            Ok(batch) => if out.send(Sampled { imitation, batch }).await.is_err() { return },
+                        Ok(mut sample) => match tokio::task::spawn_blocking(move || {
+                            if random_shift > 0 {
+                                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed ^ 0x5348_4946_5400_0000);
+                                rng.set_stream(batches);
+                                crate::augment::random_shift(&mut sample.depth, random_shift, &mut rng);
+                                crate::augment::random_shift(&mut sample.next_depth, random_shift, &mut rng);
+                            }
+                            Batch::from_sample(&sample, device)
+                        }).await {
+                            Ok(batch) => { batches += 1; if out.send(Sampled { imitation, batch }).await.is_err() { return } },
                             Err(e) => { warn!(error = %e, "converting a sampled batch to tensors failed"); break }
                         },
                         Err(e) => { warn!(error = %e, "replay server sent a malformed batch"); break }

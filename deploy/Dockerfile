@@ -5,6 +5,8 @@
 #   replay-server  the replay-server binary and the health probe (no libtorch)
 #   td3fd          the td3fd binary (learner, actor, record-demos, status, eval), the health
 #                  probe and the libtorch CPU libraries it links
+#   prometheus     Debian's prometheus binary, for compose's monitoring profile (its
+#                  configuration is deploy/prometheus/, mounted)
 #
 # BASE_IMAGE is any Debian bookworm image: debian:bookworm-slim where a registry is reachable,
 # or the one deploy/base-image.sh makes with debootstrap where none is.
@@ -36,8 +38,19 @@ COPY lib/ /opt/td3fd/lib/
 COPY bin/td3fd bin/td3fd-health /usr/local/bin/
 ENV LD_LIBRARY_PATH=/opt/td3fd/lib \
     TD3FD_LEARNER_ADDR=0.0.0.0:50052 \
-    TD3FD_LEARNER_METRICS_ADDR=0.0.0.0:9152
-EXPOSE 50052 9152
+    TD3FD_LEARNER_METRICS_ADDR=0.0.0.0:9152 \
+    TD3FD_ACTOR_METRICS_ADDR=0.0.0.0:9153
+EXPOSE 50052 9152 9153
 USER td3fd
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["td3fd"]
+
+FROM runtime AS prometheus
+COPY bin/prometheus /usr/local/bin/
+RUN mkdir -p /prometheus && chown td3fd:td3fd /prometheus
+EXPOSE 9090
+USER td3fd
+STOPSIGNAL SIGTERM
+# The services' /metrics want the token: it goes from the environment into a file only this user
+# reads, which prometheus.yml names (authorization.credentials_file).
+ENTRYPOINT ["/bin/sh", "-c", "umask 077 && printf '%s' \"$TD3FD_TOKEN\" > /tmp/td3fd-token && exec prometheus --config.file=/etc/prometheus/prometheus.yml --storage.tsdb.path=/prometheus --web.listen-address=0.0.0.0:9090 \"$@\"", "prometheus"]

@@ -7,7 +7,8 @@
 #   3. a build context in target/docker-context: the binaries and the libtorch libraries the td3fd
 #      binary loads (found with ldd, nothing else from the venv);
 #   4. the images td3fd-replay-server:$TAG and td3fd:$TAG (TAG: --tag, or $TD3FD_IMAGE_TAG, or
-#      latest);
+#      latest), and td3fd-prometheus:$TAG from Debian's prometheus package on this machine
+#      (scripts/setup.sh installs it) for compose's monitoring profile;
 #   5. deploy/.env with a random TD3FD_TOKEN for the compose file, unless it exists.
 # Then: cd deploy && docker compose up -d   (or docker-compose up -d)
 set -euo pipefail
@@ -62,8 +63,15 @@ if LD_LIBRARY_PATH="$context/lib" ldd "$context/bin/td3fd" | grep 'not found' >&
 fi
 say "staged $(ls "$context/lib" | wc -l) libraries ($(du -sh "$context/lib" | cut -f1)) from the venv's torch"
 cp "$deploy/Dockerfile" "$context/Dockerfile"
+targets=(replay-server td3fd)
+if prometheus=$(command -v prometheus); then
+  cp "$prometheus" "$context/bin/"
+  targets+=(prometheus)
+else
+  echo "[build] warning: no prometheus binary (apt-get install prometheus): the monitoring profile's image is not built" >&2
+fi
 
-for target in replay-server td3fd; do
+for target in "${targets[@]}"; do
   image=$([ "$target" = td3fd ] && echo td3fd || echo "td3fd-$target")
   say "docker build --target $target (FROM $base) -> $image:$tag"
   if ! log=$(docker build --quiet --build-arg BASE_IMAGE="$base" --target "$target" --tag "$image:$tag" "$context" 2>&1); then
@@ -82,5 +90,5 @@ if [ ! -f "$env_file" ]; then
 fi
 
 say "images:"
-docker image ls --format '{{.Repository}}:{{.Tag}}  {{.Size}}' | grep -E "^(td3fd|td3fd-replay-server):$tag " | sed 's/^/  /' >&2
+docker image ls --format '{{.Repository}}:{{.Tag}}  {{.Size}}' | grep -E "^(td3fd|td3fd-replay-server|td3fd-prometheus):$tag " | sed 's/^/  /' >&2
 say "next: cd deploy && docker compose up -d"

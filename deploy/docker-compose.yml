@@ -7,6 +7,7 @@
 #   set -a && . ./.env && set +a && TD3FD_TLS_CA=tls/ca.crt TD3FD_TLS_CLIENT_CERT=tls/tls.crt \
 #     TD3FD_TLS_CLIENT_KEY=tls/tls.key td3fd status --learner https://127.0.0.1:50052 --replay https://127.0.0.1:50051
 #   docker compose --profile iceoryx2 up -d --scale actor-shm=2   # actors on shared memory
+#   docker compose --profile monitoring up -d   # Prometheus on 127.0.0.1:9090, scraping everything
 #   docker compose down --volumes        # stop and forget demonstrations, replay, checkpoints
 #
 # Configuration: deploy/td3fd.toml (or the file TD3FD_CONFIG_FILE names), the same file
@@ -14,7 +15,8 @@
 # (TD3FD_CONFIG); each service reads its own section. Environment (or deploy/.env): TD3FD_TOKEN
 # (required; build.sh writes one), TD3FD_IMAGE_TAG, TD3FD_WORLD and TD3FD_DEMO_EPISODES (the
 # demonstrations; keep the world equal to the file's [actor] world), TD3FD_LEARNER_SET (learner
-# keys over the file's), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT (host ports, on 127.0.0.1 only).
+# keys over the file's), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT / TD3FD_PROMETHEUS_PORT (host
+# ports, on 127.0.0.1 only).
 #
 # Security: every gRPC and metrics listener speaks mTLS and requires the token. The one-shot
 # `certs` service makes a local CA and one certificate for all services (`td3fd certs`: valid for
@@ -170,6 +172,28 @@ services:
       - iceoryx2-shm:/dev/shm
       - iceoryx2-tmp:/tmp/iceoryx2
 
+  # Prometheus (profile monitoring): scrapes the replay server, the learner and every actor
+  # (found by DNS, whatever --scale made) over mTLS with the token; configuration and recording
+  # rules in deploy/prometheus/. http://127.0.0.1:${TD3FD_PROMETHEUS_PORT:-9090}
+  prometheus:
+    image: td3fd-prometheus:${TD3FD_IMAGE_TAG:-latest}
+    profiles: ["monitoring"]
+    environment:
+      TD3FD_TOKEN: ${TD3FD_TOKEN:?TD3FD_TOKEN is not set; deploy/build.sh writes one into deploy/.env}
+    volumes:
+      - *tls
+      - type: bind
+        source: ./prometheus
+        target: /etc/prometheus
+        read_only: true
+      - prometheus:/prometheus
+    ports:
+      - 127.0.0.1:${TD3FD_PROMETHEUS_PORT:-9090}:9090
+    depends_on:
+      certs:
+        condition: service_completed_successfully
+    restart: unless-stopped
+
 volumes:
   tls:
   demos:
@@ -177,6 +201,7 @@ volumes:
   checkpoints:
   tensorboard:
   policies:
+  prometheus:
   iceoryx2-shm:
     driver_opts: {type: tmpfs, device: tmpfs, o: "mode=1777"}
   iceoryx2-tmp:

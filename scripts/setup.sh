@@ -6,8 +6,9 @@
 #   2. .cargo/config.toml pointing the build at that libtorch and giving every binary an rpath to
 #      it, so plain `cargo build`, `cargo test` and the built binaries work with no variables set;
 #   3. the Debian packages the image build needs where they are missing (debootstrap: with no
-#      image registry, deploy/build.sh makes the base image from Debian packages), installed
-#      with apt-get when run as root, else named with the command that installs them.
+#      image registry, deploy/build.sh makes the base image from Debian packages; prometheus:
+#      the binary of compose's monitoring image), installed with apt-get when run as root, else
+#      named with the command that installs them.
 # Rerunning it changes nothing unless requirements.txt changed or something is missing.
 set -euo pipefail
 
@@ -67,6 +68,7 @@ fi
 # Debian packages for the container images (deploy/build.sh, td3fd/tests/compose.rs).
 missing=()
 command -v debootstrap >/dev/null 2>&1 || missing+=(debootstrap)
+command -v prometheus >/dev/null 2>&1 || missing+=(prometheus)
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     say "installing ${missing[*]} (apt-get)"

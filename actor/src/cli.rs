@@ -75,6 +75,14 @@ pub struct Args {
     /// to keep, to check against what it holds.
     #[arg(long, env = "TD3FD_ACKED_LOG")]
     pub acked_log: Option<std::path::PathBuf>,
+    /// Prometheus metrics address (`/metrics`: env steps, episodes, successes, acked
+    /// transitions, the policy version flown); empty = off. Behind the same TLS (a server
+    /// certificate from `TD3FD_TLS_CERT`) and token as the services unless --open-metrics.
+    #[arg(long, env = "TD3FD_ACTOR_METRICS_ADDR", default_value = "")]
+    pub metrics_addr: String,
+    /// Answer `/metrics` without the bearer token or, under mTLS, a client certificate.
+    #[arg(long, env = "TD3FD_OPEN_METRICS")]
+    pub open_metrics: bool,
     /// The cluster configuration file (td3fd.toml): its `[actor]` section sets these flags by
     /// their long names (`envs = 4`); flags and their environment variables win.
     #[arg(long, env = service_runtime::config::CONFIG_ENV)]
@@ -239,6 +247,13 @@ pub fn main(args: Args) -> Result<()> {
         max_env_steps: args.max_env_steps,
         env: sim::EnvConfig { crash_penalty: args.crash_penalty, ..args.randomisation.env_config()? },
         acked_log: args.acked_log,
+        metrics: Arc::default(),
+    };
+    let metrics_access = if args.metrics_addr.is_empty() {
+        None
+    } else {
+        let security = proto::security::ServerSecurity::from_env(&proto::security::OpenArgs { open_reflection: false, open_metrics: args.open_metrics })?;
+        Some(service_runtime::MetricsAccess { tls: security.metrics_tls()?, token: security.metrics_token() })
     };
     // The actor loop holds iceoryx2 ports, which stay on one thread: it runs as the runtime's
     // main future; the policy and report tasks run on the worker threads.
@@ -249,6 +264,16 @@ pub fn main(args: Args) -> Result<()> {
             service_runtime::shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
+        if let Some(access) = metrics_access {
+            let listener =
+                tokio::net::TcpListener::bind(&args.metrics_addr).await.map_err(|e| anyhow::anyhow!("binding --metrics-addr {}: {e}", args.metrics_addr))?;
+            tracing::info!(addr = %listener.local_addr()?, "metrics on /metrics");
+            let counters = options.metrics.clone();
+            let mut stopped = stop.clone();
+            tokio::spawn(service_runtime::serve_metrics(listener, Arc::new(move || counters.render()), access, async move {
+                let _ = stopped.wait_for(|s| *s).await;
+            }));
+        }
         crate::run::run(layouts, options, stop).await
     })?;
     println!("{}", serde_json::to_string(&summary)?);

@@ -8,6 +8,7 @@
 //! [`Writer`] (gRPC or iceoryx2), which keeps unacknowledged batches and resends them. On
 //! shutdown the loop stops stepping, flushes (bounded) and returns its counters.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -61,6 +62,40 @@ pub struct ActorOptions {
     pub env: EnvConfig,
     /// Where to record every acknowledged batch ([`AckLog`](replay_client::AckLog)), if anywhere.
     pub acked_log: Option<std::path::PathBuf>,
+    /// Counters the loop keeps up to date, for the metrics endpoint.
+    pub metrics: Arc<ActorMetrics>,
+}
+
+/// What an actor has done so far, as its `/metrics` endpoint shows it (Prometheus adds the
+/// instance; the learner's `td3fd_learner_policy_version` minus this actor's is its lag).
+#[derive(Debug, Default)]
+pub struct ActorMetrics {
+    env_steps: AtomicU64,
+    episodes: AtomicU64,
+    successes: AtomicU64,
+    acked_transitions: AtomicU64,
+    policy_version: AtomicU64,
+}
+
+impl ActorMetrics {
+    /// The counters in Prometheus text format.
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        let get = |c: &AtomicU64| c.load(Ordering::Relaxed) as f64;
+        let metric = |out: &mut String, name, kind, help, value| service_runtime::prometheus_metric(out, name, kind, help, value);
+        metric(&mut out, "td3fd_actor_env_steps_total", "counter", "Env steps this actor took.", get(&self.env_steps));
+        metric(&mut out, "td3fd_actor_episodes_total", "counter", "Episodes this actor finished.", get(&self.episodes));
+        metric(&mut out, "td3fd_actor_successes_total", "counter", "Episodes this actor finished at the goal.", get(&self.successes));
+        metric(
+            &mut out,
+            "td3fd_actor_acked_transitions_total",
+            "counter",
+            "Transitions the replay server acknowledged to this actor.",
+            get(&self.acked_transitions),
+        );
+        metric(&mut out, "td3fd_actor_policy_version", "gauge", "Policy version this actor flies.", get(&self.policy_version));
+        out
+    }
 }
 
 /// What an actor did, reported at exit.
@@ -145,6 +180,7 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
             info!(version, random, waited_s = since.elapsed().as_secs_f64(), "first policy received; flying");
         }
         summary.policy_version = summary.policy_version.max(version);
+        options.metrics.policy_version.store(summary.policy_version, Ordering::Relaxed);
         let actions: Vec<[f32; 3]> = match actions {
             Some(actions) => actions.into_iter().map(|a| sim::episode::add_exploration_noise(a, options.action_noise_sigma, &mut rng)).collect(),
             None => slots.iter().map(|_| [rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0), rng.gen_range(-1.0f32..=1.0)]).collect(),
@@ -166,6 +202,10 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
                     path_length: step.info.path_length,
                 });
                 summary.episodes += 1;
+                options.metrics.episodes.fetch_add(1, Ordering::Relaxed);
+                if step.info.outcome == Some(sim::EpisodeOutcome::Success) {
+                    options.metrics.successes.fetch_add(1, Ordering::Relaxed);
+                }
                 slot.episode += 1;
                 slot.seed = episode_seed(options.seed, index, slot.episode);
                 slot.env.set_world(layouts.world_for(slot.seed));
@@ -176,6 +216,8 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
                 writer.send_pending(&mut slot.pending, version).await;
             }
         }
+        options.metrics.env_steps.store(summary.env_steps, Ordering::Relaxed);
+        options.metrics.acked_transitions.store(writer.acked_transitions(), Ordering::Relaxed);
         if last_log.elapsed() > Duration::from_secs(10) {
             info!(actor = %options.actor_id, env_steps = summary.env_steps, episodes = summary.episodes, acked = writer.acked_transitions(), policy_version = summary.policy_version, "actor progress");
             last_log = Instant::now();

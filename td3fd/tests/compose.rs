@@ -1,7 +1,9 @@
 //! The compose cluster of `deploy/` on the local Docker engine, as an operator drives it:
 //! images built with `deploy/build.sh` (no registry: a debootstrap base when none can be pulled),
 //! `up` with two actors → the reinforcement phase with rising env steps → `--scale actor=4`: four
-//! distinct actors report episodes and the insert rate rises → one actor on iceoryx2 shared memory
+//! distinct actors report episodes and the insert rate rises → Prometheus (profile `monitoring`)
+//! scrapes the replay server, the learner and all four actors and answers queries of their
+//! series and recording rules → one actor on iceoryx2 shared memory
 //! (profile `iceoryx2`) → one actor container killed, training goes on → the replay-server
 //! container restarted, back from its snapshot, training goes on → `down --volumes`.
 //! Status is read from the host, through the published ports, with `td3fd status` and its client.
@@ -92,11 +94,11 @@ impl Drop for Cluster {
             eprintln!("{}", self.all_logs());
         }
         let _ = run_bounded(
-            self.command(&["--profile", "iceoryx2", "down", "--volumes", "--remove-orphans", "--timeout", "20"]),
+            self.command(&["--profile", "iceoryx2", "--profile", "monitoring", "down", "--volumes", "--remove-orphans", "--timeout", "20"]),
             Duration::from_secs(300),
             "compose down",
         );
-        for image in ["td3fd", "td3fd-replay-server"] {
+        for image in ["td3fd", "td3fd-replay-server", "td3fd-prometheus"] {
             let _ = Command::new("docker").args(["rmi", &format!("{image}:{}", self.tag)]).stdout(Stdio::null()).stderr(Stdio::null()).status();
         }
     }
@@ -153,6 +155,19 @@ async fn insert_rate(replay_url: &str, window: Duration) -> f64 {
     tokio::time::sleep(window).await;
     let after = replay_stats(replay_url).await.expect("replay stats");
     (after.actor_inserts_total - before.actor_inserts_total) as f64 / started.elapsed().as_secs_f64()
+}
+
+/// `GET path` of Prometheus's HTTP API on 127.0.0.1:`port`, its JSON `data`; None when it does
+/// not answer yet or the status is not success.
+async fn prometheus_api(port: u16, path: String) -> Option<serde_json::Value> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.ok()?;
+    stream.write_all(format!("GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").as_bytes()).await.ok()?;
+    let mut response = Vec::new();
+    tokio::time::timeout(Duration::from_secs(10), stream.read_to_end(&mut response)).await.ok()?.ok()?;
+    let response = String::from_utf8_lossy(&response);
+    let v: serde_json::Value = serde_json::from_str(response.split_once("\r\n\r\n")?.1).ok()?;
+    (v["status"] == "success").then(|| v["data"].clone())
 }
 
 /// Waits until the learner has made 50 more updates and the actors 50 more env steps.
@@ -221,6 +236,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
             ("TD3FD_REPLAY_PORT", replay_port.to_string()),
             ("TD3FD_LEARNER_METRICS_PORT", free_port().to_string()),
             ("TD3FD_REPLAY_METRICS_PORT", free_port().to_string()),
+            ("TD3FD_PROMETHEUS_PORT", free_port().to_string()),
             ("TD3FD_DEMO_EPISODES", "3".into()),
             ("TD3FD_CONFIG_FILE", config_file.display().to_string()),
         ],
@@ -280,6 +296,31 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     // fly and insert is what the check above and the rate being above zero show.
     eprintln!("insert rate: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
     assert!(rate_with_two > 0.0 && rate_with_four > 0.0, "inserts stopped: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
+
+    // Prometheus (profile monitoring): every service's /metrics, the actors by DNS, over mTLS
+    // with the token; a series of each kind and the recording rules answer through its API.
+    let prometheus_port = cluster.env.iter().find(|(k, _)| *k == "TD3FD_PROMETHEUS_PORT").map(|(_, v)| v.parse::<u16>().unwrap()).unwrap();
+    cluster.compose(&["--profile", "monitoring", "up", "-d", "--no-recreate", "--scale", "actor=4", "prometheus"], Duration::from_secs(300));
+    let targets = || prometheus_api(prometheus_port, "/api/v1/targets?state=active".into());
+    let up = wait_for(Duration::from_secs(180), "Prometheus's targets all up (replay, learner, four actors)", targets, |t| {
+        let active = t["activeTargets"].as_array().cloned().unwrap_or_default();
+        let up = |job: &str| active.iter().filter(|x| x["labels"]["job"] == job && x["health"] == "up").count();
+        up("replay-server") == 1 && up("learner") == 1 && up("actor") == 4 && active.iter().all(|x| x["health"] == "up")
+    })
+    .await;
+    eprintln!("Prometheus targets: {}", up["activeTargets"].as_array().unwrap().len());
+    let query = |q: &str| prometheus_api(prometheus_port, format!("/api/v1/query?query={q}"));
+    let series = |d: &serde_json::Value| d["result"].as_array().map_or(0, Vec::len);
+    for (q, want) in [
+        ("td3fd_replay_inserts_total", 1),
+        ("td3fd_learner_update_step", 1),
+        ("td3fd_actor_env_steps_total", 4),
+        ("td3fd:actor_policy_version_lag", 4),
+        ("td3fd:replay_inserts:rate1m", 1),
+        ("td3fd:learner_updates:rate1m", 1),
+    ] {
+        wait_for(Duration::from_secs(120), &format!("Prometheus to answer {q} with {want} series"), || query(q), |d| series(d) >= want).await;
+    }
 
     // One actor on the replay server's host inserts over iceoryx2 shared memory.
     let before = replay().await.expect("replay stats");

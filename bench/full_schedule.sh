@@ -10,7 +10,7 @@
 # learner's CPU time per update.
 #
 # Usage: bench/full_schedule.sh <work dir> <label>=<td3fd binary>... [-- seeds, default "0 1"]
-#   e.g. bench/full_schedule.sh runs/full before=/tmp/bin/td3fd-before after=/tmp/bin/td3fd-after -- 0 1
+#   e.g. bench/full_schedule.sh runs/full before=runs/bin/td3fd-before after=runs/bin/td3fd-after -- 0 1
 # Copy each binary out of target/ first (a rebuild must not change a run under way). Runs go
 # one after another, labels in the order given for each seed, and never two at once; a run
 # whose run.json says finished is kept (the script resumes; with every run finished it only

@@ -645,6 +645,8 @@ pub struct Agent {
     policy_delay: u64,
     /// Whether the imitation actor has been frozen ([`Agent::freeze_imitation_policy`]).
     imitation_frozen: bool,
+    /// Whether the actor is held where it is ([`Agent::hold_actor`]).
+    actor_held: bool,
     /// Threads computing the other parts of each batch on the CPU ([`Agent::set_threads`]).
     helpers: Vec<Helper>,
 }
@@ -671,6 +673,7 @@ impl Agent {
             q_filter: false,
             policy_delay: config.policy_delay,
             imitation_frozen: false,
+            actor_held: false,
             helpers: Vec::new(),
         })
     }
@@ -717,6 +720,13 @@ impl Agent {
     /// seen nothing but the demonstrations.
     pub fn set_q_filter(&mut self, on: bool) {
         self.q_filter = on;
+    }
+
+    /// While `held`, [`Agent::update`] steps the critics only: where an actor step is due, the
+    /// targets still take their Polyak step (so the critics' TD targets keep following them),
+    /// but the actor does not move (a critic warm-up).
+    pub fn hold_actor(&mut self, held: bool) {
+        self.actor_held = held;
     }
 
     /// Moves the actor and the targets every `delay` updates from now on (the configuration's
@@ -778,10 +788,12 @@ impl Agent {
 
     /// One TD3fD update with BC weight factor `lambda` (1 in the imitation phase; eq. (7)'s λ
     /// after; pass 0 for plain TD3): [`Agent::critic_step`], then every `policy_delay` updates
-    /// [`Agent::actor_step`].
+    /// [`Agent::actor_step`] (only the targets' Polyak step while [`Agent::hold_actor`]).
     pub fn update(&mut self, batch: &Batch, lambda: f64) -> Losses {
         let mut losses = self.critic_step(batch);
-        if self.actor_due() {
+        if self.actor_due() && self.actor_held {
+            self.soft_update();
+        } else if self.actor_due() {
             let (actor, bc, stepped) = self.actor_step(batch, lambda);
             losses.actor = Some(actor);
             losses.bc = Some(bc);
@@ -1124,6 +1136,27 @@ mod tests {
             assert!(targ_new.allclose(&expected, 1e-6, 1e-6, false), "{name}");
         }
         assert!(!same(&snapshot(agent.critic_vs()), &critic_before_actor_step), "critic step of update 2");
+    }
+
+    /// A held actor stays put through updates where its step is due, while the critics learn
+    /// and the critic targets take their Polyak step towards them.
+    #[test]
+    fn a_held_actor_does_not_move_and_the_critic_targets_follow() {
+        tch::manual_seed(3);
+        let mut agent = Agent::new(UpdateConfig { tau: 0.25, policy_delay: 1, ..Default::default() }, Device::Cpu).unwrap();
+        let b = batch(8);
+        agent.hold_actor(true);
+        let (actor0, critic_target0) = (snapshot(agent.actor_vs()), snapshot(agent.critic_target_vs()));
+        let losses = agent.update(&b, 1.0);
+        assert!(losses.actor.is_none(), "no actor loss while held");
+        assert!(same(&snapshot(agent.actor_vs()), &actor0), "held actor unchanged");
+        let critic = snapshot(agent.critic_vs());
+        for ((name, old), ((_, online), (_, new))) in critic_target0.iter().zip(critic.iter().zip(snapshot(agent.critic_target_vs()).iter())) {
+            assert!(new.allclose(&(online * 0.25 + old * 0.75), 1e-6, 1e-6, false), "{name}");
+        }
+        agent.hold_actor(false);
+        assert!(agent.update(&b, 1.0).actor.is_some());
+        assert!(!same(&snapshot(agent.actor_vs()), &actor0), "released actor moves");
     }
 
     /// An update on two threads (the batch in two parts) moves every network as the same update

@@ -130,6 +130,11 @@ pub struct TrainConfig {
     /// Critic updates per actor and target update during the imitation phase (0: `policy_delay`);
     /// 1 lets the critic's targets follow every critic step while nothing interacts.
     pub imitation_policy_delay: u64,
+    /// Reinforcement-phase updates at its start during which only the critics learn: the actor
+    /// stays at its imitation weights (the targets still follow the critics), so that the critic
+    /// has fitted the actors' own data before the actor climbs it; λ's decay starts after them.
+    /// Not in the paper (0: none).
+    pub critic_warmup_updates: u64,
     /// Env steps of the reinforcement phase (training ends when the actors have taken them).
     pub total_timesteps: u64,
     /// Updates per env step (the replay server's samples-per-insert ratio).
@@ -191,6 +196,7 @@ impl Default for TrainConfig {
             td3bc_alpha: t.td3bc_alpha,
             random_shift: 0,
             imitation_policy_delay: 0,
+            critic_warmup_updates: 0,
             total_timesteps: 50_000,
             gradient_steps: 1.0,
             policy_broadcast_interval: 100,
@@ -257,6 +263,11 @@ impl TrainConfig {
         ensure!(self.cal_ql_alpha.is_finite() && self.cal_ql_alpha >= 0.0, "cal_ql_alpha must be ≥ 0, got {}", self.cal_ql_alpha);
         ensure!(self.td3bc_alpha.is_finite() && self.td3bc_alpha >= 0.0, "td3bc_alpha must be ≥ 0, got {}", self.td3bc_alpha);
         ensure!(self.random_shift <= 16, "random_shift must be at most 16 pixels, got {}", self.random_shift);
+        ensure!(
+            self.critic_warmup_updates == 0 || self.algorithm == Algorithm::Td3fd,
+            "critic_warmup_updates holds the actor at its imitation weights: only td3fd has them (algorithm = {})",
+            self.algorithm.name()
+        );
         ensure!(self.ibrl || !self.ibrl_clipped_choice, "ibrl_clipped_choice chooses between IBRL's two actors: it needs ibrl = true");
         for (key, v) in [("target_policy_noise", self.target_policy_noise), ("target_noise_clip", self.target_noise_clip), ("bc_weight", self.bc_weight)] {
             ensure!(v.is_finite() && v >= 0.0, "{key} must be ≥ 0, got {v}");
@@ -355,8 +366,14 @@ impl TrainConfig {
             (Algorithm::Td3, _) => 0.0,
             (_, Phase::Imitation) => 1.0,
             (Algorithm::Bc, _) => 1.0,
-            _ => bc_lambda(reinforcement_updates, self.bc_decay_steps).max(self.bc_lambda_min),
+            _ => bc_lambda(reinforcement_updates.saturating_sub(self.critic_warmup_updates), self.bc_decay_steps).max(self.bc_lambda_min),
         }
+    }
+
+    /// Whether the actor is held at its imitation weights for the update after
+    /// `reinforcement_updates` (`critic_warmup_updates`).
+    pub fn actor_held(&self, phase: Phase, reinforcement_updates: u64) -> bool {
+        phase == Phase::Reinforcement && self.algorithm == Algorithm::Td3fd && reinforcement_updates < self.critic_warmup_updates
     }
 
     /// Critic updates per actor and target update in `phase`.
@@ -487,5 +504,18 @@ mod tests {
         assert_eq!((floor.lambda(Phase::Reinforcement, 50), floor.lambda(Phase::Reinforcement, 200)), (0.5, 0.25));
         let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c };
         assert_eq!(td3.lambda(Phase::Reinforcement, 0), 0.0);
+    }
+
+    #[test]
+    fn a_critic_warmup_holds_the_actor_and_delays_the_decay() {
+        let c = TrainConfig { bc_decay_steps: 100, critic_warmup_updates: 40, ..Default::default() };
+        let held = |t| c.actor_held(Phase::Reinforcement, t);
+        assert_eq!((held(0), held(39), held(40)), (true, true, false));
+        assert!(!c.actor_held(Phase::Imitation, 0), "imitation moves the actor");
+        let at = |t| c.lambda(Phase::Reinforcement, t);
+        assert_eq!((at(0), at(40), at(90), at(140)), (1.0, 1.0, 0.5, 0.0));
+        let td3 = TrainConfig { algorithm: Algorithm::Td3, ..c.clone() };
+        assert!(td3.validate().unwrap_err().to_string().contains("critic_warmup_updates"));
+        assert!(c.validate().is_ok());
     }
 }

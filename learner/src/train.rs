@@ -594,6 +594,7 @@ impl Trainer {
             let bc = self.agent.bc_update(batch);
             self.last = Losses { bc: Some(bc), actor: Some(bc), ..self.last };
         } else {
+            self.agent.hold_actor(self.config.actor_held(phase, self.reinforcement_updates));
             let l = self.agent.update(batch, self.lambda);
             if l.skipped > 0 {
                 self.skipped_updates += u64::from(l.skipped);

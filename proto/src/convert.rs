@@ -8,7 +8,7 @@
 use std::time::Duration;
 
 use bytes::Bytes;
-use sim::{
+use contracts::{
     ACTION_DIM, DEPTH_FRAME_BYTES, DEPTH_HEIGHT, DEPTH_WIDTH, EpisodeOutcome, InvalidField, Observation, STATE_DIM, SampleBatch, Transition, TransitionView,
 };
 
@@ -69,7 +69,7 @@ fn check_transition<'a>(t: &'a v1::Transition, previous: Option<&TransitionView<
     };
     let action = fixed::<ACTION_DIM>(&t.action, "action")?;
     let (next_depth, next_state) = check_observation(t.next_observation.as_ref(), "next_observation")?;
-    sim::validate_fields(&state, &action, t.reward, &next_state, t.terminated, t.truncated)?;
+    contracts::validate_fields(&state, &action, t.reward, &next_state, t.terminated, t.truncated)?;
     Ok(TransitionView { depth, state, action, reward: t.reward, next_depth, next_state, terminated: t.terminated, truncated: t.truncated, is_demo: t.is_demo })
 }
 

@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use bytes::Bytes;
-use sim::{EpisodeOutcome, Transition};
+use contracts::{EpisodeOutcome, Transition};
 
 /// Most transitions one insert request may carry.
 pub const MAX_TRANSITIONS_PER_INSERT: usize = 1024;
@@ -21,7 +21,7 @@ pub const MAX_EPISODES_PER_REPORT: usize = 1024;
 
 /// Largest encoded transition of an insert request: two full observations (no frame shared
 /// with the transition before), the vectors, the flags, and protobuf's tags and lengths.
-pub const MAX_INSERT_TRANSITION_BYTES: usize = 2 * (sim::DEPTH_FRAME_BYTES + 64) + 4 * (sim::STATE_DIM + sim::ACTION_DIM) + 64;
+pub const MAX_INSERT_TRANSITION_BYTES: usize = 2 * (contracts::DEPTH_FRAME_BYTES + 64) + 4 * (contracts::STATE_DIM + contracts::ACTION_DIM) + 64;
 /// Largest valid `InsertRequest`: the replay server decodes nothing larger (a test encodes the
 /// largest valid request and checks it fits).
 pub const MAX_INSERT_REQUEST_BYTES: usize = MAX_TRANSITIONS_PER_INSERT * (MAX_INSERT_TRANSITION_BYTES + 8) + MAX_ACTOR_ID_LEN + 64;

@@ -2,7 +2,7 @@
 //!
 //! - [`v1`]: the generated `td3fd.v1` messages, clients and servers (tonic + prost, generated
 //!   with a vendored protoc from `proto/td3fd/v1/td3fd.proto`).
-//! - [`convert`]: conversions between the generated types and the domain types of [`sim`] and
+//! - [`convert`]: conversions between the generated types and the domain types of [`contracts`] and
 //!   [`domain`]; every incoming message is validated there, once.
 //! - [`domain`]: domain types that exist only because of a service boundary (an insert batch,
 //!   policy weights, an episode report, a sample request).
@@ -36,4 +36,4 @@ pub mod v1 {
 /// Encoded file descriptor set of `td3fd.v1`, served by gRPC reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("td3fd_descriptor");
 
-pub use sim::InvalidField;
+pub use contracts::InvalidField;

@@ -9,7 +9,7 @@
 //!   service serving once it is ready (docker and Kubernetes probe it).
 //! - [`invalid_argument`]: the one mapping from a rejected field to a gRPC status.
 
-use sim::InvalidField;
+use contracts::InvalidField;
 use tonic::Status;
 use tonic::service::interceptor::InterceptedService;
 

@@ -4,7 +4,7 @@ use tracing::error;
 
 /// An append-only record of what the replay server acknowledged to one writer: one JSON line per
 /// acknowledged batch, `{"actor_id", "incarnation" (16 hex digits), "sequence", "digests"}`, the
-/// digests ([`sim::transition_digest`], 16 hex digits each) in the batch's order. Each line is
+/// digests ([`contracts::transition_digest`], 16 hex digits each) in the batch's order. Each line is
 /// written and flushed when its ack arrives, so the log never lists a batch before its ack. A
 /// batch acked as a duplicate (stored before, its first ack lost with a connection) is listed
 /// once, like any other.

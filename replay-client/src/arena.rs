@@ -44,7 +44,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
-use sim::{DEPTH_FRAME_BYTES, InvalidField};
+use contracts::{DEPTH_FRAME_BYTES, InvalidField};
 
 /// Where arenas live: the same tmpfs iceoryx2 uses for its shared memory.
 pub const ARENA_DIR: &str = "/dev/shm";

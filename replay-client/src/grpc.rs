@@ -5,9 +5,9 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use contracts::Transition;
 use proto::domain::InsertBatch;
 use proto::v1;
-use sim::Transition;
 use tokio::sync::mpsc;
 use tonic::Streaming;
 use tracing::{error, info, warn};

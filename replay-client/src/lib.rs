@@ -24,7 +24,7 @@
 //!   malformed cannot succeed on a resend: it is dropped and logged as an error.
 //! - `flush` waits until everything sent is acknowledged (actors call it on SIGTERM).
 //! - An [`AckLog`] (the actor's `--acked-log`) records every acknowledged batch with the
-//!   [digest](sim::transition_digest) of each of its transitions, for audits: what a writer saw
+//!   [digest](contracts::transition_digest) of each of its transitions, for audits: what a writer saw
 //!   acknowledged can be checked against what the replay server holds.
 //!
 //! An actor keeps each environment's steps in [`PendingSteps`] ([`Writer::begin`] at an

@@ -32,9 +32,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use contracts::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
-use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, InvalidField, STATE_DIM, Transition};
 use tracing::warn;
 
 use crate::arena::{ARENA_SLOTS, ArenaError, ClientArena, FrameWriter, ServerArena, ServerArenas, ShmFrame};
@@ -339,7 +339,7 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
         let reward = floats[STATE_DIM + ACTION_DIM];
         let next_state: [f32; STATE_DIM] = floats[STATE_DIM + ACTION_DIM + 1..].try_into().expect("next state");
         let (terminated, truncated, is_demo) = (flags & TERMINATED != 0, flags & TRUNCATED != 0, flags & IS_DEMO != 0);
-        sim::validate_fields(&state, &action, reward, &next_state, terminated, truncated).map_err(field)?;
+        contracts::validate_fields(&state, &action, reward, &next_state, terminated, truncated).map_err(field)?;
         if flags & CHAINED != 0 && flags & DEPTH_IN_SLOT != 0 {
             return Err(field(InvalidField::new("flags", "s both chained and in a slot")).into());
         }
@@ -551,7 +551,7 @@ impl ShmWriter {
             transitions
                 .iter()
                 .map(|t| {
-                    sim::transition_digest(
+                    contracts::transition_digest(
                         t.depth.bytes(),
                         &t.state,
                         &t.action,
@@ -705,7 +705,7 @@ impl ShmWriter {
 
 #[cfg(test)]
 mod tests {
-    use sim::Observation;
+    use contracts::Observation;
 
     use super::*;
 

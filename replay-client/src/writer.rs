@@ -1,7 +1,7 @@
 //! [`Writer`]: what an actor holds, the gRPC or the iceoryx2 writer behind one contract, and
 //! the [`PendingSteps`] of each of its environments.
 
-use sim::{Action, Observation, Transition};
+use contracts::{Action, Observation, Transition};
 
 use crate::AckLog;
 use crate::arena::ShmFrame;

@@ -27,9 +27,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use contracts::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition, TransitionView};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use sim::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, Transition, TransitionView};
 
 use replay_client::arena::ServerArena;
 pub use replay_client::{DEMO_WRITER, WriterKey};
@@ -174,10 +174,10 @@ pub(crate) struct Stored {
 impl Stored {
     pub(crate) fn to_transition(&self) -> Transition {
         Transition {
-            observation: sim::Observation { depth: self.depth.bytes().to_vec(), state: self.state },
+            observation: contracts::Observation { depth: self.depth.bytes().to_vec(), state: self.state },
             action: self.action,
             reward: self.reward,
-            next_observation: sim::Observation { depth: self.next_depth.bytes().to_vec(), state: self.next_state },
+            next_observation: contracts::Observation { depth: self.next_depth.bytes().to_vec(), state: self.next_state },
             terminated: self.terminated,
             truncated: self.truncated,
             is_demo: self.is_demo,
@@ -665,10 +665,10 @@ pub(crate) struct StoredFields {
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use contracts::Observation;
     use proto::domain::InsertBatch;
     use proto::v1;
     use rand::SeedableRng;
-    use sim::Observation;
 
     use super::*;
 

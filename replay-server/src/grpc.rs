@@ -55,7 +55,7 @@ impl ReplayGrpc {
         ReplayGrpc { replay, closing, streams: limits.server.stream_slots(), sample_memory: SampleMemory::new(limits), max_sample_wait: limits.max_sample_wait }
     }
 
-    fn reject(&self, e: sim::InvalidField) -> Status {
+    fn reject(&self, e: contracts::InvalidField) -> Status {
         self.replay.record_reject(&e.field);
         proto::serve::invalid_argument(&e)
     }

@@ -20,7 +20,7 @@ use proto::limits::ServerLimits;
 use tonic::Status;
 
 /// Bytes one sampled transition takes on the wire, at most.
-pub const SAMPLED_TRANSITION_BYTES: u64 = (2 * sim::DEPTH_FRAME_BYTES + 4 * (2 * sim::STATE_DIM + sim::ACTION_DIM) + 64) as u64;
+pub const SAMPLED_TRANSITION_BYTES: u64 = (2 * contracts::DEPTH_FRAME_BYTES + 4 * (2 * contracts::STATE_DIM + contracts::ACTION_DIM) + 64) as u64;
 
 const MIB: u64 = 1024 * 1024;
 

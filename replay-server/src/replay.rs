@@ -15,11 +15,11 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use contracts::{DEPTH_FRAME_BYTES, InvalidField, SampleBatch, Transition};
 use proto::domain::{InsertAck, InsertBatch, SampleSpec};
 use proto::v1;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sim::{DEPTH_FRAME_BYTES, InvalidField, SampleBatch, Transition};
 use tokio::sync::{Notify, oneshot};
 use tracing::{info, warn};
 
@@ -134,7 +134,7 @@ pub enum ReplayError {
     FailedPrecondition(String),
     /// A demonstration file could not be loaded.
     #[error(transparent)]
-    Demos(#[from] sim::demos::DemoError),
+    Demos(#[from] contracts::demos::DemoError),
     /// The batch is not the next one of its writer incarnation; nothing was stored.
     #[error("out of sequence: {0}")]
     OutOfSequence(String),
@@ -294,7 +294,7 @@ impl Replay {
             None => {
                 let mut buffer = ReplayBuffer::new(config.buffer_size, config.pin_demos);
                 if let Some(path) = &config.demos {
-                    let demos = sim::Demonstrations::load(path)?;
+                    let demos = contracts::Demonstrations::load(path)?;
                     buffer.insert_batch(&WriterKey::demonstrations(), 1, &demos.transitions);
                     info!(path = %path.display(), transitions = demos.transitions.len(), "preloaded demonstrations");
                 }
@@ -395,7 +395,7 @@ impl Replay {
     /// Stores a validated batch once the rate limiter admits it and (with a log) it is durable;
     /// a retry is acknowledged at once. See [`admit`](Self::admit).
     pub async fn insert(&self, batch: &InsertBatch, timeout: Option<Duration>) -> Result<InsertAck, ReplayError> {
-        let views: Vec<sim::TransitionView<'_>> = batch.transitions.iter().map(sim::TransitionView::of).collect();
+        let views: Vec<contracts::TransitionView<'_>> = batch.transitions.iter().map(contracts::TransitionView::of).collect();
         let records = self.frame_maker().records(&views);
         self.admit(&WriterKey::new(&batch.actor_id, batch.incarnation), batch.sequence, records, timeout).await?.acked().await
     }

@@ -220,9 +220,9 @@ fn respond(request: ActiveRequest, ack: ShmAck, generation: u32) {
 
 #[cfg(test)]
 mod tests {
+    use contracts::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
     use replay_client::arena::{ClientArena, FrameWriter};
     use replay_client::shm::{encode_batch, shm_transitions};
-    use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 
     use super::*;
 

@@ -17,7 +17,7 @@
 
 use std::path::{Path, PathBuf};
 
-use sim::{ACTION_DIM, DEPTH_FRAME_BYTES, STATE_DIM};
+use contracts::{ACTION_DIM, DEPTH_FRAME_BYTES, STATE_DIM};
 
 use crate::buffer::{ReplayBuffer, StoredFields, WriterKey};
 
@@ -142,12 +142,12 @@ pub fn encode(e: &Exported) -> Vec<u8> {
 
 /// Writes a snapshot atomically; returns its size in bytes.
 pub fn write(path: &Path, exported: &Exported) -> Result<u64, SnapshotError> {
-    sim::files::write_atomic(path, &encode(exported)).map_err(|source| SnapshotError::Io { path: path.to_owned(), source })
+    contracts::files::write_atomic(path, &encode(exported)).map_err(|source| SnapshotError::Io { path: path.to_owned(), source })
 }
 
 /// Where a snapshot is staged before its rename.
 pub fn tmp_path(path: &Path) -> PathBuf {
-    sim::files::staging_path(path)
+    contracts::files::staging_path(path)
 }
 
 /// Reads a snapshot into a new buffer with the given capacity and pinning (the snapshot's own are
@@ -283,7 +283,7 @@ mod tests {
         b
     }
 
-    fn contents(b: &ReplayBuffer) -> Vec<sim::Transition> {
+    fn contents(b: &ReplayBuffer) -> Vec<contracts::Transition> {
         b.export().1.iter().map(|(_, _, s)| s.to_transition()).collect()
     }
 

@@ -29,7 +29,7 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use sim::{DEPTH_FRAME_BYTES, STATE_DIM};
+use contracts::{DEPTH_FRAME_BYTES, STATE_DIM};
 use tracing::{info, warn};
 
 use crate::buffer::{FrameMaker, Stored, WriterKey};
@@ -543,7 +543,7 @@ pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBat
         if flags & !(F_TERMINATED | F_TRUNCATED | F_DEMO | F_CHAINED) != 0 {
             return Err(format!("transition {k}: unknown flags {flags:#x}"));
         }
-        let mut floats = [0f32; 2 * STATE_DIM + sim::ACTION_DIM + 1];
+        let mut floats = [0f32; 2 * STATE_DIM + contracts::ACTION_DIM + 1];
         for f in &mut floats {
             *f = r.f32()?;
         }
@@ -559,10 +559,10 @@ pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBat
         records.push(Stored {
             depth,
             state: floats[..STATE_DIM].try_into().expect("sized"),
-            action: floats[STATE_DIM..STATE_DIM + sim::ACTION_DIM].try_into().expect("sized"),
-            reward: floats[STATE_DIM + sim::ACTION_DIM],
+            action: floats[STATE_DIM..STATE_DIM + contracts::ACTION_DIM].try_into().expect("sized"),
+            reward: floats[STATE_DIM + contracts::ACTION_DIM],
             next_depth,
-            next_state: floats[STATE_DIM + sim::ACTION_DIM + 1..].try_into().expect("sized"),
+            next_state: floats[STATE_DIM + contracts::ACTION_DIM + 1..].try_into().expect("sized"),
             terminated: flags & F_TERMINATED != 0,
             truncated: flags & F_TRUNCATED != 0,
             is_demo: flags & F_DEMO != 0,
@@ -699,7 +699,7 @@ mod tests {
         let mut buffer = crate::buffer::ReplayBuffer::new(100, false);
         let maker = buffer.frame_maker();
         let transitions = crate::buffer::tests::episode(7, 6, false);
-        let views: Vec<_> = transitions.iter().map(sim::TransitionView::of).collect();
+        let views: Vec<_> = transitions.iter().map(contracts::TransitionView::of).collect();
         let records = maker.records(&views);
         let key = WriterKey { actor_id: "actor-1".into(), incarnation: 0xfeed };
         let body = encode_batch(&key, 9, &records);

@@ -4,13 +4,13 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use contracts::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 use proto::auth::AttachBearer;
 use proto::domain::InsertBatch;
 use proto::security::{Credentials, ServerSecurity};
 use proto::v1;
 use proto::v1::replay_service_client::ReplayServiceClient;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
-use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 use tests::process::{Process, free_addr, wait_until_listening};
 use tokio_stream::StreamExt;
 use tonic::Code;
@@ -199,7 +199,7 @@ async fn unary_and_streaming_sampling() {
     let mut c = server.client(Some(TOKEN)).await;
     insert_all(&mut c, vec![request("a", 1, 1, 50)]).await.unwrap();
     let batch = c.sample(v1::SampleRequest { batch_size: 128, ..Default::default() }).await.unwrap().into_inner();
-    let batch = sim::SampleBatch::try_from(batch).unwrap();
+    let batch = contracts::SampleBatch::try_from(batch).unwrap();
     assert_eq!(batch.len(), 128);
     let mut stream = c
         .sample_stream(v1::SampleStreamRequest { batch_size: 64, prefetch: 4, max_batches: 10, imitation: true, ..Default::default() })
@@ -208,7 +208,7 @@ async fn unary_and_streaming_sampling() {
         .into_inner();
     let mut n = 0;
     while let Some(b) = stream.next().await {
-        assert_eq!(sim::SampleBatch::try_from(b.unwrap()).unwrap().len(), 64);
+        assert_eq!(contracts::SampleBatch::try_from(b.unwrap()).unwrap().len(), 64);
         n += 1;
     }
     assert_eq!(n, 10);
@@ -255,7 +255,7 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
     // A large demonstration preload makes each snapshot take a while to write.
     let demos_path = dir.path().join("demos.safetensors");
     let transitions: Vec<Transition> = (0..40u8).flat_map(|e| episode(e, 100)).map(|t| Transition { is_demo: true, ..t }).collect();
-    sim::Demonstrations { episode: vec![0; transitions.len()], transitions, metadata: Default::default() }.save(&demos_path).unwrap();
+    contracts::Demonstrations { episode: vec![0; transitions.len()], transitions, metadata: Default::default() }.save(&demos_path).unwrap();
 
     let demos_arg = demos_path.to_str().unwrap();
     let (mut child, addr) = spawn_replay_server(&["--snapshot-interval-s", "0", "--demos", demos_arg, "--snapshot", snap.to_str().unwrap()], Some(TOKEN)).await;
@@ -272,7 +272,7 @@ async fn kill_9_during_a_snapshot_leaves_the_previous_one_loadable() {
         let mut client = c.clone();
         let pending = tokio::spawn(async move { client.snapshot(v1::SnapshotRequest {}).await });
         while !pending.is_finished() {
-            if !sim::files::staging_files(&snap).is_empty() {
+            if !contracts::files::staging_files(&snap).is_empty() {
                 killed_mid_write = true;
                 break;
             }

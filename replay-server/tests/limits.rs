@@ -138,9 +138,11 @@ async fn a_unary_sample_waits_at_most_the_cap_and_shutdown_ends_the_wait() {
 async fn a_message_larger_than_the_largest_valid_request_is_refused_before_decoding() {
     let (_server, url) = start(&[]).await;
     let mut c = client(&url).await;
-    let observation = || Some(v1::Observation { depth: vec![7; sim::DEPTH_FRAME_BYTES].into(), width: 100, height: 80, state: vec![0.0; sim::STATE_DIM] });
-    let transition = v1::Transition { observation: observation(), action: vec![0.0; sim::ACTION_DIM], next_observation: observation(), ..Default::default() };
-    let n = proto::domain::MAX_INSERT_REQUEST_BYTES / (2 * sim::DEPTH_FRAME_BYTES) + 16;
+    let observation =
+        || Some(v1::Observation { depth: vec![7; contracts::DEPTH_FRAME_BYTES].into(), width: 100, height: 80, state: vec![0.0; contracts::STATE_DIM] });
+    let transition =
+        v1::Transition { observation: observation(), action: vec![0.0; contracts::ACTION_DIM], next_observation: observation(), ..Default::default() };
+    let n = proto::domain::MAX_INSERT_REQUEST_BYTES / (2 * contracts::DEPTH_FRAME_BYTES) + 16;
     let request = v1::InsertRequest { actor_id: "big".into(), sequence: 1, incarnation: 1, transitions: vec![transition; n], policy_version: 0 };
     let mut acks = c.insert(tokio_stream::iter([request])).await.unwrap().into_inner();
     let e = acks.next().await.expect("a status").unwrap_err();

@@ -6,6 +6,7 @@
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
+use contracts::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 use iceoryx2::prelude::*;
 use proto::auth::AttachBearer;
 use proto::security::Credentials;
@@ -13,7 +14,6 @@ use proto::v1;
 use proto::v1::replay_service_client::ReplayServiceClient;
 use replay_client::arena::{ARENA_DIR, ARENA_PREFIX, ClientArena, ShmFrame};
 use replay_client::shm::{ShmAck, ShmTransition, open_service};
-use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
 use tests::process::{Process, free_addr, wait_until_listening};
 use tonic::transport::Channel;
 
@@ -197,7 +197,7 @@ async fn hostile_local_processes_cost_the_server_nothing_but_their_own_frames() 
     let mut zero_frames = 0;
     for _ in 0..8 {
         let batch = client.sample(v1::SampleRequest { batch_size: 256, ..Default::default() }).await.expect("the server samples on");
-        let batch = sim::SampleBatch::try_from(batch.into_inner()).unwrap();
+        let batch = contracts::SampleBatch::try_from(batch.into_inner()).unwrap();
         for frame in batch.depth.chunks_exact(DEPTH_FRAME_BYTES).chain(batch.next_depth.chunks_exact(DEPTH_FRAME_BYTES)) {
             assert!(frame.iter().all(|&b| b == frame[0]), "every frame is whole: an actor's, or zeros for the shrunk arena");
             zero_frames += usize::from(frame[0] == 0);

@@ -304,12 +304,12 @@ print(" ".join(sorted(services(token))))
 async fn the_python_client_generated_from_the_proto_reads_stats_and_samples() {
     let pki = Pki::new();
     let server = start(&pki, true, &["--min-size-to-sample", "1", "--samples-per-insert", "0"]).await;
-    let transitions: Vec<sim::Transition> = (0..40u8)
-        .map(|k| sim::Transition {
-            observation: sim::Observation { depth: vec![k; sim::DEPTH_FRAME_BYTES], state: [0.1; sim::STATE_DIM] },
+    let transitions: Vec<contracts::Transition> = (0..40u8)
+        .map(|k| contracts::Transition {
+            observation: contracts::Observation { depth: vec![k; contracts::DEPTH_FRAME_BYTES], state: [0.1; contracts::STATE_DIM] },
             action: [0.5, 0.0, -0.5],
             reward: -0.25,
-            next_observation: sim::Observation { depth: vec![k + 1; sim::DEPTH_FRAME_BYTES], state: [0.2; sim::STATE_DIM] },
+            next_observation: contracts::Observation { depth: vec![k + 1; contracts::DEPTH_FRAME_BYTES], state: [0.2; contracts::STATE_DIM] },
             terminated: k == 39,
             truncated: false,
             is_demo: false,

@@ -3,9 +3,9 @@
 //! Everything here is deterministic, synchronous and free of I/O frameworks: no tch, no async,
 //! no protobuf, so it builds and tests in seconds and every other crate can depend on it.
 //!
-//! - [`transition`]: the reinforcement-learning vocabulary shared by every service —
-//!   [`Observation`], [`Action`], [`Transition`], [`SampleBatch`], [`EpisodeOutcome`] — and
-//!   their validation ([`InvalidField`] names the offending field).
+//! - [`transition`] and [`files`]: the `contracts` crate's vocabulary — [`Observation`],
+//!   [`Action`], [`Transition`], [`EpisodeOutcome`], … — re-exported, since every environment
+//!   step speaks it.
 //! - [`math`]: the scalar type and vector aliases (nalgebra).
 //! - [`shapes`]: obstacle shapes, analytic ray casts, parry3d colliders.
 //! - [`world`]: the built-in worlds (the paper's four and three above the ceiling) and scene files.
@@ -16,20 +16,20 @@
 //!   obstacle size and density), all off by default.
 //! - [`episode`]: the `Policy` trait, scripted baselines, episode runner and evaluation report.
 //! - [`expert`]: the 3DVFH*-style expert planner that records the demonstrations.
-//! - [`demos`]: recording demonstrations and the safetensors demonstration file.
+//! - [`demos`]: recording demonstrations (the file itself is `contracts::demos`).
 
 pub mod camera;
 pub mod demos;
 pub mod env;
 pub mod episode;
 pub mod expert;
-pub mod files;
 pub mod math;
 pub mod randomise;
 pub mod shapes;
 pub mod suite;
-pub mod transition;
 pub mod world;
+
+pub use contracts::{files, transition};
 
 pub use demos::Demonstrations;
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};

@@ -71,7 +71,7 @@ pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvCo
         sim::suite::Layouts::Pool { pool, .. } => *pool.variation(),
         sim::suite::Layouts::Fixed(_) => sim::ObstacleVariation::default(),
     };
-    let mut demos = Demonstrations::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
+    let mut demos = sim::demos::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
         successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
         bar.set_prefix(format!("({successes} successful)"));
         bar.inc(1);

@@ -16,10 +16,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use contracts::{DEPTH_FRAME_BYTES, Observation, STATE_DIM};
 use proto::security::Credentials;
 use proto::v1;
 use replay_client::{PendingSteps, Writer};
-use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM};
 
 use crate::process::{Process, free_addr, replay_stats, wait_until_listening};
 

@@ -10,7 +10,7 @@ use std::process::Command;
 use std::sync::Arc;
 use std::time::Duration;
 
-use sim::{Demonstrations, Env, EnvConfig, Expert, World, WorldKind};
+use sim::{Env, EnvConfig, Expert, World, WorldKind};
 use tests::process::run_bounded;
 
 fn ok(output: std::process::Output, what: &str) -> String {
@@ -41,7 +41,7 @@ fn the_wheel_installs_into_a_clean_venv_and_every_environment_passes_check_env()
     let scene = tmp.path().join("rocks.toml");
     World::generate(WorldKind::Rocks, 3).save(&scene).unwrap();
     let mut env = Env::new(Arc::new(World::generate(WorldKind::World1, 0)), EnvConfig::default());
-    let demos = Demonstrations::record(&mut env, &mut Expert::default(), &[0, 1], |_| {});
+    let demos = sim::demos::record(&mut env, &mut Expert::default(), &[0, 1], |_| {});
     let demos_path = tmp.path().join("demos.safetensors");
     demos.save(&demos_path).unwrap();
 

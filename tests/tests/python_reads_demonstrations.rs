@@ -2,13 +2,13 @@
 
 use std::sync::Arc;
 
-use sim::{Demonstrations, Env, EnvConfig, Expert, World, WorldKind};
+use sim::{Env, EnvConfig, Expert, World, WorldKind};
 
 #[test]
 fn python_reads_a_recorded_demonstration_file() {
     let world = Arc::new(World::generate(WorldKind::World1, 0));
     let mut env = Env::new(world, EnvConfig::default());
-    let demos = Demonstrations::record(&mut env, &mut Expert::default(), &[0, 1], |_| {});
+    let demos = sim::demos::record(&mut env, &mut Expert::default(), &[0, 1], |_| {});
     let dir = std::env::temp_dir().join(format!("td3fd-py-demos-{}", std::process::id()));
     let path = dir.join("demos.safetensors");
     demos.save(&path).unwrap();

@@ -24,7 +24,7 @@ fuzz_target!(|data: &[u8]| {
     }
     let dir = tempfile::tempdir().expect("a temporary directory");
     std::fs::write(dir.path().join(format!("{:020}.wal", 1 + u64::from(mode >> 1))), rest).expect("writing the segment");
-    if let Ok((_wal, recovered)) = replay_server::wal::Wal::<()>::open(dir.path(), 0, Box::new(|_, ()| {})) {
+    if let Ok((_wal, recovered)) = replay_server::wal::Wal::<()>::open(dir.path(), 0, replay_server::wal::WalRecovery::Truncate, Box::new(|_, ()| {})) {
         for (_, body) in &recovered.records {
             let _ = replay_server::wal::check_record_body(body, &frames);
         }

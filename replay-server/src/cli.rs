@@ -36,6 +36,12 @@ pub struct Args {
     /// Directory of the write-ahead log (default: the snapshot path with `.wal` appended).
     #[arg(long, env = "TD3FD_REPLAY_WAL_DIR")]
     pub wal_dir: Option<PathBuf>,
+    /// Damage in the log's last segment with intact records after it is corruption, not a torn
+    /// tail: `refuse` to start (naming the segment, the offset and the records after it), or
+    /// `truncate` — cut there and start, dropping those acknowledged records (their count is
+    /// logged and exported as `td3fd_replay_wal_dropped_transitions`).
+    #[arg(long, env = "TD3FD_REPLAY_WAL_RECOVERY", value_enum, default_value_t = crate::wal::WalRecovery::Refuse)]
+    pub wal_recovery: crate::wal::WalRecovery,
     /// Most writer incarnations whose dedupe state is kept (least recently used forgotten first).
     #[arg(long, default_value_t = crate::buffer::MAX_WRITERS)]
     pub max_writers: usize,
@@ -121,6 +127,7 @@ async fn serve_args(args: Args) -> Result<()> {
         iceoryx2_service: args.iceoryx2,
         durability: args.durability,
         wal_dir: args.wal_dir,
+        wal_recovery: args.wal_recovery,
         max_writers: args.max_writers,
         writer_idle_expiry: (args.writer_idle_expiry_s > 0).then(|| Duration::from_secs(args.writer_idle_expiry_s)),
         ..ReplayConfig::default()

@@ -75,6 +75,8 @@ pub struct ReplayConfig {
     pub durability: Durability,
     /// The write-ahead log's directory (default: `<snapshot path>.wal`).
     pub wal_dir: Option<PathBuf>,
+    /// What recovery does with corruption (not a torn tail) in the log's last segment.
+    pub wal_recovery: wal::WalRecovery,
     /// Most writer incarnations whose dedupe state is kept.
     pub max_writers: usize,
     /// A writer incarnation that stores nothing for this long is forgotten (`None`: never).
@@ -111,6 +113,7 @@ impl Default for ReplayConfig {
             iceoryx2_service: None,
             durability: Durability::Wal,
             wal_dir: None,
+            wal_recovery: wal::WalRecovery::Refuse,
             max_writers: crate::buffer::MAX_WRITERS,
             writer_idle_expiry: Some(Duration::from_secs(24 * 3600)),
         }
@@ -181,6 +184,8 @@ struct State {
     admitted: HashMap<WriterKey, u64>,
     /// The last log record stored (what a snapshot taken now covers).
     applied_lsn: u64,
+    /// Acknowledged transitions `--wal-recovery truncate` dropped at start (0 normally).
+    wal_dropped_transitions: u64,
     /// Transitions admitted (and counted by the limiter) but not stored yet: a snapshot counts
     /// only what it holds, recovery counts the rest as it stores them.
     pending_inserts: u64,
@@ -307,6 +312,7 @@ impl Replay {
             buffer,
             admitted: HashMap::new(),
             applied_lsn: counters.wal_lsn,
+            wal_dropped_transitions: 0,
             pending_inserts: 0,
             limiter: RateLimiter::with_counts(config.rate_limiter, counters.limiter_inserts, counters.limiter_samples),
             rng: ChaCha8Rng::seed_from_u64(config.seed),
@@ -324,8 +330,9 @@ impl Replay {
                     let shared = shared.clone();
                     Box::new(move |result, batch| shared.logged(result, batch)) as wal::OnDurable<LoggedInsert>
                 };
-                let (wal, recovered) = Wal::open(&dir, counters.wal_lsn, on_durable)?;
+                let (wal, recovered) = Wal::open(&dir, counters.wal_lsn, config.wal_recovery, on_durable)?;
                 let mut s = shared.lock();
+                s.wal_dropped_transitions = recovered.dropped_transitions;
                 let frames = s.buffer.frame_maker();
                 let (mut batches, mut transitions) = (0u64, 0u64);
                 for (lsn, body) in recovered.records {
@@ -634,6 +641,13 @@ impl Replay {
             m(&mut out, "td3fd_replay_wal_records_total", "counter", "Write-ahead log records written.", st.wal_records as f64);
             m(&mut out, "td3fd_replay_wal_bytes_total", "counter", "Write-ahead log bytes written.", st.wal_bytes as f64);
             m(&mut out, "td3fd_replay_wal_syncs_total", "counter", "Write-ahead log syncs (group commits).", st.wal_syncs as f64);
+            m(
+                &mut out,
+                "td3fd_replay_wal_dropped_transitions",
+                "gauge",
+                "Acknowledged transitions in damaged write-ahead log records that --wal-recovery truncate dropped at start.",
+                self.lock().wal_dropped_transitions as f64,
+            );
         }
         m(
             &mut out,

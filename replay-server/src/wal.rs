@@ -17,8 +17,11 @@
 //!
 //! LSNs (log sequence numbers) start at 1 and increase by one per record, across segments. A
 //! record cut by a crash can only be the last one of the last segment (it was never synced, so
-//! never acknowledged): recovery detects it by its length or checksum and cuts it off. Damage
-//! anywhere else is an error that names the file and offset; the log is never misread.
+//! never acknowledged): recovery detects it by its length or checksum, finds no intact record
+//! after it, and cuts it off. Damage anywhere else — in an older segment, or in the last one with
+//! any intact record after it — is corruption: an error that names the file, the offset and how
+//! many records lie after it, unless the operator accepts the loss
+//! ([`WalRecovery::Truncate`], which counts what it drops). The log is never misread.
 //!
 //! The body is opaque here; [`crate::replay`] encodes batches into it ([`encode_batch`]).
 
@@ -95,6 +98,18 @@ fn sync_dir(dir: &Path) -> Result<(), WalError> {
     File::open(dir).and_then(|d| d.sync_all()).map_err(|e| io_error(dir, &e))
 }
 
+/// What recovery does with damage in the last segment that intact records follow (corruption,
+/// not a torn tail).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum WalRecovery {
+    /// Refuse to start, naming the segment, the offset and the records after the damage.
+    #[default]
+    Refuse,
+    /// Cut the segment at the damage and start, dropping the damaged record and every record
+    /// after it (acknowledged data: the count is logged and in the metrics).
+    Truncate,
+}
+
 /// What [`Wal::open`] found in the log.
 #[derive(Debug, Default)]
 pub struct Recovered {
@@ -102,12 +117,18 @@ pub struct Recovered {
     pub records: Vec<(u64, Vec<u8>)>,
     /// Bytes cut from a torn tail (0 when the log ended cleanly).
     pub torn_bytes: u64,
+    /// Records [`WalRecovery::Truncate`] dropped: the damaged one and the intact ones after it.
+    pub dropped_records: u64,
+    /// Acknowledged transitions in the intact records dropped (the damaged record's own cannot
+    /// be counted: its count is part of what is damaged).
+    pub dropped_transitions: u64,
     /// The LSN the next record gets.
     pub next_lsn: u64,
 }
 
-/// Reads every record of `dir` after `covered_lsn`, cutting a torn tail off the last segment.
-fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
+/// Reads every record of `dir` after `covered_lsn`, cutting a torn tail off the last segment
+/// (and, with [`WalRecovery::Truncate`], damage that intact records follow).
+fn recover(dir: &Path, covered_lsn: u64, recovery: WalRecovery) -> Result<Recovered, WalError> {
     let segments = segments(dir)?;
     let mut recovered = Recovered { next_lsn: covered_lsn + 1, ..Default::default() };
     let mut expected: Option<u64> = None;
@@ -140,8 +161,30 @@ fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
                     lsn += 1;
                 }
                 Err(damage) if k == last => {
-                    // A record the crash cut: never synced, so never acknowledged.
-                    warn!(path = %path.display(), offset, bytes = len - offset, %damage, "cutting the torn tail of the write-ahead log");
+                    let rest = read_from(path, offset)?;
+                    let after = intact_records_after(&rest, lsn);
+                    if after.records == 0 {
+                        // A record the crash cut: never synced, so never acknowledged.
+                        warn!(path = %path.display(), offset, bytes = len - offset, %damage, "cutting the torn tail of the write-ahead log");
+                    } else if recovery == WalRecovery::Refuse {
+                        return Err(WalError::Corrupt {
+                            path: path.clone(),
+                            message: format!(
+                                "record at offset {offset} (LSN {lsn}): {damage}, and {} intact records (LSN {}..={}, {} acknowledged transitions) follow it: \
+                                 corruption, not a torn tail. Nothing was changed; `--wal-recovery truncate` starts by dropping the damaged record and \
+                                 those after it",
+                                after.records, after.first_lsn, after.last_lsn, after.transitions
+                            ),
+                        });
+                    } else {
+                        recovered.dropped_records = after.records + 1;
+                        recovered.dropped_transitions = after.transitions;
+                        warn!(
+                            path = %path.display(), offset, lsn, %damage, dropped_records = recovered.dropped_records,
+                            dropped_acked_transitions = after.transitions,
+                            "--wal-recovery truncate: cutting damaged write-ahead log records and every record after them (acknowledged data lost)"
+                        );
+                    }
                     let f = OpenOptions::new().write(true).open(path).map_err(|e| io_error(path, &e))?;
                     f.set_len(offset).and_then(|()| f.sync_all()).map_err(|e| io_error(path, &e))?;
                     recovered.torn_bytes = len - offset;
@@ -170,6 +213,77 @@ fn recover(dir: &Path, covered_lsn: u64) -> Result<Recovered, WalError> {
         });
     }
     Ok(recovered)
+}
+
+/// The bytes of `path` from `offset` to its end.
+fn read_from(path: &Path, offset: u64) -> Result<Vec<u8>, WalError> {
+    use std::io::{Seek, SeekFrom};
+    let mut file = File::open(path).map_err(|e| io_error(path, &e))?;
+    let mut rest = Vec::new();
+    file.seek(SeekFrom::Start(offset)).and_then(|_| file.read_to_end(&mut rest)).map_err(|e| io_error(path, &e))?;
+    Ok(rest)
+}
+
+/// Intact records found after a damaged one.
+#[derive(Debug, Default, PartialEq, Eq)]
+struct IntactAfter {
+    records: u64,
+    first_lsn: u64,
+    last_lsn: u64,
+    /// Transitions the intact records hold (their batch headers' counts).
+    transitions: u64,
+}
+
+/// The intact records in `rest` (the bytes from a damaged record of LSN `damaged_lsn` to the end
+/// of its segment): every byte position after the damaged record's start is tried as a record
+/// start whose LSN is above `damaged_lsn` and whose checksum holds; from the first one found, the
+/// records that follow it in sequence are counted (and after further damage, the search goes on).
+fn intact_records_after(rest: &[u8], damaged_lsn: u64) -> IntactAfter {
+    let mut found = IntactAfter::default();
+    let mut at = 1;
+    let mut floor = damaged_lsn;
+    while at + RECORD_HEADER + 8 <= rest.len() {
+        match record_at(rest, at, floor) {
+            Some((lsn, body, size)) => {
+                if found.records == 0 {
+                    found.first_lsn = lsn;
+                }
+                found.records += 1;
+                found.last_lsn = lsn;
+                found.transitions += batch_transitions(body).unwrap_or(0);
+                floor = lsn;
+                at += size;
+            }
+            None => at += 1,
+        }
+    }
+    found
+}
+
+/// The record starting at `bytes[at]` if its length fits, its LSN is above `floor` (and no
+/// further than one LSN per minimal record) and its checksum holds: (LSN, body, size).
+fn record_at(bytes: &[u8], at: usize, floor: u64) -> Option<(u64, &[u8], usize)> {
+    let header = bytes.get(at..at + RECORD_HEADER)?;
+    let length = u32::from_le_bytes(header[..4].try_into().expect("4 bytes")) as usize;
+    if !(8..=MAX_RECORD_BYTES + 8).contains(&length) {
+        return None;
+    }
+    let data = bytes.get(at + RECORD_HEADER..at + RECORD_HEADER + length)?;
+    let lsn = u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
+    if lsn <= floor || lsn - floor > bytes.len() as u64 {
+        return None;
+    }
+    (crc32fast::hash(data) == u32::from_le_bytes(header[4..].try_into().expect("4 bytes"))).then_some((lsn, &data[8..], RECORD_HEADER + length))
+}
+
+/// The transition count in a batch body's header ([`encode_batch`]), without decoding the rest.
+fn batch_transitions(body: &[u8]) -> Option<u64> {
+    if *body.first()? != KIND_BATCH {
+        return None;
+    }
+    let id_len = u16::from_le_bytes(body.get(17..19)?.try_into().ok()?) as usize;
+    let n = body.get(19 + id_len..23 + id_len)?;
+    Some(u64::from(u32::from_le_bytes(n.try_into().ok()?)))
 }
 
 /// One record from `reader`, `remaining` bytes before the end of the file: `Ok(None)` at a clean
@@ -251,9 +365,11 @@ impl<T: Send + 'static> Wal<T> {
     /// Opens (creating) the log in `dir`: returns the records after `covered_lsn` (what the
     /// caller's snapshot does not hold) and a log that appends from the next LSN on, in a new
     /// segment. `on_durable` runs on the log thread for every appended record, in order.
-    pub fn open(dir: &Path, covered_lsn: u64, on_durable: OnDurable<T>) -> Result<(Wal<T>, Recovered), WalError> {
+    /// Damage in the last segment that intact records follow is refused unless `recovery` is
+    /// [`WalRecovery::Truncate`].
+    pub fn open(dir: &Path, covered_lsn: u64, recovery: WalRecovery, on_durable: OnDurable<T>) -> Result<(Wal<T>, Recovered), WalError> {
         std::fs::create_dir_all(dir).map_err(|e| io_error(dir, &e))?;
-        let recovered = recover(dir, covered_lsn)?;
+        let recovered = recover(dir, covered_lsn, recovery)?;
         let next_lsn = recovered.next_lsn;
         let path = segment_path(dir, next_lsn);
         let file = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| io_error(&path, &e))?;
@@ -593,7 +709,7 @@ mod tests {
 
     fn open(dir: &Path, covered: u64) -> (Wal<u32>, Recovered, Receiver<(Result<u64, WalError>, u32)>) {
         let (tx, rx) = channel();
-        let (wal, recovered) = Wal::open(dir, covered, Box::new(move |r, item| tx.send((r, item)).unwrap())).unwrap();
+        let (wal, recovered) = Wal::open(dir, covered, WalRecovery::Refuse, Box::new(move |r, item| tx.send((r, item)).unwrap())).unwrap();
         (wal, recovered, rx)
     }
 
@@ -649,6 +765,52 @@ mod tests {
         assert_eq!(recovered.records.len(), 4, "a damaged last record is cut, not misread");
     }
 
+    /// A batch body of `len` transitions, as the replay server logs one.
+    fn batch_body(sequence: u64, len: usize) -> Vec<u8> {
+        let buffer = crate::buffer::ReplayBuffer::new(100, false);
+        let transitions = crate::buffer::tests::episode(sequence as u8, len, false);
+        let views: Vec<_> = transitions.iter().map(contracts::TransitionView::of).collect();
+        encode_batch(&WriterKey { actor_id: "actor-1".into(), incarnation: 7 }, sequence, &buffer.frame_maker().records(&views))
+    }
+
+    /// A flipped byte in a middle record of the newest segment, intact records after it: not a
+    /// torn tail. Refused by default, naming the file, the offset and what follows, and nothing
+    /// changed; `Truncate` starts, cuts there and counts the acknowledged transitions dropped.
+    #[tokio::test]
+    async fn damage_that_intact_records_follow_is_corruption_not_a_torn_tail() {
+        let dir = tempfile::tempdir().unwrap();
+        let (wal, _, rx) = open(dir.path(), 0);
+        for k in 0..6 {
+            wal.append(batch_body(k, 2 + k as usize), k as u32).unwrap();
+            rx.recv().unwrap().0.unwrap();
+        }
+        drop(wal);
+        let (_, path) = segments(dir.path()).unwrap().pop().unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Records are laid end to end: find the start of the third (LSN 3).
+        let mut at = 0;
+        for _ in 0..2 {
+            at += RECORD_HEADER + u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+        }
+        bytes[at + RECORD_HEADER + 20] ^= 0x40;
+        std::fs::write(&path, &bytes).unwrap();
+
+        let (tx, _rx) = channel::<(Result<u64, WalError>, u32)>();
+        let refused = Wal::open(dir.path(), 0, WalRecovery::Refuse, Box::new(move |r, item| tx.send((r, item)).unwrap())).unwrap_err().to_string();
+        assert!(refused.contains(&path.display().to_string()), "names the segment: {refused}");
+        assert!(refused.contains(&format!("offset {at}")), "names the offset: {refused}");
+        // LSNs 4, 5 and 6 hold 5 + 6 + 7 transitions.
+        assert!(refused.contains("3 intact records (LSN 4..=6, 18 acknowledged transitions)"), "{refused}");
+        assert!(refused.contains("--wal-recovery truncate"), "{refused}");
+        assert_eq!(std::fs::read(&path).unwrap(), bytes, "a refused log is left as it was");
+
+        let (tx, _rx) = channel::<(Result<u64, WalError>, u32)>();
+        let (_wal, recovered) = Wal::open(dir.path(), 0, WalRecovery::Truncate, Box::new(move |r, item| tx.send((r, item)).unwrap())).unwrap();
+        assert_eq!(recovered.records.iter().map(|r| r.0).collect::<Vec<_>>(), vec![1, 2]);
+        assert_eq!((recovered.dropped_records, recovered.dropped_transitions), (4, 18));
+        assert_eq!(recovered.next_lsn, 3);
+    }
+
     #[tokio::test]
     async fn damage_before_the_tail_is_an_error_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
@@ -665,7 +827,7 @@ mod tests {
         bytes[RECORD_HEADER + 9] ^= 0x80;
         std::fs::write(&first, &bytes).unwrap();
         let (tx, _rx) = channel();
-        let e = Wal::<u32>::open(dir.path(), 0, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
+        let e = Wal::<u32>::open(dir.path(), 0, WalRecovery::Refuse, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
         assert!(e.to_string().contains("00000000000000000001.wal") && e.to_string().contains("checksum"), "{e}");
     }
 
@@ -690,7 +852,7 @@ mod tests {
         let (_, path) = segments(dir.path()).unwrap().remove(0);
         std::fs::remove_file(path).unwrap();
         let (tx, _rx) = channel();
-        let e = Wal::<u32>::open(dir.path(), 0, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
+        let e = Wal::<u32>::open(dir.path(), 0, WalRecovery::Refuse, Box::new(move |r, i| tx.send((r, i)).unwrap())).unwrap_err();
         assert!(e.to_string().contains("missing"), "a snapshot older than the log is refused: {e}");
     }
 

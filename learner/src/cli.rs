@@ -49,6 +49,9 @@ pub fn main(args: Args) -> Result<()> {
 
 async fn serve_args(args: Args) -> Result<()> {
     let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    // Held until the learner has stopped: one learner per run directory (kill -9 frees it).
+    let _lock =
+        service_runtime::data_lock::DataLock::acquire(&args.run_dir.join("learner.lock"), &format!("the learner's run directory {}", args.run_dir.display()))?;
     let listener = tokio::net::TcpListener::bind(&args.addr).await.with_context(|| format!("binding {}", args.addr))?;
     let metrics = if args.metrics_addr.is_empty() {
         None

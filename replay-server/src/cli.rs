@@ -107,6 +107,8 @@ pub fn main(args: Args) -> Result<()> {
 }
 
 async fn serve_args(args: Args) -> Result<()> {
+    // Held until the server has stopped: one server per snapshot and log (kill -9 frees it).
+    let _locks = data_locks(&args)?;
     if let Some(name) = &args.iceoryx2 {
         anyhow::ensure!(!name.is_empty() && name.len() <= 255, "--iceoryx2: the service name must be 1 to 255 bytes, got {}", name.len());
     }
@@ -145,4 +147,19 @@ async fn serve_args(args: Args) -> Result<()> {
         max_sample_bytes: args.max_sample_mib * 1024 * 1024,
     };
     crate::run(listener, metrics, config, proto::security::ServerSecurity::from_env(&args.open)?, limits, service_runtime::shutdown_signal()).await
+}
+
+/// The locks of this server's data: `<snapshot>.lock` beside the snapshot (it covers the log
+/// kept beside it), and `<wal dir>/LOCK` when `--wal-dir` puts the log elsewhere.
+fn data_locks(args: &Args) -> Result<Vec<service_runtime::data_lock::DataLock>> {
+    let mut locks = Vec::new();
+    if let Some(snapshot) = &args.snapshot {
+        let mut name = snapshot.file_name().unwrap_or_default().to_os_string();
+        name.push(".lock");
+        locks.push(service_runtime::data_lock::DataLock::acquire(&snapshot.with_file_name(name), &format!("the replay snapshot {}", snapshot.display()))?);
+    }
+    if let Some(dir) = args.wal_dir.as_ref().filter(|_| args.durability == Durability::Wal) {
+        locks.push(service_runtime::data_lock::DataLock::acquire(&dir.join("LOCK"), &format!("the write-ahead log {}", dir.display()))?);
+    }
+    Ok(locks)
 }

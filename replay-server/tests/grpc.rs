@@ -11,7 +11,7 @@ use proto::security::{Credentials, ServerSecurity};
 use proto::v1;
 use proto::v1::replay_service_client::ReplayServiceClient;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
-use tests::process::{Process, free_addr, wait_until_listening};
+use tests::process::{Process, free_addr, run_bounded, wait_until_listening};
 use tokio_stream::StreamExt;
 use tonic::Code;
 use tonic::service::interceptor::InterceptedService;
@@ -675,4 +675,22 @@ async fn health_follows_the_iceoryx2_intake() {
     })
     .await;
     working.stop().await;
+}
+
+/// One replay server per snapshot: a second one on the same path is refused at start, naming
+/// the snapshot and the first one's PID, and touches nothing; once the first is killed with
+/// SIGKILL, the kernel frees the lock and a new server starts on the same data.
+#[tokio::test]
+async fn a_second_server_on_one_snapshot_is_refused_until_the_first_is_killed() {
+    let dir = tempfile::tempdir().unwrap();
+    let snapshot = dir.path().join("replay.snap");
+    let args = ["--snapshot", snapshot.to_str().unwrap()];
+    let (mut first, _) = spawn_replay_server(&args, None).await;
+    let second = run_bounded(replay_server_command(free_addr(), &args, None), Duration::from_secs(30), "a second replay server");
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "the second server must not start: {stderr}");
+    assert!(stderr.contains(&format!("the replay snapshot {} is in use", snapshot.display())), "{stderr}");
+    assert!(stderr.contains(&format!("PID {}", first.id())), "{stderr}");
+    first.kill_9();
+    let (_third, _) = spawn_replay_server(&args, None).await;
 }

@@ -8,9 +8,11 @@
 //! - [`grpc`]: [`grpc::GrpcServer`], the one way to serve a gRPC service with TLS, the token,
 //!   limits, health, reflection, metrics and graceful shutdown;
 //! - [`config`]: the cluster's one configuration file, a section per service;
-//! - [`machine`]: the machine's CPU time, steal included (`/proc/stat`), for profiles and benchmarks.
+//! - [`machine`]: the machine's CPU time, steal included (`/proc/stat`), for profiles and benchmarks;
+//! - [`data_lock`]: [`data_lock::DataLock`], one process per data directory.
 
 pub mod config;
+pub mod data_lock;
 pub mod grpc;
 pub mod machine;
 

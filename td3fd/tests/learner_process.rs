@@ -12,7 +12,7 @@ use proto::domain::InsertBatch;
 use proto::v1;
 use replay_server::{RateLimiterConfig, Replay, ReplayConfig};
 use sim::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
-use tests::process::{Process, free_addr, wait_for_learner};
+use tests::process::{Process, free_addr, run_bounded, wait_for_learner};
 
 const TOKEN: &str = "learner-test-token";
 
@@ -286,4 +286,29 @@ async fn finished_with_nothing_pending_means_the_final_evaluation_is_written() {
         }
         assert!(std::time::Instant::now() < deadline, "not finished after {polls} polls: {s:?}");
     }
+}
+
+/// One learner per run directory: a second `td3fd learner` on the same one is refused at start,
+/// naming the directory and the first one's PID; after `kill -9` of the first, a new one starts
+/// there and answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_learner_on_one_run_directory_is_refused_until_the_first_is_killed() {
+    let (replay, _replay, _stop_replay) = start_replay().await;
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut first = Learner::spawn(replay, &run_dir, &[], dir.path().join("first.log"));
+    first.wait_for("the first learner to answer", |_| true).await;
+    let mut second = Command::new(env!("CARGO_BIN_EXE_td3fd"));
+    second
+        .args(["learner", "--addr", &free_addr().to_string(), "--metrics-addr", "", "--replay", &format!("http://{replay}"), "--run-dir"])
+        .arg(&run_dir)
+        .env("TD3FD_TOKEN", TOKEN);
+    let out = run_bounded(second, Duration::from_secs(60), "a second learner");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the second learner must not start: {stderr}");
+    assert!(stderr.contains(&format!("the learner's run directory {} is in use", run_dir.display())), "{stderr}");
+    assert!(stderr.contains(&format!("PID {}", first.process.id())), "{stderr}");
+    first.process.kill_9();
+    let third = Learner::spawn(replay, &run_dir, &[], dir.path().join("third.log"));
+    third.wait_for("a learner to answer after the first was killed", |_| true).await;
 }

@@ -201,32 +201,7 @@ pub fn run(td3fd: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
     let url = format!("http://{addr}");
     let rss_start = rss_mib(server.id());
 
-    let learner = spec.learner.then(|| {
-        let learner_addr = free_addr();
-        let mut command = std::process::Command::new(td3fd);
-        command
-            .arg("learner")
-            .args(["--addr", &learner_addr.to_string(), "--metrics-addr", "", "--replay", &url])
-            .arg("--run-dir")
-            .arg(dir.join("learner"))
-            .env("RUST_LOG", "warn");
-        for setting in [
-            "algorithm=td3",
-            "threads=1",
-            "batch_size=128",
-            "learning_starts=256",
-            "policy_broadcast_interval=20",
-            "eval_interval=0",
-            "checkpoint_interval=1000000",
-            "total_timesteps=1000000000",
-            "log_interval=1000",
-        ] {
-            command.args(["--set", setting]);
-        }
-        let process = Process::start("learner", command);
-        rt.block_on(wait_until_listening(learner_addr, Duration::from_secs(60)));
-        (process, format!("http://{learner_addr}"))
-    });
+    let learner = spec.learner.then(|| start_learner(td3fd, dir, &url, &rt));
 
     let stop = Arc::new(AtomicBool::new(false));
     let start_at = Instant::now() + Duration::from_secs(2);
@@ -253,27 +228,7 @@ pub fn run(td3fd: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
 
     // Without a learner, a sampler in its place.
     let sampled = Arc::new(AtomicU64::new(0));
-    let sampler = (!spec.learner).then(|| {
-        let (url, sampled, stop) = (url.clone(), sampled.clone(), stop.clone());
-        rt.spawn(async move {
-            while !stop.load(Ordering::Relaxed) {
-                let request = v1::SampleStreamRequest { batch_size: 128, prefetch: 4, imitation: true, ..Default::default() };
-                let opened = async { proto::clients::replay(&url, &Credentials::none()).await?.sample_stream(request).await.map_err(anyhow::Error::from) };
-                let Ok(stream) = opened.await else {
-                    // Not a busy loop while the server is unreachable.
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                    continue;
-                };
-                let mut stream = stream.into_inner();
-                while let Some(Ok(_)) = tokio_stream::StreamExt::next(&mut stream).await {
-                    sampled.fetch_add(1, Ordering::Relaxed);
-                    if stop.load(Ordering::Relaxed) {
-                        return;
-                    }
-                }
-            }
-        })
-    });
+    let sampler = (!spec.learner).then(|| rt.spawn(sample_until(url.clone(), sampled.clone(), stop.clone())));
 
     std::thread::sleep(start_at.saturating_duration_since(Instant::now()));
     let started = Instant::now();
@@ -325,5 +280,55 @@ pub fn run(td3fd: &Path, dir: &Path, spec: &LoadSpec) -> LoadReport {
         ack_ms_p99: pct(0.99),
         ack_ms_max: latencies.last().copied().unwrap_or(f64::NAN),
         rss_mib: (rss_start, rss_max, rss_end),
+    }
+}
+
+/// A TD3 learner sampling from the replay server at `url` as fast as it can (no evaluation, no
+/// checkpoints to speak of), in `dir/learner`: (its process, its URL).
+fn start_learner(td3fd: &Path, dir: &Path, url: &str, rt: &tokio::runtime::Runtime) -> (Process, String) {
+    let learner_addr = free_addr();
+    let mut command = std::process::Command::new(td3fd);
+    command
+        .arg("learner")
+        .args(["--addr", &learner_addr.to_string(), "--metrics-addr", "", "--replay", url])
+        .arg("--run-dir")
+        .arg(dir.join("learner"))
+        .env("RUST_LOG", "warn");
+    for setting in [
+        "algorithm=td3",
+        "threads=1",
+        "batch_size=128",
+        "learning_starts=256",
+        "policy_broadcast_interval=20",
+        "eval_interval=0",
+        "checkpoint_interval=1000000",
+        "total_timesteps=1000000000",
+        "log_interval=1000",
+    ] {
+        command.args(["--set", setting]);
+    }
+    let process = Process::start("learner", command);
+    rt.block_on(wait_until_listening(learner_addr, Duration::from_secs(60)));
+    (process, format!("http://{learner_addr}"))
+}
+
+/// Samples batches of 128 from the replay server at `url` until `stop`, counting them in
+/// `sampled`, reconnecting (not busily) while the server is unreachable.
+async fn sample_until(url: String, sampled: Arc<AtomicU64>, stop: Arc<AtomicBool>) {
+    while !stop.load(Ordering::Relaxed) {
+        let request = v1::SampleStreamRequest { batch_size: 128, prefetch: 4, imitation: true, ..Default::default() };
+        let opened = async { proto::clients::replay(&url, &Credentials::none()).await?.sample_stream(request).await.map_err(anyhow::Error::from) };
+        let Ok(stream) = opened.await else {
+            // Not a busy loop while the server is unreachable.
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            continue;
+        };
+        let mut stream = stream.into_inner();
+        while let Some(Ok(_)) = tokio_stream::StreamExt::next(&mut stream).await {
+            sampled.fetch_add(1, Ordering::Relaxed);
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
+        }
     }
 }

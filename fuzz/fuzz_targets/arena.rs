@@ -5,7 +5,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use replay_client::arena::ServerArena;
+use replay_server::arena::ServerArena;
 
 const NAME: &str = "td3fd-frames.fuzz.1.2";
 

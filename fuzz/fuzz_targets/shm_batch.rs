@@ -4,8 +4,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use replay_client::arena::ServerArenas;
-use replay_client::shm::{FrameSource, decode};
+use replay_server::arena::ServerArenas;
+use replay_server::shm_batch::{FrameSource, decode};
 
 fuzz_target!(|data: &[u8]| {
     let mut arenas = ServerArenas::new(std::path::Path::new("/nonexistent/td3fd-fuzz"), 1);

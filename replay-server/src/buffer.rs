@@ -31,7 +31,7 @@ use contracts::{ACTION_DIM, Action, DEPTH_FRAME_BYTES, STATE_DIM, SampleBatch, T
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use replay_client::arena::ServerArena;
+use crate::arena::ServerArena;
 pub use replay_client::{DEMO_WRITER, WriterKey};
 
 /// A depth frame shared by the transitions that contain it. It counts itself in and out of its

@@ -19,6 +19,7 @@
 //! [`run`] serves it all (plus health, reflection and Prometheus metrics) until shutdown, then
 //! writes a final snapshot. The binary in `main.rs` only parses arguments and calls it.
 
+pub mod arena;
 pub mod buffer;
 pub mod cli;
 pub mod grpc;
@@ -26,6 +27,7 @@ pub mod limiter;
 pub mod limits;
 pub mod replay;
 pub mod shm;
+pub mod shm_batch;
 pub mod snapshot;
 pub mod wal;
 

@@ -1,7 +1,8 @@
 //! Same-host intake over iceoryx2 shared memory, into the same [`Replay`] as gRPC.
 //!
 //! The batch layout, the service's settings and the frame arenas are the contract both sides
-//! share, in [`replay_client::shm`] and [`replay_client::arena`]; this is the server's loop:
+//! share, in [`replay_client::shm`] and [`replay_client::arena`]; the server reads batches with
+//! [`crate::shm_batch`] and maps arenas with [`crate::arena`]; this is the server's loop:
 //! each batch is validated in place, its frames in slots of the actor's arena stored as they
 //! are (the slot held until the buffer lets the frame go, nothing copied), inline frames copied
 //! once, and admitted into the core ([`crate::replay`]) like a gRPC batch: incarnations, sequence
@@ -16,12 +17,13 @@ use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
 use proto::domain::InsertAck;
 use replay_client::WriterKey;
-use replay_client::arena::{self, ServerArenas};
-use replay_client::shm::{DecodeError, FrameSource, IntakeService, ShmAck, open_service};
+use replay_client::shm::{IntakeService, ShmAck, open_service};
 use tracing::{info, warn};
 
+use crate::arena::{self, ServerArenas};
 use crate::buffer::{FrameMaker, Stored};
 use crate::replay::{Admission, Replay, ReplayError};
+use crate::shm_batch::{DecodeError, FrameSource};
 
 /// A batch read out of shared memory, its frames made by the buffer's [`FrameMaker`].
 #[derive(Debug)]
@@ -31,10 +33,10 @@ pub(crate) struct ShmBatch {
     pub(crate) records: Vec<Stored>,
 }
 
-/// [`replay_client::shm::decode`] into records: frames in slots kept there, inline ones copied
+/// [`crate::shm_batch::decode`] into records: frames in slots kept there, inline ones copied
 /// once into frames from `frames`.
 pub(crate) fn decode(bytes: &[u8], frames: &FrameMaker, arenas: &mut ServerArenas) -> Result<ShmBatch, DecodeError> {
-    let batch = replay_client::shm::decode(bytes, arenas, |source| match source {
+    let batch = crate::shm_batch::decode(bytes, arenas, |source| match source {
         FrameSource::Inline(bytes) => frames.frame(bytes),
         FrameSource::Slot(arena, slot) => frames.shared_frame(arena, slot),
     })?;
@@ -113,11 +115,11 @@ pub fn serve(
     };
     listening();
     let generation = arena::new_generation();
-    let mut arenas = ServerArenas::new(arena::arena_dir(), generation);
+    let mut arenas = ServerArenas::new(replay_client::arena::arena_dir(), generation);
     info!(service = name, generation, "iceoryx2 intake listening");
     let frames = replay.frame_maker();
     let mut idle = Duration::from_micros(50);
-    arena::remove_abandoned(arena::arena_dir());
+    replay_client::arena::remove_abandoned(replay_client::arena::arena_dir());
     let mut last_sweep = Instant::now();
     let mut waiting: std::collections::VecDeque<(ActiveRequest, tokio::sync::oneshot::Receiver<Result<InsertAck, ReplayError>>)> = Default::default();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -125,7 +127,7 @@ pub fn serve(
             // Arenas no batch named for a minute are unmapped (stored frames keep theirs), and
             // those of actors that died without removing theirs are removed.
             arenas.forget_idle(Duration::from_secs(60));
-            arena::remove_abandoned(arena::arena_dir());
+            replay_client::arena::remove_abandoned(replay_client::arena::arena_dir());
             last_sweep = Instant::now();
         }
         // Acks of logged batches, in the order they were admitted, as their syncs complete.

@@ -4,7 +4,8 @@
 //! child maps and reads a truncated file by hand, so this file allows `unsafe`.
 #![allow(unsafe_code)]
 
-use replay_client::arena::{ArenaError, ClientArena, ServerArena, fault};
+use replay_client::arena::{ClientArena, fault};
+use replay_server::arena::{ArenaError, ServerArena};
 
 /// Once the table of mapped arenas is full, opening one more is `Unavailable` (the batch is
 /// resent later), not a refusal of the batch; freeing one makes room.

@@ -19,6 +19,16 @@
 //!   actors' last flush after the final update waits for a sample that will not come, while
 //!   every batch of the budget still sees at most `error_buffer` transitions beyond its ratio.
 //!
+//! - **After a crash** the inserts since the last snapshot come back from the write-ahead log,
+//!   but the batches the learner drew meanwhile do not (sampling is not logged): the restored
+//!   diff would be far above the error buffer, and no actor could insert until the learner had
+//!   drawn again every batch it drew since the snapshot. [`RateLimiter::resume_after_log`]
+//!   instead credits the learner with what the ratio says it must have drawn: while the server
+//!   ran, every insert was admitted at `diff ≤ error_buffer`, so the learner had drawn at least
+//!   `samples_per_insert · inserts − error_buffer` batches (less at most the last insert
+//!   batch). The limiter resumes there: actors insert at once, and the ratio holds from then on
+//!   within the same error buffer.
+//!
 //! Callers wait on [`tokio::sync::Notify`] with a deadline; nobody spins.
 
 /// Limiter parameters.
@@ -107,6 +117,21 @@ impl RateLimiter {
         !self.ratio_on() || self.unlimited_now() || self.diff() <= self.config.error_buffer
     }
 
+    /// After the inserts since the last snapshot were replayed from the log: raises the sample
+    /// count to the least the learner must have drawn for those inserts to have been admitted
+    /// (`samples_per_insert · counted inserts − error_buffer`; module docs), so that the diff
+    /// is back within the error buffer. Returns how many batches were credited (0 when the diff
+    /// already was, or the ratio is off).
+    pub fn resume_after_log(&mut self) -> u64 {
+        if !self.ratio_on() || self.diff() <= self.config.error_buffer {
+            return 0;
+        }
+        let least_drawn = (self.config.samples_per_insert * self.counted_inserts() as f64 - self.config.error_buffer).ceil() as u64;
+        let credited = least_drawn.saturating_sub(self.samples);
+        self.samples += credited;
+        credited
+    }
+
     /// Records `n` inserted transitions.
     pub fn record_inserts(&mut self, n: u64) {
         self.inserts += n;
@@ -192,6 +217,34 @@ mod tests {
             assert!(l.can_insert(), "after the budget nothing is held (inserts {})", l.inserts());
             l.record_inserts(64);
         }
+    }
+
+    /// A crash 10 000 batches after the last snapshot: the snapshot says 5 000 inserts and as
+    /// many samples, the log brings back the 10 000 inserts since; without the credit the
+    /// learner would have to draw 10 000 batches before the next insert.
+    #[test]
+    fn a_limiter_resumed_after_the_log_admits_inserts_at_once_and_keeps_the_ratio() {
+        let config = RateLimiterConfig { min_size_to_sample: 1, samples_per_insert: 1.0, error_buffer: 256.0, uncounted_inserts: 100, sample_budget: None };
+        let mut l = RateLimiter::with_counts(config, 5_100, 5_000);
+        l.record_inserts(10_000);
+        assert!(!l.can_insert(), "the diff restored as it was: {}", l.diff());
+        assert_eq!(l.resume_after_log(), 10_000 - 256);
+        assert_eq!(l.diff(), 256.0);
+        assert!(l.can_insert(), "actors insert at once");
+        assert!(l.can_sample(1_000_000, false));
+        l.record_inserts(64);
+        assert!(!l.can_insert(), "and the ratio holds again within its error buffer: diff {}", l.diff());
+        for _ in 0..64 {
+            l.record_sample(false);
+        }
+        assert!(l.can_insert());
+        assert_eq!(l.resume_after_log(), 0, "nothing to credit when the diff is within the buffer");
+        let mut off = RateLimiter::with_counts(RateLimiterConfig { samples_per_insert: 0.0, ..config }, 50_000, 0);
+        assert_eq!(off.resume_after_log(), 0, "no ratio, nothing to credit");
+        // A fractional ratio: two actor steps per update.
+        let mut half = RateLimiter::with_counts(RateLimiterConfig { samples_per_insert: 0.5, error_buffer: 10.0, uncounted_inserts: 0, ..config }, 1_001, 0);
+        half.resume_after_log();
+        assert!(half.diff() <= 10.0 && half.diff() > 9.0, "diff {}", half.diff());
     }
 
     #[test]

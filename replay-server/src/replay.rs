@@ -346,8 +346,17 @@ impl Replay {
                     batches += 1;
                     transitions += u64::from(r.stored);
                 }
+                let credited = s.limiter.resume_after_log();
                 if batches > 0 || recovered.torn_bytes > 0 {
-                    info!(dir = %dir.display(), batches, transitions, torn_bytes = recovered.torn_bytes, "replayed the write-ahead log");
+                    info!(
+                        dir = %dir.display(),
+                        batches,
+                        transitions,
+                        torn_bytes = recovered.torn_bytes,
+                        limiter_samples = s.limiter.samples(),
+                        credited_samples = credited,
+                        "replayed the write-ahead log; the rate limiter resumes within its error buffer"
+                    );
                 }
                 drop(s);
                 Some(wal)

@@ -650,6 +650,58 @@ async fn acks_after_the_last_snapshot_survive_kill_9() {
     child.kill_9();
 }
 
+/// A crash long after the last snapshot does not stall the actors: 10 000 transitions inserted
+/// and 10 000 batches drawn at the paper's ratio (one batch per transition, error buffer 256)
+/// with no snapshot, then `kill -9`. The log brings the inserts back but not the learner's
+/// batches; the restarted server's limiter resumes within its error buffer, so the writer's
+/// next batch is stored within seconds instead of after 10 000 more batches.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actors_insert_again_within_seconds_after_a_crash_10_000_batches_past_the_snapshot() {
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    let args =
+        ["--samples-per-insert", "1", "--error-buffer", "256", "--min-size-to-sample", "1", "--snapshot-interval-s", "0", "--snapshot", snap.to_str().unwrap()];
+    let (mut child, addr) = spawn_replay_server(&args, None).await;
+    let connect = || async move {
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        ReplayServiceClient::with_interceptor(channel, AttachBearer::new(None).unwrap()).max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+    };
+    let mut writer = replay_client::ReplayWriter::new(&format!("http://{addr}"), Credentials::none(), "actor-1").unwrap();
+    let mut sampler = connect().await;
+    for round in 0..50u32 {
+        for k in 0..4 {
+            writer.send(tagged_steps(1, round * 200 + k * 50, 50), 1).await;
+        }
+        writer.flush().await;
+        let request = v1::SampleStreamRequest { batch_size: 1, prefetch: 8, max_batches: 200, ..Default::default() };
+        let mut batches = sampler.sample_stream(request).await.unwrap().into_inner();
+        let mut drawn = 0;
+        while let Some(batch) = batches.next().await {
+            batch.unwrap();
+            drawn += 1;
+        }
+        assert_eq!(drawn, 200, "round {round}");
+    }
+    let stats = sampler.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((stats.size, stats.actor_inserts_total), (10_000, 10_000));
+    child.kill_9();
+    assert!(!snap.exists(), "no snapshot: the log alone has the 10 000 inserts");
+
+    let mut child = spawn_replay_server_at(addr, &args, None).await;
+    let restarted = std::time::Instant::now();
+    writer.send(tagged_steps(1, 10_000, 50), 1).await;
+    tokio::time::timeout(Duration::from_secs(20), writer.flush())
+        .await
+        .expect("the writer's next batch is stored within seconds of the restart, not after the learner re-draws 10 000 batches");
+    let mut client = connect().await;
+    let stats = client.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(stats.size, 10_050, "everything acknowledged before the crash, and the new batch");
+    let diff = stats.rate_limiter.expect("the limiter's state").diff;
+    assert!(diff <= 256.0 + 50.0, "the ratio holds within its error buffer (and one batch): diff {diff}");
+    eprintln!("stored again {:.1} s after the restart, limiter diff {diff}", restarted.elapsed().as_secs_f64());
+    child.kill_9();
+}
+
 /// A server whose iceoryx2 intake cannot open (here: a service name iceoryx2 refuses) keeps
 /// serving gRPC but tells its probes NOT_SERVING; one whose intake opens is SERVING.
 #[tokio::test]

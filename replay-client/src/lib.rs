@@ -58,7 +58,7 @@ pub struct WriterKey {
 }
 
 impl WriterKey {
-    /// A key.
+    /// The key of incarnation `incarnation` of writer `actor_id`.
     pub fn new(actor_id: &str, incarnation: u64) -> Self {
         WriterKey { actor_id: actor_id.to_owned(), incarnation }
     }

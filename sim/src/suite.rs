@@ -176,7 +176,7 @@ pub enum Layouts {
     Fixed(Arc<World>),
     /// A layout per episode.
     Pool {
-        /// The layouts.
+        /// The kinds and layout seeds an episode draws from.
         pool: LayoutPool,
         /// Mixed into the draw (the run's seed).
         run_seed: u64,
@@ -277,7 +277,7 @@ pub struct SuiteEpisode {
     pub kind: WorldKind,
     /// With `kind`, the layout ([`World::generate`]).
     pub layout_seed: u64,
-    /// The episode.
+    /// How it went (outcome, steps, reward, path), flattened into the episode's JSON object.
     #[serde(flatten)]
     pub record: EpisodeRecord,
 }

@@ -907,9 +907,9 @@ impl Agent {
                 tensors.extend(vs.variables().into_iter().map(|(name, t)| (format!("{}.{name}", policy::IMITATION_PREFIX), t)));
                 let choosers: &[&str] = if self.config.ibrl_clipped_choice { &["critic1.", "critic2."] } else { &["critic1."] };
                 tensors.extend(n.critic_vs.variables().into_iter().filter(|(name, _)| choosers.iter().any(|c| name.starts_with(c))));
-                policy::weights::to_safetensors(&tensors, None)
+                policy::weights::policy_bytes(&tensors)
             }
-            _ => policy::weights::export_safetensors(&n.actor_vs),
+            _ => policy::weights::policy_bytes(&n.actor_vs.variables().into_iter().collect::<Vec<_>>()),
         }
     }
 

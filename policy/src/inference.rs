@@ -129,6 +129,8 @@ impl LoadedPolicy {
 }
 
 fn load_network(bytes: &[u8], device: Device) -> Result<Network> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?;
+    crate::weights::check_policy_format(header.metadata().as_ref())?;
     let names: Vec<String> =
         safetensors::SafeTensors::deserialize(bytes).map_err(|e| anyhow::anyhow!("not a safetensors payload: {e:?}"))?.names().into_iter().cloned().collect();
     let has = |prefix: &str| names.iter().any(|n| n.starts_with(prefix));
@@ -284,5 +286,30 @@ mod tests {
         });
         let e = LoadedPolicy::from_bytes(&weights(), Device::Cpu).unwrap_err();
         assert!(format!("{e:#}").contains(poisoned.as_str()) && format!("{e:#}").contains("non-finite"), "{e:#}");
+    }
+
+    /// Policy bytes say their format and version; a version this build does not read, or
+    /// another format, is refused naming what was found; bytes without the fields (written
+    /// before they existed) read as version 1.
+    #[test]
+    fn a_policy_of_another_format_version_is_refused_by_name() {
+        use std::collections::HashMap;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _actor = ActorNetwork::new(&(vs.root() / "actor"));
+        let tensors: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        let current = crate::weights::policy_bytes(&tensors).unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&current).unwrap();
+        assert_eq!(header.metadata().as_ref().unwrap()["format"], "td3fd-policy/v1");
+        assert_eq!(crate::weights::policy_bytes(&tensors).unwrap(), current, "the same weights, the same bytes");
+        LoadedPolicy::from_bytes(&current, Device::Cpu).unwrap();
+        LoadedPolicy::from_bytes(&crate::weights::to_safetensors(&tensors, None).unwrap(), Device::Cpu).expect("no fields: version 1");
+        let with = |format: &str| {
+            let metadata = HashMap::from([("format".to_string(), format.to_string())]);
+            format!("{:#}", LoadedPolicy::from_bytes(&crate::weights::to_safetensors(&tensors, Some(metadata)).unwrap(), Device::Cpu).unwrap_err())
+        };
+        let e = with("td3fd-policy/v2");
+        assert!(e.contains("policy format version 2 is not one this build reads (it reads 1)"), "{e}");
+        let e = with("onnx");
+        assert!(e.contains("\"onnx\" is not a td3fd policy"), "{e}");
     }
 }

@@ -1,7 +1,7 @@
 //! The weight format: named tensors as safetensors bytes (f32, or i64 for counters), sorted by
 //! name. Policy broadcasts and policy files hold an actor's variables under their
-//! [`crate::networks`] names; the learner's checkpoints use the same encoding for everything
-//! they keep.
+//! [`crate::networks`] names, with `format = "td3fd-policy/v1"` in the metadata
+//! ([`policy_bytes`]); the learner's checkpoints use the same encoding for everything they keep.
 
 use std::collections::HashMap;
 
@@ -31,6 +31,32 @@ pub fn to_safetensors(tensors: &[(String, Tensor)], metadata: Option<HashMap<Str
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     safetensors::serialize(views, &metadata).map_err(|e| anyhow::anyhow!("{e:?}"))
+}
+
+/// The `format` metadata value of policy files, before the version number.
+pub const POLICY_FORMAT: &str = "td3fd-policy/v";
+/// The policy file layout this build writes and reads: the tensor names of [`crate::networks`],
+/// an actor alone or a mixed policy (`imitation.actor.*`, `critic1.*`, optionally `critic2.*`).
+pub const POLICY_FORMAT_VERSION: u32 = 1;
+
+/// A policy's tensors as the bytes of a policy file or broadcast: [`to_safetensors`] with
+/// `format = "td3fd-policy/v1"` in the metadata (one key: safetensors writes a metadata map in
+/// its hash order, and the same weights must give the same bytes).
+pub fn policy_bytes(tensors: &[(String, Tensor)]) -> Result<Vec<u8>> {
+    let metadata = HashMap::from([("format".to_string(), format!("{POLICY_FORMAT}{POLICY_FORMAT_VERSION}"))]);
+    to_safetensors(tensors, Some(metadata))
+}
+
+/// Checks a policy's `format` (safetensors metadata): another format, or a version this build
+/// does not read, is refused naming what it found. Without it the bytes come from a build that
+/// did not write it yet, whose layout is version 1.
+pub fn check_policy_format(metadata: Option<&HashMap<String, String>>) -> Result<()> {
+    let Some(format) = metadata.and_then(|m| m.get("format")) else { return Ok(()) };
+    match format.strip_prefix(POLICY_FORMAT).map(str::parse::<u32>) {
+        Some(Ok(POLICY_FORMAT_VERSION)) => Ok(()),
+        Some(Ok(v)) => bail!("policy format version {v} is not one this build reads (it reads {POLICY_FORMAT_VERSION}): a newer td3fd wrote it"),
+        _ => bail!("format {format:?} is not a td3fd policy ({POLICY_FORMAT}<version>)"),
+    }
 }
 
 /// One tensor of a parsed safetensors file as a CPU tensor (f32 or i64).

@@ -13,7 +13,12 @@
 //! directory  := segment*              named <first LSN, 20 digits>.wal
 //! segment    := record*
 //! record     := length u32 · crc32 u32 (of lsn and body) · lsn u64 · body (length − 8 bytes)
+//! body       := kind u8 · …     kind 1: a batch, format version 1 ([`encode_batch`])
 //! ```
+//!
+//! The kind byte is the body's format version: a change to a batch's layout is a new kind,
+//! which a build that does not know it refuses by number (with the kinds it reads) instead of
+//! misreading it; older kinds stay readable.
 //!
 //! LSNs (log sequence numbers) start at 1 and increase by one per record, across segments. A
 //! record cut by a crash can only be the last one of the last segment (it was never synced, so
@@ -577,7 +582,8 @@ impl<T> LogWriter<T> {
 // Batch records
 // ---------------------------------------------------------------------------------------------
 
-const KIND_BATCH: u8 = 1;
+/// The body kind (and format version) of a batch record.
+pub const KIND_BATCH: u8 = 1;
 const F_TERMINATED: u8 = 1;
 const F_TRUNCATED: u8 = 2;
 const F_DEMO: u8 = 4;
@@ -640,8 +646,11 @@ pub fn check_record_body(body: &[u8], frames: &FrameMaker) -> Result<(), String>
 /// checked: a body that does not parse whole is an error, never a partial batch.
 pub(crate) fn decode_batch(body: &[u8], frames: &FrameMaker) -> Result<LoggedBatch, String> {
     let mut r = Reader { bytes: body, at: 0 };
-    if r.u8()? != KIND_BATCH {
-        return Err("unknown record kind".into());
+    match r.u8()? {
+        KIND_BATCH => {}
+        kind => {
+            return Err(format!("record kind {kind} is not one this build reads (it reads {KIND_BATCH}, a batch of format version 1): a newer td3fd wrote it"));
+        }
     }
     let incarnation = r.u64()?;
     let sequence = r.u64()?;

@@ -222,25 +222,11 @@ fn respond(request: ActiveRequest, ack: ShmAck, generation: u32) {
 
 #[cfg(test)]
 mod tests {
-    use contracts::{DEPTH_FRAME_BYTES, Observation, STATE_DIM, Transition};
     use replay_client::arena::{ClientArena, FrameWriter};
     use replay_client::shm::{encode_batch, shm_transitions};
 
     use super::*;
-
-    fn transitions() -> Vec<Transition> {
-        let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
-        let t = |k: u8| Transition {
-            observation: obs(k),
-            action: [0.5, -0.5, 0.0],
-            reward: -0.1,
-            next_observation: obs(k + 1),
-            terminated: k == 2,
-            truncated: false,
-            is_demo: false,
-        };
-        vec![t(0), t(1), t(2)]
-    }
+    use crate::shm_batch::tests::transitions;
 
     #[test]
     fn frames_in_slots_are_stored_in_place_and_chained() {

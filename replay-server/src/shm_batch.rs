@@ -176,7 +176,7 @@ pub fn decode<F: Clone>(bytes: &[u8], arenas: &mut ServerArenas, mut frame: impl
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use contracts::{Observation, Transition};
     use replay_client::arena::{ClientArena, FrameWriter};
     use replay_client::shm::{encode_batch, shm_transitions};
@@ -194,7 +194,9 @@ mod tests {
         Fixture { dir, arena }
     }
 
-    fn transitions() -> Vec<Transition> {
+    /// Three chained transitions with constant frames 0…3, the last one terminal: what the
+    /// intake's tests send (here and in [`crate::shm`]).
+    pub(crate) fn transitions() -> Vec<Transition> {
         let obs = |v: u8| Observation { depth: vec![v; DEPTH_FRAME_BYTES], state: [0.25; STATE_DIM] };
         let t = |k: u8| Transition {
             observation: obs(k),

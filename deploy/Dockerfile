@@ -15,10 +15,11 @@ ARG BASE_IMAGE=debian:bookworm-slim
 FROM ${BASE_IMAGE} AS runtime
 # One unprivileged user, the same UID in every image: iceoryx2 shared memory between containers
 # needs the same user on both sides. /data holds the mount points of the named volumes, owned by
-# that user so that a fresh volume takes the ownership.
+# that user so that a fresh volume takes the ownership (the certs job mounts one per role under
+# /data/tls; each service mounts its own role's at /data/tls).
 RUN groupadd --gid 10001 td3fd \
  && useradd --uid 10001 --gid 10001 --home-dir /data --no-create-home --shell /usr/sbin/nologin td3fd \
- && mkdir -p /data/demos /data/replay /data/tls /data/learner/checkpoints /data/learner/tensorboard /data/learner/policies /tmp/iceoryx2 \
+ && mkdir -p /data/demos /data/replay /data/tls/ca /data/tls/replay-server /data/tls/learner /data/tls/actor /data/tls/operator /data/learner/checkpoints /data/learner/tensorboard /data/learner/policies /tmp/iceoryx2 \
  && chown -R td3fd:td3fd /data /tmp/iceoryx2
 WORKDIR /data
 

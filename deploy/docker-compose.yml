@@ -3,7 +3,7 @@
 #   deploy/build.sh                      # images (no registry needed) and .env with the token
 #   cd deploy && docker compose up -d    # or docker-compose up -d; two actors
 #   docker compose up -d --scale actor=4
-#   docker cp "$(docker compose ps -q certs)":/data/tls ./tls   # the CA and a certificate, for the host
+#   docker cp "$(docker compose ps -aq certs)":/data/tls/operator ./tls   # a client certificate for the host
 #   set -a && . ./.env && set +a && TD3FD_TLS_CA=tls/ca.crt TD3FD_TLS_CLIENT_CERT=tls/tls.crt \
 #     TD3FD_TLS_CLIENT_KEY=tls/tls.key td3fd status --learner https://127.0.0.1:50052 --replay https://127.0.0.1:50051
 #   docker compose --profile iceoryx2 up -d --scale actor-shm=2   # actors on shared memory
@@ -18,28 +18,32 @@
 # keys over the file's), TD3FD_LEARNER_PORT / TD3FD_REPLAY_PORT / TD3FD_PROMETHEUS_PORT (host
 # ports, on 127.0.0.1 only).
 #
-# Security: every gRPC and metrics listener speaks mTLS and requires the token. The one-shot
-# `certs` service makes a local CA and one certificate for all services (`td3fd certs`: valid for
-# replay-server, learner, localhost, 127.0.0.1) into the tls volume on first start; reflection and
-# /metrics need the token and a client certificate too (TD3FD_OPEN_METRICS=true opens /metrics to
-# a Prometheus without them). To use your own CA, replace the volume's ca.crt, tls.crt, tls.key.
+# Security: every gRPC listener speaks mTLS and requires the token. The one-shot `certs` service
+# makes a local CA and one certificate per role (`td3fd certs`) on first start, each into a volume
+# of its own: tls-ca (the CA's key; mounted by certs alone), tls-replay-server and tls-learner
+# (server and client, valid for their service names, localhost and 127.0.0.1), tls-actor (client
+# only: an actor's key cannot serve as the replay server or the learner) and tls-operator (client
+# only: Prometheus, and the host's status and grpcurl). Each service mounts its own at /data/tls.
+# Reflection and the services' /metrics need the token and a client certificate too
+# (TD3FD_OPEN_METRICS=true opens them to a Prometheus without). An actor, holding no server
+# identity, serves its /metrics (counters, on the compose network only) in plain HTTP without
+# the token. To use your own CA, put ca.crt, tls.crt and tls.key of each role in its volume.
 
-x-token: &token
+# A client's environment (the actors): the token, the file, and its own certificate.
+x-client-env: &client-env
   TD3FD_TOKEN: ${TD3FD_TOKEN:?TD3FD_TOKEN is not set; deploy/build.sh writes one into deploy/.env}
   TD3FD_CONFIG: /etc/td3fd/td3fd.toml
-  TD3FD_TLS_CERT: /data/tls/tls.crt
-  TD3FD_TLS_KEY: /data/tls/tls.key
-  TD3FD_TLS_CLIENT_CA: /data/tls/ca.crt
   TD3FD_TLS_CA: /data/tls/ca.crt
   TD3FD_TLS_CLIENT_CERT: /data/tls/tls.crt
   TD3FD_TLS_CLIENT_KEY: /data/tls/tls.key
-  TD3FD_OPEN_METRICS: ${TD3FD_OPEN_METRICS:-false}
 
-x-tls: &tls
-  type: volume
-  source: tls
-  target: /data/tls
-  read_only: true
+# A server's (the replay server, the learner): the same certificate on its listeners, and mTLS.
+x-server-env: &server-env
+  <<: *client-env
+  TD3FD_TLS_CERT: /data/tls/tls.crt
+  TD3FD_TLS_KEY: /data/tls/tls.key
+  TD3FD_TLS_CLIENT_CA: /data/tls/ca.crt
+  TD3FD_OPEN_METRICS: ${TD3FD_OPEN_METRICS:-false}
 
 x-config: &config
   type: bind
@@ -58,12 +62,16 @@ x-actor: &actor
   stop_grace_period: 45s
 
 services:
-  # One-shot: a local CA and the services' certificate in the tls volume, unless they are there.
+  # One-shot: a local CA and every role's certificate, each in its volume, unless they are there.
   certs:
     image: td3fd:${TD3FD_IMAGE_TAG:-latest}
     command: ["certs", "--if-missing", "--out=/data/tls"]
     volumes:
-      - tls:/data/tls
+      - tls-ca:/data/tls/ca
+      - tls-replay-server:/data/tls/replay-server
+      - tls-learner:/data/tls/learner
+      - tls-actor:/data/tls/actor
+      - tls-operator:/data/tls/operator
     restart: "no"
 
   # One-shot: records the expert's demonstrations into the demos volume unless they are there.
@@ -86,10 +94,10 @@ services:
       - --snapshot=/data/replay/replay.snapshot
       - --iceoryx2
     environment:
-      <<: *token
+      <<: *server-env
     volumes:
       - *config
-      - *tls
+      - tls-replay-server:/data/tls:ro
       - demos:/data/demos:ro
       - replay:/data/replay
       # iceoryx2 intake for actor-shm containers: both folders shared, same UID on both sides.
@@ -120,12 +128,12 @@ services:
       - --replay=https://replay-server:50051
       - --run-dir=/data/learner
     environment:
-      <<: *token
+      <<: *server-env
       # Learner keys over the file's [learner]: "key=value key=value" (empty: none).
       TD3FD_LEARNER_SET: ${TD3FD_LEARNER_SET:-}
     volumes:
       - *config
-      - *tls
+      - tls-learner:/data/tls:ro
       - checkpoints:/data/learner/checkpoints
       - tensorboard:/data/learner/tensorboard
       - policies:/data/learner/policies
@@ -151,37 +159,39 @@ services:
     <<: *actor
     scale: 2
     environment:
-      <<: *token
+      <<: *client-env
       TD3FD_REPLAY_URL: https://replay-server:50051
       TD3FD_LEARNER_URL: https://learner:50052
+      TD3FD_OPEN_METRICS: "true"
     volumes:
       - *config
-      - *tls
+      - tls-actor:/data/tls:ro
 
   # Actors on the replay server's host that insert over iceoryx2 shared memory (profile iceoryx2).
   actor-shm:
     <<: *actor
     profiles: ["iceoryx2"]
     environment:
-      <<: *token
+      <<: *client-env
       TD3FD_TRANSPORT: iceoryx2
       TD3FD_LEARNER_URL: https://learner:50052
+      TD3FD_OPEN_METRICS: "true"
     volumes:
       - *config
-      - *tls
+      - tls-actor:/data/tls:ro
       - iceoryx2-shm:/dev/shm
       - iceoryx2-tmp:/tmp/iceoryx2
 
-  # Prometheus (profile monitoring): scrapes the replay server, the learner and every actor
-  # (found by DNS, whatever --scale made) over mTLS with the token; configuration and recording
-  # rules in deploy/prometheus/. http://127.0.0.1:${TD3FD_PROMETHEUS_PORT:-9090}
+  # Prometheus (profile monitoring): scrapes the replay server and the learner over mTLS with the
+  # token (the operator's certificate) and every actor (found by DNS, whatever --scale made);
+  # configuration and recording rules in deploy/prometheus/. http://127.0.0.1:${TD3FD_PROMETHEUS_PORT:-9090}
   prometheus:
     image: td3fd-prometheus:${TD3FD_IMAGE_TAG:-latest}
     profiles: ["monitoring"]
     environment:
       TD3FD_TOKEN: ${TD3FD_TOKEN:?TD3FD_TOKEN is not set; deploy/build.sh writes one into deploy/.env}
     volumes:
-      - *tls
+      - tls-operator:/data/tls:ro
       - type: bind
         source: ./prometheus
         target: /etc/prometheus
@@ -195,7 +205,11 @@ services:
     restart: unless-stopped
 
 volumes:
-  tls:
+  tls-ca:
+  tls-replay-server:
+  tls-learner:
+  tls-actor:
+  tls-operator:
   demos:
   replay:
   checkpoints:

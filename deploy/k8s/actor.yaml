@@ -28,7 +28,7 @@ spec:
               value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
-            # mTLS between all pods (the td3fd-tls Secret: kustomization.yaml).
+            # mTLS between all pods, each role with its own certificate (the td3fd-tls-actor Secret: kustomization.yaml).
             - {name: TD3FD_TLS_CA, value: /etc/td3fd-tls/ca.crt}
             - {name: TD3FD_TLS_CLIENT_CERT, value: /etc/td3fd-tls/tls.crt}
             - {name: TD3FD_TLS_CLIENT_KEY, value: /etc/td3fd-tls/tls.key}
@@ -44,4 +44,4 @@ spec:
             name: td3fd-config
             items: [{key: td3fd.toml, path: td3fd.toml}]
         - name: tls
-          secret: {secretName: td3fd-tls, defaultMode: 0400}
+          secret: {secretName: td3fd-tls-actor, defaultMode: 0400}

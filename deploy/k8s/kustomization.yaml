@@ -8,12 +8,16 @@
 #   td3fd-config   ConfigMap: world, limiter, learner overrides and the learner's TOML
 #   td3fd-token    Secret, generated from token.env (not in git):
 #                    printf 'token=%s\n' "$(od -An -N24 -tx1 /dev/urandom | tr -d ' \n')" > deploy/k8s/token.env
-#   td3fd-tls      Secret of type kubernetes.io/tls (ca.crt, tls.crt, tls.key: cert-manager's layout),
-#                  generated from tls/ (not in git); every pod serves and connects with mTLS:
+#   td3fd-tls-*    one Secret of type kubernetes.io/tls per role (ca.crt, tls.crt, tls.key:
+#                  cert-manager's layout), generated from tls/ (not in git) by
 #                    td3fd certs --out deploy/k8s/tls
-#                  With cert-manager instead: delete the td3fd-tls generator below and issue a
-#                  Certificate with secretName td3fd-tls, usages [server auth, client auth] and
-#                  dnsNames replay-server, learner, localhost (ipAddresses 127.0.0.1, for the probes).
+#                  replay-server and learner: server and client; actor: client only, so that an
+#                  actor's key cannot serve as either service. tls/ca/ca.key (the CA's key) and
+#                  tls/operator/ (the host's client certificate: td3fd status, grpcurl) go into
+#                  no Secret. With cert-manager instead: delete the generators below and issue a
+#                  Certificate per role with that secretName: replay-server and learner with
+#                  usages [server auth, client auth], dnsNames <service>, <service>.td3fd.svc,
+#                  localhost and ipAddresses 127.0.0.1 (the probes); actor with [client auth].
 #
 # Images: td3fd:latest and td3fd-replay-server:latest (deploy/build.sh); push them to your
 # registry and set `images:` below (or `kustomize edit set image`).
@@ -29,9 +33,15 @@ resources:
 secretGenerator:
   - name: td3fd-token
     envs: [token.env]
-  - name: td3fd-tls
+  - name: td3fd-tls-replay-server
     type: kubernetes.io/tls
-    files: [tls/ca.crt, tls/tls.crt, tls/tls.key]
+    files: [tls/replay-server/ca.crt, tls/replay-server/tls.crt, tls/replay-server/tls.key]
+  - name: td3fd-tls-learner
+    type: kubernetes.io/tls
+    files: [tls/learner/ca.crt, tls/learner/tls.crt, tls/learner/tls.key]
+  - name: td3fd-tls-actor
+    type: kubernetes.io/tls
+    files: [tls/actor/ca.crt, tls/actor/tls.crt, tls/actor/tls.key]
 generatorOptions:
   disableNameSuffixHash: true
 images:

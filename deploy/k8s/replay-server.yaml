@@ -59,7 +59,7 @@ spec:
               value: /etc/td3fd/td3fd.toml
             - name: TD3FD_TOKEN
               valueFrom: {secretKeyRef: {name: td3fd-token, key: token}}
-            # mTLS between all pods (the td3fd-tls Secret: kustomization.yaml).
+            # mTLS between all pods, each role with its own certificate (the td3fd-tls-replay-server Secret: kustomization.yaml).
             - {name: TD3FD_TLS_CERT, value: /etc/td3fd-tls/tls.crt}
             - {name: TD3FD_TLS_KEY, value: /etc/td3fd-tls/tls.key}
             - {name: TD3FD_TLS_CLIENT_CA, value: /etc/td3fd-tls/ca.crt}
@@ -94,7 +94,7 @@ spec:
             name: td3fd-config
             items: [{key: td3fd.toml, path: td3fd.toml}]
         - name: tls
-          secret: {secretName: td3fd-tls, defaultMode: 0400}
+          secret: {secretName: td3fd-tls-replay-server, defaultMode: 0400}
   volumeClaimTemplates:
     - metadata:
         name: data

@@ -11,8 +11,8 @@
 //! | `TD3FD_TLS_DOMAIN` | client | the name checked in the server's certificate (default: the URL's host) |
 //! | `TD3FD_OPEN_REFLECTION`, `TD3FD_OPEN_METRICS` | server | `true`: reflection / `/metrics` answer without the token or a client certificate ([`OpenArgs`], also `--open-reflection`, `--open-metrics`) |
 //!
-//! `td3fd certs` writes a local CA and a certificate for both roles in the layout of a
-//! cert-manager Secret (`ca.crt`, `tls.crt`, `tls.key`). A client refuses to send the token in
+//! `td3fd certs` writes a local CA and one certificate per kind of process ([`local_ca`]), each
+//! in the layout of a cert-manager Secret (`ca.crt`, `tls.crt`, `tls.key`). A client refuses to send the token in
 //! plain text once TLS is configured (an `http://` URL with `TD3FD_TLS_CA` set is an error), and
 //! an `https://` URL without a CA is an error rather than an unchecked connection.
 
@@ -213,6 +213,12 @@ impl ClientTls {
         Ok(ClientTls { ca: read_pem(ca, "CA")?, identity, domain })
     }
 
+    /// From a directory in a cert-manager Secret's layout (`ca.crt`, `tls.crt`, `tls.key`, as
+    /// `td3fd certs` writes one per role): the CA and this client's certificate.
+    pub fn from_dir(dir: &Path) -> Result<Self> {
+        Self::from_files(&dir.join("ca.crt"), Some((&dir.join("tls.crt"), &dir.join("tls.key"))), None)
+    }
+
     fn tonic_config(&self) -> ClientTlsConfig {
         let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca));
         if let Some((cert, key)) = &self.identity {
@@ -307,37 +313,108 @@ fn read_pem(path: &Path, what: &str) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
-/// A local certificate authority for a cluster without a PKI (`td3fd certs`, and the tests).
+/// A local certificate authority for a cluster without a PKI (`td3fd certs`, and the tests): one
+/// CA and one certificate per kind of process, each allowed only what that process does.
+///
+/// ```text
+/// ca/ca.crt, ca/ca.key          the CA; its key signs certificates and belongs to no service
+/// replay-server/                server (and its own health probe's client)
+/// learner/                      server, and the replay server's client
+/// actor/                        client only: it cannot serve as the replay server or the learner
+/// operator/                     client only: `td3fd status`, grpcurl, Prometheus on the host
+/// ```
+///
+/// Each identity directory holds `ca.crt`, `tls.crt` and `tls.key`, the layout of a cert-manager
+/// Secret, so that one directory is what one service mounts.
 pub mod local_ca {
     use std::io::Write;
-    use std::path::Path;
+    use std::path::{Path, PathBuf};
 
     use anyhow::{Context, Result};
     use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose};
 
-    /// The files [`Bundle::write_to`] writes, in order (a cert-manager Secret's names plus the
-    /// CA's key).
-    pub const FILES: [&str; 4] = ["ca.crt", "ca.key", "tls.crt", "tls.key"];
+    /// The directory of the CA's certificate and key.
+    pub const CA_DIR: &str = "ca";
 
-    /// The names a certificate is valid for unless others are given: loopback, and the service
-    /// names of the compose file and the Kubernetes manifests.
-    pub const DEFAULT_HOSTS: [&str; 7] = ["localhost", "127.0.0.1", "::1", "replay-server", "learner", "replay-server.td3fd.svc", "learner.td3fd.svc"];
+    /// The names every server certificate is valid for besides its service's own: loopback, for
+    /// health probes inside the container and for a cluster on one host.
+    pub const LOOPBACK_HOSTS: [&str; 3] = ["localhost", "127.0.0.1", "::1"];
 
-    /// A CA and a certificate it signed, all PEM.
-    pub struct Bundle {
-        /// The CA's certificate.
-        pub ca_cert: String,
-        /// The CA's private key.
-        pub ca_key: String,
-        /// The certificate (server and client).
+    /// The kind of process a certificate is for.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Role {
+        /// The replay server: serves; a client only of itself (its health probe).
+        ReplayServer,
+        /// The learner: serves status and weights, and is the replay server's client.
+        Learner,
+        /// A simulator actor: a client of both services, never a server.
+        Actor,
+        /// A person or tool outside the cluster (status, grpcurl, Prometheus): a client only.
+        Operator,
+    }
+
+    impl Role {
+        /// Every role, in the order [`Pki::write_to`] writes them.
+        pub const ALL: [Role; 4] = [Role::ReplayServer, Role::Learner, Role::Actor, Role::Operator];
+
+        /// The role's directory name (also the compose volume's and the Kubernetes Secret's suffix).
+        pub fn dir_name(self) -> &'static str {
+            match self {
+                Role::ReplayServer => "replay-server",
+                Role::Learner => "learner",
+                Role::Actor => "actor",
+                Role::Operator => "operator",
+            }
+        }
+
+        /// Whether its certificate may authenticate a server (extended key usage serverAuth).
+        pub fn serves(self) -> bool {
+            matches!(self, Role::ReplayServer | Role::Learner)
+        }
+
+        /// The service names of a serving role in the compose file and the Kubernetes manifests.
+        fn service_names(self) -> &'static [&'static str] {
+            match self {
+                Role::ReplayServer => &["replay-server", "replay-server.td3fd.svc"],
+                Role::Learner => &["learner", "learner.td3fd.svc"],
+                Role::Actor | Role::Operator => &[],
+            }
+        }
+    }
+
+    /// One role's certificate and key, PEM.
+    pub struct Identity {
+        /// Whose it is.
+        pub role: Role,
+        /// The certificate, signed by the CA.
         pub cert: String,
         /// Its private key.
         pub key: String,
     }
 
-    /// A fresh CA (ECDSA P-256) and a certificate for `hosts` usable as server and client.
-    pub fn generate(hosts: &[String], days: u32) -> Result<Bundle> {
-        anyhow::ensure!(!hosts.is_empty(), "a certificate needs at least one host name or address");
+    /// A CA and one certificate per role, all PEM.
+    pub struct Pki {
+        /// The CA's certificate.
+        pub ca_cert: String,
+        /// The CA's private key.
+        pub ca_key: String,
+        /// One per [`Role::ALL`], in that order.
+        pub identities: Vec<Identity>,
+    }
+
+    /// Every file [`Pki::write_to`] writes, relative to its directory.
+    pub fn files() -> Vec<PathBuf> {
+        let mut files = vec![Path::new(CA_DIR).join("ca.crt"), Path::new(CA_DIR).join("ca.key")];
+        for role in Role::ALL {
+            files.extend(["ca.crt", "tls.crt", "tls.key"].map(|f| Path::new(role.dir_name()).join(f)));
+        }
+        files
+    }
+
+    /// A fresh CA (ECDSA P-256) and a certificate for each role. The serving roles' certificates
+    /// are valid for loopback, their service names and every name in `hosts`; the clients'
+    /// carry no name (a server checks only that the CA signed them).
+    pub fn generate(hosts: &[String], days: u32) -> Result<Pki> {
         for host in hosts {
             check_host(host)?;
         }
@@ -353,26 +430,68 @@ pub mod local_ca {
         (ca.not_before, ca.not_after) = (not_before, not_after);
         let ca_cert = ca.self_signed(&ca_key).context("signing the CA certificate")?;
 
-        let mut leaf = CertificateParams::new(hosts.to_vec()).context("the --host names (each a DNS name or an IP address)")?;
-        leaf.distinguished_name.push(DnType::CommonName, "td3fd");
-        leaf.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-        leaf.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
-        leaf.use_authority_key_identifier_extension = true;
-        (leaf.not_before, leaf.not_after) = (not_before, not_after);
-        let key = KeyPair::generate().context("generating the certificate's key")?;
-        let cert = leaf.signed_by(&key, &ca_cert, &ca_key).context("signing the certificate")?;
-        Ok(Bundle { ca_cert: ca_cert.pem(), ca_key: ca_key.serialize_pem(), cert: cert.pem(), key: key.serialize_pem() })
+        let identities = Role::ALL
+            .into_iter()
+            .map(|role| {
+                let names: Vec<String> = if role.serves() {
+                    let mut names: Vec<String> = LOOPBACK_HOSTS.iter().chain(role.service_names()).map(|h| h.to_string()).collect();
+                    names.extend(hosts.iter().filter(|h| !names.contains(h)).cloned().collect::<Vec<_>>());
+                    names
+                } else {
+                    Vec::new()
+                };
+                let mut leaf = CertificateParams::new(names).context("the --host names (each a DNS name or an IP address)")?;
+                leaf.distinguished_name.push(DnType::CommonName, format!("td3fd {}", role.dir_name()));
+                leaf.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+                leaf.extended_key_usages = if role.serves() {
+                    vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth]
+                } else {
+                    vec![ExtendedKeyUsagePurpose::ClientAuth]
+                };
+                leaf.use_authority_key_identifier_extension = true;
+                (leaf.not_before, leaf.not_after) = (not_before, not_after);
+                let key = KeyPair::generate().context("generating a certificate's key")?;
+                let cert = leaf.signed_by(&key, &ca_cert, &ca_key).with_context(|| format!("signing the {} certificate", role.dir_name()))?;
+                Ok(Identity { role, cert: cert.pem(), key: key.serialize_pem() })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Pki { ca_cert: ca_cert.pem(), ca_key: ca_key.serialize_pem(), identities })
     }
 
-    impl Bundle {
-        /// Writes [`FILES`] into `dir` (created if missing), keys readable by the owner only.
+    impl Pki {
+        /// Writes [`files`] under `dir` (directories created if missing), keys readable by the
+        /// owner only.
         pub fn write_to(&self, dir: &Path) -> Result<()> {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            for (name, contents) in FILES.iter().zip([&self.ca_cert, &self.ca_key, &self.cert, &self.key]) {
-                write_file(&dir.join(name), contents.as_bytes(), name.ends_with(".key"))?;
+            let ca = dir.join(CA_DIR);
+            create_dir(&ca)?;
+            write_file(&ca.join("ca.crt"), self.ca_cert.as_bytes(), false)?;
+            write_file(&ca.join("ca.key"), self.ca_key.as_bytes(), true)?;
+            for identity in &self.identities {
+                let own = dir.join(identity.role.dir_name());
+                create_dir(&own)?;
+                write_file(&own.join("ca.crt"), self.ca_cert.as_bytes(), false)?;
+                write_file(&own.join("tls.crt"), identity.cert.as_bytes(), false)?;
+                write_file(&own.join("tls.key"), identity.key.as_bytes(), true)?;
             }
             Ok(())
         }
+    }
+
+    /// The variables (the module's table) with which a process of `role` reads its files from
+    /// `identity_dir` (`<dir>/<role>` of [`Pki::write_to`]): a serving role presents its
+    /// certificate on its listeners, requires clients signed by the CA, and presents the same
+    /// certificate as a client; a client role only trusts the CA and presents its own.
+    pub fn env(role: Role, identity_dir: &Path) -> Vec<(&'static str, PathBuf)> {
+        let file = |name: &str| identity_dir.join(name);
+        let mut env = vec![(super::TLS_CA_ENV, file("ca.crt")), (super::TLS_CLIENT_CERT_ENV, file("tls.crt")), (super::TLS_CLIENT_KEY_ENV, file("tls.key"))];
+        if role.serves() {
+            env.extend([(super::TLS_CERT_ENV, file("tls.crt")), (super::TLS_KEY_ENV, file("tls.key")), (super::TLS_CLIENT_CA_ENV, file("ca.crt"))]);
+        }
+        env
+    }
+
+    fn create_dir(dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
     }
 
     /// A host is an IP address or a DNS name (letters, digits and `-` in dot-separated labels of

@@ -51,8 +51,10 @@ async fn probe_exit_status_follows_the_health_service() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_probe_speaks_mtls_with_the_environments_certificates() {
     let pki = tempfile::tempdir().unwrap();
-    proto::security::local_ca::generate(&["127.0.0.1".into()], 1).unwrap().write_to(pki.path()).unwrap();
-    let file = |name: &str| pki.path().join(name);
+    proto::security::local_ca::generate(&[], 1).unwrap().write_to(pki.path()).unwrap();
+    // The replay server's own directory: in its container the probe presents the server's
+    // certificate, the one identity mounted there.
+    let file = |name: &str| pki.path().join("replay-server").join(name);
     let tls = proto::security::ServerTls::from_files(&file("tls.crt"), &file("tls.key"), Some(&file("ca.crt"))).unwrap();
     let security = proto::security::ServerSecurity { tls: Some(tls), ..Default::default() };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

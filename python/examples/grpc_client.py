@@ -7,8 +7,9 @@
         [--token TOKEN] [--ca ca.crt [--cert tls.crt --key tls.key]] [--batch-size 32]
 
 The token (``TD3FD_TOKEN`` of the servers) goes as ``authorization: Bearer …`` metadata on every
-call; with ``--ca`` the channel is TLS (``--cert``/``--key`` for mTLS, as ``td3fd certs`` writes
-them). Prints one JSON object. `replay-server/tests/tls.rs` runs it over mTLS.
+call; with ``--ca`` the channel is TLS (``--cert``/``--key`` for mTLS: a client role's files as
+``td3fd certs`` writes them, e.g. ``tls/operator/``). Prints one JSON object.
+`replay-server/tests/tls.rs` runs it over mTLS.
 """
 
 import argparse

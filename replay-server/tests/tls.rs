@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use proto::auth::AttachBearer;
+use proto::security::local_ca::Role;
 use proto::security::{self, ClientTls, Credentials};
 use tests::process::{Process, free_addr, replay_stats, wait_for};
 use tokio_stream::StreamExt;
@@ -21,18 +22,25 @@ use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
 
 const TOKEN: &str = "tls-test-token";
 
-/// A local CA and a certificate for loopback, in a temporary directory.
+/// A local CA and its certificates for every role (`td3fd certs`' layout), in a temporary
+/// directory.
 struct Pki(tempfile::TempDir);
 
 impl Pki {
     fn new() -> Pki {
         let dir = tempfile::tempdir().unwrap();
-        security::local_ca::generate(&["localhost".into(), "127.0.0.1".into()], 1).unwrap().write_to(dir.path()).unwrap();
+        security::local_ca::generate(&[], 1).unwrap().write_to(dir.path()).unwrap();
         Pki(dir)
     }
 
+    /// A file of the operator's directory: a client's certificate and key, and the CA's.
     fn file(&self, name: &str) -> PathBuf {
-        self.0.path().join(name)
+        self.role_file(Role::Operator, name)
+    }
+
+    /// A file of `role`'s directory.
+    fn role_file(&self, role: Role, name: &str) -> PathBuf {
+        self.0.path().join(role.dir_name()).join(name)
     }
 
     /// Credentials that trust this CA, with `token` and, if given, `client_cert`'s certificate.
@@ -44,7 +52,7 @@ impl Pki {
 }
 
 /// A `replay-server` with TLS from `pki` (mTLS when `mutual`), the token, metrics on, and
-/// `flags`.
+/// `flags`, presenting the replay server's own certificate.
 struct Server {
     process: Process,
     url: String,
@@ -52,6 +60,15 @@ struct Server {
 }
 
 async fn start(pki: &Pki, mutual: bool, flags: &[&str]) -> Server {
+    let (process, url, metrics) = spawn_as(pki, Role::ReplayServer, mutual, flags);
+    // Ready once a correct client is served.
+    let good = pki.credentials(Some(TOKEN), mutual.then_some(pki));
+    wait_for("the TLS replay server", Duration::from_secs(20), || replay_stats(&url, &good)).await;
+    Server { process, url, metrics }
+}
+
+/// A `replay-server` presenting `role`'s certificate, otherwise as [`start`]; not waited for.
+fn spawn_as(pki: &Pki, role: Role, mutual: bool, flags: &[&str]) -> (Process, String, std::net::SocketAddr) {
     let (addr, metrics) = (free_addr(), free_addr());
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"));
     command
@@ -59,17 +76,12 @@ async fn start(pki: &Pki, mutual: bool, flags: &[&str]) -> Server {
         .args(flags)
         .env("RUST_LOG", "warn")
         .env(proto::auth::TOKEN_ENV, TOKEN)
-        .env(security::TLS_CERT_ENV, pki.file("tls.crt"))
-        .env(security::TLS_KEY_ENV, pki.file("tls.key"));
+        .env(security::TLS_CERT_ENV, pki.role_file(role, "tls.crt"))
+        .env(security::TLS_KEY_ENV, pki.role_file(role, "tls.key"));
     if mutual {
-        command.env(security::TLS_CLIENT_CA_ENV, pki.file("ca.crt"));
+        command.env(security::TLS_CLIENT_CA_ENV, pki.role_file(role, "ca.crt"));
     }
-    let process = Process::start("replay-server", command);
-    let url = format!("https://127.0.0.1:{}", addr.port());
-    // Ready once a correct client is served.
-    let good = pki.credentials(Some(TOKEN), mutual.then_some(pki));
-    wait_for("the TLS replay server", Duration::from_secs(20), || replay_stats(&url, &good)).await;
-    Server { process, url, metrics }
+    (Process::start("replay-server", command), format!("https://127.0.0.1:{}", addr.port()), metrics)
 }
 
 /// The services reflection lists, or the error.
@@ -191,6 +203,36 @@ async fn an_mtls_server_refuses_a_client_without_a_certificate_of_its_ca() {
     assert!(server.process.alive());
 }
 
+/// Each role's certificate does only what the role does: an actor's or the operator's key
+/// (client-only) cannot serve as the replay server to any client of the cluster's CA, while
+/// the learner's and the actor's certificates are accepted as clients of an mTLS server.
+#[tokio::test]
+async fn a_client_roles_certificate_is_refused_as_a_server_and_accepted_as_a_client() {
+    let pki = Pki::new();
+    for role in [Role::Actor, Role::Operator] {
+        let (mut process, url, _) = spawn_as(&pki, role, true, &[]);
+        let good = pki.credentials(Some(TOKEN), Some(&pki));
+        // Up once its port accepts connections; then the handshake itself is what fails.
+        let addr: std::net::SocketAddr = url.trim_start_matches("https://").parse().unwrap();
+        wait_for("the replay server's port", Duration::from_secs(20), || async move {
+            tokio::net::TcpStream::connect(addr).await.map(drop).map_err(|e| e.to_string())
+        })
+        .await;
+        let e = refused(replay_stats(&url, &good).await, &format!("a replay server with the {} certificate", role.dir_name()));
+        assert!(e.to_lowercase().contains("certificate"), "{}: {e}", role.dir_name());
+        assert!(process.alive(), "a refused handshake left the server up");
+        drop(process);
+    }
+    // The server's own certificate, and every role as its client.
+    let mut server = start(&pki, true, &[]).await;
+    for role in Role::ALL {
+        let dir = pki.0.path().join(role.dir_name());
+        let credentials = Credentials::with_tls(Some(TOKEN.into()), ClientTls::from_dir(&dir).unwrap());
+        replay_stats(&server.url, &credentials).await.unwrap_or_else(|e| panic!("{} as a client: {e}", role.dir_name()));
+    }
+    assert!(server.process.alive());
+}
+
 #[tokio::test]
 async fn open_flags_open_reflection_and_metrics_and_nothing_else() {
     let pki = Pki::new();
@@ -212,7 +254,7 @@ fn half_a_tls_configuration_is_an_error_that_names_the_missing_variable() {
         let file = if set == security::TLS_CERT_ENV { "tls.crt" } else { "tls.key" };
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
             .args(["--addr", &free_addr().to_string(), "--metrics-addr", ""])
-            .env(set, pki.file(file))
+            .env(set, pki.role_file(Role::ReplayServer, file))
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -222,8 +264,8 @@ fn half_a_tls_configuration_is_an_error_that_names_the_missing_variable() {
     let other = Pki::new();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_replay-server"))
         .args(["--addr", &free_addr().to_string(), "--metrics-addr", ""])
-        .env(security::TLS_CERT_ENV, pki.file("tls.crt"))
-        .env(security::TLS_KEY_ENV, other.file("tls.key"))
+        .env(security::TLS_CERT_ENV, pki.role_file(Role::ReplayServer, "tls.crt"))
+        .env(security::TLS_KEY_ENV, other.role_file(Role::ReplayServer, "tls.key"))
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

@@ -66,8 +66,9 @@ macro_rules! reflected_services {
 #[tokio::test]
 async fn a_service_is_served_with_tls_the_token_health_and_both_reflections() {
     let pki = tempfile::tempdir().unwrap();
-    proto::security::local_ca::generate(&["localhost".into(), "127.0.0.1".into()], 1).unwrap().write_to(pki.path()).unwrap();
-    let tls = ServerTls::from_files(&pki.path().join("tls.crt"), &pki.path().join("tls.key"), None).unwrap();
+    proto::security::local_ca::generate(&[], 1).unwrap().write_to(pki.path()).unwrap();
+    let server = pki.path().join("replay-server");
+    let tls = ServerTls::from_files(&server.join("tls.crt"), &server.join("tls.key"), None).unwrap();
     let security = ServerSecurity { tls: Some(tls), ..ServerSecurity::with_token(Some(TOKEN.into())) };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let url = format!("https://127.0.0.1:{}", listener.local_addr().unwrap().port());
@@ -76,7 +77,7 @@ async fn a_service_is_served_with_tls_the_token_health_and_both_reflections() {
         let _ = stopped.await;
     }));
 
-    let client_tls = || ClientTls::from_files(&pki.path().join("ca.crt"), None, None).unwrap();
+    let client_tls = || ClientTls::from_files(&pki.path().join("ca/ca.crt"), None, None).unwrap();
     let connect = |token: Option<&str>| {
         let (credentials, url) = (Credentials::with_tls(token.map(String::from), client_tls()), url.clone());
         async move { credentials.endpoint(&url).unwrap().connect().await.unwrap() }

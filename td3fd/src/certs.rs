@@ -1,37 +1,38 @@
-//! `td3fd certs`: a local certificate authority and one certificate that every td3fd process
-//! uses as server and as client (mTLS), in the layout of a cert-manager Secret:
+//! `td3fd certs`: a local certificate authority and one certificate per kind of process, each
+//! directory in the layout of a cert-manager Secret (`proto::security::local_ca` has the layout):
 //!
 //! ```text
-//! ca.crt   the CA's certificate: TD3FD_TLS_CA (clients) and TD3FD_TLS_CLIENT_CA (mTLS servers)
-//! ca.key   the CA's key, kept to sign more certificates (mode 0600; never mounted anywhere)
-//! tls.crt  the certificate: TD3FD_TLS_CERT and TD3FD_TLS_CLIENT_CERT
-//! tls.key  its key (mode 0600): TD3FD_TLS_KEY and TD3FD_TLS_CLIENT_KEY
+//! ca/ca.crt, ca/ca.key          the CA; its key signs certificates (mode 0600; mounted nowhere)
+//! replay-server/, learner/      ca.crt, tls.crt, tls.key: server and client
+//! actor/, operator/             ca.crt, tls.crt, tls.key: client only
 //! ```
 //!
-//! For a cluster whose CA is someone else's (cert-manager, a company PKI), nothing here is
-//! needed: point the variables at those files. The generation itself is
-//! `proto::security::local_ca` (the tests make their certificates with it too).
+//! A process reads its directory through the `TD3FD_TLS_*` variables
+//! (`proto::security::local_ca::env` lists them per role). For a cluster whose CA is someone
+//! else's (cert-manager, a company PKI), nothing here is needed: point the variables at those
+//! files.
 
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clap::Args;
-use proto::security::local_ca::{DEFAULT_HOSTS, FILES, generate};
+use proto::security::local_ca::{self, LOOPBACK_HOSTS, Role, generate};
 
 /// `td3fd certs`.
 #[derive(Debug, Args)]
 pub struct Certs {
-    /// Directory for ca.crt, ca.key, tls.crt and tls.key (created if missing).
+    /// Directory for ca/ and one directory per role (created if missing).
     #[arg(long, default_value = "tls")]
     out: PathBuf,
-    /// A DNS name or IP address the certificate is valid for; repeatable. Default: localhost,
-    /// 127.0.0.1, ::1, replay-server, learner and their `.td3fd.svc` names.
+    /// A further DNS name or IP address the replay server's and the learner's certificates are
+    /// valid for; repeatable. They always hold localhost, 127.0.0.1, ::1 and their service names
+    /// (replay-server, learner and their `.td3fd.svc` names).
     #[arg(long = "host", value_name = "NAME")]
     hosts: Vec<String>,
     /// Days the certificates are valid.
     #[arg(long, default_value_t = 365, value_parser = clap::value_parser!(u32).range(1..=3650))]
     days: u32,
-    /// Do nothing when all four files exist (one-shot containers); a partial set is an error.
+    /// Do nothing when every file exists (one-shot containers); a partial set is an error.
     #[arg(long, conflicts_with = "force")]
     if_missing: bool,
     /// Replace existing files (every certificate signed by the old CA stops being trusted).
@@ -39,11 +40,12 @@ pub struct Certs {
     force: bool,
 }
 
-/// Writes the CA and the certificate `args` ask for.
+/// Writes the CA and the certificates `args` ask for.
 pub fn certs(args: &Certs) -> Result<()> {
-    let present: Vec<&str> = FILES.iter().copied().filter(|f| args.out.join(f).exists()).collect();
+    let files = local_ca::files();
+    let present: Vec<String> = files.iter().filter(|f| args.out.join(f).exists()).map(|f| f.display().to_string()).collect();
     if !present.is_empty() && !args.force {
-        if args.if_missing && present.len() == FILES.len() {
+        if args.if_missing && present.len() == files.len() {
             eprintln!("td3fd: certificates already in {}; left as they are", args.out.display());
             return Ok(());
         }
@@ -54,12 +56,15 @@ pub fn certs(args: &Certs) -> Result<()> {
             if args.if_missing { " (--if-missing leaves only a complete set alone)" } else { "" }
         );
     }
-    let hosts: Vec<String> = if args.hosts.is_empty() { DEFAULT_HOSTS.iter().map(|h| h.to_string()).collect() } else { args.hosts.clone() };
-    generate(&hosts, args.days)?.write_to(&args.out)?;
-    eprintln!("td3fd: wrote a local CA and a certificate for {} to {} (valid {} days)", hosts.join(", "), args.out.display(), args.days);
+    generate(&args.hosts, args.days)?.write_to(&args.out)?;
+    let mut names: Vec<&str> = LOOPBACK_HOSTS.to_vec();
+    names.extend(args.hosts.iter().map(String::as_str));
     let out = args.out.display();
-    eprintln!(
-        "  servers: TD3FD_TLS_CERT={out}/tls.crt TD3FD_TLS_KEY={out}/tls.key TD3FD_TLS_CLIENT_CA={out}/ca.crt\n  clients: TD3FD_TLS_CA={out}/ca.crt TD3FD_TLS_CLIENT_CERT={out}/tls.crt TD3FD_TLS_CLIENT_KEY={out}/tls.key"
-    );
+    eprintln!("td3fd: wrote a local CA and the certificates of every role to {out} (valid {} days; servers for {})", args.days, names.join(", "));
+    for role in Role::ALL {
+        let env: Vec<String> = local_ca::env(role, &args.out.join(role.dir_name())).into_iter().map(|(k, v)| format!("{k}={}", v.display())).collect();
+        eprintln!("  {}: {}", role.dir_name(), env.join(" "));
+    }
+    eprintln!("  {out}/ca/ca.key signs certificates: keep it off every service");
     Ok(())
 }

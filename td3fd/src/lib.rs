@@ -9,7 +9,7 @@
 //! td3fd export --weights runs/train/policy.safetensors --onnx policy.onnx   # for the drone (+ policy.json)
 //! td3fd train --quick     # the local cluster: demonstrations, replay, learner, actors
 //! td3fd status            # the learner's status (--json for scripts)
-//! td3fd certs --out tls   # a local CA and a certificate for TLS/mTLS between the services
+//! td3fd certs --out tls   # a local CA and one certificate per role for mTLS between the services
 //! td3fd reproduce --seeds 3 --out results/   # the paper's experiments, resumable
 //! td3fd replay-server | learner | actor   # one service (what `train` and the containers run)
 //! ```

@@ -32,8 +32,8 @@ enum Command {
     Reproduce(reproduce::Reproduce),
     /// Show the learner's status (phase, step, λ, losses, rates, episodes, actors).
     Status(status::Status),
-    /// Make a local CA and a certificate for TLS/mTLS between all services (ca.crt, tls.crt,
-    /// tls.key: a cert-manager Secret's layout).
+    /// Make a local CA and one certificate per role (replay server, learner, actor, operator)
+    /// for mTLS between the services, each in a cert-manager Secret's layout.
     Certs(certs::Certs),
     /// Run the replay server (the `replay-server` binary's command).
     ReplayServer(replay_server::cli::Args),

@@ -249,12 +249,21 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
 
     // Two actors: imitation on the recorded demonstrations, then reinforcement with rising env steps.
     cluster.compose(&["up", "-d", "--scale", "actor=2"], Duration::from_secs(600));
-    // The compose file's own recipe: the CA and a certificate out of the `certs` service's volume.
+    // The compose file's own recipe: the operator's certificate out of the `certs` service's volumes.
     let tls = config_dir.path().join("tls");
     let certs = cluster.container_ids_all("certs").pop().expect("the certs container");
-    let out = Command::new("docker").args(["cp", &format!("{certs}:/data/tls"), &tls.display().to_string()]).output().unwrap();
+    let out = Command::new("docker").args(["cp", &format!("{certs}:/data/tls/operator"), &tls.display().to_string()]).output().unwrap();
     assert!(out.status.success(), "docker cp of the certificates: {}", String::from_utf8_lossy(&out.stderr));
-    let client = proto::security::ClientTls::from_files(&tls.join("ca.crt"), Some((&tls.join("tls.crt"), &tls.join("tls.key"))), None).unwrap();
+    let client = proto::security::ClientTls::from_dir(&tls).unwrap();
+    // Least privilege: every service holds its own role's three files and nothing else; the CA's
+    // key is in no running container.
+    for service in ["replay-server", "learner", "actor"] {
+        for id in cluster.container_ids(service) {
+            let out = Command::new("docker").args(["exec", &id, "ls", "-A", "/data/tls"]).output().unwrap();
+            let listed = String::from_utf8_lossy(&out.stdout).split_whitespace().collect::<Vec<_>>().join(" ");
+            assert_eq!(listed, "ca.crt tls.crt tls.key", "{service}'s /data/tls: {}", String::from_utf8_lossy(&out.stderr));
+        }
+    }
     CREDENTIALS.set(Credentials::with_tls(Some(TOKEN.into()), client)).unwrap();
     let tls_env = [
         (proto::security::TLS_CA_ENV, tls.join("ca.crt")),
@@ -297,8 +306,8 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     eprintln!("insert rate: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
     assert!(rate_with_two > 0.0 && rate_with_four > 0.0, "inserts stopped: {rate_with_two:.1}/s with 2 actors, {rate_with_four:.1}/s with 4");
 
-    // Prometheus (profile monitoring): every service's /metrics, the actors by DNS, over mTLS
-    // with the token; a series of each kind and the recording rules answer through its API.
+    // Prometheus (profile monitoring): the services' /metrics over mTLS with the token, the actors by DNS
+    // in plain HTTP; a series of each kind and the recording rules answer through its API.
     let prometheus_port = cluster.env.iter().find(|(k, _)| *k == "TD3FD_PROMETHEUS_PORT").map(|(_, v)| v.parse::<u16>().unwrap()).unwrap();
     cluster.compose(&["--profile", "monitoring", "up", "-d", "--no-recreate", "--scale", "actor=4", "prometheus"], Duration::from_secs(300));
     let targets = || prometheus_api(prometheus_port, "/api/v1/targets?state=active".into());

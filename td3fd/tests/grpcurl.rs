@@ -7,7 +7,8 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use proto::security::{self, ClientTls, Credentials};
+use proto::security::local_ca::{self, Role};
+use proto::security::{ClientTls, Credentials};
 use tests::process::{Process, free_addr, run_bounded, wait_for_learner, wait_for_replay_stats};
 
 const TOKEN: &str = "grpcurl-test-token";
@@ -39,34 +40,34 @@ fn run(dir: &Path, exports: &str, line: &str, replay: &str, learner: &str) -> (b
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_readmes_grpcurl_lines_work_over_mtls_with_the_token() {
     let dir = tempfile::tempdir().unwrap();
-    let tls = dir.path().join("tls");
+    // `td3fd certs` as the compose file's certs job runs it; the README's client files are the
+    // operator's directory copied out to ./tls, as its docker cp line does.
+    let pki = dir.path().join("pki");
     let td3fd = env!("CARGO_BIN_EXE_td3fd");
     let mut certs = Command::new(td3fd);
-    certs.args(["certs", "--out"]).arg(&tls).env("RUST_LOG", "warn");
+    certs.args(["certs", "--out"]).arg(&pki).env("RUST_LOG", "warn");
     let certs = run_bounded(certs, Duration::from_secs(30), "td3fd certs");
     assert!(certs.status.success(), "{}", String::from_utf8_lossy(&certs.stderr));
+    let tls = dir.path().join("tls");
+    std::fs::create_dir(&tls).unwrap();
+    for file in ["ca.crt", "tls.crt", "tls.key"] {
+        std::fs::copy(pki.join(Role::Operator.dir_name()).join(file), tls.join(file)).unwrap();
+    }
     let (replay_addr, learner_addr) = (free_addr(), free_addr());
-    let tls_env = |c: &mut Command| {
-        c.env("RUST_LOG", "warn")
-            .env(proto::auth::TOKEN_ENV, TOKEN)
-            .env(security::TLS_CERT_ENV, tls.join("tls.crt"))
-            .env(security::TLS_KEY_ENV, tls.join("tls.key"))
-            .env(security::TLS_CLIENT_CA_ENV, tls.join("ca.crt"))
-            .env(security::TLS_CA_ENV, tls.join("ca.crt"))
-            .env(security::TLS_CLIENT_CERT_ENV, tls.join("tls.crt"))
-            .env(security::TLS_CLIENT_KEY_ENV, tls.join("tls.key"));
+    let tls_env = |c: &mut Command, role: Role| {
+        c.env("RUST_LOG", "warn").env(proto::auth::TOKEN_ENV, TOKEN).envs(local_ca::env(role, &pki.join(role.dir_name())));
     };
     let mut replay = Command::new(td3fd);
     replay.args(["replay-server", "--addr", &replay_addr.to_string(), "--metrics-addr", ""]);
-    tls_env(&mut replay);
+    tls_env(&mut replay, Role::ReplayServer);
     let _replay = Process::spawn("replay-server", replay, &dir.path().join("replay.log"));
     let mut learner = Command::new(td3fd);
     learner
         .args(["learner", "--addr", &learner_addr.to_string(), "--metrics-addr", "", "--replay", &format!("https://{replay_addr}"), "--run-dir"])
         .arg(dir.path().join("run"));
-    tls_env(&mut learner);
+    tls_env(&mut learner, Role::Learner);
     let _learner = Process::spawn("learner", learner, &dir.path().join("learner.log"));
-    let client = ClientTls::from_files(&tls.join("ca.crt"), Some((tls.join("tls.crt").as_path(), tls.join("tls.key").as_path())), None).unwrap();
+    let client = ClientTls::from_dir(&tls).unwrap();
     let credentials = Credentials::with_tls(Some(TOKEN.into()), client);
     wait_for_replay_stats(&format!("https://{replay_addr}"), &credentials).await;
     wait_for_learner(&format!("https://{learner_addr}"), &credentials, "the learner over mTLS", Duration::from_secs(120), |_| true).await;

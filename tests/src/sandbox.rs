@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
+use proto::security::local_ca::Role;
 use proto::security::{ClientTls, Credentials};
 use proto::v1;
 
@@ -57,8 +58,16 @@ pub struct Sandbox {
     actor_args: Vec<String>,
     grpc_actors: usize,
     shm_actors: usize,
-    /// Token and mTLS for every process (`secured`), with the client side's credentials.
-    security: Option<(Vec<(String, String)>, Credentials)>,
+    /// Token and mTLS for every process (`secured`).
+    security: Option<Security>,
+}
+
+/// A secured sandbox's token, its CA's directory and what its own clients present.
+#[derive(Debug, Clone)]
+struct Security {
+    tls: PathBuf,
+    token: String,
+    credentials: Credentials,
 }
 
 impl Sandbox {
@@ -79,27 +88,14 @@ impl Sandbox {
         }
     }
 
-    /// Every process requires and presents a bearer token and speaks mTLS, with a fresh local
-    /// CA in `<dir>/tls` (`td3fd certs`' files and variables).
+    /// Every process requires and presents a bearer token and speaks mTLS, each with its own
+    /// role's certificate from a fresh local CA in `<dir>/tls` (`td3fd certs`' files and
+    /// variables); the sandbox's own clients present the operator's.
     pub fn secured(mut self) -> Sandbox {
         let tls = self.dir.join("tls");
-        let hosts: Vec<String> = ["localhost", "127.0.0.1"].map(String::from).to_vec();
-        proto::security::local_ca::generate(&hosts, 1).and_then(|b| b.write_to(&tls)).expect("a local CA");
-        let file = |name: &str| tls.join(name).display().to_string();
-        let token = "sandbox-token".to_string();
-        let env = [
-            (proto::auth::TOKEN_ENV, token.clone()),
-            (proto::security::TLS_CERT_ENV, file("tls.crt")),
-            (proto::security::TLS_KEY_ENV, file("tls.key")),
-            (proto::security::TLS_CLIENT_CA_ENV, file("ca.crt")),
-            (proto::security::TLS_CA_ENV, file("ca.crt")),
-            (proto::security::TLS_CLIENT_CERT_ENV, file("tls.crt")),
-            (proto::security::TLS_CLIENT_KEY_ENV, file("tls.key")),
-        ]
-        .map(|(k, v)| (k.to_string(), v))
-        .to_vec();
-        let client = ClientTls::from_files(&tls.join("ca.crt"), Some((&tls.join("tls.crt"), &tls.join("tls.key"))), None).expect("the CA just written");
-        self.security = Some((env, Credentials::with_tls(Some(token), client)));
+        proto::security::local_ca::generate(&[], 1).and_then(|pki| pki.write_to(&tls)).expect("a local CA");
+        let client = ClientTls::from_dir(&tls.join(Role::Operator.dir_name())).expect("the CA just written");
+        self.security = Some(Security { tls, token: "sandbox-token".into(), credentials: Credentials::with_tls(Some("sandbox-token".into()), client) });
         self
     }
 
@@ -135,7 +131,7 @@ impl Sandbox {
     }
 
     fn credentials(&self) -> Credentials {
-        self.security.as_ref().map(|(_, c)| c.clone()).unwrap_or_default()
+        self.security.as_ref().map(|s| s.credentials.clone()).unwrap_or_default()
     }
 
     /// Records the demonstrations, starts the replay server and waits until it listens, starts
@@ -182,7 +178,7 @@ impl Sandbox {
         for setting in SMALL_BUDGETS.iter().map(|s| s.to_string()).chain(cluster.sandbox.learner_settings.iter().cloned()) {
             learner.extend(["--set".into(), setting]);
         }
-        cluster.learner = Some(cluster.spawn("learner", &learner, "learner.log"));
+        cluster.learner = Some(cluster.spawn("learner", Role::Learner, &learner, "learner.log"));
         for k in 0..cluster.sandbox.grpc_actors {
             let actor = cluster.spawn_actor(&format!("actor-{k}"), Transport::Grpc, &[]);
             cluster.actors.push(actor);
@@ -234,11 +230,12 @@ impl Cluster {
         self.sandbox.credentials()
     }
 
-    fn spawn(&self, name: &str, args: &[String], log: &str) -> Process {
+    fn spawn(&self, name: &str, role: Role, args: &[String], log: &str) -> Process {
         let mut command = Command::new(&self.sandbox.td3fd);
         command.args(args);
-        if let Some((env, _)) = &self.sandbox.security {
-            command.envs(env.iter().map(|(k, v)| (k, v)));
+        if let Some(security) = &self.sandbox.security {
+            command.env(proto::auth::TOKEN_ENV, &security.token);
+            command.envs(proto::security::local_ca::env(role, &security.tls.join(role.dir_name())));
         }
         Process::spawn(name, command, &self.path(log))
     }
@@ -246,7 +243,7 @@ impl Cluster {
     fn spawn_replay(&mut self) -> Process {
         let log = format!("replay-{}.log", self.replay_starts);
         self.replay_starts += 1;
-        self.spawn("replay-server", &self.replay_args, &log)
+        self.spawn("replay-server", Role::ReplayServer, &self.replay_args, &log)
     }
 
     /// The replay server process.
@@ -275,7 +272,7 @@ impl Cluster {
         args.extend(["--iceoryx2-service".into(), self.shm_service.clone()]);
         args.extend(self.sandbox.actor_args.iter().cloned());
         args.extend(extra.iter().map(|a| a.to_string()));
-        self.spawn(id, &args, &format!("{id}.log"))
+        self.spawn(id, Role::Actor, &args, &format!("{id}.log"))
     }
 
     /// Polls the learner until its status satisfies `done` (at most 5 minutes).

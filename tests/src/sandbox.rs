@@ -62,11 +62,11 @@ pub struct Sandbox {
     security: Option<Security>,
 }
 
-/// A secured sandbox's token, its CA's directory and what its own clients present.
+/// A secured sandbox's CA directory and what its own clients present (the token with the
+/// operator's certificate).
 #[derive(Debug, Clone)]
 struct Security {
     tls: PathBuf,
-    token: String,
     credentials: Credentials,
 }
 
@@ -95,7 +95,7 @@ impl Sandbox {
         let tls = self.dir.join("tls");
         proto::security::local_ca::generate(&[], 1).and_then(|pki| pki.write_to(&tls)).expect("a local CA");
         let client = ClientTls::from_dir(&tls.join(Role::Operator.dir_name())).expect("the CA just written");
-        self.security = Some(Security { tls, token: "sandbox-token".into(), credentials: Credentials::with_tls(Some("sandbox-token".into()), client) });
+        self.security = Some(Security { tls, credentials: Credentials::with_tls(Some("sandbox-token".into()), client) });
         self
     }
 
@@ -234,7 +234,7 @@ impl Cluster {
         let mut command = Command::new(&self.sandbox.td3fd);
         command.args(args);
         if let Some(security) = &self.sandbox.security {
-            command.env(proto::auth::TOKEN_ENV, &security.token);
+            command.envs(security.credentials.token().map(|t| (proto::auth::TOKEN_ENV, t)));
             command.envs(proto::security::local_ca::env(role, &security.tls.join(role.dir_name())));
         }
         Process::spawn(name, command, &self.path(log))

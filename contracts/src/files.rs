@@ -6,17 +6,18 @@ use std::path::{Path, PathBuf};
 
 /// Writes `bytes` to `path` atomically: staged at [`staging_path`], synced, renamed over `path`,
 /// then the directory is synced. A crash (or `kill -9`) at any point leaves the previous file
-/// whole. Creates missing parent directories. Returns the bytes written.
+/// whole; a failed write (a full disk) removes the staged copy. Creates missing parent
+/// directories. Returns the bytes written.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<u64> {
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
     let tmp = staging_path(path);
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+    let staged = std::fs::File::create(&tmp).and_then(|mut f| f.write_all(bytes).and_then(|()| f.sync_all()));
+    if let Err(e) = staged.and_then(|()| std::fs::rename(&tmp, path)) {
+        // A full disk must not stay full with a half-written copy: the old file is intact.
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
     }
-    std::fs::rename(&tmp, path)?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }

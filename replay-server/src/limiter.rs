@@ -137,6 +137,11 @@ impl RateLimiter {
         self.inserts += n;
     }
 
+    /// Takes back `n` inserts recorded for a batch that was then refused (its log write failed).
+    pub fn withdraw_inserts(&mut self, n: u64) {
+        self.inserts = self.inserts.saturating_sub(n);
+    }
+
     /// Records one drawn batch (imitation batches are not counted).
     pub fn record_sample(&mut self, imitation: bool) {
         if !imitation {

@@ -228,7 +228,12 @@ impl Shared {
                 Ok(InsertAck { acked_sequence: r.acked_sequence, stored: r.stored, duplicate: r.duplicate })
             }
             Err(e) => {
-                s.admitted.remove(&writer);
+                // Nothing of this writer from `sequence` on is logged (the log refuses what was
+                // queued behind a failed write): its next admission is `sequence` again.
+                if let Some(admitted) = s.admitted.get_mut(&writer).filter(|a| **a >= sequence) {
+                    *admitted = sequence - 1;
+                }
+                s.limiter.withdraw_inserts(records.len() as u64);
                 Err(ReplayError::Wal(e))
             }
         };
@@ -650,6 +655,13 @@ impl Replay {
             m(&mut out, "td3fd_replay_wal_records_total", "counter", "Write-ahead log records written.", st.wal_records as f64);
             m(&mut out, "td3fd_replay_wal_bytes_total", "counter", "Write-ahead log bytes written.", st.wal_bytes as f64);
             m(&mut out, "td3fd_replay_wal_syncs_total", "counter", "Write-ahead log syncs (group commits).", st.wal_syncs as f64);
+            m(
+                &mut out,
+                "td3fd_replay_wal_write_failures_total",
+                "counter",
+                "Write-ahead log writes that failed (a full disk): their batches were refused, not acknowledged.",
+                self.wal.as_ref().map_or(0, |w| w.stats().write_failures) as f64,
+            );
             m(
                 &mut out,
                 "td3fd_replay_wal_dropped_transitions",

@@ -349,6 +349,8 @@ pub struct WalStats {
     pub syncs: u64,
     /// Seconds spent in sync calls.
     pub sync_seconds: f64,
+    /// Group writes that failed and were cut back (their batches refused, not acknowledged).
+    pub write_failures: u64,
 }
 
 /// The log: a writer thread with group commit.
@@ -378,12 +380,13 @@ impl<T: Send + 'static> Wal<T> {
         let next_lsn = recovered.next_lsn;
         let path = segment_path(dir, next_lsn);
         let file = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| io_error(&path, &e))?;
+        let segment_len = file.metadata().map_err(|e| io_error(&path, &e))?.len();
         sync_dir(dir)?;
         let (commands, rx) = mpsc::channel();
         let stats = Arc::new(Mutex::new(WalStats::default()));
         let failed = Arc::new(Mutex::new(None));
         let mut writer =
-            LogWriter { dir: dir.to_owned(), file, path, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
+            LogWriter { dir: dir.to_owned(), file, path, segment_len, refusing: None, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
         let thread = std::thread::Builder::new().name("replay-wal".into()).spawn(move || writer.run(&rx)).map_err(|e| io_error(dir, &e))?;
         info!(dir = %dir.display(), replayed = recovered.records.len(), next_lsn, "write-ahead log open");
         Ok((Wal { dir: dir.to_owned(), commands, thread: Some(thread), stats, failed }, recovered))
@@ -450,6 +453,12 @@ struct LogWriter<T> {
     dir: PathBuf,
     file: File,
     path: PathBuf,
+    /// Bytes of synced records in `file`: where a failed write is cut back to.
+    segment_len: u64,
+    /// After a failed write: its error, which every record already queued behind the refused
+    /// group gets too (until the queue is empty), so that no writer's later batch is logged
+    /// after its refused one and its sequence never has a gap.
+    refusing: Option<WalError>,
     next_lsn: u64,
     segment_first: u64,
     on_durable: OnDurable<T>,
@@ -463,16 +472,26 @@ impl<T> LogWriter<T> {
         let mut bytes = Vec::with_capacity(1 << 20);
         while let Ok(first) = rx.recv() {
             let mut next = Some(first);
-            // Everything that arrived while the last sync ran joins this group.
+            // Everything that arrived while the last sync ran joins this group; the group is
+            // written once the queue is empty. After a failed write, what queued meanwhile is
+            // refused (`refusing`) until the queue is empty again.
             loop {
-                let command = match next.take() {
-                    Some(c) => c,
-                    None => match rx.try_recv() {
-                        Ok(c) => c,
-                        Err(_) => break,
-                    },
+                let command = match next.take().map_or_else(|| rx.try_recv(), Ok) {
+                    Ok(c) => c,
+                    Err(_) if group.is_empty() => {
+                        self.refusing = None;
+                        break;
+                    }
+                    Err(_) => {
+                        self.commit(&mut group, &mut bytes);
+                        continue;
+                    }
                 };
                 match command {
+                    Command::Append(a) if self.refusing.is_some() => {
+                        let e = self.refusing.clone().expect("checked");
+                        (self.on_durable)(Err(e), a.item);
+                    }
                     Command::Append(a) => {
                         group.push(a);
                         if group.iter().map(|a| a.body.len()).sum::<usize>() >= MAX_GROUP_BYTES {
@@ -489,7 +508,6 @@ impl<T> LogWriter<T> {
                     }
                 }
             }
-            self.commit(&mut group, &mut bytes);
         }
     }
 
@@ -519,22 +537,40 @@ impl<T> LogWriter<T> {
                     bytes.extend_from_slice(&a.body);
                 }
                 let started = Instant::now();
-                let written = self.file.write_all(bytes).and_then(|()| self.file.sync_data());
+                let written = self.file.write_all(bytes);
+                let synced = if written.is_ok() { self.file.sync_data() } else { Ok(()) };
                 let mut stats = self.stats.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
                 stats.sync_seconds += started.elapsed().as_secs_f64();
-                match written {
-                    Ok(()) => {
+                match (written, synced) {
+                    (Ok(()), Ok(())) => {
                         stats.records += group.len() as u64;
                         stats.bytes += bytes.len() as u64;
                         stats.syncs += 1;
                         self.next_lsn += group.len() as u64;
+                        self.segment_len += bytes.len() as u64;
                         Ok(())
                     }
-                    Err(e) => {
+                    (Err(e), _) => {
+                        // A write that failed (a full disk, most often) may have left part of the
+                        // group: cut the segment back to its synced records, refuse this group
+                        // and let the next one try again.
+                        stats.write_failures += 1;
+                        drop(stats);
                         let e = io_error(&self.path, &e);
-                        tracing::error!(error = %e, "write-ahead log write failed; no further batch is acknowledged");
-                        *self.failed.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(e.clone());
-                        Err(e)
+                        match self.file.set_len(self.segment_len).and_then(|()| self.file.sync_data()) {
+                            Ok(()) => {
+                                warn!(error = %e, refused = group.len(), "write-ahead log write failed; these batches and those queued behind them are refused (not acknowledged); later ones are tried again");
+                                self.refusing = Some(e.clone());
+                                Err(e)
+                            }
+                            Err(cut) => self.stop(WalError::Io { path: self.path.clone(), message: format!("{e}; cutting the partial write off failed too: {cut}") }),
+                        }
+                    }
+                    (Ok(()), Err(e)) => {
+                        // After a failed fsync the kernel may have dropped the dirty pages and
+                        // forgotten the error: nothing written since can be trusted to be on disk.
+                        drop(stats);
+                        self.stop(WalError::Io { path: self.path.clone(), message: format!("fsync failed ({e}); restart the server to recover from the log") })
                     }
                 }
             }
@@ -542,6 +578,13 @@ impl<T> LogWriter<T> {
         for (k, a) in group.drain(..).enumerate() {
             (self.on_durable)(result.clone().map(|()| first_lsn + k as u64), a.item);
         }
+    }
+
+    /// Stops the log for good: every later append fails with `e`.
+    fn stop(&self, e: WalError) -> Result<(), WalError> {
+        tracing::error!(error = %e, "write-ahead log stopped; no further batch is acknowledged");
+        *self.failed.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(e.clone());
+        Err(e)
     }
 
     fn rotate(&mut self) -> Result<u64, WalError> {
@@ -556,6 +599,7 @@ impl<T> LogWriter<T> {
         sync_dir(&self.dir)?;
         self.file = file;
         self.path = path;
+        self.segment_len = 0;
         self.segment_first = self.next_lsn;
         Ok(self.next_lsn)
     }

@@ -746,3 +746,58 @@ async fn a_second_server_on_one_snapshot_is_refused_until_the_first_is_killed() 
     first.kill_9();
     let (_third, _) = spawn_replay_server(&args, None).await;
 }
+
+/// A full disk refuses batches, loses nothing and heals by itself: on a 16 MiB tmpfs filled to
+/// the last byte, an insert fails with UNAVAILABLE naming the log and "No space left on device"
+/// (nothing stored, and a snapshot fails without leaving a staged copy behind); once the space
+/// is back the same batch is stored without a restart, and after `kill -9` every acknowledged
+/// batch is there once. Needs root for the tmpfs (`TD3FD_SKIP_ROOT_TESTS=1` leaves it out).
+#[tokio::test]
+async fn a_full_disk_refuses_batches_and_intake_resumes_when_space_returns() {
+    if tests::faults::root_tests_skipped() {
+        eprintln!("TD3FD_SKIP_ROOT_TESTS=1: left out");
+        return;
+    }
+    // Large enough that its log record needs new pages of the tmpfs even compressed (a small one
+    // can fit in the unused end of the segment's last page).
+    const BIG: usize = 300;
+    let dir = tempfile::tempdir().unwrap();
+    let disk = tests::faults::SmallDisk::mount(&dir.path().join("disk"), 16 << 20);
+    let snap = disk.path().join("replay.snap");
+    let args = ["--snapshot", snap.to_str().unwrap(), "--snapshot-interval-s", "0", "--samples-per-insert", "0"];
+    let (mut child, addr) = spawn_replay_server(&args, None).await;
+    let connect = || async move {
+        let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        ReplayServiceClient::with_interceptor(channel, AttachBearer::new(None).unwrap()).max_decoding_message_size(proto::serve::MAX_MESSAGE_BYTES)
+    };
+    let mut c = connect().await;
+    insert_all(&mut c, vec![request("actor-1", 1, 1, 10)]).await.expect("a batch before the disk fills");
+
+    let ballast = disk.fill();
+    assert!(ballast > 0, "the ballast took the free space");
+    for attempt in 0..2 {
+        let refused = insert_all(&mut c, vec![request("actor-1", 2, 2, BIG)]).await.expect_err("no space: the batch is refused");
+        assert_eq!(refused.code(), Code::Unavailable, "attempt {attempt}: {refused:?}");
+        assert!(refused.message().contains("No space left on device") && refused.message().contains("write-ahead log"), "attempt {attempt}: {}", refused.message());
+    }
+    let snapshot = c.snapshot(v1::SnapshotRequest {}).await.expect_err("no space for a snapshot either");
+    assert!(snapshot.message().contains("No space left on device"), "{}", snapshot.message());
+    assert_eq!(contracts::files::staging_files(&snap), Vec::<std::path::PathBuf>::new(), "no staged snapshot left on the full disk");
+    assert_eq!(c.stats(v1::StatsRequest {}).await.unwrap().into_inner().size, 10, "nothing refused is stored");
+
+    disk.free();
+    let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, BIG), request("actor-1", 3, 3, 10)]).await.expect("space is back: intake resumes without a restart");
+    assert_eq!(acks.iter().map(|a| (a.acked_sequence, a.duplicate)).collect::<Vec<_>>(), vec![(2, false), (3, false)]);
+    c.snapshot(v1::SnapshotRequest {}).await.expect("a snapshot once there is space");
+    insert_all(&mut c, vec![request("actor-1", 4, 4, 10)]).await.unwrap();
+    child.kill_9();
+
+    let (mut child, addr) = spawn_replay_server(&args, None).await;
+    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+    let mut c = ReplayServiceClient::with_interceptor(channel, AttachBearer::new(None).unwrap());
+    let stats = c.stats(v1::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((stats.size, stats.duplicates_total), (30 + BIG as u64, 0), "the four acknowledged batches, each once");
+    let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, BIG)]).await.unwrap();
+    assert!(acks[0].duplicate, "the batch stored after the disk was freed is not stored again");
+    child.kill_9();
+}

@@ -213,7 +213,13 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
                 slot.reward = 0.0;
             }
             if done || slot.pending.len() >= options.batch_transitions {
-                writer.send_pending(&mut slot.pending, version).await;
+                // A full in-flight window (a stalled or partitioned server, a rate limiter
+                // holding the batch) waits here, and SIGTERM ends the wait: the batch stays
+                // queued for the bounded flush below.
+                tokio::select! {
+                    () = writer.send_pending(&mut slot.pending, version) => {}
+                    () = stopped(&mut stop) => {}
+                }
             }
         }
         options.metrics.env_steps.store(summary.env_steps, Ordering::Relaxed);
@@ -224,11 +230,14 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
         }
     }
 
-    // Shutdown: what was stepped goes out, then wait (bounded) for the acks.
-    for slot in &mut slots {
-        writer.send_pending(&mut slot.pending, summary.policy_version).await;
-    }
-    if tokio::time::timeout(Duration::from_secs(30), writer.flush()).await.is_err() {
+    // Shutdown: what was stepped goes out, then wait for the acks, 30 s at most in all.
+    let drain = async {
+        for slot in &mut slots {
+            writer.send_pending(&mut slot.pending, summary.policy_version).await;
+        }
+        writer.flush().await;
+    };
+    if tokio::time::timeout(Duration::from_secs(30), drain).await.is_err() {
         warn!(actor = %options.actor_id, unacked = writer.unacked(), "replay server did not acknowledge everything before the deadline");
     }
     summary.acked_transitions = writer.acked_transitions();
@@ -239,6 +248,13 @@ pub async fn run(mut layouts: Layouts, options: ActorOptions, mut stop: watch::R
 }
 
 /// Keeps a policy stream open and swaps each new version in.
+/// Resolves once `stop` is true (never, if its sender is gone without saying so).
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    if stop.wait_for(|stopped| *stopped).await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
 async fn policy_loop(options: ActorOptions, policy: Arc<Mutex<Option<LoadedPolicy>>>, mut stop: watch::Receiver<bool>) {
     let mut backoff = Duration::from_millis(200);
     let mut have = 0u64;

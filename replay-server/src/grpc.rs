@@ -230,7 +230,13 @@ impl ReplayService for ReplayGrpc {
                     Err(e) => Err(Status::from(e)),
                 };
                 let failed = item.is_err();
-                if tx.send(item).await.is_err() || failed {
+                // A client that keeps the stream open but stops reading (a learner that has
+                // finished its schedule) must not hold up shutdown on a full channel.
+                let delivered = tokio::select! {
+                    r = tx.send(item) => r.is_ok(),
+                    _ = closing.wait_for(|c| *c) => false,
+                };
+                if !delivered || failed {
                     break;
                 }
                 sent += 1;

@@ -48,8 +48,11 @@ pub use crate::limits::ReplayLimits;
 pub use crate::replay::{Durability, Replay, ReplayConfig, ReplayError};
 pub use replay_client::WriterKey;
 
+/// How long shutdown waits for open streams to end before it drops their connections.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
 /// Serves the replay service on `listener` (and metrics on `metrics`) until `shutdown`
-/// resolves; then stops accepting, lets in-flight calls end, and writes a final snapshot.
+/// resolves; then stops accepting, lets in-flight calls end (for at most 10 s), and writes a final snapshot.
 pub async fn run(
     listener: TcpListener,
     metrics: Option<TcpListener>,
@@ -131,15 +134,30 @@ pub async fn serve(
         None => None,
     };
     let (closing_tx, closing) = tokio::sync::watch::channel(false);
+    let (began_tx, began) = tokio::sync::oneshot::channel::<()>();
     let shutdown = async move {
         shutdown.await;
         info!("shutting down: closing open streams");
         let _ = closing_tx.send(true);
+        let _ = began_tx.send(());
     };
     let service = ReplayServiceServer::new(grpc::ReplayGrpc::new(replay.clone(), closing, &limits))
         .max_decoding_message_size(proto::domain::MAX_INSERT_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    server.serve(listener, service, shutdown).await?;
+    // Graceful shutdown waits for every open stream to finish sending, which a client that keeps
+    // a stream open without reading it (a learner that finished its schedule) never lets happen:
+    // past the grace period the connections are dropped, and the snapshot is written all the same.
+    let grace = async {
+        if began.await.is_ok() {
+            tokio::time::sleep(SHUTDOWN_GRACE).await;
+        } else {
+            std::future::pending::<()>().await;
+        }
+    };
+    tokio::select! {
+        served = server.serve(listener, service, shutdown) => served?,
+        () = grace => warn!(grace_s = SHUTDOWN_GRACE.as_secs(), "streams still open after the grace period (clients not reading them); closing their connections"),
+    }
     let _ = stop_tx.send(());
     shm_stop.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(thread) = shm {

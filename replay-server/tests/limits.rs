@@ -240,3 +240,27 @@ fn an_idle_timeout_shorter_than_a_keepalive_round_is_refused_at_start() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("--idle-timeout-s 20 must be longer"), "{stderr}");
 }
+
+/// A sample stream whose client keeps it open but stops reading (a learner that has finished its
+/// schedule) does not hold up shutdown once its channel is full: SIGTERM ends it and the server
+/// exits.
+#[tokio::test]
+async fn a_sample_stream_nobody_reads_does_not_hold_up_shutdown() {
+    let (mut server, url) = start(&["--min-size-to-sample", "1"]).await;
+    let mut c = client(&url).await;
+    let observation =
+        || Some(v1::Observation { depth: vec![7; contracts::DEPTH_FRAME_BYTES].into(), width: 100, height: 80, state: vec![0.0; contracts::STATE_DIM] });
+    let transition =
+        v1::Transition { observation: observation(), action: vec![0.0; contracts::ACTION_DIM], next_observation: observation(), ..Default::default() };
+    let request = v1::InsertRequest { actor_id: "writer".into(), sequence: 1, incarnation: 1, transitions: vec![transition; 16], policy_version: 0 };
+    let mut acks = c.insert(tokio_stream::iter([request])).await.unwrap().into_inner();
+    acks.next().await.expect("an ack").unwrap();
+    let unread = open_stream(&mut c, 8, 1).await.unwrap();
+    // The stream's one prefetched batch fills its channel and the next waits to be sent.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let stopped = Instant::now();
+    let status = tokio::task::spawn_blocking(move || server.sigterm_status()).await.unwrap();
+    assert!(status.success(), "replay-server exited with {status}");
+    assert!(stopped.elapsed() < Duration::from_secs(20), "shutdown waited {:?} for a stream nobody reads", stopped.elapsed());
+    drop(unread);
+}

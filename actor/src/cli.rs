@@ -70,9 +70,10 @@ pub struct Args {
     /// Domain randomisation of the actors' episodes and layouts.
     #[command(flatten)]
     pub randomisation: RandomisationArgs,
-    /// Append one JSON line per batch the replay server acknowledged (actor, incarnation,
-    /// sequence, a digest of each transition) to this file: an audit of what the server promised
-    /// to keep, to check against what it holds.
+    /// Append one JSON line per batch when it is sent and one when the replay server
+    /// acknowledges it (event, actor, incarnation, sequence, policy version, a digest of each
+    /// transition) to this file: an audit of what the server promised to keep, and of everything
+    /// it could have received, to check against what it holds.
     #[arg(long, env = "TD3FD_ACKED_LOG")]
     pub acked_log: Option<std::path::PathBuf>,
     /// Prometheus metrics address (`/metrics`: env steps, episodes, successes, acked

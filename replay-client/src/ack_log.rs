@@ -1,18 +1,39 @@
-//! An audit record of what the replay server acknowledged to one writer.
+//! An audit record of what one writer sent and what the replay server acknowledged to it.
 
 use tracing::error;
 
-/// An append-only record of what the replay server acknowledged to one writer: one JSON line per
-/// acknowledged batch, `{"actor_id", "incarnation" (16 hex digits), "sequence", "digests"}`, the
-/// digests ([`contracts::transition_digest`], 16 hex digits each) in the batch's order. Each line is
-/// written and flushed when its ack arrives, so the log never lists a batch before its ack. A
-/// batch acked as a duplicate (stored before, its first ack lost with a connection) is listed
-/// once, like any other.
+/// An append-only record of what one writer sent and what the replay server acknowledged to it:
+/// one JSON line per batch when it is queued, before any of it goes out (`"event": "sent"`), and
+/// one when its ack arrives (`"event": "acked"`), each `{"event", "actor_id", "incarnation" (16
+/// hex digits), "sequence", "policy_version", "digests"}`, the digests
+/// ([`contracts::transition_digest`], 16 hex digits each) in the batch's order. Each line is
+/// written and flushed at once, so the log never lists an ack before it arrived, and a writer
+/// killed with batches in flight has them all as sent. A batch acked as a duplicate (stored
+/// before, its first ack lost with a connection) is listed as acked once, like any other; a
+/// batch resent under a new incarnation keeps the sequence it was sent with in its "sent" line.
 #[derive(Debug)]
 pub struct AckLog {
     path: std::path::PathBuf,
     file: std::io::BufWriter<std::fs::File>,
     failed: bool,
+}
+
+/// What an [`AckLog`] line records.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Event {
+    /// The batch is queued to go out.
+    Sent,
+    /// The replay server acknowledged it.
+    Acked,
+}
+
+/// One batch, as an [`AckLog`] line names it.
+pub(crate) struct Batch<'a> {
+    pub actor_id: &'a str,
+    pub incarnation: u64,
+    pub sequence: u64,
+    pub policy_version: u64,
+    pub digests: &'a [u64],
 }
 
 impl AckLog {
@@ -23,14 +44,16 @@ impl AckLog {
         Ok(AckLog { path: path.to_owned(), file: std::io::BufWriter::new(file), failed: false })
     }
 
-    /// Records one acknowledged batch. A write error is logged once; the writer goes on.
-    pub(crate) fn record(&mut self, actor_id: &str, incarnation: u64, sequence: u64, digests: &[u64]) {
+    /// Records `event` of one batch. A write error is logged once; the writer goes on.
+    pub(crate) fn record(&mut self, event: Event, batch: &Batch<'_>) {
         use std::io::Write;
         let line = serde_json::json!({
-            "actor_id": actor_id,
-            "incarnation": format!("{incarnation:016x}"),
-            "sequence": sequence,
-            "digests": digests.iter().map(|d| format!("{d:016x}")).collect::<Vec<_>>(),
+            "event": match event { Event::Sent => "sent", Event::Acked => "acked" },
+            "actor_id": batch.actor_id,
+            "incarnation": format!("{:016x}", batch.incarnation),
+            "sequence": batch.sequence,
+            "policy_version": batch.policy_version,
+            "digests": batch.digests.iter().map(|d| format!("{d:016x}")).collect::<Vec<_>>(),
         });
         let written = writeln!(self.file, "{line}").and_then(|()| self.file.flush());
         if let Err(e) = written

@@ -13,6 +13,7 @@ use tonic::Streaming;
 use tracing::{error, info, warn};
 
 use crate::AckLog;
+use crate::ack_log::{Batch, Event};
 use crate::new_incarnation;
 
 /// A batch sent or to be sent, kept in its wire form (its frames moved in once) until an ack
@@ -103,7 +104,10 @@ impl ReplayWriter {
         let sequence = self.next_sequence;
         self.next_sequence += 1;
         let count = transitions.len() as u64;
-        let digests = if self.ack_log.is_some() { transitions.iter().map(Transition::digest).collect() } else { Vec::new() };
+        let digests: Vec<u64> = if self.ack_log.is_some() { transitions.iter().map(Transition::digest).collect() } else { Vec::new() };
+        if let Some(log) = &mut self.ack_log {
+            log.record(Event::Sent, &Batch { actor_id: &self.actor_id, incarnation: self.incarnation, sequence, policy_version, digests: &digests });
+        }
         let request =
             v1::InsertRequest::from(InsertBatch { actor_id: self.actor_id.clone(), incarnation: self.incarnation, sequence, policy_version, transitions });
         self.unacked.push_back(Pending { sequence, transitions: count, request, digests });
@@ -167,7 +171,14 @@ impl ReplayWriter {
                 self.acked_transitions += done.transitions;
                 link.sent -= 1;
                 if let Some(log) = &mut self.ack_log {
-                    log.record(&self.actor_id, self.incarnation, done.sequence, &done.digests);
+                    let batch = Batch {
+                        actor_id: &self.actor_id,
+                        incarnation: self.incarnation,
+                        sequence: done.sequence,
+                        policy_version: done.request.policy_version,
+                        digests: &done.digests,
+                    };
+                    log.record(Event::Acked, &batch);
                 }
             }
         }

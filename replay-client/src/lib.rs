@@ -8,7 +8,7 @@
 //! - [`shm`]: the iceoryx2 intake's batch layout, service settings and acks, and
 //!   [`ShmWriter`] (same host as the replay server).
 //! - [`arena`]: the actors' shared-memory frame arenas (both sides); the one module with `unsafe`.
-//! - [`ack_log`]: [`AckLog`], an audit record of what was acknowledged.
+//! - [`ack_log`]: [`AckLog`], an audit record of what was sent and acknowledged.
 //!
 //! The contract every writer keeps:
 //!
@@ -23,9 +23,10 @@
 //!   start a new incarnation and renumber what is unacknowledged from 1. A batch refused as
 //!   malformed cannot succeed on a resend: it is dropped and logged as an error.
 //! - `flush` waits until everything sent is acknowledged (actors call it on SIGTERM).
-//! - An [`AckLog`] (the actor's `--acked-log`) records every acknowledged batch with the
-//!   [digest](contracts::transition_digest) of each of its transitions, for audits: what a writer saw
-//!   acknowledged can be checked against what the replay server holds.
+//! - An [`AckLog`] (the actor's `--acked-log`) records every batch when it is sent and when it
+//!   is acknowledged, with the [digest](contracts::transition_digest) of each of its transitions,
+//!   for audits: what a writer saw acknowledged (and all it sent) can be checked against what the
+//!   replay server holds.
 //!
 //! An actor keeps each environment's steps in [`PendingSteps`] ([`Writer::begin`] at an
 //! episode's first observation, [`Writer::record`] per step), in the form its transport sends

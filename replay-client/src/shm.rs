@@ -37,6 +37,7 @@ use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
 use tracing::warn;
 
+use crate::ack_log::{Batch, Event};
 use crate::arena::{ARENA_SLOTS, ClientArena, FrameWriter, ShmFrame};
 use crate::{AckLog, WriterKey, new_incarnation};
 
@@ -410,6 +411,16 @@ impl ShmWriter {
         } else {
             Vec::new()
         };
+        if let Some(log) = &mut self.ack_log {
+            let batch = Batch {
+                actor_id: &self.writer.actor_id,
+                incarnation: self.writer.incarnation,
+                sequence: self.next_sequence,
+                policy_version,
+                digests: &digests,
+            };
+            log.record(Event::Sent, &batch);
+        }
         self.in_flight.push_back(InFlight { sequence: self.next_sequence, policy_version, transitions, digests, pending: None });
         self.next_sequence += 1;
         self.pump(MAX_IN_FLIGHT - 1).await;
@@ -513,7 +524,14 @@ impl ShmWriter {
                         0 => {
                             self.acked_transitions += done.transitions.len() as u64;
                             if let Some(log) = &mut self.ack_log {
-                                log.record(&self.writer.actor_id, self.writer.incarnation, done.sequence, &done.digests);
+                                let batch = Batch {
+                                    actor_id: &self.writer.actor_id,
+                                    incarnation: self.writer.incarnation,
+                                    sequence: done.sequence,
+                                    policy_version: done.policy_version,
+                                    digests: &done.digests,
+                                };
+                                log.record(Event::Acked, &batch);
                             }
                         }
                         1 => tracing::error!(writer = %self.writer, sequence = done.sequence, "replay server refused a batch as malformed; dropped it"),

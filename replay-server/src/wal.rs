@@ -385,8 +385,18 @@ impl<T: Send + 'static> Wal<T> {
         let (commands, rx) = mpsc::channel();
         let stats = Arc::new(Mutex::new(WalStats::default()));
         let failed = Arc::new(Mutex::new(None));
-        let mut writer =
-            LogWriter { dir: dir.to_owned(), file, path, segment_len, refusing: None, next_lsn, segment_first: next_lsn, on_durable, stats: stats.clone(), failed: failed.clone() };
+        let mut writer = LogWriter {
+            dir: dir.to_owned(),
+            file,
+            path,
+            segment_len,
+            refusing: None,
+            next_lsn,
+            segment_first: next_lsn,
+            on_durable,
+            stats: stats.clone(),
+            failed: failed.clone(),
+        };
         let thread = std::thread::Builder::new().name("replay-wal".into()).spawn(move || writer.run(&rx)).map_err(|e| io_error(dir, &e))?;
         info!(dir = %dir.display(), replayed = recovered.records.len(), next_lsn, "write-ahead log open");
         Ok((Wal { dir: dir.to_owned(), commands, thread: Some(thread), stats, failed }, recovered))
@@ -563,7 +573,9 @@ impl<T> LogWriter<T> {
                                 self.refusing = Some(e.clone());
                                 Err(e)
                             }
-                            Err(cut) => self.stop(WalError::Io { path: self.path.clone(), message: format!("{e}; cutting the partial write off failed too: {cut}") }),
+                            Err(cut) => {
+                                self.stop(WalError::Io { path: self.path.clone(), message: format!("{e}; cutting the partial write off failed too: {cut}") })
+                            }
                         }
                     }
                     (Ok(()), Err(e)) => {

@@ -778,7 +778,11 @@ async fn a_full_disk_refuses_batches_and_intake_resumes_when_space_returns() {
     for attempt in 0..2 {
         let refused = insert_all(&mut c, vec![request("actor-1", 2, 2, BIG)]).await.expect_err("no space: the batch is refused");
         assert_eq!(refused.code(), Code::Unavailable, "attempt {attempt}: {refused:?}");
-        assert!(refused.message().contains("No space left on device") && refused.message().contains("write-ahead log"), "attempt {attempt}: {}", refused.message());
+        assert!(
+            refused.message().contains("No space left on device") && refused.message().contains("write-ahead log"),
+            "attempt {attempt}: {}",
+            refused.message()
+        );
     }
     let snapshot = c.snapshot(v1::SnapshotRequest {}).await.expect_err("no space for a snapshot either");
     assert!(snapshot.message().contains("No space left on device"), "{}", snapshot.message());
@@ -786,7 +790,8 @@ async fn a_full_disk_refuses_batches_and_intake_resumes_when_space_returns() {
     assert_eq!(c.stats(v1::StatsRequest {}).await.unwrap().into_inner().size, 10, "nothing refused is stored");
 
     disk.free();
-    let acks = insert_all(&mut c, vec![request("actor-1", 2, 2, BIG), request("actor-1", 3, 3, 10)]).await.expect("space is back: intake resumes without a restart");
+    let acks =
+        insert_all(&mut c, vec![request("actor-1", 2, 2, BIG), request("actor-1", 3, 3, 10)]).await.expect("space is back: intake resumes without a restart");
     assert_eq!(acks.iter().map(|a| (a.acked_sequence, a.duplicate)).collect::<Vec<_>>(), vec![(2, false), (3, false)]);
     c.snapshot(v1::SnapshotRequest {}).await.expect("a snapshot once there is space");
     insert_all(&mut c, vec![request("actor-1", 4, 4, 10)]).await.unwrap();

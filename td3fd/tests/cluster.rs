@@ -87,15 +87,9 @@ async fn demonstrations_imitation_reinforcement_with_grpc_and_iceoryx2_actors() 
     drop(restarted);
 }
 
-/// Every digest an actor's `--acked-log` lists, by actor.
+/// Every digest an actor's `--acked-log` lists as acknowledged.
 fn acked_digests(path: &Path) -> Vec<u64> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    text.lines()
-        .flat_map(|line| {
-            let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{}: {e}: {line}", path.display()));
-            v["digests"].as_array().unwrap().iter().map(|d| u64::from_str_radix(d.as_str().unwrap(), 16).unwrap()).collect::<Vec<_>>()
-        })
-        .collect()
+    tests::audit::digests(path, tests::audit::Event::Acked)
 }
 
 /// The acceptance test of durable acks, end to end: a learner trains while 4 actors over gRPC and

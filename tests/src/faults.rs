@@ -32,11 +32,8 @@ impl SmallDisk {
     /// Mounts a tmpfs of `bytes` at `dir` (created).
     pub fn mount(dir: &Path, bytes: u64) -> SmallDisk {
         std::fs::create_dir_all(dir).expect("the mount point");
-        let out = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={bytes},mode=0700"), "td3fd-test-disk"])
-            .arg(dir)
-            .output()
-            .expect("running mount");
+        let out =
+            Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={bytes},mode=0700"), "td3fd-test-disk"]).arg(dir).output().expect("running mount");
         assert!(
             out.status.success(),
             "mounting a {bytes}-byte tmpfs at {} failed ({}): {}; this test needs root (TD3FD_SKIP_ROOT_TESTS=1 leaves it out)",

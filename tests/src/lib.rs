@@ -1,5 +1,6 @@
 //! The shared test harness, and the cross-crate tests in `tests/tests/`.
 //!
+//! - [`audit`]: an actor's `--acked-log` read back (what it sent, what was acknowledged).
 //! - [`faults`]: faults a test causes: a small disk it fills, a TCP proxy it partitions.
 //! - [`process`]: free loopback ports, child processes killed on drop, bounded waits, the
 //!   services' status over gRPC — what every process-level test in the workspace uses.
@@ -10,6 +11,7 @@
 //! - [`repo_root`] and [`venv_python`]: where the checkout and its project venv are.
 //! - [`run_python`]: runs a Python snippet with the venv's interpreter and returns its stdout.
 
+pub mod audit;
 pub mod faults;
 pub mod load;
 pub mod process;

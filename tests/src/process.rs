@@ -63,16 +63,42 @@ impl Process {
         let _ = self.child.wait();
     }
 
+    /// SIGSTOP: the process stalls (as under a long GC pause or a frozen VM) until
+    /// [`resume`](Self::resume).
+    pub fn pause(&self) {
+        self.signal("-STOP");
+    }
+
+    /// SIGCONT after [`pause`](Self::pause).
+    pub fn resume(&self) {
+        self.signal("-CONT");
+    }
+
+    fn signal(&self, signal: &str) {
+        let status = Command::new("kill").args([signal, &self.id().to_string()]).status().expect("kill");
+        assert!(status.success(), "kill {signal} {}", self.name);
+    }
+
     /// SIGTERM; waits for it to exit, asserts it exited with success, and returns its stdout.
     pub fn sigterm(&mut self) -> String {
-        let pid = self.id().to_string();
-        assert!(Command::new("kill").args(["-TERM", &pid]).status().expect("kill").success(), "SIGTERM to {}", self.name);
+        self.terminate();
+        self.wait_for_exit()
+    }
+
+    /// SIGTERM without waiting (to stop several processes at once, then
+    /// [`wait_for_exit`](Self::wait_for_exit) for each).
+    pub fn terminate(&self) {
+        self.signal("-TERM");
+    }
+
+    /// Waits for the process to exit, asserts it exited with success, and returns its stdout.
+    pub fn wait_for_exit(&mut self) -> String {
         let mut out = String::new();
         if let Some(stdout) = self.child.stdout.as_mut() {
             let _ = std::io::Read::read_to_string(stdout, &mut out);
         }
         let status = self.child.wait().expect("wait");
-        assert!(status.success(), "{} exited with {status} after SIGTERM", self.name);
+        assert!(status.success(), "{} exited with {status}", self.name);
         out
     }
 

@@ -166,6 +166,8 @@ impl Sandbox {
             actors: Vec::new(),
             replay_starts: 0,
             replay_args,
+            learner_starts: 0,
+            learner_args: Vec::new(),
             sandbox: self,
         };
         cluster.replay = Some(cluster.spawn_replay());
@@ -178,7 +180,8 @@ impl Sandbox {
         for setting in SMALL_BUDGETS.iter().map(|s| s.to_string()).chain(cluster.sandbox.learner_settings.iter().cloned()) {
             learner.extend(["--set".into(), setting]);
         }
-        cluster.learner = Some(cluster.spawn("learner", Role::Learner, &learner, "learner.log"));
+        cluster.learner_args = learner;
+        cluster.learner = Some(cluster.spawn_learner());
         for k in 0..cluster.sandbox.grpc_actors {
             let actor = cluster.spawn_actor(&format!("actor-{k}"), Transport::Grpc, &[]);
             cluster.actors.push(actor);
@@ -207,6 +210,8 @@ pub struct Cluster {
     pub actors: Vec<Process>,
     replay_starts: u32,
     replay_args: Vec<String>,
+    learner_starts: u32,
+    learner_args: Vec<String>,
 }
 
 impl Cluster {
@@ -246,6 +251,12 @@ impl Cluster {
         self.spawn("replay-server", Role::ReplayServer, &self.replay_args, &log)
     }
 
+    fn spawn_learner(&mut self) -> Process {
+        let log = if self.learner_starts == 0 { "learner.log".to_owned() } else { format!("learner-{}.log", self.learner_starts) };
+        self.learner_starts += 1;
+        self.spawn("learner", Role::Learner, &self.learner_args, &log)
+    }
+
     /// The replay server process.
     pub fn replay(&mut self) -> &mut Process {
         self.replay.as_mut().expect("started")
@@ -264,15 +275,35 @@ impl Cluster {
         self.replay = Some(replay);
     }
 
+    /// The same learner again (same flags, port and run directory, so it resumes from its last
+    /// checkpoint; its log is `learner-<n>.log`, n = 1, 2, …), after `kill -9` of the running
+    /// one if it still runs. Returns without waiting for it to listen.
+    pub fn restart_learner(&mut self) {
+        self.learner().kill_9();
+        let learner = self.spawn_learner();
+        self.learner = Some(learner);
+    }
+
+    /// The learner's checkpoint (what a restarted learner resumes from).
+    pub fn learner_checkpoint(&self) -> PathBuf {
+        self.path("run").join("checkpoints").join("learner.safetensors")
+    }
+
     /// An actor `id` over `transport` with the sandbox's actor flags and `extra` ones, logging
     /// to `<id>.log`.
     pub fn spawn_actor(&self, id: &str, transport: Transport, extra: &[&str]) -> Process {
+        self.spawn_actor_at(id, transport, &self.replay_url, extra, &format!("{id}.log"))
+    }
+
+    /// [`spawn_actor`](Self::spawn_actor) writing over gRPC to `replay_url` (a proxy in front of
+    /// the replay server, say) and logging to `log`.
+    pub fn spawn_actor_at(&self, id: &str, transport: Transport, replay_url: &str, extra: &[&str], log: &str) -> Process {
         let mut args: Vec<String> =
-            ["actor", "--id", id, "--replay", &self.replay_url, "--learner", &self.learner_url, "--transport", transport.flag()].map(String::from).to_vec();
+            ["actor", "--id", id, "--replay", replay_url, "--learner", &self.learner_url, "--transport", transport.flag()].map(String::from).to_vec();
         args.extend(["--iceoryx2-service".into(), self.shm_service.clone()]);
         args.extend(self.sandbox.actor_args.iter().cloned());
         args.extend(extra.iter().map(|a| a.to_string()));
-        self.spawn(id, Role::Actor, &args, &format!("{id}.log"))
+        self.spawn(id, Role::Actor, &args, log)
     }
 
     /// Polls the learner until its status satisfies `done` (at most 5 minutes).

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The nemesis run's long form: `td3fd/tests/nemesis.rs` (a training cluster of 8 actors, a
+# replay server on a small disk of its own, a learner; seeded faults: kill -9 and SIGSTOP of each
+# process, network partitions, the disk full) for an hour and at least 500 faults, in release.
+# The figures (faults by kind, acknowledged transitions, lost, duplicated, throughput with and
+# without faults) go to the JSON report named by the second argument, and are printed.
+# Usage: bench/nemesis.sh [seconds] [report.json] [seed]. Needs root (the small disk is a tmpfs).
+# NEMESIS_ENV_STEPS sizes the learner's schedule (its total_timesteps): it must outlast the fault
+# window, since recovery after the last fault is checked too (the test says so if it does not).
+# The default assumes about 55 updates/s under faults, what a 2-core machine gave in the short form.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+seconds=${1:-3600}
+report=$(realpath -m "${2:-nemesis-report.json}")
+export NEMESIS_SECONDS=$seconds NEMESIS_FAULTS=${NEMESIS_FAULTS:-500} NEMESIS_SEED=${3:-1} NEMESIS_REPORT=$report
+export NEMESIS_ENV_STEPS=${NEMESIS_ENV_STEPS:-$((seconds * 55 + 3000))}
+cd "$root"
+cargo test --release -p td3fd --test nemesis -- --nocapture
+echo "report: $report"

@@ -186,6 +186,7 @@ mod tests {
     /// actor.
     #[test]
     fn the_mixed_policy_flies_the_action_the_critic_values_higher() {
+        let _rng = crate::torch_rng();
         let a_rl = Tensor::from_slice(&[1.0f32, 1.0, 2.0, 2.0, 3.0, 3.0]).reshape([3, 2]);
         let a_il = Tensor::from_slice(&[-1.0f32, -1.0, -2.0, -2.0, -3.0, -3.0]).reshape([3, 2]);
         let q_rl = Tensor::from_slice(&[5.0f32, 1.0, 2.0]).reshape([3, 1]);
@@ -200,6 +201,7 @@ mod tests {
     /// flies the RL actor.
     #[test]
     fn a_file_with_an_imitation_actor_and_a_critic_flies_the_mix() {
+        let _rng = crate::torch_rng();
         for (layer_norm, two_critics) in [(false, false), (true, false), (false, true)] {
             tch::manual_seed(3);
             let vs = nn::VarStore::new(Device::Cpu);
@@ -272,6 +274,7 @@ mod tests {
     /// `td3fd eval` panic on the first NaN action).
     #[test]
     fn a_policy_with_a_non_finite_tensor_is_refused_by_name() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(1);
         let vs = nn::VarStore::new(Device::Cpu);
         let _actor = ActorNetwork::new(&(vs.root() / "actor"));
@@ -293,6 +296,7 @@ mod tests {
     /// before they existed) read as version 1.
     #[test]
     fn a_policy_of_another_format_version_is_refused_by_name() {
+        let _rng = crate::torch_rng();
         use std::collections::HashMap;
         let vs = nn::VarStore::new(Device::Cpu);
         let _actor = ActorNetwork::new(&(vs.root() / "actor"));

@@ -17,3 +17,12 @@ pub mod weights;
 
 pub use inference::{IMITATION_PREFIX, LoadedPolicy, NetworkPolicy, choose_by_q};
 pub use networks::{ActorNetwork, CriticNetwork, DepthEncoder};
+
+/// Held by every test that initialises networks: libtorch's random generator is one per process
+/// and the test harness runs tests on parallel threads, so a test that seeds it (`manual_seed`)
+/// and then draws its weights would see another test's draws in between.
+#[cfg(test)]
+pub(crate) fn torch_rng() -> std::sync::MutexGuard<'static, ()> {
+    static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}

@@ -301,6 +301,7 @@ mod tests {
 
     #[test]
     fn shapes_and_ranges() {
+        let _rng = crate::torch_rng();
         let vs = nn::VarStore::new(Device::Cpu);
         let actor = ActorNetwork::new(&(vs.root() / "actor"));
         let critic = CriticNetwork::new(&(vs.root() / "critic1"));
@@ -315,6 +316,7 @@ mod tests {
     /// its 64 units, and the critic has `mlp.ln1.*`, `mlp.ln2.*` besides the plain critic's.
     #[test]
     fn critic_layer_norm_normalises_each_hidden_layer() {
+        let _rng = crate::torch_rng();
         let vs = nn::VarStore::new(Device::Cpu);
         let critic = CriticNetwork::with_layer_norm(&(vs.root() / "critic1"), true);
         let plain_vs = nn::VarStore::new(Device::Cpu);
@@ -348,6 +350,7 @@ mod tests {
 
     #[test]
     fn parameter_names_are_stable() {
+        let _rng = crate::torch_rng();
         let vs = nn::VarStore::new(Device::Cpu);
         let _actor = ActorNetwork::new(&(vs.root() / "actor"));
         let mut names: Vec<_> = vs.variables().into_keys().collect();
@@ -367,6 +370,7 @@ mod tests {
     /// The first convolution's block form gives the plain form's output and weight gradient.
     #[test]
     fn first_conv_block_form_equals_the_plain_convolution() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(9);
         let vs = nn::VarStore::new(Device::Cpu);
         let encoder = DepthEncoder::new(&(vs.root() / "e"));
@@ -386,6 +390,7 @@ mod tests {
     /// encoder pass gives on them the features and gradients it gives on the plain frames.
     #[test]
     fn frames_in_blocks_give_the_plain_frames_features_and_gradients() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(5);
         let rows = 3;
         let frames: Vec<u8> = (0..rows * DEPTH_HEIGHT * DEPTH_WIDTH).map(|i| (i * 7 % 251) as u8).collect();
@@ -428,6 +433,7 @@ mod tests {
     /// value.
     #[test]
     fn encoder_matches_the_textbook_layers() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(11);
         let vs = nn::VarStore::new(Device::Cpu);
         let actor = ActorNetwork::new(&(vs.root() / "actor"));
@@ -452,6 +458,7 @@ mod tests {
     /// One pass through several encoders gives each one's own features and gradients.
     #[test]
     fn encoders_together_match_separate_passes() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(4);
         let vs = nn::VarStore::new(Device::Cpu);
         let encoders: Vec<DepthEncoder> = (0..3).map(|i| DepthEncoder::new(&(vs.root() / format!("e{i}")))).collect();
@@ -482,6 +489,7 @@ mod tests {
     /// libtorch works end to end: forward, backward and an Adam step on CPU reduce a loss.
     #[test]
     fn adam_step_on_cpu_reduces_the_loss() {
+        let _rng = crate::torch_rng();
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let actor = ActorNetwork::new(&(vs.root() / "actor"));

@@ -10,11 +10,11 @@
 //! acknowledged) and the replay server's final snapshot and verifies: every acknowledged
 //! transition is stored exactly once, nothing is stored that no actor sent, the policy versions
 //! each actor flew only went up, every restarted learner resumed from its checkpoint with that
-//! checkpoint's update count (and its policy versions went on from the last one broadcast), and
-//! the run finished its schedule.
+//! checkpoint's update count (and its policy versions went on from the last one broadcast),
+//! something was stored after the last fault, and the run finished its schedule.
 //!
 //! The short form runs in the test suite (`cargo test -p td3fd --test nemesis`: at least 20
-//! faults in about 2 minutes of faults). The long form is the same test with a longer window
+//! faults in 100 s, about 3.5 minutes in all on 2 cores). The long form is the same test with a longer window
 //! (`bench/nemesis.sh`: `NEMESIS_SECONDS`, `NEMESIS_FAULTS`, `NEMESIS_ENV_STEPS`, `NEMESIS_SEED`,
 //! and `NEMESIS_REPORT`, a JSON file the figures are written to before they are checked). The
 //! small disk is a tmpfs, which needs root (CI runs as root; `TD3FD_SKIP_ROOT_TESTS=1` leaves

@@ -145,12 +145,8 @@ async fn training_goes_on_across_ten_replay_server_kill_9s_and_no_ack_is_lost() 
     assert_eq!(stats.durability, "wal");
     cluster.replay().sigterm(); // the final snapshot holds everything stored
 
-    let (buffer, _) = replay_server::snapshot::read(Path::new(&snapshot), 10_000_000, false).unwrap();
-    let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(sim::Transition::digest).collect();
-    stored.sort_unstable();
-    let held = stored.len();
-    stored.dedup();
-    assert_eq!(held, stored.len(), "{} actor transitions are stored twice", held - stored.len());
+    let (stored, duplicated) = tests::audit::stored_actor_digests(Path::new(&snapshot));
+    assert_eq!(duplicated, 0, "{duplicated} actor transitions are stored twice");
     let mut acked: Vec<u64> = ids.iter().flat_map(|id| acked_digests(&acked_log(id))).collect();
     acked.sort_unstable();
     assert!(acked.len() > 500, "only {} transitions acknowledged", acked.len());

@@ -16,20 +16,16 @@
 //! Every wait is bounded; the cluster and the test images are removed even when it fails.
 
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use proto::security::Credentials;
 use proto::v1;
+use tests::deploy::{build_images, deploy_dir, poll_until, small_budget_config};
 use tests::process::{free_port, run_bounded};
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 const TOKEN: &str = "compose-test-token";
-
-fn deploy_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("deploy")
-}
 
 /// One compose project, torn down with its volumes (and the test's images) when dropped.
 struct Cluster {
@@ -128,26 +124,6 @@ async fn replay_stats(url: &str) -> Option<v1::ReplayStats> {
     tests::process::replay_stats(url, CREDENTIALS.get().expect("the cluster's certificates")).await.ok()
 }
 
-/// Polls `poll` until its value satisfies `done` (at most `limit`; the harness's bounded wait).
-async fn wait_for<T: std::fmt::Debug, F: std::future::Future<Output = Option<T>>>(
-    limit: Duration,
-    what: &str,
-    mut poll: impl FnMut() -> F,
-    done: impl Fn(&T) -> bool,
-) -> T {
-    let done = &done;
-    tests::process::wait_for(what, limit, || {
-        let value = poll();
-        async move {
-            match value.await {
-                Some(v) if done(&v) => Ok(v),
-                last => Err(format!("{last:?}")),
-            }
-        }
-    })
-    .await
-}
-
 /// Transitions per second the actors insert, measured on the replay server over `window`.
 async fn insert_rate(replay_url: &str, window: Duration) -> f64 {
     let before = replay_stats(replay_url).await.expect("replay stats");
@@ -173,7 +149,7 @@ async fn prometheus_api(port: u16, path: String) -> Option<serde_json::Value> {
 /// Waits until the learner has made 50 more updates and the actors 50 more env steps.
 async fn training_goes_on(learner_url: &str, when: &str) {
     let s = learner_status(learner_url).await.expect("learner status");
-    wait_for(
+    poll_until(
         Duration::from_secs(180),
         &format!("training to go on {when}"),
         || learner_status(learner_url),
@@ -192,37 +168,12 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     let tag = format!("test-{}", std::process::id());
 
     // Images from this build's binaries.
-    let binaries = Path::new(TD3FD).parent().unwrap();
-    let mut build = Command::new(deploy_dir().join("build.sh"));
-    build.args(["--binaries", &binaries.display().to_string(), "--tag", &tag]);
-    let out = run_bounded(build, Duration::from_secs(900), "deploy/build.sh");
-    let build_log = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "deploy/build.sh failed:\n{build_log}");
-    eprintln!("{build_log}");
+    eprintln!("{}", build_images(TD3FD, &tag));
 
-    // The deployed cluster file, with this test's small budgets on top.
+    // The deployed cluster file, with this test's small budgets on top (a BC weight that
+    // decays slowly: the test looks at reinforcement, not at the weight's end).
     let config_dir = tempfile::tempdir().unwrap();
-    let config_file = config_dir.path().join("td3fd.toml");
-    let mut file: toml::Table = std::fs::read_to_string(deploy_dir().join("td3fd.toml")).unwrap().parse().unwrap();
-    let mut set = |section: &str, key: &str, value: toml::Value| {
-        file.get_mut(section).and_then(toml::Value::as_table_mut).expect("deploy/td3fd.toml has the section").insert(key.into(), value);
-    };
-    // On CPU the learner sets the pace: the limiter off lets more actors insert more.
-    set("replay", "samples_per_insert", toml::Value::Float(0.0));
-    set("actor", "envs", toml::Value::Integer(2));
-    for (key, value) in [
-        ("imitation_updates", 60),
-        ("batch_size", 64),
-        ("bc_decay_steps", 100_000),
-        ("total_timesteps", 10_000_000),
-        ("policy_broadcast_interval", 10),
-        ("threads", 1),
-        ("log_interval", 20),
-        ("eval_interval", 0),
-    ] {
-        set("learner", key, toml::Value::Integer(value));
-    }
-    std::fs::write(&config_file, toml::to_string(&file).unwrap()).unwrap();
+    let config_file = small_budget_config(config_dir.path(), 2, &[("bc_decay_steps", 100_000)]);
 
     let (learner_port, replay_port) = (free_port(), free_port());
     let cluster = Cluster {
@@ -270,8 +221,8 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
         (proto::security::TLS_CLIENT_CERT_ENV, tls.join("tls.crt")),
         (proto::security::TLS_CLIENT_KEY_ENV, tls.join("tls.key")),
     ];
-    let s = wait_for(Duration::from_secs(300), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
-    wait_for(Duration::from_secs(120), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
+    let s = poll_until(Duration::from_secs(300), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
+    poll_until(Duration::from_secs(120), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
 
     // Status from the host, through the published ports.
     let status = || {
@@ -296,7 +247,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
 
     // Four actors: four distinct identities report episodes and keep inserting.
     cluster.compose(&["up", "-d", "--no-recreate", "--scale", "actor=4"], Duration::from_secs(300));
-    let s = wait_for(Duration::from_secs(300), "four actors reporting episodes", learner, |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4).await;
+    let s = poll_until(Duration::from_secs(300), "four actors reporting episodes", learner, |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4).await;
     let ids: HashSet<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
     assert_eq!(ids.len(), s.actors.len(), "actor identities are distinct: {ids:?}");
     let rate_with_four = insert_rate(&replay_url, Duration::from_secs(30)).await;
@@ -311,7 +262,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     let prometheus_port = cluster.env.iter().find(|(k, _)| *k == "TD3FD_PROMETHEUS_PORT").map(|(_, v)| v.parse::<u16>().unwrap()).unwrap();
     cluster.compose(&["--profile", "monitoring", "up", "-d", "--no-recreate", "--scale", "actor=4", "prometheus"], Duration::from_secs(300));
     let targets = || prometheus_api(prometheus_port, "/api/v1/targets?state=active".into());
-    let up = wait_for(Duration::from_secs(180), "Prometheus's targets all up (replay, learner, four actors)", targets, |t| {
+    let up = poll_until(Duration::from_secs(180), "Prometheus's targets all up (replay, learner, four actors)", targets, |t| {
         let active = t["activeTargets"].as_array().cloned().unwrap_or_default();
         let up = |job: &str| active.iter().filter(|x| x["labels"]["job"] == job && x["health"] == "up").count();
         up("replay-server") == 1 && up("learner") == 1 && up("actor") == 4 && active.iter().all(|x| x["health"] == "up")
@@ -328,7 +279,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
         ("td3fd:replay_inserts:rate1m", 1),
         ("td3fd:learner_updates:rate1m", 1),
     ] {
-        wait_for(Duration::from_secs(120), &format!("Prometheus to answer {q} with {want} series"), || query(q), |d| series(d) >= want).await;
+        poll_until(Duration::from_secs(120), &format!("Prometheus to answer {q} with {want} series"), || query(q), |d| series(d) >= want).await;
     }
 
     // One actor on the replay server's host inserts over iceoryx2 shared memory.
@@ -337,13 +288,13 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     let shm_ids = cluster.container_ids("actor-shm");
     assert_eq!(shm_ids.len(), 1);
     let known: HashSet<String> = ids.iter().map(|s| s.to_string()).collect();
-    wait_for(Duration::from_secs(240), "the iceoryx2 actor reporting episodes", learner, |s| {
+    poll_until(Duration::from_secs(240), "the iceoryx2 actor reporting episodes", learner, |s| {
         s.actors.iter().any(|a| !known.contains(&a.actor_id) && a.episodes > 0)
     })
     .await;
     let shm_log = cluster.logs("actor-shm");
     assert!(shm_log.to_lowercase().contains("iceoryx2"), "the shm actor says its transport:\n{shm_log}");
-    wait_for(Duration::from_secs(60), "inserts after the shm actor joined", replay, |r| r.actor_inserts_total > before.actor_inserts_total).await;
+    poll_until(Duration::from_secs(60), "inserts after the shm actor joined", replay, |r| r.actor_inserts_total > before.actor_inserts_total).await;
 
     // Kill one gRPC actor container: updates and env steps go on.
     let victim = cluster.container_ids("actor").pop().expect("an actor container");
@@ -353,7 +304,7 @@ async fn compose_cluster_scales_survives_an_actor_kill_and_a_replay_restart() {
     // Restart the replay server: it writes its snapshot on SIGTERM and comes back from it.
     let before = replay().await.expect("replay stats");
     cluster.compose(&["restart", "replay-server"], Duration::from_secs(300));
-    let after = wait_for(Duration::from_secs(180), "the replay server back", replay, |_| true).await;
+    let after = poll_until(Duration::from_secs(180), "the replay server back", replay, |_| true).await;
     let log = cluster.logs("replay-server");
     assert!(log.contains("restored replay snapshot"), "replay-server log:\n{log}");
     assert!(after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total, "before {before:?}\nafter {after:?}");

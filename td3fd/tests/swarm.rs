@@ -15,20 +15,16 @@
 //! it fails.
 
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use proto::security::Credentials;
 use proto::v1;
+use tests::deploy::{build_images, deploy_dir, poll_until, small_budget_config};
 use tests::process::{free_port, run_bounded};
 
 const TD3FD: &str = env!("CARGO_BIN_EXE_td3fd");
 const TOKEN: &str = "swarm-test-token";
-
-fn deploy_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("deploy")
-}
 
 /// Runs `docker args` (at most `limit`); its stdout, or a panic with both streams.
 fn docker(args: &[&str], limit: Duration) -> String {
@@ -152,26 +148,6 @@ async fn replay_stats(url: &str, credentials: &Credentials) -> Option<v1::Replay
     tests::process::replay_stats(url, credentials).await.ok()
 }
 
-/// Polls `poll` until its value satisfies `done` (at most `limit`).
-async fn wait_for<T: std::fmt::Debug, F: std::future::Future<Output = Option<T>>>(
-    limit: Duration,
-    what: &str,
-    mut poll: impl FnMut() -> F,
-    done: impl Fn(&T) -> bool,
-) -> T {
-    let done = &done;
-    tests::process::wait_for(what, limit, || {
-        let value = poll();
-        async move {
-            match value.await {
-                Some(v) if done(&v) => Ok(v),
-                last => Err(format!("{last:?}")),
-            }
-        }
-    })
-    .await
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_compose_cluster_deploys_on_swarm_scales_and_survives_a_forced_update() {
     if std::env::var("TD3FD_SKIP_DOCKER_TESTS").is_ok_and(|v| v == "1") {
@@ -179,33 +155,11 @@ async fn the_compose_cluster_deploys_on_swarm_scales_and_survives_a_forced_updat
         return;
     }
     let tag = format!("swarm-test-{}", std::process::id());
-    let binaries = Path::new(TD3FD).parent().unwrap();
-    let mut build = Command::new(deploy_dir().join("build.sh"));
-    build.args(["--binaries", &binaries.display().to_string(), "--tag", &tag]);
-    let out = run_bounded(build, Duration::from_secs(900), "deploy/build.sh");
-    assert!(out.status.success(), "deploy/build.sh failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    build_images(TD3FD, &tag);
 
     // The deployed cluster file with small budgets on top (as the compose test does).
     let config_dir = tempfile::tempdir().unwrap();
-    let config_file = config_dir.path().join("td3fd.toml");
-    let mut file: toml::Table = std::fs::read_to_string(deploy_dir().join("td3fd.toml")).unwrap().parse().unwrap();
-    let mut set = |section: &str, key: &str, value: toml::Value| {
-        file.get_mut(section).and_then(toml::Value::as_table_mut).expect("deploy/td3fd.toml has the section").insert(key.into(), value);
-    };
-    set("replay", "samples_per_insert", toml::Value::Float(0.0));
-    set("actor", "envs", toml::Value::Integer(1));
-    for (key, value) in [
-        ("imitation_updates", 60),
-        ("batch_size", 64),
-        ("total_timesteps", 10_000_000),
-        ("policy_broadcast_interval", 10),
-        ("threads", 1),
-        ("log_interval", 20),
-        ("eval_interval", 0),
-    ] {
-        set("learner", key, toml::Value::Integer(value));
-    }
-    std::fs::write(&config_file, toml::to_string(&file).unwrap()).unwrap();
+    let config_file = small_budget_config(config_dir.path(), 1, &[]);
 
     let swarm = Swarm::join();
     let (learner_port, replay_port) = (free_port(), free_port());
@@ -244,29 +198,31 @@ async fn the_compose_cluster_deploys_on_swarm_scales_and_survives_a_forced_updat
     let replay = || replay_stats(&replay_url, &credentials);
 
     // Services start in any order on swarm: each waits for (or restarts until) what it needs.
-    let s = wait_for(Duration::from_secs(480), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
-    wait_for(Duration::from_secs(180), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
+    let s = poll_until(Duration::from_secs(480), "the reinforcement phase with env steps", learner, |s| s.phase == "reinforcement" && s.env_steps > 0).await;
+    poll_until(Duration::from_secs(180), "env steps to rise", learner, |t| t.env_steps > s.env_steps + 50).await;
 
     // Four actors.
     docker(&["service", "scale", "--detach=false", &format!("{}=4", stack.service("actor"))], Duration::from_secs(300));
-    let s = wait_for(Duration::from_secs(300), "four actors reporting episodes", learner, |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4).await;
+    let s = poll_until(Duration::from_secs(300), "four actors reporting episodes", learner, |s| s.actors.iter().filter(|a| a.episodes > 0).count() >= 4).await;
     let ids: HashSet<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
     assert_eq!(ids.len(), s.actors.len(), "actor identities are distinct: {ids:?}");
 
     // A forced update of the replay server: a new task on the same volume, nothing acked lost.
-    let before = wait_for(Duration::from_secs(60), "replay stats", replay, |_| true).await;
+    let before = poll_until(Duration::from_secs(60), "replay stats", replay, |_| true).await;
     let old_task = stack.containers("replay-server", false);
     docker(&["service", "update", "--force", "--detach=false", &stack.service("replay-server")], Duration::from_secs(400));
-    let after = wait_for(Duration::from_secs(240), "the new replay server task answering", replay, |_| true).await;
+    let after = poll_until(Duration::from_secs(240), "the new replay server task answering", replay, |_| true).await;
     let new_task = stack.containers("replay-server", false);
     assert!(!new_task.is_empty() && new_task != old_task, "a new task: {old_task:?} → {new_task:?}");
     assert!(after.size >= before.size && after.actor_inserts_total >= before.actor_inserts_total, "before {before:?}\nafter {after:?}");
     let log = stack.logs("replay-server");
     assert!(log.contains("restored replay snapshot"), "replay-server log:\n{log}");
-    let s = wait_for(Duration::from_secs(60), "learner status", learner, |_| true).await;
-    wait_for(Duration::from_secs(240), "training to go on after the update", learner, |t| t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50)
-        .await;
-    let later: v1::ReplayStats = wait_for(Duration::from_secs(60), "replay stats", replay, |_| true).await;
+    let s = poll_until(Duration::from_secs(60), "learner status", learner, |_| true).await;
+    poll_until(Duration::from_secs(240), "training to go on after the update", learner, |t| {
+        t.update_step > s.update_step + 50 && t.env_steps > s.env_steps + 50
+    })
+    .await;
+    let later: v1::ReplayStats = poll_until(Duration::from_secs(60), "replay stats", replay, |_| true).await;
     assert!(later.actor_inserts_total > after.actor_inserts_total, "actors insert into the new task: {after:?} → {later:?}");
 
     drop(stack);

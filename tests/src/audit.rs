@@ -56,3 +56,15 @@ pub fn read(path: &Path) -> Vec<Entry> {
 pub fn digests(path: &Path, event: Event) -> Vec<u64> {
     read(path).into_iter().filter(|e| e.event == event).flat_map(|e| e.digests).collect()
 }
+
+/// What a replay server's snapshot at `path` holds of the actors' transitions (demonstrations
+/// left out): their digests, sorted and each once, and how many were stored more than once.
+pub fn stored_actor_digests(path: &Path) -> (Vec<u64>, usize) {
+    let (buffer, _) = replay_server::snapshot::read(path, 10_000_000, false).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+    let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(sim::Transition::digest).collect();
+    stored.sort_unstable();
+    let held = stored.len();
+    stored.dedup();
+    let duplicated = held - stored.len();
+    (stored, duplicated)
+}

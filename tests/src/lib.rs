@@ -1,6 +1,8 @@
 //! The shared test harness, and the cross-crate tests in `tests/tests/`.
 //!
 //! - [`audit`]: an actor's `--acked-log` read back (what it sent, what was acknowledged).
+//! - [`deploy`]: what the compose and swarm tests share: images from this build, the
+//!   deployed cluster file with small budgets, a poll of a status that may not answer yet.
 //! - [`faults`]: faults a test causes: a small disk it fills, a TCP proxy it partitions.
 //! - [`process`]: free loopback ports, child processes killed on drop, bounded waits, the
 //!   services' status over gRPC — what every process-level test in the workspace uses.
@@ -12,6 +14,7 @@
 //! - [`run_python`]: runs a Python snippet with the venv's interpreter and returns its stdout.
 
 pub mod audit;
+pub mod deploy;
 pub mod faults;
 pub mod load;
 pub mod process;

@@ -6,14 +6,16 @@
 # without faults) go to the JSON report named by the second argument, and are printed.
 # Usage: bench/nemesis.sh [seconds] [report.json] [seed]. Needs root (the small disk is a tmpfs).
 # NEMESIS_ENV_STEPS sizes the learner's schedule (its total_timesteps): it must outlast the fault
-# window, since recovery after the last fault is checked too (the test says so if it does not).
-# The default assumes about 55 updates/s under faults, what a 2-core machine gave in the short form.
+# window, since recovery after the last fault is checked too: faults stop at 80 % of it if the
+# window has not ended by then (and the test fails if that leaves too few faults). The default
+# allows 80 env steps/s under faults (a 2-core machine gave about 50 in the short form), so on
+# such a machine the window ends first and the rest of the schedule runs fault-free.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 seconds=${1:-3600}
 report=$(realpath -m "${2:-nemesis-report.json}")
 export NEMESIS_SECONDS=$seconds NEMESIS_FAULTS=${NEMESIS_FAULTS:-500} NEMESIS_SEED=${3:-1} NEMESIS_REPORT=$report
-export NEMESIS_ENV_STEPS=${NEMESIS_ENV_STEPS:-$((seconds * 55 + 3000))}
+export NEMESIS_ENV_STEPS=${NEMESIS_ENV_STEPS:-$((seconds * 80 + 5000))}
 cd "$root"
 cargo test --release -p td3fd --test nemesis -- --nocapture
 echo "report: $report"

@@ -11,7 +11,9 @@
 //! transition is stored exactly once, nothing is stored that no actor sent, the policy versions
 //! each actor flew only went up, every restarted learner resumed from its checkpoint with that
 //! checkpoint's update count (and its policy versions went on from the last one broadcast),
-//! something was stored after the last fault, and the run finished its schedule.
+//! something was stored after the last fault, and the run finished its schedule. Faults stop
+//! at the window's end or at 80 % of the schedule, whichever comes first, so that recovery is
+//! tested on a fast machine too.
 //!
 //! The short form runs in the test suite (`cargo test -p td3fd --test nemesis`: at least 20
 //! faults in 100 s, about 3.5 minutes in all on 2 cores). The long form is the same test with a longer window
@@ -83,7 +85,7 @@ impl Settings {
         Settings {
             seconds: number("NEMESIS_SECONDS", 100),
             faults: number("NEMESIS_FAULTS", 20) as u32,
-            env_steps: number("NEMESIS_ENV_STEPS", 9_000),
+            env_steps: number("NEMESIS_ENV_STEPS", 10_000),
             seed: number("NEMESIS_SEED", 1),
             report: std::env::var_os("NEMESIS_REPORT").map(Into::into),
         }
@@ -187,7 +189,12 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
     let mut learner_restarts: Vec<LearnerRestart> = Vec::new();
     let window = Instant::now();
     let at_window_start = cluster.replay_stats().await.actor_inserts_total;
-    while window.elapsed() < Duration::from_secs(settings.seconds) || injected.values().sum::<u32>() < settings.faults {
+    // Faults stop at the window's end or at 80 % of the schedule, whichever comes first, so
+    // that on a fast machine too the last fifth of the run tests recovery.
+    let last_fault_at_env_steps = settings.env_steps * 4 / 5;
+    while (window.elapsed() < Duration::from_secs(settings.seconds) || injected.values().sum::<u32>() < settings.faults)
+        && learner_status(&cluster).await.env_steps < last_fault_at_env_steps
+    {
         let fault = FAULTS[rng.gen_range(0..FAULTS.len())];
         let hold = Duration::from_millis(rng.gen_range(500..3000));
         match fault {
@@ -268,7 +275,7 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
 
     eprintln!("[nemesis] {fault_seconds:.0} s of faults; waiting for the schedule to finish");
     // Everything is healed: the run must finish its schedule.
-    let finish_limit = Duration::from_secs(600 + settings.seconds / 2);
+    let finish_limit = Duration::from_secs(600 + settings.seconds);
     let finished =
         tests::process::wait_for_learner(&cluster.learner_url, &cluster.credentials(), "the schedule to finish", finish_limit, |s| s.phase == "finished").await;
     // A finished learner samples no more, so the rate limiter holds the actors' last batches:
@@ -286,12 +293,7 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
     cluster.replay().sigterm(); // the final snapshot holds everything stored
 
     // The checker.
-    let (buffer, _) = replay_server::snapshot::read(Path::new(&snapshot), 10_000_000, false).unwrap();
-    let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(sim::Transition::digest).collect();
-    stored.sort_unstable();
-    let held = stored.len();
-    stored.dedup();
-    let duplicated = held - stored.len();
+    let (stored, duplicated) = audit::stored_actor_digests(Path::new(&snapshot));
     let logs: Vec<Vec<audit::Entry>> = actors.iter().map(|a| audit::read(&cluster.path(&format!("{}.acked", a.id)))).collect();
     let mut acked: Vec<u64> = logs.iter().flatten().filter(|e| e.event == Event::Acked).flat_map(|e| e.digests.iter().copied()).collect();
     acked.sort_unstable();
@@ -321,7 +323,7 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
         "learner_restarts": learner_restarts.len(),
         "actor_restarts": actors.iter().map(|a| a.starts - 1).sum::<u32>(),
         "acked_transitions": acked.len(),
-        "stored_transitions": held,
+        "stored_transitions": stored.len() + duplicated,
         "lost": lost,
         "duplicated": duplicated,
         "stored_never_sent": never_sent,
@@ -338,7 +340,12 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
         std::fs::write(path, serde_json::to_string_pretty(&report).unwrap()).unwrap();
     }
 
-    assert!(injected.values().sum::<u32>() >= settings.faults, "{injected:?}");
+    assert!(
+        injected.values().sum::<u32>() >= settings.faults,
+        "{injected:?}: {} faults before the schedule reached 80 % (this machine trains faster than the fault rate): raise NEMESIS_ENV_STEPS (now {})",
+        injected.values().sum::<u32>(),
+        settings.env_steps
+    );
     assert!(inserted_after_the_faults > 0, "nothing was stored after the last fault: intake did not recover");
     assert!(acked.len() > 1000, "only {} transitions acknowledged", acked.len());
     assert_eq!(lost, 0, "{lost} of {} acknowledged transitions are not in the buffer", acked.len());

@@ -22,10 +22,34 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
-use sim::{Env, EnvConfig, EpisodeOutcome, World};
+use sim::{Action, Env, EnvConfig, EpisodeOutcome, Observation, World};
 use tracing::{info, warn};
 
-use policy::{LoadedPolicy, NetworkPolicy};
+use policy::LoadedPolicy;
+
+/// A learned policy as a [`sim::Policy`] (no noise), for `td3fd eval` and the evaluations here.
+#[derive(Debug)]
+pub struct NetworkPolicy {
+    policy: LoadedPolicy,
+    name: String,
+}
+
+impl NetworkPolicy {
+    /// Wraps a loaded network under `name` (shown in tables).
+    pub fn new(policy: LoadedPolicy, name: impl Into<String>) -> NetworkPolicy {
+        NetworkPolicy { policy, name: name.into() }
+    }
+}
+
+impl sim::Policy for NetworkPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn act(&mut self, _env: &Env, observation: &Observation) -> Action {
+        self.policy.act_batch(&[observation]).and_then(|a| a.into_iter().next()).expect("a network policy acts")
+    }
+}
 
 /// One evaluation's result (a line of `evaluations.jsonl`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

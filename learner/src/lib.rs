@@ -8,7 +8,8 @@
 //! - [`config`]: the one TOML configuration of `td3fd`, `td3` and `bc`, and the schedule (phases, λ).
 //! - [`checkpoint`]: atomic safetensors checkpoints with the schedule's counters.
 //! - [`scalars`]: TensorBoard event files and a CSV of the same scalars.
-//! - [`evaluation`]: the noiseless evaluation during training, the kept policies and the best.
+//! - [`evaluation`]: the noiseless evaluation during training, the kept policies and the best;
+//!   [`NetworkPolicy`], a loaded policy flying in the simulator (also for `td3fd eval`).
 //! - [`service`]: `td3fd.v1.LearnerService` (policy broadcast, episode reports, status).
 //! - [`memory`]: allocator settings that keep freed tensor memory for the next update.
 //! - [`cli`]: the command line (the binary and `td3fd learner`).
@@ -26,3 +27,5 @@ pub mod memory;
 pub mod scalars;
 pub mod service;
 pub mod train;
+
+pub use evaluation::NetworkPolicy;

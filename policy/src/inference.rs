@@ -12,7 +12,7 @@
 
 use crate::{ActorNetwork, CriticNetwork, DepthEncoder};
 use anyhow::{Context, Result};
-use sim::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Env, Observation, STATE_DIM};
+use contracts::{ACTION_DIM, Action, DEPTH_HEIGHT, DEPTH_WIDTH, Observation, STATE_DIM};
 use tch::{Device, Kind, Tensor, nn};
 
 /// One policy version, ready to act.
@@ -152,30 +152,6 @@ fn load_network(bytes: &[u8], device: Device) -> Result<Network> {
         anyhow::ensure!(non_finite == 0, "tensor {name} has {non_finite} non-finite values (NaN or infinite)");
     }
     Ok(Network { vs, actor, imitation })
-}
-
-/// A learned policy as a [`sim::Policy`] (no noise), for `td3fd eval` and evaluations.
-#[derive(Debug)]
-pub struct NetworkPolicy {
-    policy: LoadedPolicy,
-    name: String,
-}
-
-impl NetworkPolicy {
-    /// Wraps a loaded network under `name` (shown in tables).
-    pub fn new(policy: LoadedPolicy, name: impl Into<String>) -> NetworkPolicy {
-        NetworkPolicy { policy, name: name.into() }
-    }
-}
-
-impl sim::Policy for NetworkPolicy {
-    fn name(&self) -> &str {
-        &self.name
-    }
-
-    fn act(&mut self, _env: &Env, observation: &Observation) -> Action {
-        self.policy.act_batch(&[observation]).and_then(|a| a.into_iter().next()).expect("a network policy acts")
-    }
 }
 
 #[cfg(test)]

@@ -5,17 +5,17 @@
 //!   parameter names (`actor.encoder.conv1.weight`, …).
 //! - [`weights`]: named tensors as safetensors bytes and back (policy broadcasts, policy files,
 //!   the learner's checkpoints).
-//! - [`LoadedPolicy`] / [`NetworkPolicy`]: a policy version ready to fly (batched inference, or
-//!   TD3's uniform random warm-up), and the same as a [`sim::Policy`].
+//! - [`LoadedPolicy`]: a policy version ready to fly (batched inference, or TD3's uniform random
+//!   warm-up); `learner::NetworkPolicy` flies it in the simulator.
 //!
-//! Depends on `sim` (the observation and action types) only: never on the wire (`proto`) or a
-//! service crate.
+//! Depends on `contracts` (the observation and action types) only: never on the simulator, the
+//! wire (`proto`) or a service crate.
 
 mod inference;
 pub mod networks;
 pub mod weights;
 
-pub use inference::{IMITATION_PREFIX, LoadedPolicy, NetworkPolicy, choose_by_q};
+pub use inference::{IMITATION_PREFIX, LoadedPolicy, choose_by_q};
 pub use networks::{ActorNetwork, CriticNetwork, DepthEncoder};
 
 /// Held by every test that initialises networks: libtorch's random generator is one per process

@@ -18,7 +18,7 @@
 //! (`encoder.conv1.weight`, …, `mlp.fc1.weight`, `mlp.fc2.weight`, `mlp.head.weight`), under the
 //! prefix the network was built at (`actor`, `critic1`, `critic2`, `actor_target`, …).
 
-use sim::{ACTION_DIM, DEPTH_HEIGHT, DEPTH_WIDTH, STATE_DIM};
+use contracts::{ACTION_DIM, DEPTH_HEIGHT, DEPTH_WIDTH, STATE_DIM};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 

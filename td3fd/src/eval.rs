@@ -110,7 +110,7 @@ fn evaluate_policy_in(world: &Arc<World>, config: EnvConfig, policy: &mut dyn Po
 pub(crate) fn evaluate_weights(world: &Arc<World>, path: &Path, label: &str, rl_actor_only: bool, episodes: usize, first_seed: u64) -> Result<EvalReport> {
     let policy = policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?;
     let policy = if rl_actor_only { policy.rl_actor_only() } else { policy };
-    Ok(evaluate_policy(world, &mut policy::NetworkPolicy::new(policy, label), episodes, first_seed))
+    Ok(evaluate_policy(world, &mut learner::NetworkPolicy::new(policy, label), episodes, first_seed))
 }
 
 /// `td3fd eval --suite`.
@@ -163,7 +163,7 @@ pub fn eval(args: &Eval) -> Result<()> {
             anyhow::ensure!(!args.rl_actor_only || loaded.is_mixed(), "--rl-actor-only: {} is not a mixed policy (it has no imitation actor)", path.display());
             let loaded = if args.rl_actor_only { loaded.rl_actor_only() } else { loaded };
             let what = if args.rl_actor_only { "RL actor of " } else { "" };
-            Box::new(policy::NetworkPolicy::new(loaded, args.label.clone().unwrap_or_else(|| format!("learned ({what}{})", path.display()))))
+            Box::new(learner::NetworkPolicy::new(loaded, args.label.clone().unwrap_or_else(|| format!("learned ({what}{})", path.display()))))
         }
         (None, PolicyChoice::Expert) => Box::new(Expert::default()),
         (None, PolicyChoice::StraightLine) => Box::new(StraightLine),

@@ -441,7 +441,7 @@ fn evaluate_job(job: &EvalJob, episodes: usize) -> Result<()> {
         PolicySource::Baseline("expert") => Box::new(Expert::default()),
         PolicySource::Baseline("straight-line") => Box::new(StraightLine),
         PolicySource::Baseline(_) => Box::new(ClimbThenStraight::default()),
-        PolicySource::Weights(path) => Box::new(policy::NetworkPolicy::new(policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone())),
+        PolicySource::Weights(path) => Box::new(learner::NetworkPolicy::new(policy::LoadedPolicy::from_file(path, tch::Device::Cpu)?, job.label.clone())),
     };
     let mut env = sim::Env::new(world, sim::EnvConfig::default());
     let report = sim::evaluate(&mut env, policy.as_mut(), crate::eval::EVAL_FIRST_SEED, episodes);

@@ -32,7 +32,7 @@ pub(crate) fn learned(path: &Path, label: &str, rl_actor_only: bool) -> Result<P
     Ok(Arc::new(move || {
         let loaded = policy::LoadedPolicy::from_file(&path, tch::Device::Cpu).expect("the policy file loaded a moment ago");
         let loaded = if rl_actor_only { loaded.rl_actor_only() } else { loaded };
-        Box::new(policy::NetworkPolicy::new(loaded, label.clone())) as Box<dyn Policy>
+        Box::new(learner::NetworkPolicy::new(loaded, label.clone())) as Box<dyn Policy>
     }))
 }
 

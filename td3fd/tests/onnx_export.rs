@@ -10,7 +10,8 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
-use policy::{LoadedPolicy, NetworkPolicy};
+use learner::NetworkPolicy;
+use policy::LoadedPolicy;
 use sim::{Action, Env, EnvConfig, Expert, Observation, Policy, World, WorldKind};
 use tch::{Device, Tensor};
 use tests::process::run_bounded;

@@ -16,10 +16,11 @@
 //! tested on a fast machine too.
 //!
 //! The short form runs in the test suite (`cargo test -p td3fd --test nemesis`: at least 20
-//! faults in 100 s, about 3.5 minutes in all on 2 cores). The long form is the same test with a longer window
-//! (`bench/nemesis.sh`: `NEMESIS_SECONDS`, `NEMESIS_FAULTS`, `NEMESIS_ENV_STEPS`, `NEMESIS_SEED`,
-//! and `NEMESIS_REPORT`, a JSON file the figures are written to before they are checked). The
-//! small disk is a tmpfs, which needs root (CI runs as root; `TD3FD_SKIP_ROOT_TESTS=1` leaves
+//! faults in 100 s, about 3.5 minutes in all on 2 cores). The long form is the same test with a
+//! longer window (`bench/nemesis.sh`: `NEMESIS_SECONDS`, `NEMESIS_FAULTS`, `NEMESIS_ENV_STEPS`,
+//! `NEMESIS_SNAPSHOT_INTERVAL_S`, `NEMESIS_SEED`, and `NEMESIS_REPORT`, a JSON file the figures
+//! are written to before they are checked). The small disk, sized to hold every transition of
+//! the schedule twice, is a tmpfs, which needs root (CI runs as root; `TD3FD_SKIP_ROOT_TESTS=1` leaves
 //! the test out).
 
 use std::collections::BTreeMap;
@@ -74,18 +75,29 @@ struct Settings {
     faults: u32,
     /// The learner's `total_timesteps`.
     env_steps: u64,
+    /// The replay server's `--snapshot-interval-s`.
+    snapshot_interval_s: u64,
     seed: u64,
     /// Where the figures go as JSON, if anywhere.
     report: Option<std::path::PathBuf>,
 }
 
 impl Settings {
+    /// The replay server's small disk: room for two snapshots of every transition the schedule
+    /// inserts (the new one is written beside the old) and the log, at least 512 MiB. The buffer
+    /// never evicts, so the checker can look for every acknowledged transition.
+    fn disk_bytes(&self) -> u64 {
+        let snapshot = (self.env_steps + 10_000) * (sim::DEPTH_FRAME_BYTES as u64 + 400);
+        (2 * snapshot + (256 << 20)).max(512 << 20)
+    }
+
     fn from_env() -> Settings {
         let number = |name: &str, default: u64| std::env::var(name).ok().map_or(default, |v| v.parse().unwrap_or_else(|e| panic!("{name}={v}: {e}")));
         Settings {
             seconds: number("NEMESIS_SECONDS", 100),
             faults: number("NEMESIS_FAULTS", 20) as u32,
             env_steps: number("NEMESIS_ENV_STEPS", 10_000),
+            snapshot_interval_s: number("NEMESIS_SNAPSHOT_INTERVAL_S", 5),
             seed: number("NEMESIS_SEED", 1),
             report: std::env::var_os("NEMESIS_REPORT").map(Into::into),
         }
@@ -141,8 +153,9 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
     }
     let settings = Settings::from_env();
     let dir = tempfile::tempdir().unwrap();
-    let disk = SmallDisk::mount(&dir.path().join("disk"), 512 << 20);
+    let disk = SmallDisk::mount(&dir.path().join("disk"), settings.disk_bytes());
     let snapshot = disk.path().join("replay.snap").display().to_string();
+    let buffer_size = (2 * settings.env_steps).max(1_000_000).to_string();
     let total_timesteps = format!("total_timesteps={}", settings.env_steps);
     let mut cluster = Sandbox::new(TD3FD, dir.path(), "nemesis")
         // The paper's one batch per transition: the rate limiter is part of what must recover.
@@ -150,9 +163,9 @@ async fn a_training_cluster_under_random_faults_loses_nothing_and_finishes_its_s
             "--snapshot",
             &snapshot,
             "--snapshot-interval-s",
-            "5",
+            &settings.snapshot_interval_s.to_string(),
             "--buffer-size",
-            "1000000",
+            &buffer_size,
             "--samples-per-insert",
             "1",
             "--error-buffer",

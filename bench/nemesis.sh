@@ -7,9 +7,10 @@
 # Usage: bench/nemesis.sh [seconds] [report.json] [seed]. Needs root (the small disk is a tmpfs).
 # NEMESIS_ENV_STEPS sizes the learner's schedule (its total_timesteps): it must outlast the fault
 # window, since recovery after the last fault is checked too: faults stop at 80 % of it if the
-# window has not ended by then (and the test fails if that leaves too few faults). The default
-# allows 125 env steps/s under faults (a 2-core machine gave about 100 with this release build),
-# so on such a machine the window ends first and the rest of the schedule runs fault-free. The
+# window has not ended by then (and the test fails if that leaves too few faults). The default,
+# 80 env steps per window second, lets the window end first below 64 env steps/s: the learner
+# sets the pace (one batch per transition), and a 2-core machine gave 59/s under faults in
+# release, so there the last 20 % of the schedule (about 15 minutes) runs fault-free. The
 # replay server's disk is sized for every transition of the schedule (about 8.4 KB each, twice:
 # the snapshot is rewritten beside the old one), so an hour needs about 8 GB of RAM for the tmpfs;
 # NEMESIS_SNAPSHOT_INTERVAL_S (default 30 here, 5 in the short form) keeps multi-GB snapshots
@@ -19,7 +20,7 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 seconds=${1:-3600}
 report=$(realpath -m "${2:-nemesis-report.json}")
 export NEMESIS_SECONDS=$seconds NEMESIS_FAULTS=${NEMESIS_FAULTS:-500} NEMESIS_SEED=${3:-1} NEMESIS_REPORT=$report
-export NEMESIS_ENV_STEPS=${NEMESIS_ENV_STEPS:-$((seconds * 125 + 5000))}
+export NEMESIS_ENV_STEPS=${NEMESIS_ENV_STEPS:-$((seconds * 80 + 5000))}
 export NEMESIS_SNAPSHOT_INTERVAL_S=${NEMESIS_SNAPSHOT_INTERVAL_S:-30}
 cd "$root"
 cargo test --release -p td3fd --test nemesis -- --nocapture

@@ -61,7 +61,7 @@ pub fn digests(path: &Path, event: Event) -> Vec<u64> {
 /// left out): their digests, sorted and each once, and how many were stored more than once.
 pub fn stored_actor_digests(path: &Path) -> (Vec<u64>, usize) {
     let (buffer, _) = replay_server::snapshot::read(path, 10_000_000, false).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
-    let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(sim::Transition::digest).collect();
+    let mut stored: Vec<u64> = buffer.transitions().iter().filter(|t| !t.is_demo).map(contracts::Transition::digest).collect();
     stored.sort_unstable();
     let held = stored.len();
     stored.dedup();

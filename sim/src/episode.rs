@@ -22,6 +22,20 @@ pub trait Policy {
     fn act(&mut self, env: &Env, observation: &Observation) -> Action;
 }
 
+impl<P: Policy + ?Sized> Policy for Box<P> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn reset(&mut self, env: &Env) {
+        (**self).reset(env);
+    }
+
+    fn act(&mut self, env: &Env, observation: &Observation) -> Action {
+        (**self).act(env, observation)
+    }
+}
+
 /// Flies straight at the goal at take-off altitude and full cruise speed, ignoring obstacles.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct StraightLine;
@@ -89,6 +103,41 @@ impl Policy for ClimbThenStraight {
         let cruise = Vec3::new(goal.x, goal.y, self.altitude);
         let climbing = p.z < self.altitude - 0.5;
         head_for(env, cruise, if climbing { 0.0 } else { env.config().max_forward_speed })
+    }
+}
+
+/// A policy with the actors' Gaussian exploration noise ([`add_exploration_noise`]) on every
+/// action it returns, seeded: how its noisy twin flies. Recording the expert through it gives
+/// demonstrations that also visit the states a small error leads to, each with the expert's way
+/// back (DART, Laskey et al. 2017); the recorded action is the one flown, so every transition
+/// stays one the simulator produced, and a regression on those actions learns their mean, the
+/// expert's own action.
+pub struct NoisyPolicy<P> {
+    inner: P,
+    sigma: f64,
+    rng: rand_chacha::ChaCha8Rng,
+    name: String,
+}
+
+impl<P: Policy> NoisyPolicy<P> {
+    /// `inner` with N(0, `sigma`) on each action component, the noise fixed by `seed`.
+    pub fn new(inner: P, sigma: f64, seed: u64) -> NoisyPolicy<P> {
+        let name = format!("{} + noise σ {sigma}", inner.name());
+        NoisyPolicy { inner, sigma, rng: rand::SeedableRng::seed_from_u64(seed), name }
+    }
+}
+
+impl<P: Policy> Policy for NoisyPolicy<P> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, env: &Env) {
+        self.inner.reset(env);
+    }
+
+    fn act(&mut self, env: &Env, observation: &Observation) -> Action {
+        add_exploration_noise(self.inner.act(env, observation), self.sigma, &mut self.rng)
     }
 }
 
@@ -269,5 +318,38 @@ mod tests {
         assert!(report.average_reward > 40.0 && report.average_reward < 48.0, "{}", report.average_reward);
         let report = evaluate(&mut env, &mut ClimbThenStraight::default(), 0, 5);
         assert_eq!(report.success_rate, 1.0, "{report:?}");
+    }
+
+    /// The noisy twin flies the wrapped policy's action plus zero-mean noise of the σ asked for,
+    /// the same for the same seed: what recording the expert through it relies on (the mean
+    /// recorded action is the expert's own).
+    #[test]
+    fn a_noisy_policy_adds_seeded_zero_mean_noise_of_its_sigma() {
+        struct Fixed;
+        impl Policy for Fixed {
+            fn name(&self) -> &str {
+                "fixed"
+            }
+            fn act(&mut self, _env: &Env, _observation: &Observation) -> Action {
+                [0.25, -0.5, 0.0]
+            }
+        }
+        let mut env = Env::new(Arc::new(World::generate(crate::world::WorldKind::World1, 0)), EnvConfig::default());
+        let observation = env.reset(0);
+        let flown = |seed| {
+            let mut noisy = NoisyPolicy::new(Fixed, 0.2, seed);
+            (0..4000).map(|_| noisy.act(&env, &observation)).collect::<Vec<Action>>()
+        };
+        let (a, b) = (flown(7), flown(7));
+        assert_eq!(a, b, "one seed, one sequence of actions");
+        assert_ne!(a, flown(8), "another seed, other noise");
+        for (d, want) in [0.25f64, -0.5, 0.0].into_iter().enumerate() {
+            let xs: Vec<f64> = a.iter().map(|x| f64::from(x[d])).collect();
+            let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+            let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
+            assert!((mean - want).abs() < 0.02, "dimension {d}: mean {mean}, the policy's {want}");
+            assert!((sd - 0.2).abs() < 0.02, "dimension {d}: σ {sd}");
+        }
+        assert_eq!(NoisyPolicy::new(Fixed, 0.2, 0).name(), "fixed + noise σ 0.2");
     }
 }

@@ -33,7 +33,7 @@ pub use contracts::{files, transition};
 
 pub use demos::Demonstrations;
 pub use env::{Env, EnvConfig, StepInfo, StepResult, VehicleState};
-pub use episode::{ClimbThenStraight, EvalReport, Policy, StraightLine, UniformRandom, evaluate};
+pub use episode::{ClimbThenStraight, EvalReport, NoisyPolicy, Policy, StraightLine, UniformRandom, evaluate};
 pub use expert::{Expert, ExpertConfig};
 pub use randomise::{ObstacleVariation, Randomisation};
 pub use transition::{

@@ -28,6 +28,11 @@ pub struct RecordDemos {
     /// Domain randomisation of the expert's episodes (the actors' flags of the same names).
     #[command(flatten)]
     randomisation: actor::cli::RandomisationArgs,
+    /// σ of Gaussian noise on every action the expert flies, clipped to [-1, 1] (the actors'
+    /// exploration noise; 0: none). The file holds the actions flown, so the demonstrations also
+    /// visit the states a small error leads to and show the expert's way back (DART).
+    #[arg(long, default_value_t = 0.0)]
+    action_noise_sigma: f64,
     /// Seed of the first episode; episode k uses seed + k.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -56,14 +61,24 @@ pub fn record_demos(args: &RecordDemos) -> Result<()> {
         ),
         None => sim::suite::Layouts::Fixed(Arc::new(args.world.load()?)),
     };
-    record_demonstrations(layouts, args.randomisation.env_config()?, args.episodes, args.seed, &args.out)
+    record_demonstrations(layouts, args.randomisation.env_config()?, args.episodes, args.seed, args.action_noise_sigma, &args.out)
 }
 
 /// Flies the expert for `episodes` episodes (seeds `first_seed`, `first_seed + 1`, …) in
-/// environments configured by `env` with a progress bar and writes the demonstrations to
-/// `path` (atomically, parent folders made).
-pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvConfig, episodes: u64, first_seed: u64, path: &Path) -> Result<()> {
-    let mut expert = Expert::default();
+/// environments configured by `env`, with N(0, `action_noise_sigma`) on its actions when that is
+/// above 0 (the noise seeded by `first_seed`), with a progress bar, and writes the
+/// demonstrations to `path` (atomically, parent folders made).
+pub(crate) fn record_demonstrations(
+    mut layouts: sim::suite::Layouts,
+    env: EnvConfig,
+    episodes: u64,
+    first_seed: u64,
+    action_noise_sigma: f64,
+    path: &Path,
+) -> Result<()> {
+    anyhow::ensure!(action_noise_sigma.is_finite() && action_noise_sigma >= 0.0, "the expert's action noise σ must be a number ≥ 0, got {action_noise_sigma}");
+    let mut expert: Box<dyn sim::Policy> =
+        if action_noise_sigma > 0.0 { Box::new(sim::NoisyPolicy::new(Expert::default(), action_noise_sigma, first_seed)) } else { Box::new(Expert::default()) };
     let seeds: Vec<u64> = (first_seed..first_seed + episodes).collect();
     let bar = progress(episodes, "recording");
     let mut successes = 0;
@@ -71,7 +86,7 @@ pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvCo
         sim::suite::Layouts::Pool { pool, .. } => *pool.variation(),
         sim::suite::Layouts::Fixed(_) => sim::ObstacleVariation::default(),
     };
-    let mut demos = sim::demos::record_layouts(&mut layouts, env, &mut expert, &seeds, |record| {
+    let mut demos = sim::demos::record_layouts(&mut layouts, env, expert.as_mut(), &seeds, |record| {
         successes += usize::from(record.outcome == sim::EpisodeOutcome::Success);
         bar.set_prefix(format!("({successes} successful)"));
         bar.inc(1);
@@ -82,6 +97,9 @@ pub(crate) fn record_demonstrations(mut layouts: sim::suite::Layouts, env: EnvCo
     }
     if variation.is_active() {
         demos.metadata.insert("obstacle_variation".into(), serde_json::to_string(&variation)?);
+    }
+    if action_noise_sigma > 0.0 {
+        demos.metadata.insert("expert_action_noise_sigma".into(), action_noise_sigma.to_string());
     }
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -172,7 +172,7 @@ pub fn eval(args: &Eval) -> Result<()> {
     };
     anyhow::ensure!(args.action_noise_sigma.is_finite() && args.action_noise_sigma >= 0.0, "--action-noise-sigma must be ≥ 0, got {}", args.action_noise_sigma);
     if args.action_noise_sigma > 0.0 {
-        policy = Box::new(NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
+        policy = Box::new(sim::NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
     }
     args.randomisation.obstacles_for(false)?;
     let report = evaluate_policy_in(&world, args.randomisation.env_config()?, policy.as_mut(), args.episodes, args.seed);
@@ -192,33 +192,4 @@ pub fn eval(args: &Eval) -> Result<()> {
         info!(path = %path.display(), "trajectory plot written");
     }
     Ok(())
-}
-
-/// A policy with the actors' Gaussian exploration noise on every action.
-struct NoisyPolicy {
-    inner: Box<dyn Policy>,
-    sigma: f64,
-    rng: rand_chacha::ChaCha8Rng,
-    name: String,
-}
-
-impl NoisyPolicy {
-    fn new(inner: Box<dyn Policy>, sigma: f64, seed: u64) -> NoisyPolicy {
-        let name = format!("{} + noise σ {sigma}", inner.name());
-        NoisyPolicy { inner, sigma, rng: rand::SeedableRng::seed_from_u64(seed), name }
-    }
-}
-
-impl Policy for NoisyPolicy {
-    fn name(&self) -> &str {
-        &self.name
-    }
-
-    fn reset(&mut self, env: &Env) {
-        self.inner.reset(env);
-    }
-
-    fn act(&mut self, env: &Env, observation: &sim::Observation) -> sim::Action {
-        sim::episode::add_exploration_noise(self.inner.act(env, observation), self.sigma, &mut self.rng)
-    }
 }

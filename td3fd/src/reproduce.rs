@@ -110,6 +110,10 @@ pub struct Reproduce {
     /// Expert episodes of the demonstrations (the paper: 10).
     #[arg(long, default_value_t = 10)]
     demo_episodes: u64,
+    /// σ of Gaussian noise on the expert's actions while it records them (`train
+    /// --demo-action-noise`; 0: none, the paper).
+    #[arg(long, default_value_t = 0.0)]
+    demo_action_noise: f64,
     /// Train on a pool of layouts (`[actor] world_seeds`, e.g. "1..1001") instead of the
     /// training world's layout 0; the demonstrations are recorded across the pool.
     #[arg(long)]
@@ -253,7 +257,7 @@ fn run_experiment(args: &Reproduce, train_world: WorldKind) -> Result<()> {
     })?;
     let obstacles = randomisation.obstacles_for(pool.is_some())?;
     let pool = pool.map(|pool| pool.with_variation(obstacles));
-    let demo_stem = crate::train::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation);
+    let demo_stem = crate::train::demo_file_stem(pool.as_ref(), train_world, args.demo_episodes, &randomisation, args.demo_action_noise);
     let demos = args.work.join("demos").join(format!("{demo_stem}.safetensors"));
     let runs: Vec<(u64, &String)> = (0..args.seeds).flat_map(|seed| args.algorithms.iter().map(move |a| (seed, a))).collect();
     for (k, (seed, algorithm)) in runs.iter().enumerate() {
@@ -321,6 +325,7 @@ fn train(args: &Reproduce, world: WorldKind, algorithm: &str, seed: u64, run_dir
     let mut command = Command::new(std::env::current_exe().context("locating the td3fd executable")?);
     command.args(["train", "--run-dir"]).arg(run_dir).arg("--demos").arg(demos);
     command.args(["--world", world.name(), "--demo-episodes", &args.demo_episodes.to_string(), "--eval-episodes", &args.eval_episodes.to_string()]);
+    command.args(["--demo-action-noise", &args.demo_action_noise.to_string()]);
     command.args([
         "--actors",
         &args.actors.to_string(),

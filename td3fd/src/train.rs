@@ -92,6 +92,10 @@ pub struct Train {
     /// Expert episodes to record when the demonstration file is missing (the paper: 10).
     #[arg(long)]
     demo_episodes: Option<u64>,
+    /// σ of Gaussian noise on the expert's actions while it records the demonstrations
+    /// (`record-demos --action-noise-sigma`; 0: none, the paper). The file's name says it.
+    #[arg(long, default_value_t = 0.0)]
+    demo_action_noise: f64,
     /// Actors sending over gRPC.
     #[arg(long, default_value_t = 2)]
     actors: usize,
@@ -206,8 +210,15 @@ fn actor_world(cluster: &ClusterConfig) -> Result<(WorldKind, u64)> {
 /// The name (without extension) of the demonstration file of `episodes` expert episodes in
 /// `world`, or across `pool`: a pool's file is named by its kinds and a digest of its seeds, so
 /// that another pool records its own.
-/// With domain randomisation the name ends in `-dr<digest>`.
-pub(crate) fn demo_file_stem(pool: Option<&sim::suite::LayoutPool>, world: WorldKind, episodes: u64, randomisation: &actor::cli::RandomisationArgs) -> String {
+/// With domain randomisation the name ends in `-dr<digest>`, with noise on the expert's actions
+/// in `-noise<σ>`.
+pub(crate) fn demo_file_stem(
+    pool: Option<&sim::suite::LayoutPool>,
+    world: WorldKind,
+    episodes: u64,
+    randomisation: &actor::cli::RandomisationArgs,
+    action_noise_sigma: f64,
+) -> String {
     let stem = match pool {
         Some(pool) => {
             let kinds: Vec<&str> = pool.kinds().iter().map(|k| k.name()).collect();
@@ -216,10 +227,11 @@ pub(crate) fn demo_file_stem(pool: Option<&sim::suite::LayoutPool>, world: World
         }
         None => format!("{}-{episodes}", world.name()),
     };
-    match randomisation.digest() {
+    let stem = match randomisation.digest() {
         0 => stem,
         digest => format!("{stem}-dr{:08x}", digest as u32),
-    }
+    };
+    if action_noise_sigma > 0.0 { format!("{stem}-noise{action_noise_sigma}") } else { stem }
 }
 
 /// The actors' domain randomisation, from the `[actor]` keys of the same names.
@@ -325,8 +337,13 @@ fn prepare(args: &Train) -> Result<Run> {
     std::fs::write(&config_path, cluster.to_toml())?;
     let world = Arc::new(World::generate(world_kind, world_seed));
     let demo_episodes = args.demo_episodes.unwrap_or(if args.pool { POOL_DEMO_EPISODES } else { 10 });
+    anyhow::ensure!(
+        args.demo_action_noise.is_finite() && (0.0..=1.0).contains(&args.demo_action_noise),
+        "--demo-action-noise must be a σ in [0, 1] (actions lie in [-1, 1]), got {}",
+        args.demo_action_noise
+    );
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
-    let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes, &randomisation);
+    let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes, &randomisation, args.demo_action_noise);
     let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{demo_name}.safetensors")));
     if config.algorithm.uses_demonstrations() && !demos.exists() {
         // The demonstrations are the expert's on seeds 0…: the same for every run seed, as the
@@ -335,7 +352,7 @@ fn prepare(args: &Train) -> Result<Run> {
             Some(pool) => sim::suite::Layouts::pool(pool.clone(), 0),
             None => sim::suite::Layouts::Fixed(world.clone()),
         };
-        crate::demos::record_demonstrations(layouts, randomisation.env_config()?, demo_episodes, 0, &demos)?;
+        crate::demos::record_demonstrations(layouts, randomisation.env_config()?, demo_episodes, 0, args.demo_action_noise, &demos)?;
     }
     Ok(Run { config, dir, logs, config_file: config_path.display().to_string(), world, demos, eval_episodes })
 }

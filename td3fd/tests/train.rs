@@ -175,6 +175,27 @@ fn randomisation_flags_are_checked_and_randomise_the_expert() {
     assert!(!a.metadata.contains_key("randomisation"));
 }
 
+/// `--action-noise-sigma` records the expert through its noisy twin: the file holds the actions
+/// flown (not the plain expert's), says the σ in its metadata, and the same flags record the
+/// same file; a σ that is not a number ≥ 0 is refused before anything is flown.
+#[test]
+fn the_expert_records_with_action_noise_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let (plain, noisy, again) = (path("plain.safetensors"), path("noisy.safetensors"), path("again.safetensors"));
+    let o = Command::new(TD3FD).args(["record-demos", "--episodes", "1", "--action-noise-sigma=-0.1", "--out", &noisy]).output().unwrap();
+    assert!(!o.status.success() && text(&o).contains("action noise σ must be a number ≥ 0"), "{}", text(&o));
+    run(&["record-demos", "--episodes", "1", "--out", &plain], dir.path());
+    run(&["record-demos", "--episodes", "1", "--action-noise-sigma", "0.2", "--out", &noisy], dir.path());
+    run(&["record-demos", "--episodes", "1", "--action-noise-sigma", "0.2", "--out", &again], dir.path());
+    let [a, b, c] = [&plain, &noisy, &again].map(|p| sim::Demonstrations::load(std::path::Path::new(p)).unwrap());
+    assert_eq!(a.transitions[0].observation, b.transitions[0].observation, "one take-off");
+    assert_ne!(a.transitions[0].action, b.transitions[0].action, "the noisy file holds the action flown");
+    assert_eq!(b.transitions, c.transitions, "the noise is seeded");
+    assert_eq!(b.metadata["expert_action_noise_sigma"], "0.2");
+    assert!(!a.metadata.contains_key("expert_action_noise_sigma"));
+}
+
 #[test]
 fn reproduce_trains_evaluates_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();

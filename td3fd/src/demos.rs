@@ -76,7 +76,7 @@ pub(crate) fn record_demonstrations(
     action_noise_sigma: f64,
     path: &Path,
 ) -> Result<()> {
-    anyhow::ensure!(action_noise_sigma.is_finite() && action_noise_sigma >= 0.0, "the expert's action noise σ must be a number ≥ 0, got {action_noise_sigma}");
+    crate::check_action_noise("the expert's action noise", action_noise_sigma)?;
     let mut expert: Box<dyn sim::Policy> =
         if action_noise_sigma > 0.0 { Box::new(sim::NoisyPolicy::new(Expert::default(), action_noise_sigma, first_seed)) } else { Box::new(Expert::default()) };
     let seeds: Vec<u64> = (first_seed..first_seed + episodes).collect();

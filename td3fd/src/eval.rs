@@ -170,7 +170,7 @@ pub fn eval(args: &Eval) -> Result<()> {
         (None, PolicyChoice::ClimbThenStraight) => Box::new(ClimbThenStraight::default()),
         (None, PolicyChoice::Random) => Box::new(sim::UniformRandom::new(args.seed)),
     };
-    anyhow::ensure!(args.action_noise_sigma.is_finite() && args.action_noise_sigma >= 0.0, "--action-noise-sigma must be ≥ 0, got {}", args.action_noise_sigma);
+    crate::check_action_noise("--action-noise-sigma", args.action_noise_sigma)?;
     if args.action_noise_sigma > 0.0 {
         policy = Box::new(sim::NoisyPolicy::new(policy, args.action_noise_sigma, args.seed));
     }
@@ -183,7 +183,7 @@ pub fn eval(args: &Eval) -> Result<()> {
     }
     if let Some(path) = &args.json {
         let mut json = serde_json::to_value(&report)?;
-        json["command"] = serde_json::Value::String(std::env::args().collect::<Vec<_>>().join(" "));
+        json["command"] = serde_json::Value::String(crate::run_record::invocation().join(" "));
         write(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
     }
     if let Some(path) = &args.plot {

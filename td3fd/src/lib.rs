@@ -62,6 +62,13 @@ impl WorldArgs {
     }
 }
 
+/// Checks σ of the Gaussian noise `flag` puts on every action: a number in [0, 1] (actions lie in
+/// [-1, 1], so a larger σ is mostly clipping).
+pub(crate) fn check_action_noise(flag: &str, sigma: f64) -> anyhow::Result<()> {
+    anyhow::ensure!(sigma.is_finite() && (0.0..=1.0).contains(&sigma), "{flag} must be a σ in [0, 1] (actions lie in [-1, 1]), got {sigma}");
+    Ok(())
+}
+
 /// A progress bar over `len` episodes, labelled `what`.
 pub(crate) fn progress(len: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);

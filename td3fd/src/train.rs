@@ -337,11 +337,7 @@ fn prepare(args: &Train) -> Result<Run> {
     std::fs::write(&config_path, cluster.to_toml())?;
     let world = Arc::new(World::generate(world_kind, world_seed));
     let demo_episodes = args.demo_episodes.unwrap_or(if args.pool { POOL_DEMO_EPISODES } else { 10 });
-    anyhow::ensure!(
-        args.demo_action_noise.is_finite() && (0.0..=1.0).contains(&args.demo_action_noise),
-        "--demo-action-noise must be a σ in [0, 1] (actions lie in [-1, 1]), got {}",
-        args.demo_action_noise
-    );
+    crate::check_action_noise("--demo-action-noise", args.demo_action_noise)?;
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     let demo_name = demo_file_stem(pool.as_ref(), world_kind, demo_episodes, &randomisation, args.demo_action_noise);
     let demos = args.demos.clone().unwrap_or_else(|| PathBuf::from(format!("runs/demos/{demo_name}.safetensors")));

@@ -175,16 +175,27 @@ fn randomisation_flags_are_checked_and_randomise_the_expert() {
     assert!(!a.metadata.contains_key("randomisation"));
 }
 
+/// An evaluation report names its command as `td3fd …`, not by the path the binary was started
+/// from (a directory of one machine), as run records do.
+#[test]
+fn an_evaluation_report_names_its_command_without_the_binarys_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval.json");
+    run(&["eval", "--episodes", "1", "--json", out.to_str().unwrap()], dir.path());
+    let command = json(&out)["command"].as_str().unwrap().to_string();
+    assert!(command.starts_with("td3fd eval --episodes 1 --json "), "{command}");
+}
+
 /// `--action-noise-sigma` records the expert through its noisy twin: the file holds the actions
 /// flown (not the plain expert's), says the σ in its metadata, and the same flags record the
-/// same file; a σ that is not a number ≥ 0 is refused before anything is flown.
+/// same file; a σ outside [0, 1] is refused before anything is flown.
 #[test]
 fn the_expert_records_with_action_noise_when_asked() {
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     let (plain, noisy, again) = (path("plain.safetensors"), path("noisy.safetensors"), path("again.safetensors"));
     let o = Command::new(TD3FD).args(["record-demos", "--episodes", "1", "--action-noise-sigma=-0.1", "--out", &noisy]).output().unwrap();
-    assert!(!o.status.success() && text(&o).contains("action noise σ must be a number ≥ 0"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("action noise must be a σ in [0, 1]"), "{}", text(&o));
     run(&["record-demos", "--episodes", "1", "--out", &plain], dir.path());
     run(&["record-demos", "--episodes", "1", "--action-noise-sigma", "0.2", "--out", &noisy], dir.path());
     run(&["record-demos", "--episodes", "1", "--action-noise-sigma", "0.2", "--out", &again], dir.path());
